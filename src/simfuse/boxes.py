@@ -1,0 +1,308 @@
+"""3D boxes: the box convention, corners, points in boxes, enlargement, box frames, IoU.
+
+The box convention (method.md §1), documented here once; every other module refers to it.
+
+- A box is ``(7,) float64`` ``[x, y, z, dx, dy, dz, yaw]`` (OpenPCDet LiDAR convention).
+  ``(x, y, z)`` is the box *centre* (z too: the middle of the box, not its bottom), in metres.
+  ``dx`` is the length along the heading, ``dy`` the width, ``dz`` the height, all ``> 0``.
+  ``yaw`` is the heading in radians, counter-clockwise about +z from +x. A set of boxes is
+  ``(M, 7)``; a single box is never silently promoted to ``(1, 7)``.
+- Box-local coordinates of a point ``p``: ``local = Rz(-yaw) (p - centre)``, i.e. translated by
+  the centre and then rotated by ``-yaw`` about +z, so that the heading is local +x.
+- In-box test: ``p`` is inside when ``|local_x| <= dx/2``, ``|local_y| <= dy/2`` and
+  ``|local_z| <= dz/2`` (closed intervals: points on faces, edges and corners are inside).
+  It is evaluated in float64 (xyz cast from float32 exactly) with the same operation order in the
+  fast kernel and in the numpy reference, so both agree bit for bit, boundary points included.
+- ``yaw`` and ``yaw + pi`` describe the same solid (only the heading differs); IoU and the
+  in-box test do not distinguish them.
+- MMDetection3D ``LiDARInstance3DBoxes`` store the *bottom* centre, ``z_bottom = z - dz/2``
+  (same x, y, sizes and yaw). Only adapters convert, with :func:`boxes_to_bottom_center` /
+  :func:`boxes_from_bottom_center`; the core of simfuse never sees bottom-centre boxes.
+
+Corner order of :func:`box_corners` (local coordinates in units of half sizes, ``(x, y, z)``)::
+
+    0 (+, -, -)   1 (+, +, -)   2 (-, +, -)   3 (-, -, -)     bottom face
+    4 (+, -, +)   5 (+, +, +)   6 (-, +, +)   7 (-, -, +)     top face
+
+Corners 0-3 run counter-clockwise seen from above, starting at the front-right bottom corner;
+corner ``i + 4`` lies straight above corner ``i``. ``corners[:, :4, :2]`` is the bird's-eye-view
+rectangle, counter-clockwise.
+
+IoU of rotated boxes (:func:`iou_bev`, :func:`iou_3d`) lives in :mod:`simfuse._iou` and is
+re-exported here.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba
+import numpy as np
+
+from ._iou import iou_3d, iou_3d_naive, iou_bev, iou_bev_naive
+from ._validation import check_array, check_box, check_boxes, check_points, check_positive, to_numpy
+
+__all__ = [
+    "box_corners",
+    "points_in_boxes",
+    "points_in_boxes_mask",
+    "points_in_boxes_naive",
+    "points_in_boxes_mask_naive",
+    "enlarge_boxes",
+    "points_to_box_frame",
+    "points_from_box_frame",
+    "iou_bev",
+    "iou_3d",
+    "iou_bev_naive",
+    "iou_3d_naive",
+    "boxes_to_bottom_center",
+    "boxes_from_bottom_center",
+]
+
+# Corner signs in units of half sizes, in the documented order.
+_CORNER_SIGNS = np.array(
+    [
+        [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, -1],
+        [1, -1, 1], [1, 1, 1], [-1, 1, 1], [-1, -1, 1],
+    ],
+    dtype=np.float64,
+)
+
+
+def box_corners(boxes: Any) -> Any:
+    """The 8 corners of each box (order in the module docstring).
+
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (M, 8, 3) float64 — world xyz of each corner (torch in -> torch out).
+    """
+    _, restore = to_numpy(boxes, "boxes")
+    b = check_boxes(boxes, "boxes")
+    local = _CORNER_SIGNS[None, :, :] * (0.5 * b[:, None, 3:6])  # (M, 8, 3)
+    c = np.cos(b[:, 6])[:, None]
+    s = np.sin(b[:, 6])[:, None]
+    out = np.empty_like(local)
+    out[:, :, 0] = local[:, :, 0] * c - local[:, :, 1] * s + b[:, None, 0]
+    out[:, :, 1] = local[:, :, 0] * s + local[:, :, 1] * c + b[:, None, 1]
+    out[:, :, 2] = local[:, :, 2] + b[:, None, 2]
+    return restore(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Points in boxes
+
+
+def _in_box_inputs(points: Any, boxes: Any):
+    """Validate and split into the float64 structure-of-arrays form both implementations use."""
+    _, restore = to_numpy(points, "points")
+    p = check_points(points, "points", dtype=np.float64)
+    b = check_boxes(boxes, "boxes")
+    x = np.ascontiguousarray(p[:, 0])
+    y = np.ascontiguousarray(p[:, 1])
+    z = np.ascontiguousarray(p[:, 2])
+    cx = np.ascontiguousarray(b[:, 0])
+    cy = np.ascontiguousarray(b[:, 1])
+    cz = np.ascontiguousarray(b[:, 2])
+    hx = 0.5 * b[:, 3]
+    hy = 0.5 * b[:, 4]
+    hz = 0.5 * b[:, 5]
+    cos = np.cos(b[:, 6])
+    sin = np.sin(b[:, 6])
+    return restore, (x, y, z), (cx, cy, cz, cos, sin, hx, hy, hz)
+
+
+# Points are processed in tiles of this many (3 x 2048 float64 = 48 kB, cache-resident while all
+# boxes pass over them); measured 4.6 ms vs 6.6-7 ms untiled for 150k x 40 (bench_points_in_boxes).
+_TILE = 2048
+
+
+@numba.njit(cache=True, inline="always")
+def _in_box_tile(x, y, z, bx, by, bz, c, s, ax, ay, az, j, out, mask):  # pragma: no cover - numba
+    """One box over one tile of points: ``out[i] = j`` where inside (when ``mask`` is False),
+    else ``out[i] = inside``. Branchless; the same float64 operation order as the numpy reference."""
+    for i in range(x.shape[0]):
+        ddx = x[i] - bx
+        ddy = y[i] - by
+        lx = ddx * c + ddy * s
+        ly = ddy * c - ddx * s
+        lz = z[i] - bz
+        inside = (abs(lx) <= ax) & (abs(ly) <= ay) & (abs(lz) <= az)
+        if mask:
+            out[i] = inside
+        else:
+            out[i] = j if inside else out[i]
+
+
+@numba.njit(cache=True)
+def _points_in_boxes_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # pragma: no cover - numba
+    """Index of the lowest-index box containing each point, -1 for none (box-major over tiles)."""
+    n = x.shape[0]
+    out = np.full(n, -1, dtype=np.int64)
+    for start in range(0, n, _TILE):
+        stop = min(start + _TILE, n)
+        xs = x[start:stop]
+        ys = y[start:stop]
+        zs = z[start:stop]
+        os_ = out[start:stop]
+        for j in range(cx.shape[0] - 1, -1, -1):  # descending: the last write is the lowest index
+            _in_box_tile(xs, ys, zs, cx[j], cy[j], cz[j], cos[j], sin[j], hx[j], hy[j], hz[j], j, os_, False)
+    return out
+
+
+@numba.njit(cache=True)
+def _points_in_boxes_mask_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # pragma: no cover
+    """(M, N) in-box mask (box-major over tiles, branchless)."""
+    n = x.shape[0]
+    m = cx.shape[0]
+    out = np.empty((m, n), dtype=np.bool_)
+    for start in range(0, n, _TILE):
+        stop = min(start + _TILE, n)
+        xs = x[start:stop]
+        ys = y[start:stop]
+        zs = z[start:stop]
+        for j in range(m):
+            _in_box_tile(xs, ys, zs, cx[j], cy[j], cz[j], cos[j], sin[j], hx[j], hy[j], hz[j], j,
+                         out[j, start:stop], True)
+    return out
+
+
+def points_in_boxes(points: Any, boxes: Any) -> Any:
+    """For each point, the index of the box containing it (method.md §1 in-box test), else -1.
+
+    points: (N, 3+C) float — xyz in metres, then C feature columns (ignored); N may be 0.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
+    Returns (N,) int64 — where boxes overlap, the lowest index of the boxes containing the point.
+    numpy in -> numpy out; torch ``points`` -> torch out on the same device.
+    """
+    restore, xyz, bx = _in_box_inputs(points, boxes)
+    return restore(_points_in_boxes_kernel(*xyz, *bx))
+
+
+def points_in_boxes_mask(points: Any, boxes: Any) -> Any:
+    """``mask[j, i]``: point i is inside box j (method.md §1 in-box test, closed intervals).
+
+    points: (N, 3+C) float — xyz in metres, then C feature columns (ignored); N may be 0.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
+    Returns (M, N) bool. numpy in -> numpy out; torch ``points`` -> torch out on the same device.
+    """
+    restore, xyz, bx = _in_box_inputs(points, boxes)
+    return restore(_points_in_boxes_mask_kernel(*xyz, *bx))
+
+
+def points_in_boxes_mask_naive(points: Any, boxes: Any) -> Any:
+    """Plain numpy broadcasting reference of :func:`points_in_boxes_mask` (same float64
+    arithmetic, bit-identical results). Memory ``O(M N)`` float64 temporaries."""
+    restore, (x, y, z), (cx, cy, cz, cos, sin, hx, hy, hz) = _in_box_inputs(points, boxes)
+    ddx = x[None, :] - cx[:, None]
+    ddy = y[None, :] - cy[:, None]
+    lx = ddx * cos[:, None] + ddy * sin[:, None]
+    ly = ddy * cos[:, None] - ddx * sin[:, None]
+    lz = z[None, :] - cz[:, None]
+    mask = (np.abs(lx) <= hx[:, None]) & (np.abs(ly) <= hy[:, None]) & (np.abs(lz) <= hz[:, None])
+    return restore(mask)
+
+
+def points_in_boxes_naive(points: Any, boxes: Any) -> Any:
+    """Plain numpy broadcasting reference of :func:`points_in_boxes`."""
+    _, restore = to_numpy(points, "points")
+    mask = np.asarray(points_in_boxes_mask_naive(check_points(points, "points", dtype=np.float64), boxes))
+    idx = np.full(mask.shape[1], -1, dtype=np.int64)
+    if mask.shape[0]:
+        hit = mask.any(axis=0)
+        idx[hit] = np.argmax(mask[:, hit], axis=0)
+    return restore(idx)
+
+
+# --------------------------------------------------------------------------------------------
+# Enlargement and box frames
+
+
+def enlarge_boxes(boxes: Any, margin: float) -> Any:
+    """Boxes grown by ``margin`` on every side: dx, dy, dz each + 2*margin (method.md §2.1).
+
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    margin: metres, finite, ``>= 0``.
+    Returns (M, 7) float64 — same centre and yaw (torch in -> torch out).
+    """
+    _, restore = to_numpy(boxes, "boxes")
+    b = check_boxes(boxes, "boxes")
+    m = check_positive(margin, "margin", allow_zero=True)
+    b[:, 3:6] += 2.0 * m
+    return restore(b)
+
+
+def _frame_inputs(points: Any, box: Any, name: str):
+    arr, restore = to_numpy(points, name)
+    p = check_points(points, name, dtype=np.float64)
+    b = check_box(box, "box")
+    out_dtype = arr.dtype if arr.dtype in (np.float32, np.float64) else np.float32
+    return restore, p, b, out_dtype
+
+
+def points_to_box_frame(points: Any, box: Any) -> Any:
+    """Box-local coordinates: xyz translated by ``-centre``, then rotated by ``-yaw`` about +z.
+
+    points: (N, 3+C) float — xyz in metres, then C feature columns (copied untouched).
+    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
+    Inverse: :func:`points_from_box_frame`.
+    """
+    restore, p, b, out_dtype = _frame_inputs(points, box, "points")
+    c, s = np.cos(b[6]), np.sin(b[6])
+    ddx = p[:, 0] - b[0]
+    ddy = p[:, 1] - b[1]
+    out = p.copy()
+    out[:, 0] = ddx * c + ddy * s
+    out[:, 1] = ddy * c - ddx * s
+    out[:, 2] = p[:, 2] - b[2]
+    return restore(out.astype(out_dtype, copy=False))
+
+
+def points_from_box_frame(local: Any, box: Any) -> Any:
+    """World coordinates of box-local points: inverse of :func:`points_to_box_frame`.
+
+    local: (N, 3+C) float — box-local xyz in metres, then C feature columns (copied untouched).
+    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
+    """
+    restore, p, b, out_dtype = _frame_inputs(local, box, "local")
+    c, s = np.cos(b[6]), np.sin(b[6])
+    out = p.copy()
+    out[:, 0] = p[:, 0] * c - p[:, 1] * s + b[0]
+    out[:, 1] = p[:, 0] * s + p[:, 1] * c + b[1]
+    out[:, 2] = p[:, 2] + b[2]
+    return restore(out.astype(out_dtype, copy=False))
+
+
+# --------------------------------------------------------------------------------------------
+# MMDetection3D bottom-centre boxes
+
+
+def _mmdet_boxes(boxes: Any):
+    _, restore = to_numpy(boxes, "boxes")
+    arr = check_array(boxes, "boxes", shape=(None, None))
+    if arr.shape[1] not in (7, 9):
+        raise ValueError(f"boxes: expected shape (M, 7) or (M, 9), got {tuple(arr.shape)}")
+    check_boxes(arr, "boxes", allow_extra=True)  # positive sizes
+    return restore, arr
+
+
+def boxes_to_bottom_center(boxes: Any) -> Any:
+    """OpenPCDet centre boxes -> MMDetection3D ``LiDARInstance3DBoxes`` bottom-centre boxes.
+
+    boxes: (M, 7) or (M, 9) float — ``[x, y, z, dx, dy, dz, yaw(, vx, vy)]``, z the centre.
+    Returns the same shape, float64, with ``z - dz/2``; other columns (velocity too) unchanged.
+    """
+    restore, b = _mmdet_boxes(boxes)
+    b[:, 2] -= 0.5 * b[:, 5]
+    return restore(b)
+
+
+def boxes_from_bottom_center(boxes: Any) -> Any:
+    """MMDetection3D bottom-centre boxes -> OpenPCDet centre boxes (method.md §1).
+
+    boxes: (M, 7) or (M, 9) float — ``[x, y, z_bottom, dx, dy, dz, yaw(, vx, vy)]``.
+    Returns the same shape, float64, with ``z_bottom + dz/2``; other columns unchanged.
+    """
+    restore, b = _mmdet_boxes(boxes)
+    b[:, 2] += 0.5 * b[:, 5]
+    return restore(b)
