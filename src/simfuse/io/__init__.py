@@ -1,4 +1,16 @@
 """Readers and writers for the real on-disk formats simfuse meets (KITTI, OpenPCDet and
 MMDetection3D gt databases, ST3D pseudo-label pickles)."""
 
-__all__: list = []
+from .kitti import KittiLabels, kitti_calibration, read_kitti_calibration, read_kitti_labels, write_kitti_dataset
+from .mmdet3d import write_mmdet3d_gt_database
+from .openpcdet import write_openpcdet_gt_database
+
+__all__: list = [
+    "write_kitti_dataset",
+    "read_kitti_labels",
+    "read_kitti_calibration",
+    "KittiLabels",
+    "kitti_calibration",
+    "write_openpcdet_gt_database",
+    "write_mmdet3d_gt_database",
+]

@@ -1,0 +1,288 @@
+"""KITTI-style object dataset: ``velodyne/*.bin`` scans, ``label_2`` labels, ``calib`` files.
+
+Layout written by :func:`write_kitti_dataset` (the layout OpenPCDet's and MMDetection3D's KITTI
+converters read)::
+
+    root/ImageSets/train.txt            (test.txt for split="testing"): one "000000" id a line
+    root/{split}/velodyne/000000.bin    float32 (N, 4) x y z reflectance, sensor frame
+    root/{split}/label_2/000000.txt     one KITTI label line per GT box
+    root/{split}/calib/000000.txt       P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo
+
+Frame ids are the scenes' positions in the input sequence (``f"{idx:06d}"``), not their
+``frame_id`` strings (KITTI ids are numeric).
+
+Calibration (the same for every frame, documented in docs/decisions.md): ``R0_rect`` = identity,
+``Tr_velo_to_cam`` = the axis permutation cam x = -lidar y, cam y = -lidar z, cam z = lidar x
+with no translation, ``Tr_imu_to_velo`` = identity, ``P0 = P2`` = KITTI-like intrinsics
+(f = 721.5377, cx = 609.5593, cy = 172.854) and ``P1 = P3`` the same with a 0.54 m stereo
+baseline.
+
+Label line (KITTI devkit order)::
+
+    type truncated occluded alpha x1 y1 x2 y2 h w l x y z ry
+
+``(x, y, z)`` is the box's *bottom* centre in rectified camera coordinates, ``(h, w, l) =
+(dz, dy, dx)``, ``ry = -yaw - pi/2`` wrapped to ``(-pi, pi]``, and the observation angle
+``alpha = -atan2(-y_lidar, x_lidar) + ry`` wrapped likewise (the formula OpenPCDet writes).
+``truncated = 0.00``, ``occluded = 0`` (the synthetic world has no image). The 2D box is the
+placeholder projection of the 8 corners through ``P2``, clipped to a 1242 x 375 image, when all
+corners are at least 0.1 m in front of the camera, and ``0 0 0 0`` otherwise (nothing in simfuse
+uses it). Values are written with 8 decimals so a label round trip is exact to ~1e-8 m.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterable, List, NamedTuple, Sequence
+
+import numpy as np
+
+from .._validation import check_boxes, check_points
+from ..synthetic.scene import Scene
+from ._atomic import PathLike, _batch, as_path
+
+__all__ = [
+    "KittiLabels",
+    "KITTI_IMAGE_SIZE",
+    "kitti_calibration",
+    "write_kitti_dataset",
+    "read_kitti_labels",
+    "read_kitti_calibration",
+]
+
+#: (width, height) of the image the placeholder 2D boxes are clipped to (KITTI's 1242 x 375).
+KITTI_IMAGE_SIZE = (1242, 375)
+
+_F, _CX, _CY, _BASELINE = 721.5377, 609.5593, 172.854, 0.54
+
+_SPLITS = {"training": "train.txt", "testing": "test.txt"}
+
+
+class KittiLabels(NamedTuple):
+    """Boxes read back from a KITTI label file.
+
+    boxes: (M, 7) float64 — method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
+    names: list of M str — the label lines' ``type`` ("Car", ...); DontCare lines are skipped
+    """
+
+    boxes: np.ndarray
+    names: List[str]
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to (-pi, pi] (method.md §1)."""
+    a = np.asarray(a, dtype=np.float64)
+    out = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    return np.where(out <= -np.pi, out + 2.0 * np.pi, out)
+
+
+def kitti_calibration() -> dict:
+    """The fixed calibration :func:`write_kitti_dataset` writes, as float64 arrays:
+    ``P0..P3`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4)."""
+    k = np.array([[_F, 0.0, _CX, 0.0], [0.0, _F, _CY, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    k_right = k.copy()
+    k_right[0, 3] = -_F * _BASELINE
+    tr = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    return {
+        "P0": k.copy(),
+        "P1": k_right.copy(),
+        "P2": k.copy(),
+        "P3": k_right.copy(),
+        "R0_rect": np.eye(3),
+        "Tr_velo_to_cam": tr,
+        "Tr_imu_to_velo": np.hstack([np.eye(3), np.zeros((3, 1))]),
+    }
+
+
+def _calib_text(calib: dict) -> str:
+    lines = []
+    for key in ("P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"):
+        lines.append(key + ": " + " ".join(f"{v:.12e}" for v in np.asarray(calib[key]).ravel()))
+    return "\n".join(lines) + "\n"
+
+
+def read_kitti_calibration(calib_path: PathLike) -> dict:
+    """Parse a KITTI calib file into float64 arrays (``P0..P3`` (3, 4), ``R0_rect`` (3, 3),
+    ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4) where present)."""
+    path = as_path(calib_path, "calib_path")
+    out = {}
+    for line in path.read_text().splitlines():
+        if ":" not in line:
+            continue
+        key, vals = line.split(":", 1)
+        key = key.strip()
+        nums = np.array([float(v) for v in vals.split()], dtype=np.float64)
+        if key == "R0_rect" or key == "R_rect":
+            if nums.size != 9:
+                raise ValueError(f"calib_path: {path}: R0_rect needs 9 values, got {nums.size}")
+            out["R0_rect"] = nums.reshape(3, 3)
+        elif nums.size == 12:
+            out[key] = nums.reshape(3, 4)
+    for key in ("R0_rect", "Tr_velo_to_cam"):
+        if key not in out:
+            raise ValueError(f"calib_path: {path}: missing {key}")
+    return out
+
+
+def _velo_to_rect(calib: dict, xyz: np.ndarray) -> np.ndarray:
+    hom = np.hstack([xyz, np.ones((xyz.shape[0], 1))])
+    return (calib["R0_rect"] @ (calib["Tr_velo_to_cam"] @ hom.T)).T
+
+
+def _rect_to_velo(calib: dict, xyz: np.ndarray) -> np.ndarray:
+    tr = np.vstack([calib["Tr_velo_to_cam"], [0.0, 0.0, 0.0, 1.0]])
+    r0 = np.eye(4)
+    r0[:3, :3] = calib["R0_rect"]
+    hom = np.hstack([xyz, np.ones((xyz.shape[0], 1))])
+    return (np.linalg.inv(r0 @ tr) @ hom.T).T[:, :3]
+
+
+def _corners(boxes: np.ndarray) -> np.ndarray:
+    """(M, 8, 3) corners of centre-convention boxes (any fixed order)."""
+    signs = np.array([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], dtype=np.float64)
+    local = signs[None] * boxes[:, None, 3:6] / 2.0
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
+
+
+def _image_boxes(calib: dict, boxes: np.ndarray) -> np.ndarray:
+    """(M, 4) float64 placeholder 2D boxes ``x1 y1 x2 y2`` (see module docstring)."""
+    out = np.zeros((boxes.shape[0], 4))
+    if boxes.shape[0] == 0:
+        return out
+    corners = _corners(boxes)
+    rect = _velo_to_rect(calib, corners.reshape(-1, 3)).reshape(-1, 8, 3)
+    hom = np.concatenate([rect, np.ones(rect.shape[:2] + (1,))], axis=-1)
+    img = hom @ calib["P2"].T  # (M, 8, 3)
+    w, h = KITTI_IMAGE_SIZE
+    for j in range(boxes.shape[0]):
+        if np.all(rect[j, :, 2] >= 0.1):
+            uv = img[j, :, :2] / img[j, :, 2:3]
+            x1, y1 = np.clip(uv.min(axis=0), 0.0, [w - 1, h - 1])
+            x2, y2 = np.clip(uv.max(axis=0), 0.0, [w - 1, h - 1])
+            out[j] = (x1, y1, x2, y2)
+    return out
+
+
+def _check_scenes(scenes: Any, name: str = "scenes") -> List[Scene]:
+    """A non-empty list of Scenes with finite points and valid boxes (``TypeError``/``ValueError``)."""
+    if isinstance(scenes, Scene):
+        raise TypeError(f"{name}: expected a sequence of Scene, got a single Scene (pass [scene])")
+    if isinstance(scenes, (str, bytes)) or not isinstance(scenes, Iterable):
+        raise TypeError(f"{name}: expected a sequence of Scene, got {type(scenes).__name__}")
+    out = list(scenes)
+    if not out:
+        raise ValueError(f"{name}: expected at least one Scene, got an empty sequence")
+    for i, s in enumerate(out):
+        if not isinstance(s, Scene):
+            raise TypeError(f"{name}[{i}]: expected a Scene, got {type(s).__name__}")
+        check_points(s.points, f"{name}[{i}].points", min_cols=4)
+        check_boxes(s.boxes, f"{name}[{i}].boxes")
+    return out
+
+
+def _check_class_labels(scenes: Sequence[Scene], name: str = "scenes") -> None:
+    for i, s in enumerate(scenes):
+        bad = s.labels[s.labels != 1]
+        if bad.size:
+            raise ValueError(
+                f"{name}[{i}].labels: the writers only know class 1 (car), got label {int(bad[0])}"
+            )
+
+
+def _check_class_name(class_name: Any, default: str) -> str:
+    if class_name is None:
+        return default
+    if not isinstance(class_name, str) or not class_name or any(c in class_name for c in " \t\n/\\"):
+        raise ValueError(f"class_name: expected a non-empty str without whitespace or slashes, got {class_name!r}")
+    return class_name
+
+
+def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
+    if boxes.shape[0] == 0:
+        return ""
+    bottom = boxes[:, :3].copy()
+    bottom[:, 2] -= boxes[:, 5] / 2.0
+    loc = _velo_to_rect(calib, bottom)
+    ry = _wrap(-boxes[:, 6] - np.pi / 2.0)
+    alpha = _wrap(-np.arctan2(-boxes[:, 1], boxes[:, 0]) + ry)
+    bbox = _image_boxes(calib, boxes)
+    lines = []
+    for j in range(boxes.shape[0]):
+        vals = [alpha[j], *bbox[j], boxes[j, 5], boxes[j, 4], boxes[j, 3], *loc[j], ry[j]]
+        lines.append(f"{class_name} 0.00 0 " + " ".join(f"{v:.8f}" for v in vals))
+    return "\n".join(lines) + "\n"
+
+
+def write_kitti_dataset(
+    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car"
+) -> Path:
+    """Write scenes as a KITTI-style object dataset under ``root`` (layout in the module docstring).
+
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    root: output directory (created if missing); returns ``root / split``.
+    split: ``"training"`` (ImageSets/train.txt) or ``"testing"`` (ImageSets/test.txt); labels are
+        written for both.
+    class_name: the label ``type`` of class 1 (default KITTI's ``"Car"``).
+
+    Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
+    swapped in together (replacing earlier contents), then the ImageSets file is replaced last.
+    A failure leaves the previous dataset (or nothing) in place.
+    """
+    scenes = _check_scenes(scenes)
+    _check_class_labels(scenes)
+    class_name = _check_class_name(class_name, "Car")
+    if split not in _SPLITS:
+        raise ValueError(f"split: expected one of {sorted(_SPLITS)}, got {split!r}")
+    root = as_path(root, "root")
+    calib = kitti_calibration()
+    calib_txt = _calib_text(calib)
+    base = root / split
+    ids = [f"{i:06d}" for i in range(len(scenes))]
+    with _batch() as batch:
+        velo = batch.directory(base / "velodyne")
+        label = batch.directory(base / "label_2")
+        cal = batch.directory(base / "calib")
+        for sid, scene in zip(ids, scenes):
+            np.ascontiguousarray(scene.points[:, :4], dtype=np.float32).tofile(velo / f"{sid}.bin")
+            (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, class_name))
+            (cal / f"{sid}.txt").write_text(calib_txt)
+        batch.file(root / "ImageSets" / _SPLITS[split], ("\n".join(ids) + "\n").encode())
+    return base
+
+
+def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels:
+    """Read a KITTI label file into LiDAR boxes (method.md §1) using its calib file.
+
+    label_path: a ``label_2/*.txt`` file (15 or 16 fields a line; DontCare lines skipped)
+    calib_path: the matching ``calib/*.txt`` (``R0_rect`` and ``Tr_velo_to_cam`` are used)
+
+    The bottom centre is mapped to the LiDAR frame through ``inv(R0_rect @ Tr_velo_to_cam)``,
+    then ``z += h/2``; ``(dx, dy, dz) = (l, w, h)``; ``yaw = -ry - pi/2`` wrapped to ``(-pi, pi]``
+    (the OpenPCDet ``boxes3d_kitti_camera_to_lidar`` conversion).
+    """
+    lpath = as_path(label_path, "label_path")
+    calib = read_kitti_calibration(calib_path)
+    names: List[str] = []
+    rows = []
+    for n, line in enumerate(lpath.read_text().splitlines()):
+        f = line.split()
+        if not f:
+            continue
+        if len(f) not in (15, 16):
+            raise ValueError(f"label_path: {lpath}: line {n + 1}: expected 15 or 16 fields, got {len(f)}")
+        if f[0] == "DontCare":
+            continue
+        names.append(f[0])
+        rows.append([float(v) for v in f[8:15]])  # h w l x y z ry
+    if not rows:
+        return KittiLabels(np.zeros((0, 7)), names)
+    a = np.array(rows, dtype=np.float64)
+    h, w, l = a[:, 0], a[:, 1], a[:, 2]
+    xyz = _rect_to_velo(calib, a[:, 3:6])
+    xyz[:, 2] += h / 2.0
+    yaw = _wrap(-a[:, 6] - np.pi / 2.0)
+    boxes = np.column_stack([xyz, l, w, h, yaw])
+    return KittiLabels(boxes, names)

@@ -1,0 +1,104 @@
+"""MMDetection3D's ground-truth database (integration notes §3.2).
+
+:func:`write_mmdet3d_gt_database` writes what ``tools/dataset_converters/create_gt_database.py``
+writes::
+
+    root/{prefix}_dbinfos_train.pkl
+    root/{prefix}_gt_database/{image_idx}_{name}_{i}.bin
+
+MMDetection3D boxes (``LiDARInstance3DBoxes``) store the *bottom* centre, so the points of box i
+are stored relative to the bottom centre ``(x, y, z - dz/2)`` (not rotated), and ``box3d_lidar``
+is bottom-centre (method.md §1: adapters convert at the edge). Point columns: ``prefix="kitti"``
+4 (x y z intensity), ``prefix="nuscenes"`` 5 (x y z intensity * 255, time lag 0). Frames are
+numbered by their position in ``scenes``.
+
+The pickle is a dict ``class name -> list of records``; keys and types:
+
+==================  ==============================================================================
+name                str (``"Car"`` for kitti, ``"car"`` for nuscenes by default)
+path                str ``"{prefix}_gt_database/{file}"``, relative to root
+image_idx           int (MMDetection3D's ``sample_idx``), the frame's position in ``scenes``
+gt_idx              int, the box's row in ``scene.boxes``
+box3d_lidar         float32 (7,) ``[x, y, z_bottom, dx, dy, dz, yaw]``; (9,) with vx = vy = 0 for
+                    nuscenes (MMDetection3D stores ``tensor.numpy()``, float32)
+num_points_in_gt    int
+difficulty          int 0 (no image-based difficulty in the synthetic world)
+group_id            int, a running counter over all records (one group per object, as
+                    MMDetection3D assigns when the annotations carry no ``group_ids``)
+==================  ==============================================================================
+
+Points are those inside the box by the closed in-box test of method.md §1; the offsets are
+computed in float64 from the float32 stored box, so ``points + box3d_lidar[:3]`` gives back the
+scan points to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..synthetic.scene import Scene
+from ._atomic import PathLike, _batch, as_path
+from .kitti import _check_class_labels, _check_class_name, _check_scenes
+from .openpcdet import _in_box_masks, _object_points
+
+__all__ = ["write_mmdet3d_gt_database", "MMDET3D_PREFIXES"]
+
+#: prefix -> (point columns, default class name, box columns)
+MMDET3D_PREFIXES = {"kitti": (4, "Car", 7), "nuscenes": (5, "car", 9)}
+
+
+def write_mmdet3d_gt_database(
+    scenes: Sequence[Scene], root: PathLike, *, prefix: str = "kitti", class_name: Optional[str] = None
+) -> Path:
+    """Write an MMDetection3D gt database of the scenes' GT boxes; returns the dbinfos pkl path.
+
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    root: the data root (created if missing); layout and record keys in the module docstring
+    prefix: ``"kitti"`` or ``"nuscenes"`` (the converter's ``info_prefix``)
+    class_name: the name of class 1 (default ``"Car"`` for kitti, ``"car"`` for nuscenes)
+
+    Atomic like :func:`simfuse.io.write_openpcdet_gt_database`: the database directory is staged
+    and swapped in, the pkl renamed into place last.
+    """
+    if prefix not in MMDET3D_PREFIXES:
+        raise ValueError(f"prefix: expected one of {sorted(MMDET3D_PREFIXES)}, got {prefix!r}")
+    columns, default_name, box_cols = MMDET3D_PREFIXES[prefix]
+    scenes = _check_scenes(scenes)
+    _check_class_labels(scenes)
+    name = _check_class_name(class_name, default_name)
+    root = as_path(root, "root")
+    db_dir = f"{prefix}_gt_database"
+    pkl_name = f"{prefix}_dbinfos_train.pkl"
+    infos: dict = {}
+    group_counter = 0
+    with _batch() as batch:
+        tmp_dir = batch.directory(root / db_dir)
+        for idx, scene in enumerate(scenes):
+            boxes = scene.boxes
+            masks = _in_box_masks(scene.points, boxes)
+            for i in range(boxes.shape[0]):
+                stored = np.zeros(box_cols, dtype=np.float32)
+                stored[:7] = boxes[i]
+                stored[2] = np.float32(boxes[i, 2] - boxes[i, 5] / 2.0)
+                pts = _object_points(scene, masks[i], stored[:3].astype(np.float64), columns)
+                file_name = f"{idx}_{name}_{i}.bin"
+                pts.tofile(tmp_dir / file_name)
+                infos.setdefault(name, []).append(
+                    {
+                        "name": name,
+                        "path": f"{db_dir}/{file_name}",
+                        "image_idx": idx,
+                        "gt_idx": i,
+                        "box3d_lidar": stored,
+                        "num_points_in_gt": int(pts.shape[0]),
+                        "difficulty": 0,
+                        "group_id": group_counter,
+                    }
+                )
+                group_counter += 1
+        batch.file(root / pkl_name, pickle.dumps(infos, protocol=pickle.HIGHEST_PROTOCOL))
+    return root / pkl_name
