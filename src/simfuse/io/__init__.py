@@ -4,6 +4,7 @@ MMDetection3D gt databases, ST3D pseudo-label pickles)."""
 from .kitti import KittiLabels, kitti_calibration, read_kitti_calibration, read_kitti_labels, write_kitti_dataset
 from .mmdet3d import write_mmdet3d_gt_database
 from .openpcdet import write_openpcdet_gt_database
+from .gt_database import instances_from_scenes, iter_mmdet3d_gt_database, iter_openpcdet_gt_database, read_dbinfos
 
 __all__: list = [
     "write_kitti_dataset",
@@ -13,4 +14,8 @@ __all__: list = [
     "kitti_calibration",
     "write_openpcdet_gt_database",
     "write_mmdet3d_gt_database",
+    "read_dbinfos",
+    "iter_openpcdet_gt_database",
+    "iter_mmdet3d_gt_database",
+    "instances_from_scenes",
 ]
