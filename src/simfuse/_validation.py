@@ -71,7 +71,8 @@ def to_numpy(x: Any, name: str) -> Tuple[np.ndarray, Restore]:
 
 
 def _shape_str(shape: Sequence[Optional[int]]) -> str:
-    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+    parts = ["*" if s is None else str(s) for s in shape]
+    return "(" + parts[0] + ",)" if len(parts) == 1 else "(" + ", ".join(parts) + ")"
 
 
 def check_array(
