@@ -1,0 +1,208 @@
+"""Target Simulation: pose a retrieved source object as the target sensor would have seen it.
+
+method.md §3 steps 1-8 (paper §III-C). Given a target pseudo box, its crop and a source entry of
+the Object Memory, :func:`simulate_target` returns the aligned, view-filtered, cropped source
+points and the replacement box. The scan-level replacement (step 9, Eq. 6) lives in
+:mod:`simfuse.repair`.
+
+Conventions: angles in radians (method.md §1); azimuth ``atan2(v_y, v_x)``, elevation
+``atan2(v_z, hypot(v_x, v_y))``; angle differences wrapped to ``(-pi, pi]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ._validation import check_box, check_int, check_points, check_positive, check_vector
+from .boxes import points_in_boxes_mask
+
+__all__ = [
+    "SimulationConfig",
+    "SimulatedObject",
+    "simulate_target",
+    "viewpoint_angles",
+    "wrap_angle",
+    "azimuth",
+    "elevation",
+]
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap angles (radians) to ``(-pi, pi]`` (method.md §1)."""
+    a = np.asarray(a, dtype=np.float64)
+    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
+    return np.where(w == -np.pi, np.pi, w)
+
+
+def azimuth(v: Any) -> Any:
+    """``atan2(v_y, v_x)`` of ``(..., 3)`` vectors."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.arctan2(v[..., 1], v[..., 0])
+
+
+def elevation(v: Any) -> Any:
+    """``atan2(v_z, hypot(v_x, v_y))`` of ``(..., 3)`` vectors."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Parameters of Target Simulation (method.md §3). Radians and points; frozen, validated.
+
+    The paper calls all four task-specific and gives no values; method.md asks for presets per
+    platform pair measured on the synthetic benchmark. Until that study (issue 4's repair-quality
+    benchmark) has run, the defaults below are PROVISIONAL and chosen to change as little as
+    possible: a wide cone, the cross-dataset ``phi_max = 0``.
+    """
+
+    tau_az: float = float(np.deg2rad(15.0))
+    """Azimuth half-width of the kept cone around the centre ray (step 7). PROVISIONAL: 15 deg
+    is wider than a 5 m car seen from 10 m (~14 deg half-width), so the filter trims only
+    stray points until a measured preset replaces it."""
+    tau_el: float = float(np.deg2rad(15.0))
+    """Elevation half-width of the kept cone (step 7). PROVISIONAL, as ``tau_az``."""
+    n_min: int = 8
+    """Fewer survivors than this and the filter is skipped, all aligned points are kept (step 7).
+    PROVISIONAL."""
+    phi_max: float = 0.0
+    """Bound of the pitch correction ``d_pitch`` (step 3); 0 disables it, the cross-dataset default
+    of method.md §3. Cross-platform presets set it."""
+
+    def __post_init__(self) -> None:
+        for name in ("tau_az", "tau_el"):
+            v = check_positive(getattr(self, name), f"config.{name}")
+            if v > np.pi:
+                raise ValueError(f"config.{name}: expected an angle in (0, pi] radians, got {v!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "n_min", check_int(self.n_min, "config.n_min", minimum=0))
+        v = check_positive(self.phi_max, "config.phi_max", allow_zero=True)
+        if v > np.pi / 2:
+            raise ValueError(f"config.phi_max: expected an angle in [0, pi/2] radians, got {v!r}")
+        object.__setattr__(self, "phi_max", v)
+
+
+class SimulatedObject(NamedTuple):
+    """Result of :func:`simulate_target`."""
+
+    points: np.ndarray
+    """(P, 3+C) float32 — aligned, view-filtered source points cropped to ``box`` (features kept)."""
+    box: np.ndarray
+    """(7,) float64 — replacement box: target BEV centre and bottom face, source size, aligned yaw."""
+    d_yaw: float
+    """Azimuth difference of the target and source rays, wrapped (Eq. 4), radians."""
+    d_pitch: float
+    """Clipped elevation difference applied about the source box's x axis (step 3), radians."""
+    filtered: bool
+    """True when the angular filter was applied; False when it fell back to all aligned points
+    because fewer than ``n_min`` survived (step 7)."""
+    n_aligned: int
+    """Source points before filtering and cropping."""
+
+
+def _rz(t: float) -> np.ndarray:
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rx(t: float) -> np.ndarray:
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, target_points: Optional[np.ndarray],
+                     target_box: np.ndarray, target_origin: np.ndarray, phi_max: float) -> Tuple[float, float]:
+    """``(d_yaw, d_pitch)`` of method.md §3 steps 1-3 (all arrays already validated, xyz only).
+
+    ``mu_s`` = coordinate-wise median of the source points, ``mu_t`` = that of the target crop or
+    the target box centre when the crop is empty or absent.
+    """
+    mu_s = np.median(source_points[:, :3].astype(np.float64), axis=0)
+    if target_points is None or target_points.shape[0] == 0:
+        mu_t = target_box[:3].astype(np.float64)
+    else:
+        mu_t = np.median(target_points[:, :3].astype(np.float64), axis=0)
+    v_s, v_t = mu_s - source_origin, mu_t - target_origin
+    d_yaw = float(wrap_angle(azimuth(v_t) - azimuth(v_s)))
+    d_pitch = float(np.clip(elevation(v_t) - elevation(v_s), -phi_max, phi_max))
+    return d_yaw, d_pitch
+
+
+def simulate_target(
+    box: Any,
+    source_instance: Any,
+    origins: Sequence[Any],
+    *,
+    target_points: Any = None,
+    config: SimulationConfig = SimulationConfig(),
+) -> SimulatedObject:
+    """Target Simulation of one pseudo object (method.md §3 steps 1-8, Eq. 4-5).
+
+    box: (7,) float — the target pseudo box ``b_t`` (method.md §1 convention)
+    source_instance: a :class:`~simfuse.memory.SourceInstance` (or anything with ``points (P, 3+C)``
+        — the points inside the source box, source sensor frame — and ``box (7,)``)
+    origins: ``(source_origin, target_origin)``, each (3,) float — the sensor positions in the
+        source and target frames
+    target_points: optional (Q, 3+C') float — the target crop ``O_t`` (for its median; the box
+        centre is used when absent or empty)
+    config: :class:`SimulationConfig`
+
+    Returns a :class:`SimulatedObject`; its ``points`` keep the source's feature columns.
+
+    Example:
+        >>> import numpy as np
+        >>> from simfuse.memory import SourceInstance
+        >>> src = SourceInstance(points=np.array([[10.0, 0.0, -1.0, 0.5], [10.5, 0.5, -0.5, 0.4]], np.float32),
+        ...                      box=np.array([10.2, 0.2, -0.8, 4.0, 1.8, 1.5, 0.0]), label=1,
+        ...                      origin=np.zeros(3), frame_id="s", box_index=0)
+        >>> out = simulate_target(np.array([0.0, 12.0, -0.9, 4.2, 1.9, 1.4, 1.6]), src, (np.zeros(3), np.zeros(3)))
+        >>> out.box[:2].tolist(), out.points.shape
+        ([0.0, 12.0], (2, 4))
+    """
+    b_t = check_box(box, "box")
+    if not hasattr(source_instance, "points") or not hasattr(source_instance, "box"):
+        raise TypeError(f"source_instance: expected a SourceInstance (points, box, ...), got {type(source_instance).__name__}")
+    pts_s = check_points(source_instance.points, "source_instance.points")
+    if pts_s.shape[0] == 0:
+        raise ValueError("source_instance.points: expected at least one point, got an empty (0, 3+C) array")
+    b_s = check_box(source_instance.box, "source_instance.box")
+    if not isinstance(origins, (tuple, list)) or len(origins) != 2:
+        raise ValueError("origins: expected a pair (source_origin, target_origin) of (3,) arrays")
+    o_s = check_vector(origins[0], "origins[0]")
+    o_t = check_vector(origins[1], "origins[1]")
+    tgt = None if target_points is None else check_points(target_points, "target_points")
+    if not isinstance(config, SimulationConfig):
+        raise TypeError(f"config: expected a SimulationConfig, got {type(config).__name__}")
+
+    d_yaw, d_pitch = viewpoint_angles(pts_s, o_s, tgt, b_t, o_t, config.phi_max)
+    x, y, z, h = b_t[0], b_t[1], b_t[2], b_t[5]
+    c_s, yaw_s, h_s = b_s[:3], b_s[6], b_s[5]
+    # Step 4: target BEV centre and bottom face, source height.
+    c = np.array([x, y, z - h / 2.0 + h_s / 2.0])
+    # Step 5 (Eq. 5): p' = c + Rz(yaw_s + d_yaw) Rx(d_pitch) Rz(-yaw_s) (p - c_s).
+    rot = _rz(yaw_s + d_yaw) @ _rx(d_pitch) @ _rz(-yaw_s)
+    aligned = pts_s.copy()
+    aligned[:, :3] = ((pts_s[:, :3].astype(np.float64) - c_s) @ rot.T + c).astype(np.float32)
+    # Step 6: replacement box.
+    new_box = np.array([x, y, c[2], b_s[3], b_s[4], b_s[5], float(wrap_angle(yaw_s + d_yaw))])
+    # Step 7: angular filter around the centre ray seen from the target origin.
+    rays = aligned[:, :3].astype(np.float64) - o_t
+    c_ray = c - o_t
+    az = np.abs(wrap_angle(azimuth(rays) - azimuth(c_ray)))
+    el = np.abs(elevation(rays) - elevation(c_ray))
+    keep = (az <= config.tau_az) & (el <= config.tau_el)
+    filtered = int(keep.sum()) >= config.n_min
+    kept = aligned[keep] if filtered else aligned
+    # Step 8: crop to the replacement box.
+    inside = points_in_boxes_mask(kept, new_box[None, :])[0]
+    return SimulatedObject(
+        points=np.ascontiguousarray(kept[inside]),
+        box=new_box,
+        d_yaw=d_yaw,
+        d_pitch=d_pitch,
+        filtered=bool(filtered),
+        n_aligned=int(pts_s.shape[0]),
+    )

@@ -1,0 +1,189 @@
+"""Target Simulation (method.md §3): invariants, hand cases, a literal per-point reference."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from simfuse.boxes import points_in_boxes_mask
+from simfuse.memory import SourceInstance
+from simfuse.simulation import SimulationConfig, simulate_target, wrap_angle
+
+WIDE = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, phi_max=0.0)
+
+
+def _source(rng, center, yaw, size=(4.2, 1.8, 1.5), n=200, features=1, origin=(0.0, 0.0, 0.0)):
+    size = np.asarray(size)
+    local = rng.uniform(-0.5, 0.5, size=(n, 3)) * size
+    c, s = np.cos(yaw), np.sin(yaw)
+    world = np.c_[local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c, local[:, 2]] + center
+    pts = np.c_[world, rng.uniform(0, 1, size=(n, features))].astype(np.float32)
+    box = np.r_[center, size, yaw]
+    return SourceInstance(points=pts, box=box, label=1, origin=np.asarray(origin, float), frame_id="src", box_index=0)
+
+
+def _literal(box_t, src, o_s, o_t, target_points, phi_max):
+    """Eq. 4-5 written out per point with math.* — the reference for the vectorised code."""
+    ms = [float(np.median(src.points[:, i].astype(np.float64))) for i in range(3)]
+    mt = list(box_t[:3]) if target_points is None or len(target_points) == 0 else [
+        float(np.median(target_points[:, i].astype(np.float64))) for i in range(3)]
+    vs = [ms[i] - o_s[i] for i in range(3)]
+    vt = [mt[i] - o_t[i] for i in range(3)]
+    d_yaw = math.atan2(vt[1], vt[0]) - math.atan2(vs[1], vs[0])
+    d_yaw = float(wrap_angle(d_yaw))
+    el = lambda v: math.atan2(v[2], math.hypot(v[0], v[1]))  # noqa: E731
+    d_pitch = max(-phi_max, min(phi_max, el(vt) - el(vs)))
+    cs = src.box[:3]
+    ys = src.box[6]
+    c = (box_t[0], box_t[1], box_t[2] - box_t[5] / 2 + src.box[5] / 2)
+    out = []
+    for p in src.points[:, :3].astype(np.float64):
+        q = p - cs
+        # Rz(-ys)
+        q = (q[0] * math.cos(-ys) - q[1] * math.sin(-ys), q[0] * math.sin(-ys) + q[1] * math.cos(-ys), q[2])
+        # Rx(d_pitch)
+        q = (q[0], q[1] * math.cos(d_pitch) - q[2] * math.sin(d_pitch), q[1] * math.sin(d_pitch) + q[2] * math.cos(d_pitch))
+        a = ys + d_yaw
+        q = (q[0] * math.cos(a) - q[1] * math.sin(a), q[0] * math.sin(a) + q[1] * math.cos(a), q[2])
+        out.append([c[0] + q[0], c[1] + q[1], c[2] + q[2]])
+    return np.array(out), d_yaw, d_pitch
+
+
+box_strategy = st.tuples(
+    st.floats(-40, 40), st.floats(-40, 40), st.floats(-2, 2),
+    st.floats(3.0, 5.5), st.floats(1.5, 2.2), st.floats(1.3, 2.0), st.floats(-math.pi, math.pi),
+).filter(lambda b: math.hypot(b[0], b[1]) > 3.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(box_t=box_strategy, seed=st.integers(0, 10_000), phi=st.floats(0.0, 0.4))
+def test_replacement_box_and_inserted_points(box_t, seed, phi):
+    rng = np.random.default_rng(seed)
+    src = _source(rng, center=rng.uniform([-30, -30, -1], [30, 30, 0]), yaw=rng.uniform(-np.pi, np.pi))
+    box_t = np.asarray(box_t)
+    o_t = rng.uniform(-1, 1, 3) * [0.5, 0.5, 2.0]
+    cfg = SimulationConfig(tau_az=np.deg2rad(10), tau_el=np.deg2rad(10), n_min=5, phi_max=phi)
+    out = simulate_target(box_t, src, (np.zeros(3), o_t), config=cfg)
+    # bottom face and BEV centre are the target's, sizes are the source's
+    np.testing.assert_allclose(out.box[:2], box_t[:2], atol=1e-12)
+    np.testing.assert_allclose(out.box[2] - out.box[5] / 2, box_t[2] - box_t[5] / 2, atol=1e-9)
+    np.testing.assert_allclose(out.box[3:6], src.box[3:6])
+    assert -np.pi < out.box[6] <= np.pi
+    assert abs(out.d_pitch) <= phi + 1e-12
+    # every inserted point lies in the replacement box; features travel with their points
+    if out.points.shape[0]:
+        assert points_in_boxes_mask(out.points, out.box[None])[0].all()
+        assert out.points.shape[1] == src.points.shape[1]
+        assert set(map(float, out.points[:, 3])) <= set(map(float, src.points[:, 3]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(box_t=box_strategy, seed=st.integers(0, 10_000), phi=st.sampled_from([0.0, 0.3]))
+def test_rigid_transform_preserves_distances_and_matches_literal(box_t, seed, phi):
+    rng = np.random.default_rng(seed)
+    src = _source(rng, center=rng.uniform([-30, -30, -1], [30, 30, 0]), yaw=rng.uniform(-np.pi, np.pi), n=40)
+    box_t = np.asarray(box_t)
+    cfg = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, phi_max=phi)
+    out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=cfg)
+    ref, d_yaw, d_pitch = _literal(box_t, src, np.zeros(3), np.zeros(3), None, phi)
+    assert out.d_yaw == pytest.approx(d_yaw, abs=1e-12)
+    assert out.d_pitch == pytest.approx(d_pitch, abs=1e-12)
+    # compare the points that survived the crop with the literal transform of the same points
+    inside_ref = points_in_boxes_mask(ref.astype(np.float32), out.box[None])[0]
+    assert out.points.shape[0] == int(inside_ref.sum())
+    np.testing.assert_allclose(out.points[:, :3], ref[inside_ref], atol=2e-5)
+    if phi == 0.0:
+        # without pitch the source box maps onto the replacement box exactly: nothing is cropped
+        assert out.points.shape[0] == src.points.shape[0]
+    d_src = np.linalg.norm(src.points[inside_ref, None, :3].astype(np.float64) - src.points[None, inside_ref, :3], axis=-1)
+    d_out = np.linalg.norm(out.points[:, None, :3].astype(np.float64) - out.points[None, :, :3], axis=-1)
+    np.testing.assert_allclose(d_out, d_src, atol=5e-5)
+
+
+def test_coinciding_rays_only_translate():
+    rng = np.random.default_rng(1)
+    src = _source(rng, center=np.array([12.0, 5.0, -0.8]), yaw=0.7, n=100)
+    # the target object and the target origin are shifted by the same vector: identical rays
+    box_t = np.r_[src.box[:3] + [3.0, -2.0, 0.4], [4.0, 1.7, 1.3], -2.0]
+    o_t = np.array([3.0, -2.0, 0.4])
+    tgt = src.points + np.float32([3.0, -2.0, 0.4, 0.0])
+    cfg = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, phi_max=0.5)
+    out = simulate_target(box_t, src, (np.zeros(3), o_t), target_points=tgt, config=cfg)
+    assert out.d_yaw == pytest.approx(0.0, abs=1e-9)
+    assert out.d_pitch == pytest.approx(0.0, abs=1e-9)
+    assert out.box[6] == pytest.approx(src.box[6])
+    # pure translation: every point moved by the same vector
+    c = np.array([box_t[0], box_t[1], box_t[2] - box_t[5] / 2 + src.box[5] / 2])
+    delta = c - src.box[:3]
+    inside = points_in_boxes_mask(src.points + np.r_[delta, 0].astype(np.float32), out.box[None])[0]
+    np.testing.assert_allclose(out.points[:, :3], src.points[inside, :3] + delta, atol=1e-5)
+
+
+def test_hand_case_quarter_turn():
+    # source car straight ahead (+x), target car to the left (+y): d_yaw = +90 deg
+    rng = np.random.default_rng(2)
+    src = _source(rng, center=np.array([10.0, 0.0, -0.9]), yaw=0.0, n=60)
+    box_t = np.array([0.0, 10.0, -0.95, 4.5, 1.9, 1.6, 0.3])
+    out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=WIDE)
+    assert out.d_yaw == pytest.approx(np.pi / 2, abs=0.05)
+    assert out.box[6] == pytest.approx(out.d_yaw)
+    assert out.box[2] == pytest.approx(-0.95 - 0.8 + 0.75)
+
+
+def test_empty_target_crop_uses_box_centre():
+    rng = np.random.default_rng(3)
+    src = _source(rng, center=np.array([10.0, 0.0, -0.9]), yaw=0.0)
+    box_t = np.array([-10.0, 0.0, -0.9, 4.5, 1.9, 1.6, 0.0])
+    a = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), target_points=np.zeros((0, 4)), config=WIDE)
+    b = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=WIDE)
+    assert a.d_yaw == b.d_yaw
+    assert abs(float(wrap_angle(a.d_yaw - np.pi))) < 0.05
+    np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_angular_filter_and_fallback():
+    rng = np.random.default_rng(4)
+    src = _source(rng, center=np.array([10.0, 0.0, -0.9]), yaw=0.0, n=300)
+    box_t = np.array([10.0, 0.0, -0.9, 4.2, 1.8, 1.5, 0.0])
+    narrow = SimulationConfig(tau_az=np.deg2rad(2.0), tau_el=np.deg2rad(2.0), n_min=5, phi_max=0.0)
+    out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=narrow)
+    assert out.filtered and 5 <= out.points.shape[0] < 300
+    az = np.degrees(np.abs(np.arctan2(out.points[:, 1], out.points[:, 0])))
+    assert az.max() <= 2.0 + 1e-6
+    # too narrow to keep n_min points: fall back to all aligned points
+    tiny = SimulationConfig(tau_az=1e-6, tau_el=1e-6, n_min=5, phi_max=0.0)
+    out2 = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=tiny)
+    assert not out2.filtered and out2.points.shape[0] == 300
+
+
+def test_inputs_not_modified_and_errors():
+    rng = np.random.default_rng(5)
+    src = _source(rng, center=np.array([10.0, 0.0, -0.9]), yaw=0.0)
+    before = src.points.copy()
+    box_t = np.array([5.0, 5.0, -0.9, 4.2, 1.8, 1.5, 0.0])
+    simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), target_points=src.points)
+    np.testing.assert_array_equal(src.points, before)
+    with pytest.raises(ValueError, match="box: expected positive sizes"):
+        simulate_target(np.array([0, 0, 0, 0, 1, 1, 0.0]), src, (np.zeros(3), np.zeros(3)))
+    with pytest.raises(ValueError, match="origins"):
+        simulate_target(box_t, src, np.zeros(3))
+    with pytest.raises(ValueError, match=r"origins\[1\]: expected shape \(3,\)"):
+        simulate_target(box_t, src, (np.zeros(3), np.zeros(2)))
+    with pytest.raises(ValueError, match="source_instance.points: expected at least one point"):
+        simulate_target(box_t, src._replace(points=np.zeros((0, 4), np.float32)), (np.zeros(3), np.zeros(3)))
+    with pytest.raises(TypeError, match="source_instance"):
+        simulate_target(box_t, object(), (np.zeros(3), np.zeros(3)))
+    with pytest.raises(ValueError, match="config.tau_az"):
+        SimulationConfig(tau_az=0.0)
+    with pytest.raises(ValueError, match="config.phi_max"):
+        SimulationConfig(phi_max=2.0)
+    with pytest.raises(TypeError, match="config.n_min"):
+        SimulationConfig(n_min=2.5)
+
+
+def test_wrap_angle():
+    np.testing.assert_allclose(wrap_angle([np.pi, -np.pi, 3 * np.pi, 0.1 - 2 * np.pi]), [np.pi, np.pi, np.pi, 0.1])
