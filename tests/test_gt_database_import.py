@@ -15,39 +15,11 @@ from simfuse.io.gt_database import (
 )
 from simfuse.synthetic import Scene
 
+from .helpers import hand_scene
 
-def _scene(seed: int, n_boxes: int = 3) -> Scene:
-    rng = np.random.default_rng(seed)
-    boxes = []
-    pts = []
-    for j in range(n_boxes):
-        c = np.array([8.0 + 7 * j, rng.uniform(-5, 5), -0.9])
-        size = np.array([rng.uniform(3.8, 4.8), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)])
-        yaw = rng.uniform(-np.pi, np.pi)
-        boxes.append(np.r_[c, size, yaw])
-        n = int(rng.integers(5, 60))
-        local = (rng.uniform(-0.49, 0.49, size=(n, 3)) * size)
-        cs, sn = np.cos(yaw), np.sin(yaw)
-        world = np.c_[local[:, 0] * cs - local[:, 1] * sn, local[:, 0] * sn + local[:, 1] * cs, local[:, 2]] + c
-        pts.append(np.c_[world, rng.uniform(0, 1, n)])
-    clutter = rng.uniform(-40, 40, size=(200, 4)) * [1, 1, 0.05, 0] + [0, 0, -1.7, 0.3]
-    points = np.vstack(pts + [clutter]).astype(np.float32)
-    from simfuse.boxes import points_in_boxes_mask
 
-    boxes = np.asarray(boxes)
-    return Scene(
-        points=points,
-        boxes=boxes,
-        labels=np.ones(n_boxes, dtype=np.int64),
-        num_points=points_in_boxes_mask(points, boxes).sum(1),
-        origin=np.zeros(3),
-        platform="hand",
-        frame_id=f"{seed:06d}",
-        sensor_height=1.8,
-        roll=0.0,
-        pitch=0.0,
-        seed=seed,
-    )
+def _scene(seed: int) -> Scene:
+    return hand_scene(seed)
 
 
 def _sorted_rows(a: np.ndarray) -> np.ndarray:

@@ -1,0 +1,240 @@
+"""Refresh-time repair of whole scans (method.md §2.4 + §3, Eq. 6).
+
+:func:`repair_scan` crops every pseudo box of one scan, queries the Object Memory once for all of
+them, runs Target Simulation on every accepted match and replaces the points (Eq. 6):
+``P~ = (P \\ O_t) U O~_t`` — the points inside the *original* boxes of matched objects are removed,
+the simulated points inserted; points outside those boxes and unmatched objects are untouched.
+
+The result carries a :class:`ScanEdit`, a compact record (boxes to clear + points to insert) that
+reproduces the repaired points from the raw scan at load time with :func:`apply_edit`, so training
+loops that reload scans from disk every epoch never store whole scans.
+
+Feature columns (documented policy): inserted points get the *target* scan's column count. The
+first ``min(C_s, C_t)`` source feature columns are copied, missing target columns are zero
+(e.g. a 4-column KITTI-like source repairing a 5-column nuScenes-like target gets time lag 0) and
+extra source columns are dropped. Rescaling a feature between datasets (nuScenes intensity 0-255
+vs KITTI 0-1) is the adapter's job: pass ``RepairConfig(feature_scale=...)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Optional, Tuple
+
+import numpy as np
+
+from ._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
+from .boxes import points_in_boxes, points_in_boxes_mask
+from .simulation import SimulationConfig, simulate_target
+
+__all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    """Settings of :func:`repair_scan`. Frozen; validated on construction."""
+
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    """Target Simulation parameters (method.md §3)."""
+    feature_scale: Optional[Tuple[float, ...]] = None
+    """Optional per-feature-column multipliers applied to inserted points *after* the column
+    policy (one value per target feature column), e.g. ``(1/255, 0.0)`` to bring nuScenes
+    intensity to KITTI's 0-1 and zero its time lag. ``None`` keeps values as stored."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.simulation, SimulationConfig):
+            raise TypeError(f"config.simulation: expected a SimulationConfig, got {type(self.simulation).__name__}")
+        if self.feature_scale is not None:
+            fs = tuple(float(v) for v in self.feature_scale)
+            if not all(np.isfinite(fs)):
+                raise ValueError(f"config.feature_scale: expected finite numbers, got {self.feature_scale!r}")
+            object.__setattr__(self, "feature_scale", fs)
+
+
+class ScanEdit(NamedTuple):
+    """What a repair did to one scan; :func:`apply_edit` replays it on the raw scan.
+
+    E edited objects, P inserted points, C_t target feature columns.
+    """
+
+    rows: np.ndarray
+    """(E,) int64 — rows of the replaced pseudo boxes in the frame's pseudo-label array."""
+    clear_boxes: np.ndarray
+    """(E, 7) float64 — the original pseudo boxes: raw points inside any of them are removed."""
+    boxes: np.ndarray
+    """(E, 7) float64 — the replacement boxes (method.md §3 step 6)."""
+    labels: np.ndarray
+    """(E,) int64 — the voted classes (method.md §2.4)."""
+    memory_index: np.ndarray
+    """(E,) int64 — the memory entry simulated for each edited object."""
+    points: np.ndarray
+    """(P, 3+C_t) float32 — inserted points in the scan's frame, objects one after another."""
+    offsets: np.ndarray
+    """(E+1,) int64 — object e's points are ``points[offsets[e]:offsets[e+1]]``."""
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.rows.shape[0])
+
+    @property
+    def n_objects(self) -> int:
+        """E, the number of edited objects."""
+        return int(self.rows.shape[0])
+
+
+def empty_edit(n_columns: int) -> ScanEdit:
+    """A :class:`ScanEdit` that changes nothing, for scans of ``n_columns`` (= 3 + C) columns."""
+    return ScanEdit(np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros((0, 7)), np.zeros(0, np.int64),
+                    np.zeros(0, np.int64), np.zeros((0, n_columns), np.float32), np.zeros(1, np.int64))
+
+
+class RepairedScan(NamedTuple):
+    """Result of :func:`repair_scan` for a scan with M pseudo boxes."""
+
+    points: np.ndarray
+    """(N', 3+C) float32 — the repaired scan (kept raw points first, then the inserted ones)."""
+    boxes: np.ndarray
+    """(M, 7) float64 — pseudo boxes, replacement boxes in the simulated rows."""
+    labels: np.ndarray
+    """(M,) int64 — labels, the voted class in the simulated rows."""
+    scores: np.ndarray
+    """(M,) float64 — scores, 1.0 in the simulated rows (paper §III-B)."""
+    simulated: np.ndarray
+    """(M,) bool — rows replaced by Target Simulation."""
+    memory_index: np.ndarray
+    """(M,) int64 — top-1 memory entry of accepted rows, -1 elsewhere."""
+    similarity: np.ndarray
+    """(M,) float32 — top-1 similarity of every row (-inf where nothing could be encoded)."""
+    edit: ScanEdit
+    """The compact record that reproduces ``points`` from the raw scan (:func:`apply_edit`)."""
+
+
+def adapt_features(points: np.ndarray, n_columns: int, feature_scale: Optional[Tuple[float, ...]] = None) -> np.ndarray:
+    """Give inserted points the target's column count (policy in the module docstring).
+
+    points: (P, 3+C_s) float32 — source points; n_columns: 3 + C_t.
+    """
+    out = np.zeros((points.shape[0], n_columns), np.float32)
+    c = min(points.shape[1], n_columns)
+    out[:, :c] = points[:, :c]
+    if feature_scale is not None:
+        if len(feature_scale) != n_columns - 3:
+            raise ValueError(f"config.feature_scale: expected {n_columns - 3} values (one per target feature "
+                             f"column), got {len(feature_scale)}")
+        out[:, 3:] *= np.asarray(feature_scale, np.float32)
+    return out
+
+
+def _check_edit(edit: Any, n_columns: int) -> None:
+    if not isinstance(edit, ScanEdit):
+        raise TypeError(f"edit: expected a ScanEdit, got {type(edit).__name__}")
+    if edit.points.ndim != 2 or edit.points.shape[1] != n_columns:
+        raise ValueError(f"edit: its points have {edit.points.shape[1] if edit.points.ndim == 2 else '?'} columns, "
+                         f"the scan has {n_columns}")
+    e = edit.rows.shape[0]
+    if edit.clear_boxes.shape != (e, 7) or edit.offsets.shape != (e + 1,) or int(edit.offsets[-1]) != edit.points.shape[0]:
+        raise ValueError("edit: inconsistent ScanEdit (rows, clear_boxes, offsets and points disagree)")
+
+
+def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
+    """Replay a :class:`ScanEdit` on a raw scan (Eq. 6): drop the points inside any cleared box,
+    append the inserted points.
+
+    points: (N, 3+C) float32 — the raw scan, in the frame the edit was made in
+    returns (N', 3+C) float32; the same array :func:`repair_scan` returned for that scan.
+    """
+    pts = check_points(points, "points")
+    _check_edit(edit, pts.shape[1])
+    if edit.n_objects == 0:
+        return pts
+    keep = points_in_boxes(pts, edit.clear_boxes) < 0
+    return np.concatenate([pts[keep], edit.points], axis=0)
+
+
+def repair_scan(
+    points: Any,
+    boxes: Any,
+    labels: Any,
+    scores: Any,
+    memory: Any,
+    *,
+    origin: Any = (0.0, 0.0, 0.0),
+    config: RepairConfig = RepairConfig(),
+    query: Any = None,
+) -> RepairedScan:
+    """Repair the pseudo labels of one scan (method.md §2.4, §3, Eq. 6).
+
+    points: (N, 3+C) float32 — the target scan, xyz in metres in its sensor frame, then C features
+    boxes: (M, 7) float — pseudo boxes (method.md §1); rows to leave alone should not be passed
+    labels: (M,) int — pseudo-label classes, >= 1
+    scores: (M,) float — teacher scores in [0, 1]
+    memory: an :class:`~simfuse.memory.ObjectMemory`
+    origin: (3,) float — the target sensor position in the frame of ``points``
+    config: :class:`RepairConfig`
+    query: optional precomputed :class:`~simfuse.memory.QueryResult` for these boxes (used by
+        :func:`simfuse.repair_frames`, which queries many frames in one pass)
+
+    Overlapping pseudo boxes: all matched boxes are cleared first, then every simulated object is
+    inserted, so inserted points are never removed by a neighbour. A match whose simulated crop
+    is empty keeps its original box and points (nothing would be left to learn from).
+    """
+    pts = check_points(points, "points")
+    bx = check_boxes(boxes, "boxes")
+    m = bx.shape[0]
+    lab = check_labels(labels, "labels", n=m)
+    sc = check_scores(scores, "scores", n=m)
+    o_t = check_vector(origin, "origin")
+    if not isinstance(config, RepairConfig):
+        raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    if query is None:
+        query = memory.query(pts, bx, origin=o_t)
+    accepted = np.asarray(query.accepted, bool)
+    top = np.asarray(query.index, np.int64)
+    voted = np.asarray(query.label, np.int64)
+    sim = np.asarray(query.similarity, np.float32)
+    if accepted.shape != (m,):
+        raise ValueError(f"query: expected results for {m} boxes, got {accepted.shape}")
+
+    out_boxes, out_labels, out_scores = bx.copy(), lab.copy(), sc.copy()
+    simulated = np.zeros(m, bool)
+    rows = np.nonzero(accepted)[0]
+    inserted, new_boxes, kept_rows = [], [], []
+    if rows.size:
+        crops = points_in_boxes_mask(pts, bx[rows])
+        for r, row in enumerate(rows):
+            inst = memory.instance(int(top[row]))
+            obj = simulate_target(bx[row], inst, (inst.origin, o_t), target_points=pts[crops[r]],
+                                  config=config.simulation)
+            if obj.points.shape[0] == 0:
+                continue
+            inserted.append(adapt_features(obj.points, pts.shape[1], config.feature_scale))
+            new_boxes.append(obj.box)
+            kept_rows.append(row)
+    kept = np.asarray(kept_rows, np.int64)
+    if kept.size:
+        simulated[kept] = True
+        out_boxes[kept] = np.asarray(new_boxes)
+        out_labels[kept] = voted[kept]
+        out_scores[kept] = 1.0
+        counts = np.array([p.shape[0] for p in inserted], np.int64)
+        edit = ScanEdit(kept, bx[kept].copy(), out_boxes[kept].copy(), voted[kept].copy(), top[kept].copy(),
+                        np.concatenate(inserted, axis=0), np.r_[0, np.cumsum(counts)].astype(np.int64))
+    else:
+        edit = empty_edit(pts.shape[1])
+    index_out = np.where(accepted, top, -1)
+    return RepairedScan(apply_edit(pts, edit), out_boxes, out_labels, out_scores, simulated,
+                        index_out, sim, edit)
+
+
+def check_edit_arrays(edit: ScanEdit, name: str = "edit") -> ScanEdit:
+    """Validate and normalise the arrays of a :class:`ScanEdit` read from disk."""
+    rows = check_array(edit.rows, f"{name}.rows", shape=(None,), dtype=np.int64, kind="int")
+    e = rows.shape[0]
+    pts = check_points(edit.points, f"{name}.points")
+    off = check_array(edit.offsets, f"{name}.offsets", shape=(e + 1,), dtype=np.int64, kind="int")
+    if off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != pts.shape[0]:
+        raise ValueError(f"{name}.offsets: expected non-decreasing offsets from 0 to {pts.shape[0]}, got {off.tolist()[:8]}")
+    return ScanEdit(rows, check_boxes(edit.clear_boxes, f"{name}.clear_boxes") if e else np.zeros((0, 7)),
+                    check_boxes(edit.boxes, f"{name}.boxes") if e else np.zeros((0, 7)),
+                    check_array(edit.labels, f"{name}.labels", shape=(e,), dtype=np.int64, kind="int"),
+                    check_array(edit.memory_index, f"{name}.memory_index", shape=(e,), dtype=np.int64, kind="int"),
+                    pts, off)

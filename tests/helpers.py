@@ -1,0 +1,36 @@
+"""Small hand-made scenes shared by tests that must not depend on the ray-casting world."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simfuse.boxes import points_in_boxes_mask
+from simfuse.synthetic import Scene
+
+
+def box_points(rng, box, n, n_features=1):
+    """(n, 3+n_features) float32 points uniform inside ``box`` (method.md §1 convention)."""
+    size = np.asarray(box[3:6])
+    local = rng.uniform(-0.49, 0.49, size=(n, 3)) * size
+    c, s = np.cos(box[6]), np.sin(box[6])
+    xyz = np.c_[local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c, local[:, 2]] + box[:3]
+    return np.c_[xyz, rng.uniform(0, 1, size=(n, n_features))].astype(np.float32)
+
+
+def hand_scene(seed: int, n_boxes: int = 3, n_clutter: int = 200) -> Scene:
+    """A scene of ``n_boxes`` cars (points uniform in their boxes) and ground clutter."""
+    rng = np.random.default_rng(seed)
+    boxes, pts = [], []
+    for j in range(n_boxes):
+        c = np.array([8.0 + 7 * j, rng.uniform(-5, 5), -0.9])
+        size = np.array([rng.uniform(3.8, 4.8), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)])
+        box = np.r_[c, size, rng.uniform(-np.pi, np.pi)]
+        boxes.append(box)
+        pts.append(box_points(rng, box, int(rng.integers(5, 60))))
+    clutter = np.c_[rng.uniform(-40, 40, (n_clutter, 2)), np.full(n_clutter, -1.75), rng.uniform(0, 1, n_clutter)]
+    points = np.vstack(pts + [clutter]).astype(np.float32)
+    boxes = np.asarray(boxes).reshape(-1, 7)
+    return Scene(points=points, boxes=boxes,
+                 labels=np.ones(n_boxes, np.int64), num_points=points_in_boxes_mask(points, boxes).sum(1),
+                 origin=np.zeros(3), platform="hand", frame_id=f"{seed:06d}", sensor_height=1.8, roll=0.0,
+                 pitch=0.0, seed=seed)

@@ -1,0 +1,167 @@
+"""repair_scan / apply_edit (method.md §3 step 9, Eq. 6) on hand-made scans and a small memory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from simfuse.boxes import points_in_boxes, points_in_boxes_mask
+from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+from simfuse.repair import RepairConfig, apply_edit, repair_scan
+from simfuse.simulation import SimulationConfig
+
+from .helpers import box_points
+
+WIDE = RepairConfig(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
+
+
+def _memory(n_features=1, n=12, seed=0):
+    rng = np.random.default_rng(seed)
+    inst = []
+    for j in range(n):
+        box = np.r_[rng.uniform(5, 30), rng.uniform(-10, 10), -0.9, rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9),
+                    rng.uniform(1.4, 1.7), rng.uniform(-np.pi, np.pi)]
+        inst.append(SourceInstance(points=box_points(rng, box, 150, n_features), box=box, label=1,
+                                   origin=np.zeros(3), frame_id=f"s{j}", box_index=0))
+    mem = ObjectMemory.build(inst, config=MemoryConfig(index="exact"), progress=False)
+    # accept every encodable crop: these tests are about the replacement, not the gate
+    return mem.with_config(delta_1=-1.0, delta_n=-1.0)
+
+
+@pytest.fixture(scope="module")
+def memory():
+    return _memory()
+
+
+def _scan(seed, n_boxes=4, n_features=1, overlap=False):
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for j in range(n_boxes):
+        boxes.append(np.r_[6.0 + 6 * j, rng.uniform(-4, 4), -0.9, 4.3, 1.8, 1.5, rng.uniform(-np.pi, np.pi)])
+    boxes = np.asarray(boxes)
+    if overlap and n_boxes >= 2:
+        boxes[1, :2] = boxes[0, :2] + [1.0, 0.5]
+    pts = [box_points(rng, b, int(rng.integers(8, 80)), n_features) for b in boxes]
+    ground = np.c_[rng.uniform(-30, 40, (800, 2)), np.full(800, -1.7), rng.uniform(0, 1, (800, n_features))]
+    scan = np.vstack(pts + [ground.astype(np.float32)])
+    return scan, boxes, np.ones(n_boxes, np.int64), rng.uniform(0.2, 0.9, n_boxes)
+
+
+def _rows_as_set(a):
+    return {tuple(r) for r in np.asarray(a, np.float32).tolist()}
+
+
+def test_eq6_replacement_and_edit_replay(memory):
+    scan, boxes, labels, scores = _scan(0)
+    before = scan.copy()
+    out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)
+    np.testing.assert_array_equal(scan, before)  # caller's array untouched
+    assert out.simulated.all()
+    assert np.all(out.scores[out.simulated] == 1.0)
+    # replayed on the raw scan, the edit gives exactly the same points
+    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+    # the points outside the matched boxes are all still there, unchanged
+    outside = scan[points_in_boxes(scan, boxes) < 0]
+    assert _rows_as_set(outside) <= _rows_as_set(out.points)
+    n_inserted = out.edit.points.shape[0]
+    assert out.points.shape[0] == outside.shape[0] + n_inserted
+    # every inserted object lies in its replacement box, which sits on the pseudo box's bottom face
+    for e in range(out.edit.n_objects):
+        seg = out.edit.points[out.edit.offsets[e]:out.edit.offsets[e + 1]]
+        assert points_in_boxes_mask(seg, out.edit.boxes[e][None])[0].all()
+        r = out.edit.rows[e]
+        np.testing.assert_allclose(out.boxes[r, :2], boxes[r, :2])
+        np.testing.assert_allclose(out.boxes[r, 2] - out.boxes[r, 5] / 2, boxes[r, 2] - boxes[r, 5] / 2)
+        assert out.memory_index[r] == out.edit.memory_index[e] >= 0
+
+
+def test_unmatched_objects_untouched():
+    scan, boxes, labels, scores = _scan(1)
+    mem = _memory()
+    # delta_1 above any cosine: nothing is accepted, nothing changes
+    strict = mem.with_config(delta_1=1.0, delta_n=1.0)
+    out = repair_scan(scan, boxes, labels, scores, strict, config=WIDE)
+    assert not out.simulated.any() and out.edit.n_objects == 0
+    np.testing.assert_array_equal(out.points, scan)
+    np.testing.assert_array_equal(out.boxes, boxes)
+    np.testing.assert_array_equal(out.scores, scores)
+    assert np.all(out.memory_index == -1)
+
+
+def test_partial_acceptance_keeps_other_objects(memory):
+    scan, boxes, labels, scores = _scan(2)
+    q = memory.query(scan, boxes)
+    forced = q._replace(accepted=np.array([True, False, True, False]))
+    out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE, query=forced)
+    assert out.simulated.tolist() == [True, False, True, False]
+    # the unmatched objects' points are all still in the scan, and their rows are unchanged
+    for r in (1, 3):
+        own = scan[points_in_boxes_mask(scan, boxes[[r]])[0] & (points_in_boxes(scan, boxes[[0, 2]]) < 0)]
+        assert _rows_as_set(own) <= _rows_as_set(out.points)
+        np.testing.assert_array_equal(out.boxes[r], boxes[r])
+        assert out.scores[r] == scores[r]
+
+
+def test_overlapping_boxes(memory):
+    scan, boxes, labels, scores = _scan(3, overlap=True)
+    out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)
+    # inserted points are never removed by a neighbouring cleared box
+    np.testing.assert_array_equal(out.points[-out.edit.points.shape[0]:], out.edit.points)
+    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+
+
+def test_empty_crop_and_box_outside_scan(memory):
+    scan, boxes, labels, scores = _scan(4)
+    far = np.array([[200.0, 200.0, -0.9, 4.0, 1.8, 1.5, 0.0]])
+    boxes2 = np.vstack([boxes, far])
+    out = repair_scan(scan, boxes2, np.ones(5, np.int64), np.r_[scores, 0.5], memory, config=WIDE)
+    assert not out.simulated[-1] and out.memory_index[-1] == -1
+    assert not np.isfinite(out.similarity[-1]) or out.similarity[-1] <= 0
+    np.testing.assert_array_equal(out.boxes[-1], far[0])
+
+
+@pytest.mark.parametrize("src_f, tgt_f", [(2, 1), (1, 2)])
+def test_feature_column_policy(src_f, tgt_f):
+    mem = _memory(n_features=src_f)
+    scan, boxes, labels, scores = _scan(5, n_features=tgt_f)
+    out = repair_scan(scan, boxes, labels, scores, mem, config=WIDE)
+    assert out.points.shape[1] == 3 + tgt_f
+    ins = out.edit.points
+    if tgt_f > src_f:
+        assert np.all(ins[:, 3 + src_f:] == 0.0)  # missing target columns are zero
+    scaled = repair_scan(scan, boxes, labels, scores, mem,
+                         config=RepairConfig(simulation=WIDE.simulation, feature_scale=(2.0,) * tgt_f))
+    np.testing.assert_allclose(scaled.edit.points[:, 3:], ins[:, 3:] * 2.0)
+    with pytest.raises(ValueError, match="feature_scale"):
+        repair_scan(scan, boxes, labels, scores, mem, config=RepairConfig(feature_scale=(1.0,) * (tgt_f + 1)))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 1000), mask=st.lists(st.booleans(), min_size=4, max_size=4))
+def test_property_edit_reproduces_and_outside_untouched(memory, seed, mask):
+    scan, boxes, labels, scores = _scan(seed)
+    q = memory.query(scan, boxes)
+    q = q._replace(accepted=np.asarray(q.accepted) & np.asarray(mask))
+    out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE, query=q)
+    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+    cleared = boxes[out.simulated]
+    keep = points_in_boxes(scan, cleared) < 0 if cleared.shape[0] else np.ones(scan.shape[0], bool)
+    np.testing.assert_array_equal(out.points[: int(keep.sum())], scan[keep])
+    np.testing.assert_array_equal(out.boxes[~out.simulated], boxes[~out.simulated])
+
+
+def test_bad_input(memory):
+    scan, boxes, labels, scores = _scan(6)
+    with pytest.raises(ValueError, match="scores"):
+        repair_scan(scan, boxes, labels, scores + 2, memory)
+    with pytest.raises(ValueError, match=r"labels: expected shape \(4,\)"):
+        repair_scan(scan, boxes, labels[:3], scores, memory)
+    with pytest.raises(ValueError, match="labels: expected class labels >= 1"):
+        repair_scan(scan, boxes, -labels, scores, memory)
+    with pytest.raises(TypeError, match="config"):
+        repair_scan(scan, boxes, labels, scores, memory, config=SimulationConfig())
+    out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)
+    with pytest.raises(ValueError, match="columns"):
+        apply_edit(np.c_[scan, scan[:, 3]], out.edit)
