@@ -1,0 +1,111 @@
+"""repair_frames and the EditStore file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simfuse.edit_store import EditStore, EditStoreError, memory_fingerprint
+from simfuse.refresh import Frame, repair_frames
+from simfuse.repair import apply_edit, repair_scan
+
+from .test_repair import WIDE, _memory, _scan
+
+
+@pytest.fixture(scope="module")
+def memory():
+    return _memory(n=16, seed=3)
+
+
+def _frames(n=5):
+    out = []
+    for i in range(n):
+        scan, boxes, labels, scores = _scan(100 + i, n_boxes=3 + i % 2)
+        out.append(Frame(f"f{i:03d}", scan, boxes, labels, scores))
+    return out
+
+
+def test_repair_frames_equals_per_frame(memory):
+    frames = _frames()
+    res = repair_frames(iter(frames), memory, config=WIDE, refresh_id="e4", chunk_frames=2, progress=False)
+    assert list(res.store) == [f.frame_id for f in frames]
+    assert res.store.meta["simulated"] > 0
+    for f in frames:
+        one = repair_scan(f.points, f.boxes, f.labels, f.scores, memory, config=WIDE)
+        np.testing.assert_array_equal(apply_edit(f.points, res.store[f.frame_id]), one.points)
+        np.testing.assert_array_equal(res.labels[f.frame_id].boxes, one.boxes)
+        np.testing.assert_array_equal(res.labels[f.frame_id].simulated, one.simulated)
+
+
+def test_store_round_trip_and_header_checks(memory, tmp_path):
+    frames = _frames(4)
+    res = repair_frames(frames, memory, config=WIDE, refresh_id="e8", progress=False)
+    path = res.store.save(tmp_path / "simfuse_e8.npz")
+    back = EditStore.load(path, refresh_id="e8", memory=memory)
+    assert back.memory_id == memory_fingerprint(memory) == res.store.memory_id
+    assert list(back) == list(res.store)
+    for fid in back:
+        a, b = back[fid], res.store[fid]
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(EditStoreError, match=r"from refresh 'e8', expected 'e12'"):
+        EditStore.load(path, refresh_id="e12")
+    other = _memory(n=16, seed=4)
+    with pytest.raises(EditStoreError, match="made with memory"):
+        EditStore.load(path, memory=other)
+
+
+def test_store_empty_frames_and_missing(memory, tmp_path):
+    strict = memory.with_config(delta_1=1.0, delta_n=1.0)
+    res = repair_frames(_frames(2), strict, refresh_id="e0", progress=False)
+    back = EditStore.load(res.store.save(tmp_path / "s.npz"))
+    assert all(back[f].n_objects == 0 for f in back)
+    with pytest.raises(KeyError):
+        back["nope"]
+    assert back.get("nope") is None
+
+
+def test_store_bad_files(tmp_path, memory):
+    with pytest.raises(EditStoreError, match="not found"):
+        EditStore.load(tmp_path / "missing.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(EditStoreError, match="junk.npz"):
+        EditStore.load(junk)
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, a=np.zeros(3))
+    with pytest.raises(EditStoreError, match="foreign.npz has no header"):
+        EditStore.load(foreign)
+    res = repair_frames(_frames(2), memory, config=WIDE, refresh_id="e1", progress=False)
+    good = res.store.save(tmp_path / "good.npz")
+    data = good.read_bytes()
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(data[: len(data) // 2])
+    with pytest.raises(EditStoreError, match="trunc.npz"):
+        EditStore.load(trunc)
+
+
+def test_store_save_is_atomic(memory, tmp_path, monkeypatch):
+    res = repair_frames(_frames(2), memory, config=WIDE, refresh_id="e1", progress=False)
+    path = res.store.save(tmp_path / "store.npz")
+    before = path.read_bytes()
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(np, "savez", boom)
+    with pytest.raises(RuntimeError):
+        res.store.save(path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["store.npz"]
+
+
+def test_repair_frames_bad_input(memory):
+    f = _frames(2)
+    with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
+        repair_frames([f[0], f[0]], memory, progress=False)
+    g = f[1]._replace(points=np.c_[f[1].points, f[1].points[:, 3]])
+    with pytest.raises(ValueError, match=r"frames\['f001'\].points: 5 columns"):
+        repair_frames([f[0], g], memory, progress=False)
+    with pytest.raises(TypeError, match="Frame"):
+        repair_frames([tuple(f[0])], memory, progress=False)
