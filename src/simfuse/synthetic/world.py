@@ -1,0 +1,337 @@
+"""Synthetic scenes: a flat world of cars and clutter, seen by a ray-cast LiDAR on a platform.
+
+:func:`generate_scene` builds one :class:`~simfuse.synthetic.Scene` from a sensor (preset name or
+:class:`~simfuse.synthetic.SensorConfig`), a seed and a :class:`WorldConfig`;
+:func:`generate_scenes` builds a batch on several threads with identical results.
+docs/synthetic_world.md describes the model and its calibration against Pi3DET and KITTI.
+
+Randomness: the *world* (object layout) is drawn from ``SeedSequence([seed, 0])`` and does not
+depend on the sensor, so the same seed shows the same cars to every platform; the *sensor*
+(height, attitude, azimuth phase, range noise, dropout) is drawn from
+``SeedSequence([seed, 1, crc32(sensor.name)])``.
+"""
+
+from __future__ import annotations
+
+import zlib
+from functools import lru_cache
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .._validation import check_boxes, check_int, check_positive
+from ._layout import Layout, layout_from_boxes, sample_layout
+from .raycast import GROUND, MISS, _cast_checked_inputs
+from .scene import Scene
+from .sensors import PRESETS, SensorConfig, sensor_preset
+
+__all__ = [
+    "WorldConfig",
+    "generate_scene",
+    "generate_scenes",
+    "generate_scene_from_boxes",
+    "beam_directions",
+    "ElevationStats",
+    "elevation_stats",
+    "VISIBLE_MIN_POINTS",
+]
+
+VISIBLE_MIN_POINTS = 5
+"""A car counts as *visible* (elevation statistics, demo table) with at least this many points."""
+
+
+def _count_range(v: Any, name: str) -> Tuple[int, int]:
+    try:
+        a, b = v
+    except Exception:
+        raise TypeError(f"{name}: expected a (low, high) pair of ints, got {v!r}") from None
+    a, b = check_int(a, f"{name}[0]", minimum=0), check_int(b, f"{name}[1]", minimum=0)
+    if a > b:
+        raise ValueError(f"{name}: expected low <= high, got {v!r}")
+    return a, b
+
+
+def _dist_range(v: Any, name: str) -> Tuple[float, float]:
+    try:
+        a, b = v
+    except Exception:
+        raise TypeError(f"{name}: expected a (low, high) pair of numbers, got {v!r}") from None
+    a, b = check_positive(a, f"{name}[0]", allow_zero=True), check_positive(b, f"{name}[1]")
+    if a >= b:
+        raise ValueError(f"{name}: expected low < high, got {v!r}")
+    return a, b
+
+
+def _size_dist(v: Any, name: str) -> Tuple[float, float, float, float]:
+    try:
+        m, s, lo, hi = (float(x) for x in v)
+    except Exception:
+        raise TypeError(f"{name}: expected (mean, std, low, high) numbers, got {v!r}") from None
+    if not all(np.isfinite([m, s, lo, hi])) or s < 0 or not 0 < lo <= hi:
+        raise ValueError(f"{name}: expected finite (mean, std >= 0, 0 < low <= high), got {v!r}")
+    return m, s, lo, hi
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """What a scene contains. Counts are inclusive ``(low, high)`` ranges drawn uniformly per scene;
+    distances are BEV distances of object centres from the sensor (area-uniform in the annulus)."""
+
+    num_cars: Tuple[int, int] = (10, 40)
+    """Cars per scene (the issue's 10-40)."""
+    num_poles: Tuple[int, int] = (4, 12)
+    """Poles (thin boxes 0.15-0.35 m, 3-8 m tall): our choice, enough to make false positives."""
+    num_walls: Tuple[int, int] = (1, 4)
+    """Walls (4-15 m long, 0.2-0.4 m thick, 1.5-3 m tall): our choice."""
+    num_bushes: Tuple[int, int] = (4, 12)
+    """Bushes (ellipsoids, semi-axes 0.4-1.2 m): our choice."""
+    car_range: Tuple[float, float] = (4.0, 27.0)
+    """Car centres' distance from the sensor (m). 27 m calibrated so the ``vehicle`` preset at 1.8 m
+    reproduces Pi3DET's -3.7 deg mean box elevation (docs/synthetic_world.md)."""
+    clutter_range: Tuple[float, float] = (5.0, 60.0)
+    """Clutter centres' distance from the sensor (m)."""
+    clear_radius: float = 2.5
+    """No object footprint comes closer than this to the sensor (m)."""
+    gap: float = 0.3
+    """Minimum free gap between the footprints of any two objects (m)."""
+    car_length: Tuple[float, float, float, float] = (4.4, 0.4, 3.4, 5.6)
+    """Car length ~ N(mean, std) clipped to [low, high] (m); between KITTI (3.9) and nuScenes (4.6)."""
+    car_width: Tuple[float, float, float, float] = (1.8, 0.1, 1.55, 2.1)
+    """Car width ~ N(1.8, 0.1) clipped (m); KITTI 1.63, nuScenes 1.95."""
+    car_height: Tuple[float, float, float, float] = (1.5, 0.1, 1.4, 1.9)
+    """Car height ~ N(1.5, 0.1) (+0.2 for SUVs/vans) clipped to [1.4, 1.9] (m); KITTI mean 1.53."""
+    suv_fraction: float = 0.3
+    """Share of SUVs / vans (long, tall cabin): our choice."""
+    three_part_fraction: float = 0.4
+    """Share of cars built from three boxes (bumper line + upper body + cabin) instead of two."""
+    max_tries: int = 100
+    """Rejection-sampling attempts per object before it is dropped."""
+
+    def __post_init__(self) -> None:
+        for f in ("num_cars", "num_poles", "num_walls", "num_bushes"):
+            object.__setattr__(self, f, _count_range(getattr(self, f), f))
+        for f in ("car_range", "clutter_range"):
+            object.__setattr__(self, f, _dist_range(getattr(self, f), f))
+        for f in ("car_length", "car_width", "car_height"):
+            object.__setattr__(self, f, _size_dist(getattr(self, f), f))
+        object.__setattr__(self, "clear_radius", check_positive(self.clear_radius, "clear_radius", allow_zero=True))
+        object.__setattr__(self, "gap", check_positive(self.gap, "gap", allow_zero=True))
+        for f in ("suv_fraction", "three_part_fraction"):
+            v = check_positive(getattr(self, f), f, allow_zero=True)
+            if v > 1:
+                raise ValueError(f"{f}: expected a value in [0, 1], got {v!r}")
+            object.__setattr__(self, f, v)
+        object.__setattr__(self, "max_tries", check_int(self.max_tries, "max_tries", minimum=1))
+
+
+def _resolve_sensor(sensor: Union[str, SensorConfig]) -> SensorConfig:
+    if isinstance(sensor, SensorConfig):
+        return sensor
+    if isinstance(sensor, str):
+        return sensor_preset(sensor)
+    raise TypeError(f"sensor: expected a preset name ({list(PRESETS)}) or a SensorConfig, got {type(sensor).__name__}")
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed: expected a non-negative int, got {type(seed).__name__}")
+    if int(seed) < 0:
+        raise ValueError(f"seed: expected a non-negative int, got {seed}")
+    return int(seed)
+
+
+def _attitude_matrix(roll: float, pitch: float) -> np.ndarray:
+    """``Ry(pitch) @ Rx(roll)``; pitch > 0 turns +x towards -z (beams down)."""
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    return ry @ rx
+
+
+@lru_cache(maxsize=32)
+def _sensor_frame_dirs(cfg: SensorConfig) -> np.ndarray:
+    """(num_beams, azimuth_steps, 3) unit directions in the sensor's own frame, azimuth phase 0."""
+    el = cfg.beam_elevations
+    az = np.arange(cfg.azimuth_steps) * (2.0 * np.pi / cfg.azimuth_steps) - np.pi
+    ce, se = np.cos(el)[:, None], np.sin(el)[:, None]
+    out = np.stack(np.broadcast_arrays(ce * np.cos(az)[None, :], ce * np.sin(az)[None, :], se), axis=-1)
+    out.setflags(write=False)
+    return out
+
+
+def beam_directions(sensor: Union[str, SensorConfig], roll: float = 0.0, pitch: float = 0.0,
+                    azimuth_phase: float = 0.0) -> np.ndarray:
+    """(num_beams * azimuth_steps, 3) float64 — unit ray directions in the gravity-aligned frame,
+    beam-major (all azimuths of the top beam first, starting at azimuth ``-pi + azimuth_phase``).
+    ``roll``, ``pitch``, ``azimuth_phase``: radians (pitch > 0 tilts the forward beams down)."""
+    cfg = _resolve_sensor(sensor)
+    base = _sensor_frame_dirs(cfg)
+    if azimuth_phase:
+        c, s = np.cos(azimuth_phase), np.sin(azimuth_phase)
+        rot = _attitude_matrix(roll, pitch) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        rot = _attitude_matrix(roll, pitch)
+    return base.reshape(-1, 3) @ rot.T
+
+
+def _in_box_index(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    from ..boxes import points_in_boxes
+
+    return np.asarray(points_in_boxes(points, boxes))
+
+
+def _sensor_rng(cfg: SensorConfig, seed: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, 1, zlib.crc32(cfg.name.encode())]))
+
+
+def _sample_pose(cfg: SensorConfig, rng: np.random.Generator) -> Tuple[float, float, float, float]:
+    """Per-frame (height, roll, pitch, azimuth phase): the first draws of the sensor stream."""
+    height = float(rng.uniform(*cfg.height_range))
+    roll = float(rng.normal(0.0, cfg.attitude_std))
+    pitch = float(rng.uniform(*cfg.mount_pitch_range) + rng.normal(0.0, cfg.attitude_std))
+    phase = float(rng.uniform(0.0, 2.0 * np.pi / cfg.azimuth_steps))
+    return height, roll, pitch, phase
+
+
+def _scene_fields(cfg: SensorConfig, seed: int, world: WorldConfig, frame_id: Optional[str],
+                  layout: Optional[Layout] = None, parallel: bool = True) -> Dict[str, Any]:
+    if layout is None:
+        layout = sample_layout(np.random.default_rng(np.random.SeedSequence([seed, 0])), world)
+    rng = _sensor_rng(cfg, seed)
+    height, roll, pitch, phase = _sample_pose(cfg, rng)
+    dirs = beam_directions(cfg, roll, pitch, phase)
+    n = dirs.shape[0]
+    noise = rng.standard_normal(n)
+    keep_u = rng.random(n)
+
+    prims = layout.prims.copy()
+    prims[:, 2] -= height
+    hits = _cast_checked_inputs(dirs, prims, -height, cfg.max_range, parallel)
+    ok = (hits.hit != MISS) & (hits.t >= cfg.min_range) & (keep_u >= cfg.dropout)
+    hit, t0, cos, d = hits.hit[ok], hits.t[ok], hits.cos_incidence[ok], dirs[ok]
+    refl = np.where(hit == GROUND, layout.ground_refl, layout.refl[np.maximum(hit, 0)])
+    # a box's top face may have its own material (car cabin: paint roof over glass sides)
+    roof = np.where(hit >= 0, layout.roof_refl[np.maximum(hit, 0)], np.nan)
+    has_roof = ~np.isnan(roof)
+    if has_roof.any():
+        p = prims[hit[has_roof]]
+        on_top = d[has_roof, 2] * t0[has_roof] >= p[:, 2] + 0.5 * p[:, 5] - 1e-6
+        refl[np.flatnonzero(has_roof)[on_top]] = roof[has_roof][on_top]
+    # link budget (SensorConfig.range_10pct): weak returns at long range are lost
+    strong = refl * np.sqrt(cos) >= 0.1 * (t0 / cfg.range_10pct) ** 2
+    hit, t0, cos, d, refl = hit[strong], t0[strong], cos[strong], d[strong], refl[strong]
+    t = np.clip(t0 + cfg.range_noise_std * noise[ok][strong], cfg.min_range, cfg.max_range)
+    points = np.empty((t.shape[0], 4), dtype=np.float32)
+    points[:, :3] = d * t[:, None]
+    points[:, 3] = np.clip(refl * cos, 0.0, 1.0)
+
+    boxes = layout.car_boxes.copy()
+    boxes[:, 2] -= height
+    clutter = layout.clutter_boxes.copy()
+    clutter[:, 2] -= height
+    idx = _in_box_index(points, boxes) if boxes.shape[0] else np.full(points.shape[0], -1)
+    num_points = np.bincount(idx[idx >= 0], minlength=boxes.shape[0]).astype(np.int64)
+    return dict(
+        points=points, boxes=boxes, labels=np.ones(boxes.shape[0], np.int64), num_points=num_points,
+        origin=np.zeros(3), platform=cfg.name, frame_id=frame_id or f"{cfg.name}_{seed:06d}",
+        sensor_height=height, roll=roll, pitch=pitch, clutter_boxes=clutter, seed=seed,
+    )
+
+
+def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldConfig = WorldConfig(),
+                   frame_id: Optional[str] = None) -> Scene:
+    """One synthetic sweep (deterministic: the same arguments give a bitwise-identical Scene).
+
+    sensor: a preset name (:data:`~simfuse.synthetic.PRESETS`) or a SensorConfig
+    seed: non-negative int; the object layout depends only on ``seed`` and ``world``, so every
+        platform sees the same cars for the same seed
+    frame_id: defaults to ``f"{sensor.name}_{seed:06d}"``
+    """
+    cfg = _resolve_sensor(sensor)
+    seed = _check_seed(seed)
+    if not isinstance(world, WorldConfig):
+        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    if frame_id is not None and not isinstance(frame_id, str):
+        raise TypeError(f"frame_id: expected a str or None, got {type(frame_id).__name__}")
+    return Scene(**_scene_fields(cfg, seed, world, frame_id))
+
+
+def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed: int, *,
+                              world: WorldConfig = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
+    """A scene of exactly the given cars (no clutter), e.g. to re-create a real frame's cars.
+
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1); only x, y, sizes and yaw
+        are used: every car stands on the ground, so ``Scene.boxes`` has ``z = -height + dz/2``.
+        Each car is built from 2-3 boxes like a generated car (SUV shape when taller than 1.75 m);
+        overlaps are the caller's business.
+    """
+    cfg = _resolve_sensor(sensor)
+    seed = _check_seed(seed)
+    boxes = check_boxes(boxes, "boxes")
+    layout = layout_from_boxes(np.random.default_rng(np.random.SeedSequence([seed, 2])), boxes, world)
+    return Scene(**_scene_fields(cfg, seed, world, frame_id, layout))
+
+
+def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, world: WorldConfig = WorldConfig(),
+                    workers: int = 2, progress: bool = True) -> List[Scene]:
+    """``[generate_scene(sensor, s, world=world) for s in seeds]``, computed on ``workers`` threads.
+
+    With ``workers > 1`` each thread builds whole scenes with a one-thread ray caster that releases
+    the GIL (numpy releases it too), so the scenes of a batch run side by side on the cores;
+    ``workers=1`` builds them one after another with the parallel ray caster. The output is
+    identical either way (every ray is computed independently). ``progress``: tqdm bar on stderr.
+    """
+    cfg = _resolve_sensor(sensor)
+    seeds = [_check_seed(s) for s in seeds]
+    workers = check_int(workers, "workers", minimum=1)
+    if not isinstance(world, WorldConfig):
+        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    from tqdm.auto import tqdm
+
+    out: List[Scene] = []
+    with tqdm(total=len(seeds), desc=f"scenes ({cfg.name})", disable=not progress, unit="scene") as bar:
+        if workers == 1 or len(seeds) <= 1:
+            for s in seeds:
+                out.append(Scene(**_scene_fields(cfg, s, world, None)))
+                bar.update(1)
+        else:
+            with ThreadPoolExecutor(max_workers=min(workers, len(seeds))) as ex:
+                futures = [ex.submit(_scene_fields, cfg, s, world, None, None, False) for s in seeds]
+                for f in futures:
+                    out.append(Scene(**f.result()))
+                    bar.update(1)
+    return out
+
+
+class ElevationStats(NamedTuple):
+    """Platform statistics in Pi3DET's terms (radians / rad²; docs quote degrees).
+
+    mean_elevation: mean elevation of the box-centre ray over visible cars
+    roll_var, pitch_var: variance of the per-frame roll and pitch over the scenes
+    num_boxes: visible cars the mean is taken over; num_scenes
+    """
+
+    mean_elevation: float
+    roll_var: float
+    pitch_var: float
+    num_boxes: int
+    num_scenes: int
+
+
+def elevation_stats(scenes: Sequence[Scene], *, min_points: int = VISIBLE_MIN_POINTS) -> ElevationStats:
+    """Mean box elevation angle (``atan2(z, hypot(x, y))`` of box centres minus origin, method.md §1)
+    over cars with at least ``min_points`` points, and roll/pitch variances over the scenes."""
+    min_points = check_int(min_points, "min_points", minimum=0)
+    if len(scenes) == 0:
+        raise ValueError("scenes: expected at least one Scene, got none")
+    els = []
+    for sc in scenes:
+        c = sc.boxes[sc.num_points >= min_points, :3] - sc.origin
+        els.append(np.arctan2(c[:, 2], np.hypot(c[:, 0], c[:, 1])))
+    el = np.concatenate(els)
+    roll = np.array([sc.roll for sc in scenes])
+    pitch = np.array([sc.pitch for sc in scenes])
+    return ElevationStats(float(el.mean()) if el.size else float("nan"), float(roll.var()), float(pitch.var()),
+                          int(el.size), len(scenes))
