@@ -26,6 +26,7 @@ import numpy as np
 from ._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
 from .boxes import points_in_boxes, points_in_boxes_mask
 from .simulation import SimulationConfig, simulate_target
+from .view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
 
 __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
 
@@ -40,10 +41,20 @@ class RepairConfig:
     """Optional per-feature-column multipliers applied to inserted points *after* the column
     policy (one value per target feature column), e.g. ``(1/255, 0.0)`` to bring nuScenes
     intensity to KITTI's 0-1 and zero its time lag. ``None`` keeps values as stored."""
+    beam_pattern: Optional[BeamPattern] = None
+    """Beyond the paper, off by default: keep only inserted points near the target sensor's beam
+    elevations (:mod:`simfuse.view_filters`). Measured in benchmarks/repair_quality.py."""
+    visibility: Optional[Visibility] = None
+    """Beyond the paper, off by default: drop inserted points the target sensor could not see
+    (angular z-buffer, :mod:`simfuse.view_filters`). Measured in benchmarks/repair_quality.py."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulation, SimulationConfig):
             raise TypeError(f"config.simulation: expected a SimulationConfig, got {type(self.simulation).__name__}")
+        if self.beam_pattern is not None and not isinstance(self.beam_pattern, BeamPattern):
+            raise TypeError(f"config.beam_pattern: expected a BeamPattern or None, got {type(self.beam_pattern).__name__}")
+        if self.visibility is not None and not isinstance(self.visibility, Visibility):
+            raise TypeError(f"config.visibility: expected a Visibility or None, got {type(self.visibility).__name__}")
         if self.feature_scale is not None:
             fs = tuple(float(v) for v in self.feature_scale)
             if not all(np.isfinite(fs)):
@@ -204,9 +215,14 @@ def repair_scan(
             inst = memory.instance(int(top[row]))
             obj = simulate_target(bx[row], inst, (inst.origin, o_t), target_points=pts[crops[r]],
                                   config=config.simulation)
-            if obj.points.shape[0] == 0:
+            new_pts = obj.points
+            if config.beam_pattern is not None and new_pts.shape[0]:
+                new_pts = new_pts[beam_pattern_mask(new_pts, o_t, config.beam_pattern)]
+            if config.visibility is not None and new_pts.shape[0]:
+                new_pts = new_pts[visibility_mask(new_pts, o_t, config.visibility)]
+            if new_pts.shape[0] == 0:
                 continue
-            inserted.append(adapt_features(obj.points, pts.shape[1], config.feature_scale))
+            inserted.append(adapt_features(new_pts, pts.shape[1], config.feature_scale))
             new_boxes.append(obj.box)
             kept_rows.append(row)
     kept = np.asarray(kept_rows, np.int64)
