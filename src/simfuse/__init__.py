@@ -1,9 +1,74 @@
 """simfuse: repair target-domain pseudo labels for cross-platform LiDAR 3D object detection.
 
-An implementation of SimFuse3D (Object Memory, Target Simulation, CMLR); every convention is
-fixed in the project's method spec (method.md), cited by section in the docstrings.
+An implementation of SimFuse3D — Object Memory (gated retrieval of labeled source objects by a
+non-parametric Point-NN descriptor), Target Simulation (view-aligned source geometry replacing
+unreliable pseudo-object points) and CMLR (confidence-based weights for box regression). Every
+convention is fixed in the project's method spec (``method.md``), cited by section in the
+docstrings; the box convention is documented once in :mod:`simfuse.boxes`.
+
+The usual loop, at each pseudo-label refresh::
+
+    memory = simfuse.ObjectMemory.build(source_instances)          # once, from source GT
+    out = simfuse.repair_scan(points, boxes, labels, scores, memory)  # per target scan
+    # ... train on out.points / out.boxes, weighting box regression by simfuse.cmlr_weights
 """
 
+from . import boxes, io, metrics, sampling, synthetic
 from ._version import __version__
+from .boxes import iou_3d, iou_bev, points_in_boxes, points_in_boxes_mask
+from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
+from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
+from .edit_store import EditStore, EditStoreError, memory_fingerprint
+from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
+from .refresh import Frame, FramesRepair, RepairedLabels, repair_frames
+from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
+from .sampling import farthest_point_sampling, fixed_size_indices
+from .simulation import SimulatedObject, SimulationConfig, simulate_target
 
-__all__ = ["__version__"]
+__all__ = [
+    "__version__",
+    # submodules
+    "boxes",
+    "io",
+    "metrics",
+    "sampling",
+    "synthetic",
+    # geometry
+    "points_in_boxes",
+    "points_in_boxes_mask",
+    "iou_bev",
+    "iou_3d",
+    "farthest_point_sampling",
+    "fixed_size_indices",
+    # Object Memory (method.md §2)
+    "DescriptorConfig",
+    "EncodedCrops",
+    "encode",
+    "encode_crops",
+    "SourceInstance",
+    "MemoryConfig",
+    "ObjectMemory",
+    "QueryResult",
+    "MemoryFormatError",
+    # Target Simulation and repair (method.md §3)
+    "SimulationConfig",
+    "SimulatedObject",
+    "simulate_target",
+    "RepairConfig",
+    "RepairedScan",
+    "ScanEdit",
+    "repair_scan",
+    "apply_edit",
+    "Frame",
+    "RepairedLabels",
+    "FramesRepair",
+    "repair_frames",
+    "EditStore",
+    "EditStoreError",
+    "memory_fingerprint",
+    # CMLR (method.md §4)
+    "CMLRConfig",
+    "cmlr_weights",
+    "weighted_loss",
+    "unit_weights",
+]

@@ -83,9 +83,6 @@ class ScanEdit(NamedTuple):
     offsets: np.ndarray
     """(E+1,) int64 — object e's points are ``points[offsets[e]:offsets[e+1]]``."""
 
-    def __len__(self) -> int:  # type: ignore[override]
-        return int(self.rows.shape[0])
-
     @property
     def n_objects(self) -> int:
         """E, the number of edited objects."""

@@ -1,0 +1,31 @@
+"""OpenPCDet / ST3D adapter (integration notes §1, §2): one import for the whole integration.
+
+``import simfuse.integrations.openpcdet as sf_pcdet`` — never imports ``pcdet``; torch is imported
+only when a loss hook is called. The patch to an ST3D codebase is examples/openpcdet/README.md.
+
+- records (:mod:`~simfuse.integrations.openpcdet_records`) and refresh / load time
+  (:mod:`~simfuse.integrations.openpcdet_labels`): :func:`check_pseudo_labels`,
+  :func:`read_pseudo_labels`, :func:`write_pseudo_labels`, :func:`repair_pseudo_labels`,
+  :func:`store_path`, :func:`load_edit_store`, :func:`apply_edits`, and the ``gt_weights``
+  side-key helpers :func:`mask_gt_weights`, :func:`append_gt_weights`,
+  :func:`collate_gt_weights`, :func:`check_gt_weights_aligned`;
+- loss hooks (:mod:`~simfuse.integrations.openpcdet_losses`): :func:`anchor_gt_index`,
+  :func:`remap_gt_index`, :func:`anchor_reg_weights`, :func:`roi_reg_weights`,
+  :func:`centerhead_slot_weights`, :func:`centerhead_weight_mask`,
+  :func:`centerhead_reg_loss`.
+"""
+
+from .openpcdet_labels import (PseudoLabelRepair, StaleEditError, StaleEditWarning, apply_edits, load_edit_store,
+                               repair_pseudo_labels)
+from .openpcdet_records import (GT_WEIGHTS_KEY, PS_KEYS, append_gt_weights, check_gt_weights_aligned,
+                                check_pseudo_labels, collate_gt_weights, mask_gt_weights, pseudo_labels_fingerprint,
+                                read_pseudo_labels, store_path, write_pseudo_labels)
+from .openpcdet_losses import (anchor_gt_index, anchor_reg_weights, centerhead_slot_weights, centerhead_reg_loss,
+                               centerhead_weight_mask, remap_gt_index, roi_reg_weights)
+
+__all__ = ["PS_KEYS", "GT_WEIGHTS_KEY", "StaleEditWarning", "StaleEditError", "PseudoLabelRepair",
+           "check_pseudo_labels", "read_pseudo_labels", "write_pseudo_labels", "pseudo_labels_fingerprint",
+           "store_path", "repair_pseudo_labels", "load_edit_store", "apply_edits",
+           "mask_gt_weights", "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned",
+           "remap_gt_index", "anchor_gt_index", "anchor_reg_weights", "roi_reg_weights",
+           "centerhead_slot_weights", "centerhead_weight_mask", "centerhead_reg_loss"]

@@ -1,0 +1,308 @@
+"""ST3D / OpenPCDet: repair pseudo labels at refresh, apply the edits and CMLR weights at load time.
+
+The ST3D record (integration notes §1.3), one per frame id::
+
+    {'gt_boxes':       (N, 9) float32 [x, y, z, dx, dy, dz, heading, signed label, score],
+     'cls_scores':     (N,) or None,
+     'iou_scores':     (N,) or None,
+     'memory_counter': (N,) float64}
+
+A negative label means "ignore" (score between ``NEG_THRESH`` and ``SCORE_THRESH``, or voted out by
+the memory ensemble): those rows are never repaired. Only rows with label > 0 are sent to the
+Object Memory.
+
+Workflow (examples/openpcdet/README.md has the patch):
+
+1. refresh: :func:`repair_pseudo_labels` right after ST3D's ``gather_and_dump_pseudo_label_result``
+   → an :class:`~simfuse.edit_store.EditStore` saved as ``simfuse_e{E}.npz`` beside
+   ``ps_label_e{E}.pkl`` (refresh id ``"e{E}"``). ST3D's ``PSEUDO_LABELS`` stay raw: the memory
+   ensemble keeps matching detector outputs, and it rebuilds every record with its 4 keys anyway.
+2. resume: :func:`load_edit_store` (checks refresh id, memory fingerprint and — given the records —
+   that the store was made from exactly these pseudo labels).
+3. load time: :func:`apply_edits` in ``DatasetTemplate.fill_pseudo_labels`` (before augmentation)
+   replaces the points, writes the repaired boxes into their rows and adds the aligned side key
+   ``gt_weights`` (CMLR, method.md §4). Weights never ride in ``gt_boxes`` columns: the
+   augmentors read columns 7-8 as velocity and the assigners read the class from the last column.
+
+Ensemble robustness (decision): edits are tied to the *original box* of each edited row
+(``ScanEdit.clear_boxes``), not only to its row number. :func:`apply_edits` applies an edited
+object where the record's row still holds that box (positive label); if the row moved, it follows
+the box; if the box is gone (changed or removed by a rebuild), that object's edit is stale and is
+skipped with a :class:`StaleEditWarning` (or raises, ``on_mismatch="raise"``), leaving the row and
+its raw points exactly as ST3D would have used them.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Union
+
+import numpy as np
+
+from .._validation import check_array, check_int, check_points
+from ..cmlr import CMLRConfig
+from ..edit_store import EditStore, EditStoreError
+from .openpcdet_records import GT_WEIGHTS_KEY, check_pseudo_labels, pseudo_labels_fingerprint, store_path
+from ..refresh import Frame, repair_frames
+from ..repair import RepairConfig, ScanEdit, apply_edit, empty_edit
+
+__all__ = ["StaleEditWarning", "StaleEditError", "PseudoLabelRepair", "repair_pseudo_labels", "load_edit_store",
+           "apply_edits"]
+
+
+
+class StaleEditWarning(UserWarning):
+    """An edited object's original box is no longer in the record it is applied to (skipped)."""
+
+
+class StaleEditError(ValueError):
+    """Raised instead of :class:`StaleEditWarning` with ``on_mismatch="raise"``."""
+
+
+# ------------------------------------------------------------------------------------ refresh
+class PseudoLabelRepair(NamedTuple):
+    """Result of :func:`repair_pseudo_labels`."""
+
+    pseudo_labels: Dict[str, dict]
+    """frame id -> a new ST3D record (same 4 keys, ensemble-compatible): repaired boxes, voted
+    label and score 1.0 in the simulated rows, every other row as given. For inspection,
+    evaluation or offline (MS3D-style) use; training keeps ST3D's records raw and calls
+    :func:`apply_edits`."""
+    store: EditStore
+    """frame id -> ScanEdit whose ``rows`` index the *original* record's rows; refresh id
+    ``"e{epoch}"``; ``meta['pseudo_labels_fingerprint']`` identifies the input records."""
+
+
+def repair_pseudo_labels(
+    ps_dict: Mapping[str, Mapping[str, Any]],
+    load_points: Callable[[str], Any],
+    memory: Any,
+    *,
+    epoch: int,
+    out_dir: Any = None,
+    config: RepairConfig = RepairConfig(),
+    origin: Union[Sequence[float], Callable[[str], Any]] = (0.0, 0.0, 0.0),
+    chunk_frames: int = 64,
+    progress: bool = True,
+) -> PseudoLabelRepair:
+    """Repair ST3D pseudo labels after a refresh (method.md §2.4, §3; integration notes §1.7).
+
+    ps_dict: frame id -> ST3D record (validated first, :func:`check_pseudo_labels`); not modified
+    load_points: ``frame_id -> (N, 3+C) float32`` — the scan exactly as ``fill_pseudo_labels``
+        sees it (after FOV cropping and ``SHIFT_COOR``, all source feature columns), i.e. the
+        frame the pseudo boxes were predicted in. Called only for frames with a positive row.
+    memory: the :class:`~simfuse.memory.ObjectMemory` (its labels must be the target's class ids)
+    epoch: the refresh epoch E of ``ps_label_e{E}.pkl``; the store's refresh id is ``f"e{E}"``
+    out_dir: when given (ST3D's ``ps_label_dir``), the store is saved atomically to
+        :func:`store_path` ``(out_dir, epoch)`` — only after every frame was repaired, so a
+        failure leaves no file (an older store of the same name stays as it was)
+    config: :class:`~simfuse.repair.RepairConfig`
+    origin: (3,) sensor position in the points' frame (``SHIFT_COOR`` in ST3D, not zeros when a
+        shift is configured), or a callable ``frame_id -> (3,)``
+    chunk_frames, progress: as :func:`simfuse.repair_frames`
+
+    Only rows with label > 0 are eligible; ignored (negative) rows are never repaired.
+    """
+    check_pseudo_labels(ps_dict)
+    epoch = check_int(epoch, "epoch", minimum=0)
+    if not callable(load_points):
+        raise TypeError(f"load_points: expected a callable frame_id -> points, got {type(load_points).__name__}")
+    eligible: Dict[str, np.ndarray] = {}
+    for fid, rec in ps_dict.items():
+        gb = np.asarray(rec["gt_boxes"]).reshape(-1, 9)
+        eligible[fid] = np.nonzero(gb[:, 7] > 0)[0].astype(np.int64)
+
+    def frames():
+        for fid, rec in ps_dict.items():
+            rows = eligible[fid]
+            if rows.size == 0:
+                continue
+            gb = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)[rows]
+            org = origin(fid) if callable(origin) else origin
+            yield Frame(fid, load_points(fid), gb[:, :7], np.round(gb[:, 7]).astype(np.int64), gb[:, 8], org)
+
+    n_active = sum(1 for r in eligible.values() if r.size)
+    res = repair_frames(frames(), memory, config=config, refresh_id=f"e{epoch}", chunk_frames=chunk_frames,
+                        progress=progress, total=n_active)
+    n_cols = res.store.n_columns
+    edits: Dict[str, ScanEdit] = {}
+    out: Dict[str, dict] = {}
+    for fid, rec in ps_dict.items():
+        rows = eligible[fid]
+        new = dict(rec)
+        gb = np.array(rec["gt_boxes"], copy=True).reshape(-1, 9)
+        if fid in res.store:
+            e = res.store[fid]
+            # (ScanEdit overrides __len__, so NamedTuple._replace does not work on it)
+            edits[fid] = ScanEdit(rows[e.rows], e.clear_boxes, e.boxes, e.labels, e.memory_index, e.points, e.offsets)
+            lab = res.labels[fid]
+            sim_rows = rows[lab.simulated]
+            gb[sim_rows, :7] = lab.boxes[lab.simulated]
+            gb[sim_rows, 7] = lab.labels[lab.simulated]
+            gb[sim_rows, 8] = 1.0
+        else:
+            edits[fid] = empty_edit(n_cols)
+        new["gt_boxes"] = gb
+        out[fid] = new
+    meta = dict(res.store.meta)
+    meta.update({"adapter": "openpcdet", "epoch": epoch, "frames_in_record": len(ps_dict),
+                 "eligible_boxes": int(sum(r.size for r in eligible.values())),
+                 "pseudo_labels_fingerprint": pseudo_labels_fingerprint(ps_dict)})
+    store = EditStore(edits, refresh_id=f"e{epoch}", memory_id=res.store.memory_id, n_columns=n_cols, meta=meta)
+    if out_dir is not None:
+        store.save(store_path(out_dir, epoch))
+    return PseudoLabelRepair(out, store)
+
+
+def load_edit_store(ps_label_dir: Any, epoch: int, *, memory: Any = None, memory_id: Optional[str] = None,
+                    pseudo_labels: Optional[Mapping[str, Mapping[str, Any]]] = None) -> EditStore:
+    """Load ``simfuse_e{epoch}.npz`` from ``ps_label_dir`` (e.g. on resume).
+
+    Checks (:class:`~simfuse.edit_store.EditStoreError` naming the file): the refresh id is
+    ``f"e{epoch}"``; the memory (``memory`` or ``memory_id``) when given; and, given the records
+    it will be applied to (``pseudo_labels``, e.g. ST3D's ``PSEUDO_LABELS`` after loading
+    ``ps_label_e{epoch}.pkl``), that it was made from exactly those records.
+    """
+    path = store_path(ps_label_dir, epoch)
+    store = EditStore.load(path, refresh_id=f"e{epoch}", memory=memory, memory_id=memory_id)
+    if pseudo_labels is not None:
+        want = pseudo_labels_fingerprint(pseudo_labels)
+        got = store.meta.get("pseudo_labels_fingerprint")
+        if got is None:
+            raise EditStoreError(f"edit store: {path} records no pseudo-label fingerprint (not made by "
+                                 f"repair_pseudo_labels)")
+        if got != want:
+            raise EditStoreError(f"edit store: {path} was made from other pseudo labels (fingerprint {got}, these "
+                                 f"records {want}); re-run repair_pseudo_labels after every refresh")
+    return store
+
+
+# ------------------------------------------------------------------------------------ load time
+def _match_objects(edit: ScanEdit, boxes: np.ndarray, classes: np.ndarray, atol: float):
+    """For each edited object: the row holding its original box now (or -1 when gone)."""
+    n = boxes.shape[0]
+    pos = classes > 0
+    used = np.zeros(n, bool)
+    target = np.full(edit.n_objects, -1, np.int64)
+    same = lambda r, e: bool(np.all(np.abs(boxes[r, :7] - edit.clear_boxes[e]) <= atol))  # noqa: E731
+    for e, r in enumerate(edit.rows):  # rows still in place first
+        if 0 <= r < n and pos[r] and not used[r] and same(r, e):
+            target[e] = r
+            used[r] = True
+    for e in np.nonzero(target < 0)[0]:  # then follow boxes that moved
+        cand = [r for r in np.nonzero(pos & ~used)[0] if same(r, e)]
+        if len(cand) == 1:
+            target[e] = cand[0]
+            used[cand[0]] = True
+    return target
+
+
+def _sub_edit(edit: ScanEdit, keep: np.ndarray, rows: np.ndarray) -> ScanEdit:
+    off = edit.offsets
+    segs = [edit.points[off[e]:off[e + 1]] for e in keep]
+    counts = np.array([s.shape[0] for s in segs], np.int64)
+    pts = np.concatenate(segs, axis=0) if segs else edit.points[:0]
+    return ScanEdit(rows.astype(np.int64), edit.clear_boxes[keep], edit.boxes[keep], edit.labels[keep],
+                    edit.memory_index[keep], pts, np.r_[0, np.cumsum(counts)].astype(np.int64))
+
+
+def apply_edits(
+    data_dict: Mapping[str, Any],
+    store: Optional[EditStore],
+    *,
+    weights_config: CMLRConfig = CMLRConfig(),
+    class_names: Optional[Sequence[str]] = None,
+    on_mismatch: str = "warn",
+    atol: float = 1e-4,
+) -> Dict[str, Any]:
+    """Apply a frame's edits and CMLR weights in ``DatasetTemplate.fill_pseudo_labels``.
+
+    data_dict: OpenPCDet's ``input_dict`` right after ST3D's ``fill_pseudo_labels`` body —
+        ``frame_id`` str; ``points`` (N, 3+C) float32 in the frame the boxes were predicted in;
+        ``gt_boxes`` (M, 7) float (rows = the record's rows); ``gt_classes`` (M,) signed labels;
+        ``gt_scores`` (M,) in [0, 1]; optional ``gt_names`` (M,) str
+    store: the refresh's :class:`~simfuse.edit_store.EditStore`, or ``None`` (weights only); a
+        frame the store does not hold gets no edit
+    weights_config: CMLR parameters (method.md §4)
+    class_names: the dataset's class names; needed only when a voted class changes an edited
+        row's class (then ``gt_names`` of that row is rewritten)
+    on_mismatch: ``"warn"`` (skip stale objects, :class:`StaleEditWarning`), ``"raise"``
+        (:class:`StaleEditError`) or ``"ignore"`` (skip silently) — see the module docstring
+    atol: box tolerance (metres / radians) of the original-box check
+
+    returns a *new* dict (the caller's dict and arrays are untouched; ST3D code does
+    ``input_dict.update(apply_edits(input_dict, store))``) with ``points``, ``gt_boxes``,
+    ``gt_classes``, ``gt_scores``, ``gt_names`` (when given) replaced and ``gt_weights`` (M,)
+    float32 added: 1 for simulated rows, CMLR of the score elsewhere (ignored rows included;
+    they are never regressed). Simulated rows get the repaired box, the voted label and score 1.0.
+    """
+    if not isinstance(data_dict, Mapping):
+        raise TypeError(f"data_dict: expected a dict, got {type(data_dict).__name__}")
+    missing = [k for k in ("frame_id", "points", "gt_boxes", "gt_classes", "gt_scores") if k not in data_dict]
+    if missing:
+        raise ValueError(f"data_dict: missing keys {missing} (call apply_edits after ST3D's fill_pseudo_labels body)")
+    if on_mismatch not in ("warn", "raise", "ignore"):
+        raise ValueError(f"on_mismatch: expected 'warn', 'raise' or 'ignore', got {on_mismatch!r}")
+    if not isinstance(weights_config, CMLRConfig):
+        raise TypeError(f"weights_config: expected a CMLRConfig, got {type(weights_config).__name__}")
+    if store is not None and not isinstance(store, EditStore):
+        raise TypeError(f"store: expected an EditStore or None, got {type(store).__name__}")
+    fid = str(data_dict["frame_id"])
+    gb_in = np.asarray(data_dict["gt_boxes"])
+    boxes = check_array(gb_in, "data_dict['gt_boxes']", shape=(None, None), min_last=7)
+    m = boxes.shape[0]
+    classes_in = np.asarray(data_dict["gt_classes"])
+    classes = check_array(classes_in, "data_dict['gt_classes']", shape=(m,))
+    scores_in = np.asarray(data_dict["gt_scores"])
+    scores = check_array(scores_in, "data_dict['gt_scores']", shape=(m,))
+    simulated = np.zeros(m, bool)
+    out: Dict[str, Any] = dict(data_dict)
+    new_boxes = np.array(gb_in, dtype=gb_in.dtype if np.issubdtype(gb_in.dtype, np.floating) else np.float32)
+    new_classes = np.array(classes_in, copy=True)
+    new_scores = np.array(scores_in, copy=True)
+    new_names = np.array(data_dict["gt_names"], copy=True) if "gt_names" in data_dict else None
+
+    edit = store.get(fid) if store is not None else None
+    if edit is not None and edit.n_objects:
+        target = _match_objects(edit, boxes, classes, float(atol))
+        stale = np.nonzero(target < 0)[0]
+        if stale.size:
+            msg = (f"apply_edits: frame {fid!r}: {stale.size} of {edit.n_objects} edited objects (stored rows "
+                   f"{edit.rows[stale][:5].tolist()}) are no longer in its pseudo-label record (store "
+                   f"{store.refresh_id!r}); {'refusing' if on_mismatch == 'raise' else 'skipping them'}. The store "
+                   f"must be re-derived after every refresh (repair_pseudo_labels).")
+            if on_mismatch == "raise":
+                raise StaleEditError(msg)
+            if on_mismatch == "warn":
+                warnings.warn(msg, StaleEditWarning, stacklevel=2)
+        keep = np.nonzero(target >= 0)[0]
+        if keep.size:
+            rows = target[keep]
+            sub = _sub_edit(edit, keep, rows)
+            pts = check_points(data_dict["points"], "data_dict['points']")
+            if pts.shape[1] != store.n_columns:
+                raise ValueError(f"data_dict['points']: {pts.shape[1]} columns, the edit store was made on scans with "
+                                 f"{store.n_columns} (load_points must return the columns fill_pseudo_labels sees)")
+            out["points"] = apply_edit(pts, sub)
+            new_boxes[rows, :7] = sub.boxes
+            changed = sub.labels != np.abs(np.round(classes[rows])).astype(np.int64)
+            if new_names is not None and changed.any():
+                if class_names is None:
+                    raise ValueError(f"class_names: needed to rename rows {rows[changed][:5].tolist()} of frame {fid!r} "
+                                     f"whose voted class differs from the pseudo label")
+                names = np.asarray(list(class_names))
+                if sub.labels.max() > names.size:
+                    raise ValueError(f"class_names: {names.size} names, voted class {int(sub.labels.max())}")
+                new_names[rows] = names[sub.labels - 1]
+            new_classes[rows] = sub.labels.astype(new_classes.dtype)
+            new_scores[rows] = 1.0
+            simulated[rows] = True
+    out["gt_boxes"] = new_boxes
+    out["gt_classes"] = new_classes
+    out["gt_scores"] = new_scores
+    if new_names is not None:
+        out["gt_names"] = new_names
+    out[GT_WEIGHTS_KEY] = weights_config.weights(scores, simulated=simulated).astype(np.float32)
+    return out
+
+

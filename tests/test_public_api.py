@@ -1,0 +1,84 @@
+"""Pins the public API surface: names exported at top level and by each public module."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+import simfuse
+
+TOP_LEVEL = {
+    "__version__", "boxes", "io", "metrics", "sampling", "synthetic",
+    "points_in_boxes", "points_in_boxes_mask", "iou_bev", "iou_3d", "farthest_point_sampling", "fixed_size_indices",
+    "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
+    "QueryResult", "MemoryFormatError",
+    "SimulationConfig", "SimulatedObject", "simulate_target", "RepairConfig", "RepairedScan", "ScanEdit",
+    "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames", "EditStore",
+    "EditStoreError", "memory_fingerprint", "CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",
+}
+
+MODULES = {
+    "simfuse.boxes": {"box_corners", "points_in_boxes", "points_in_boxes_mask", "points_in_boxes_naive",
+                      "points_in_boxes_mask_naive", "enlarge_boxes", "points_to_box_frame", "points_from_box_frame",
+                      "iou_bev", "iou_3d", "iou_bev_naive", "iou_3d_naive", "boxes_to_bottom_center",
+                      "boxes_from_bottom_center"},
+    "simfuse.sampling": {"farthest_point_sampling", "farthest_point_sampling_packed", "fixed_size_indices",
+                         "farthest_point_sampling_naive", "fixed_size_indices_naive"},
+    "simfuse.descriptor": {"DescriptorConfig", "EncodedCrops", "encode", "encode_naive", "encode_crops",
+                           "encode_crops_packed"},
+    "simfuse.simulation": {"SimulationConfig", "SimulatedObject", "simulate_target", "viewpoint_angles",
+                           "wrap_angle", "azimuth", "elevation"},
+    "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
+                       "adapt_features"},
+    "simfuse.refresh": {"Frame", "RepairedLabels", "FramesRepair", "repair_frames"},
+    "simfuse.metrics": {"MatchResult", "match_to_gt", "yaw_error", "box_point_consistency",
+                        "box_point_consistency_naive", "Summary", "GroupStats", "RepairReport", "RepairAccumulator",
+                        "repair_report", "ReliabilityTable", "reliability_table", "plot_reliability", "APResult",
+                        "average_precision", "average_precision_naive", "RecallBySupport", "recall_by_support"},
+    "simfuse.view_filters": {"BeamPattern", "Visibility", "beam_pattern_mask", "beam_pattern_mask_naive",
+                             "visibility_mask", "visibility_mask_naive"},
+    "simfuse.cmlr": {"CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights", "DEFAULT_GAMMA",
+                     "DEFAULT_OMEGA_MIN", "DEFAULT_BETA"},
+    "simfuse.integrations.openpcdet": {
+        "PS_KEYS", "GT_WEIGHTS_KEY", "StaleEditWarning", "StaleEditError", "PseudoLabelRepair",
+        "check_pseudo_labels", "read_pseudo_labels", "write_pseudo_labels", "pseudo_labels_fingerprint",
+        "store_path", "repair_pseudo_labels", "load_edit_store", "apply_edits", "mask_gt_weights",
+        "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned", "remap_gt_index", "anchor_gt_index",
+        "anchor_reg_weights", "roi_reg_weights", "centerhead_slot_weights", "centerhead_weight_mask",
+        "centerhead_reg_loss"},
+    "simfuse.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
+}
+
+
+def test_top_level_all_is_pinned():
+    assert set(simfuse.__all__) == TOP_LEVEL
+    for name in simfuse.__all__:
+        assert hasattr(simfuse, name), name
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_module_all_is_pinned(module):
+    mod = importlib.import_module(module)
+    assert set(mod.__all__) == MODULES[module]
+    for name in mod.__all__:
+        assert hasattr(mod, name), f"{module}.{name}"
+
+
+def test_importing_the_core_imports_no_framework_and_no_torch():
+    code = ("import sys, simfuse, simfuse.io, simfuse.synthetic; "
+            "bad = [m for m in ('torch', 'pcdet', 'mmdet3d', 'mmengine', 'matplotlib') if m in sys.modules]; "
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_version_single_source():
+    from simfuse._version import __version__
+
+    assert simfuse.__version__ == __version__
+    from importlib.metadata import version
+
+    assert version("simfuse") == __version__
