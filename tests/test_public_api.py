@@ -29,7 +29,7 @@ MODULES = {
                          "farthest_point_sampling_naive", "fixed_size_indices_naive"},
     "simfuse.descriptor": {"DescriptorConfig", "EncodedCrops", "encode", "encode_naive", "encode_crops",
                            "encode_crops_packed"},
-    "simfuse.simulation": {"SimulationConfig", "SimulatedObject", "simulate_target", "viewpoint_angles",
+    "simfuse.simulation": {"SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "SimulatedObject", "simulate_target", "viewpoint_angles",
                            "wrap_angle", "azimuth", "elevation"},
     "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
                        "adapt_features"},

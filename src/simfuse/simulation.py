@@ -12,7 +12,8 @@ Conventions: angles in radians (method.md §1); azimuth ``atan2(v_y, v_x)``, ele
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Optional, Sequence, Tuple
+from types import MappingProxyType
+from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -21,6 +22,8 @@ from .boxes import points_in_boxes_mask
 
 __all__ = [
     "SimulationConfig",
+    "SIMULATION_PRESETS",
+    "simulation_preset",
     "SimulatedObject",
     "simulate_target",
     "viewpoint_angles",
@@ -83,6 +86,23 @@ class SimulationConfig:
         if v > np.pi / 2:
             raise ValueError(f"config.phi_max: expected an angle in [0, pi/2] radians, got {v!r}")
         object.__setattr__(self, "phi_max", v)
+
+
+#: Measured presets per (source platform, target platform), chosen by
+#: ``benchmarks/repair_quality.py`` (docs/presets.md). Pairs not listed use ``SimulationConfig()``.
+SIMULATION_PRESETS: Mapping[Tuple[str, str], SimulationConfig] = MappingProxyType({})
+
+
+def simulation_preset(source: str, target: str) -> SimulationConfig:
+    """The measured :class:`SimulationConfig` for a platform pair (``SimulationConfig()`` for a
+    pair that has not been measured).
+
+    >>> simulation_preset("vehicle", "drone").phi_max >= 0.0
+    True
+    """
+    if not isinstance(source, str) or not isinstance(target, str):
+        raise TypeError("simulation_preset: source and target must be platform names (str)")
+    return SIMULATION_PRESETS.get((source, target), SimulationConfig())
 
 
 class SimulatedObject(NamedTuple):
