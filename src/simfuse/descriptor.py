@@ -1,0 +1,373 @@
+"""The object descriptor g: Point-NN's non-parametric encoder, 256 points -> 2,304 dims (method.md §2.2),
+and the crop step that feeds it (method.md §2.1).
+
+- :func:`encode` — ``(B, n_points, 3)`` centred point sets -> ``(B, D)`` float32 unit vectors.
+  numpy input runs the fused numba kernel (:mod:`simfuse._descriptor_kernels`, parallel over
+  objects); torch input returns a tensor on its device (CUDA tensors run the chunked torch
+  implementation on the GPU, :mod:`simfuse._descriptor_torch`).
+- :func:`encode_crops` / :func:`encode_crops_packed` — crop, enlarge-if-sparse, centre (and
+  optionally the "ray" rotation), fixed-size resample and encode many boxes at once.
+- :func:`encode_naive` — the literal numpy reference (:mod:`simfuse._descriptor_naive`).
+
+All implementations make the same discrete choices (FPS centres, kNN sets with ties to the lowest
+index: both depend only on the float32 xyz) and differ only by float32 rounding; a descriptor
+never depends on its batch-mates (per-object std's, method.md §2.2 step 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from ._validation import (check_array, check_boxes, check_int, check_points, check_positive,
+                          is_torch_tensor, to_numpy)
+
+__all__ = [
+    "DescriptorConfig",
+    "EncodedCrops",
+    "encode",
+    "encode_naive",
+    "encode_crops",
+    "encode_crops_packed",
+]
+
+_FRAMES = ("box_center", "ray")
+_BACKENDS = ("auto", "numba", "torch")
+
+
+@dataclass(frozen=True)
+class DescriptorConfig:
+    """Descriptor and crop settings (method.md §2.1, §2.2). Frozen; validated on construction."""
+
+    n_points: int = 256
+    """Points per object after resampling: method.md §2.1 step 4 (paper: 256)."""
+    embed_dim: int = 144
+    """Raw PosE channels, a multiple of 6: method.md §2.2 (gives the paper's 2,304 dims)."""
+    n_stages: int = 4
+    """Point-NN stages, each halving the points and doubling the channels: method.md §2.2."""
+    k: int = 24
+    """Neighbours per centre (``min(k, n)`` are used): method.md §2.2."""
+    alpha: float = 1000.0
+    """PosE frequency base, ``a = beta * u / alpha**(i/F)``: method.md §2.2 (Point-NN default)."""
+    beta: float = 100.0
+    """PosE scale: method.md §2.2 (Point-NN default)."""
+    sparse_threshold: int = 32
+    """Crops with fewer points are re-cropped from the enlarged box: method.md §2.1 step 2."""
+    sparse_margin: float = 0.3
+    """Metres added on every side of a sparse crop's box: method.md §2.1 step 2."""
+    frame: str = "box_center"
+    """``"box_center"`` (translate by the box centre, paper default) or ``"ray"`` (also rotate
+    about z by ``-azimuth(centre - origin)``): method.md §2.1 step 3."""
+
+    def __post_init__(self) -> None:
+        for name in ("n_points", "embed_dim", "n_stages", "k"):
+            check_int(getattr(self, name), f"config.{name}", minimum=1)
+        check_int(self.sparse_threshold, "config.sparse_threshold", minimum=0)
+        for name in ("n_points", "embed_dim", "n_stages", "k", "sparse_threshold"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        object.__setattr__(self, "alpha", check_positive(self.alpha, "config.alpha"))
+        object.__setattr__(self, "beta", check_positive(self.beta, "config.beta"))
+        object.__setattr__(self, "sparse_margin",
+                           check_positive(self.sparse_margin, "config.sparse_margin", allow_zero=True))
+        if self.embed_dim % 6:
+            raise ValueError(f"config.embed_dim: expected a multiple of 6 (PosE uses embed_dim // 6 "
+                             f"frequencies for each of sin/cos of x, y, z), got {self.embed_dim}")
+        step = 1 << self.n_stages
+        if self.n_points % step:
+            raise ValueError(f"config.n_points: expected a multiple of 2**n_stages = {step} (every stage "
+                             f"halves the points), got {self.n_points}")
+        if not isinstance(self.frame, str) or self.frame not in _FRAMES:
+            raise ValueError(f"config.frame: expected one of {_FRAMES}, got {self.frame!r}")
+
+    @property
+    def dim(self) -> int:
+        """Descriptor length D = ``embed_dim * 2**n_stages`` (2,304 by default)."""
+        return self.embed_dim << self.n_stages
+
+    def to_dict(self) -> dict:
+        """Plain ``{field: value}`` (JSON-able), the inverse of :meth:`from_dict`."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "DescriptorConfig":
+        """Config from :meth:`to_dict` output; missing fields take the defaults, unknown ones are
+        an error (a manifest from a different simfuse must not be silently misread)."""
+        if not isinstance(d, Mapping):
+            raise TypeError(f"d: expected a mapping, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"d: unknown DescriptorConfig fields {unknown}; expected a subset of {sorted(names)}")
+        return cls(**dict(d))
+
+
+class EncodedCrops(NamedTuple):
+    """Result of :func:`encode_crops` / :func:`encode_crops_packed` for M boxes."""
+
+    descriptors: Any
+    """(M, D) float32 — unit descriptors; rows of invalid crops are zeros."""
+    valid: Any
+    """(M,) bool — False for an empty crop, which cannot be encoded (method.md §2.1 step 4)."""
+    n_points: Any
+    """(M,) int64 — points in the crop actually used (after the sparse enlargement)."""
+
+
+# --------------------------------------------------------------------------------------------
+# encode
+
+
+def _check_config(config: Any) -> DescriptorConfig:
+    if not isinstance(config, DescriptorConfig):
+        raise TypeError(f"config: expected a DescriptorConfig, got {type(config).__name__}")
+    return config
+
+
+def _check_objects(points: Any, config: DescriptorConfig) -> np.ndarray:
+    """``points: (B, n_points, 3)`` -> validated float32 C-contiguous copy."""
+    arr, _ = to_numpy(points, "points")
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise TypeError(f"points: expected a numeric array, got dtype {arr.dtype}")
+    _check_object_shape(tuple(arr.shape), config)
+    return check_array(arr, "points", shape=(None, config.n_points, 3), dtype=np.float32)
+
+
+def _check_object_shape(shape: tuple, config: DescriptorConfig) -> None:
+    if len(shape) != 3 or shape[1] != config.n_points or shape[2] != 3:
+        hint = " (one object? use points[None])" if len(shape) == 2 else ""
+        raise ValueError(f"points: expected shape (B, n_points={config.n_points}, 3) of centred point sets, "
+                         f"got {tuple(shape)}{hint}")
+
+
+def _encode_numba(pts: np.ndarray, config: DescriptorConfig) -> np.ndarray:
+    from ._descriptor_kernels import _encode_batch, dim_table
+
+    out = np.zeros((pts.shape[0], config.dim), dtype=np.float32)
+    if pts.shape[0]:
+        table = dim_table(config.embed_dim, config.n_stages, config.alpha)
+        _encode_batch(pts, config.embed_dim, config.n_stages, config.k, np.float32(config.beta), table, out)
+    return out
+
+
+def _encode_torch_tensor(x: Any, config: DescriptorConfig, chunk: Any = None) -> Any:
+    from ._descriptor_torch import default_chunk, encode_torch
+
+    chunk = default_chunk(x.device) if chunk is None else check_int(chunk, "chunk", minimum=1)
+    return encode_torch(x, config.embed_dim, config.n_stages, config.k, config.alpha, config.beta, chunk)
+
+
+def _check_torch_points(points: Any, config: DescriptorConfig) -> Any:
+    import torch
+
+    _check_object_shape(tuple(points.shape), config)
+    if points.dtype.is_complex or points.dtype == torch.bool:
+        raise TypeError(f"points: expected a real numeric tensor, got dtype {points.dtype}")
+    x = points.detach().to(torch.float32).contiguous()
+    if x.numel() and not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise ValueError(f"points: expected finite values, got {bad} NaN/inf entries")
+    return x
+
+
+def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backend: str = "auto",
+           _chunk: Any = None) -> Any:
+    """Descriptors of B already-centred point sets (method.md §2.2).
+
+    points: (B, n_points, 3) float — each object's xyz in metres, centred (method.md §2.1 step 3);
+      numpy array or torch tensor.
+    config: :class:`DescriptorConfig` (``n_points``, ``embed_dim``, ``n_stages``, ``k``, ``alpha``,
+      ``beta`` are used).
+    backend: ``"auto"`` (numba for numpy and CPU tensors — it is ~20-40x faster than torch on the
+      CPU, benchmarks/bench_descriptor.py — torch for tensors on other devices), ``"numba"``
+      (fused CPU kernel) or ``"torch"`` (chunked torch, on the tensor's device; numpy input runs it
+      on the CPU).
+    _chunk: private — objects per torch chunk (default 32 on CPU, 256 on CUDA), for tests.
+    Returns (B, D) float32, unit rows (D = ``config.dim``): numpy for numpy input, a tensor on the
+    input's device for torch input. A row never depends on the other rows.
+    """
+    config = _check_config(config)
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+    if is_torch_tensor(points):
+        on_cpu = points.device.type == "cpu"
+        if backend == "torch" or (backend == "auto" and not on_cpu):
+            return _encode_torch_tensor(_check_torch_points(points, config), config, _chunk)
+    _, restore = to_numpy(points, "points")
+    pts = _check_objects(points, config)
+    if backend == "torch":
+        import torch
+
+        return _encode_torch_tensor(torch.from_numpy(pts), config, _chunk).numpy()
+    return restore(_encode_numba(pts, config))
+
+
+def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, dtype: Any = np.float32) -> Any:
+    """The literal reference of :func:`encode`: plain numpy, one object at a time, method.md §2.2
+    word by word (see :mod:`simfuse._descriptor_naive` for its arithmetic). Slow (~30-50 ms per
+    object, materialising every (G, K, 2C) tensor); for tests and benchmarks.
+
+    points: (B, n_points, 3) float — centred point sets (numpy or torch).
+    dtype: ``np.float32`` (the spec) or ``np.float64`` (every step in float64, for error studies).
+    Returns (B, D) float32 unit rows (torch in -> torch out on the same device).
+    """
+    from ._descriptor_naive import encode_one_naive
+
+    config = _check_config(config)
+    if dtype not in (np.float32, np.float64):
+        raise ValueError(f"dtype: expected np.float32 or np.float64, got {dtype!r}")
+    _, restore = to_numpy(points, "points")
+    pts = _check_objects(points, config)
+    out = np.zeros((pts.shape[0], config.dim), dtype=np.float32)
+    for b in range(pts.shape[0]):
+        out[b] = encode_one_naive(pts[b], config.embed_dim, config.n_stages, config.k, config.alpha,
+                                  config.beta, dtype)
+    return restore(out)
+
+
+# --------------------------------------------------------------------------------------------
+# crops
+
+
+def _check_origin(origin: Any, m: int, per_box: bool) -> np.ndarray:
+    """``origin`` (3,) — or (M, 3) when ``per_box`` — -> (M, 3) float64; zeros for None."""
+    if origin is None:
+        return np.zeros((m, 3))
+    arr, _ = to_numpy(origin, "origin")
+    if per_box and np.ndim(arr) == 2:
+        return check_array(arr, "origin", shape=(m, 3))
+    return np.tile(check_array(arr, "origin", shape=(3,)), (m, 1))
+
+
+def _encode_selected(pts: np.ndarray, rows: np.ndarray, counts: np.ndarray, boxes: np.ndarray,
+                     origins: np.ndarray, config: DescriptorConfig, device: Any) -> EncodedCrops:
+    """Crops given as ``pts[i]`` belonging to box ``rows[i]`` (grouped by box, scan order within a
+    box; ``counts`` per box): centre, rotate ("ray"), resample, encode."""
+    from .sampling import fixed_size_indices
+
+    m = boxes.shape[0]
+    local = pts[:, :3].astype(np.float64) - boxes[rows, :3]
+    if config.frame == "ray":
+        rel = boxes[:, :3] - origins
+        az = np.arctan2(rel[:, 1], rel[:, 0])[rows]
+        c, s = np.cos(az), np.sin(az)
+        lx = local[:, 0] * c + local[:, 1] * s
+        ly = local[:, 1] * c - local[:, 0] * s
+        local[:, 0] = lx
+        local[:, 1] = ly
+    local = local.astype(np.float32)
+    offsets = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    valid = counts > 0
+    desc = np.zeros((m, config.dim), dtype=np.float32)
+    if np.any(valid):
+        idx = fixed_size_indices(local, offsets, config.n_points)[valid]  # (M', n_points) local
+        objs = local[offsets[:-1][valid, None] + idx]  # (M', n_points, 3)
+        if device is not None and device.type != "cpu":
+            import torch
+
+            desc_v = encode(torch.from_numpy(objs).to(device), config=config).cpu().numpy()
+        else:
+            desc_v = _encode_numba(objs, config)
+        desc[valid] = desc_v
+    return EncodedCrops(desc, valid, counts.astype(np.int64))
+
+
+def _restore_crops(res: EncodedCrops, restore: Any) -> EncodedCrops:
+    return EncodedCrops(restore(res.descriptors), restore(res.valid), restore(res.n_points))
+
+
+def _device_of(points: Any) -> Any:
+    return points.device if is_torch_tensor(points) else None
+
+
+def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
+                 config: DescriptorConfig = DescriptorConfig()) -> EncodedCrops:
+    """Crop and encode every box of one scan (method.md §2.1 then §2.2), all boxes at once.
+
+    points: (N, 3+C) float32 — the scan, xyz in metres in the sensor frame, then C feature columns
+      (ignored). Coordinates are rounded to float32 first (method.md §1).
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    origin: (3,) float — sensor position (only the "ray" frame uses it); default zeros.
+    config: :class:`DescriptorConfig`.
+    Per box: the points inside it (closed in-box test, :func:`simfuse.boxes.points_in_boxes_mask`,
+    one call for the boxes and their enlarged versions);
+    fewer than ``config.sparse_threshold``: the points inside the box enlarged by
+    ``config.sparse_margin`` instead; xyz minus the box centre (and rotated for ``frame="ray"``);
+    resampled to ``config.n_points`` (:func:`simfuse.sampling.fixed_size_indices`, FPS starting at
+    the crop's first point in scan order); encoded. Returns :class:`EncodedCrops` (numpy, or
+    tensors on the points' device for torch input; CUDA points are encoded on the GPU).
+    """
+    from .boxes import enlarge_boxes, points_in_boxes_mask
+
+    config = _check_config(config)
+    _, restore = to_numpy(points, "points")
+    pts = check_points(points, "points")
+    bx = check_boxes(boxes, "boxes")
+    m = bx.shape[0]
+    origins = _check_origin(origin, m, per_box=False)
+    # one scan for the boxes and their enlarged versions: (2M, N)
+    both = points_in_boxes_mask(pts, np.concatenate([bx, enlarge_boxes(bx, config.sparse_margin)]))
+    sparse = both[:m].sum(axis=1) < config.sparse_threshold
+    mask = np.where(sparse[:, None], both[m:], both[:m])  # (M, N)
+    hit = np.flatnonzero(mask.any(axis=0))  # points in some crop (few)
+    rows, cols = np.nonzero(mask[:, hit])  # grouped by box, scan order within each box
+    counts = np.bincount(rows, minlength=m)
+    res = _encode_selected(pts[hit[cols]], rows, counts, bx, origins, config, _device_of(points))
+    return _restore_crops(res, restore)
+
+
+def _in_own_box(xyz: np.ndarray, seg: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
+    """Point i inside box ``seg[i]`` grown by ``margin``: the in-box test of
+    :func:`simfuse.boxes.points_in_boxes_mask` (same float64 operations in the same order, so the
+    same answer on boundaries), paired instead of all-pairs."""
+    b = boxes[seg]
+    x = xyz[:, 0].astype(np.float64)
+    y = xyz[:, 1].astype(np.float64)
+    z = xyz[:, 2].astype(np.float64)
+    cos = np.cos(b[:, 6])
+    sin = np.sin(b[:, 6])
+    sizes = b[:, 3:6] + 2.0 * margin if margin else b[:, 3:6]
+    ddx = x - b[:, 0]
+    ddy = y - b[:, 1]
+    lx = ddx * cos + ddy * sin
+    ly = ddy * cos - ddx * sin
+    lz = z - b[:, 2]
+    return (np.abs(lx) <= 0.5 * sizes[:, 0]) & (np.abs(ly) <= 0.5 * sizes[:, 1]) & (np.abs(lz) <= 0.5 * sizes[:, 2])
+
+
+def encode_crops_packed(points: Any, offsets: Any, boxes: Any, *, origin: Any = None,
+                        config: DescriptorConfig = DescriptorConfig()) -> EncodedCrops:
+    """:func:`encode_crops` for boxes whose candidate points are stored separately (e.g. memory
+    entries that keep only their in-box points).
+
+    points: (N, 3+C) float32 — all boxes' candidate points concatenated (xyz used).
+    offsets: (M+1,) int64 — box b's candidates are ``points[offsets[b]:offsets[b+1]]``.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    origin: (3,) or (M, 3) float — sensor position(s) ("ray" frame only); default zeros.
+    config: :class:`DescriptorConfig`.
+    Box b's crop is taken from its own candidates only (in-box test, then the sparse enlargement),
+    then centred, resampled and encoded as in :func:`encode_crops`. Returns :class:`EncodedCrops`.
+    """
+    from .sampling import _check_offsets
+
+    config = _check_config(config)
+    _, restore = to_numpy(points, "points")
+    pts = check_points(points, "points")
+    bx = check_boxes(boxes, "boxes")
+    m = bx.shape[0]
+    off = _check_offsets(offsets, pts.shape[0])
+    if off.shape[0] != m + 1:
+        raise ValueError(f"offsets: expected shape (M+1,) = ({m + 1},) for M = {m} boxes, got {tuple(off.shape)}")
+    origins = _check_origin(origin, m, per_box=True)
+    seg = np.repeat(np.arange(m), np.diff(off))
+    inside = _in_own_box(pts, seg, bx, 0.0)
+    counts = np.bincount(seg[inside], minlength=m)
+    sparse = counts < config.sparse_threshold
+    if np.any(sparse):
+        grown = _in_own_box(pts, seg, bx, config.sparse_margin)
+        inside = np.where(sparse[seg], grown, inside)
+        counts = np.bincount(seg[inside], minlength=m)
+    res = _encode_selected(pts[inside], seg[inside], counts, bx, origins, config, _device_of(points))
+    return _restore_crops(res, restore)
