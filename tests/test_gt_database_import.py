@@ -140,3 +140,14 @@ def test_bad_files(tmp_path):
         pickle.dump({"Car": [{"name": "Car"}]}, f)
     with pytest.raises(ValueError, match="lacks keys"):
         list(iter_openpcdet_gt_database(lacking))
+
+
+def test_scene_instances_carry_enlarged_context():
+    scene = hand_scene(11)
+    with_ctx = list(instances_from_scenes([scene]))
+    without = list(instances_from_scenes([scene], context_margin=None))
+    assert all(i.context is None for i in without)
+    for inst in with_ctx:
+        got = {tuple(r) for r in inst.context.tolist()}
+        assert {tuple(r) for r in inst.points.tolist()} <= got
+        assert inst.context.shape[0] >= inst.points.shape[0]

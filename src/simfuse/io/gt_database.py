@@ -189,15 +189,24 @@ def iter_mmdet3d_gt_database(
                              num_point_features=num_point_features, bottom_center=True, fakelidar=False)
 
 
-def instances_from_scenes(scenes: Iterable[Any], *, min_points: int = 1) -> Iterator[Any]:
+def instances_from_scenes(scenes: Iterable[Any], *, min_points: int = 1,
+                          context_margin: Optional[float] = 0.3) -> Iterator[Any]:
     """Yield a ``SourceInstance`` per GT box of synthetic scenes (points inside the box, all
-    feature columns; origin = the scene's sensor origin)."""
-    from ..boxes import points_in_boxes_mask
+    feature columns; origin = the scene's sensor origin).
+
+    context_margin: the whole scan is at hand, so each instance also carries ``context`` = the
+        points inside its box enlarged by this margin, which the descriptor uses for sparse
+        entries exactly as for queries (method.md §2.1 step 2; default = ``sparse_margin``).
+        ``None`` leaves ``context`` unset (the behaviour of gt-database imports).
+    """
+    from ..boxes import enlarge_boxes, points_in_boxes_mask
 
     SourceInstance = _source_instance()
     min_points = check_int(min_points, "min_points", minimum=1)
     for scene in scenes:
         inside = points_in_boxes_mask(scene.points, scene.boxes)
+        grown = (points_in_boxes_mask(scene.points, enlarge_boxes(scene.boxes, context_margin))
+                 if context_margin is not None and scene.boxes.shape[0] else None)
         for j in range(scene.boxes.shape[0]):
             pts = scene.points[inside[j]]
             if pts.shape[0] < min_points:
@@ -209,4 +218,5 @@ def instances_from_scenes(scenes: Iterable[Any], *, min_points: int = 1) -> Iter
                 origin=np.array(scene.origin, dtype=np.float64, copy=True),
                 frame_id=scene.frame_id,
                 box_index=j,
+                context=None if grown is None else np.array(scene.points[grown[j]], dtype=np.float32, copy=True),
             )
