@@ -16,7 +16,8 @@ TOP_LEVEL = {
     "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
     "QueryResult", "MemoryFormatError",
     "SimulationConfig", "SimulatedObject", "simulate_target", "RepairConfig", "RepairedScan", "ScanEdit",
-    "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames", "EditStore",
+    "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
+    "repair_frames_distributed", "EditStore",
     "EditStoreError", "memory_fingerprint", "CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",
 }
 
@@ -49,6 +50,14 @@ MODULES = {
         "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned", "remap_gt_index", "anchor_gt_index",
         "anchor_reg_weights", "roi_reg_weights", "centerhead_slot_weights", "centerhead_weight_mask",
         "centerhead_reg_loss"},
+    "simfuse.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError"},
+    "simfuse.integrations.mmdet3d": {
+        "iter_gt_database", "as_array", "frame_from_predictions", "labels_to_mmdet3d", "PseudoLabels",
+        "Mmdet3dRefresh", "RefreshState", "repair_predictions", "store_path", "labels_path", "POINTER_NAME",
+        "save_pseudo_labels", "load_pseudo_labels", "publish_refresh", "clear_refresh", "load_refresh",
+        "find_refreshes", "SimFuseRefreshHook", "predict_with_model", "reset_dataloader_workers",
+        "resolve_callable", "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY", "positive_gt_weights",
+        "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights"},
     "simfuse.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
 }
 

@@ -17,6 +17,7 @@ from . import boxes, io, metrics, sampling, synthetic
 from ._version import __version__
 from .boxes import iou_3d, iou_bev, points_in_boxes, points_in_boxes_mask
 from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
+from .distributed import repair_frames_distributed
 from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
 from .edit_store import EditStore, EditStoreError, memory_fingerprint
 from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
@@ -63,6 +64,7 @@ __all__ = [
     "RepairedLabels",
     "FramesRepair",
     "repair_frames",
+    "repair_frames_distributed",
     "EditStore",
     "EditStoreError",
     "memory_fingerprint",

@@ -1,0 +1,236 @@
+"""The mmengine hook that refreshes and repairs pseudo labels during training (integration notes §4).
+
+Part of :mod:`simfuse.integrations.mmdet3d` (import from there). Needs ``mmengine`` (every
+MMDetection3D install has it); never imports mmdet3d.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+try:
+    from mmengine.hooks import Hook
+except ImportError as exc:  # pragma: no cover - exercised only without mmengine
+    raise ImportError("simfuse.integrations.mmdet3d needs mmengine (pip install 'mmengine>=0.10'); the rest of "
+                      "simfuse does not") from exc
+
+from .._validation import check_int
+from ..repair import RepairConfig
+from .mmdet3d_labels import (as_array, clear_refresh, find_refreshes, publish_refresh, repair_predictions)
+
+__all__ = ["SimFuseRefreshHook", "resolve_callable", "reset_dataloader_workers", "predict_with_model"]
+
+
+def resolve_callable(obj: Any, name: str) -> Callable:
+    """``obj`` if callable, else import ``"package.module:function"`` (or ``"package.module.function"``)
+    — config files name functions by import path."""
+    if callable(obj):
+        return obj
+    if not isinstance(obj, str) or not obj:
+        raise TypeError(f"{name}: expected a callable or an import path 'module:function', got {type(obj).__name__}")
+    mod, sep, attr = obj.partition(":")
+    if not sep:
+        mod, _, attr = obj.rpartition(".")
+    try:
+        fn = getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"{name}: cannot import {obj!r} ({type(exc).__name__}: {exc})") from None
+    if not callable(fn):
+        raise TypeError(f"{name}: {obj!r} is not callable")
+    return fn
+
+
+def reset_dataloader_workers(loader: Any) -> bool:
+    """Drop a DataLoader's cached iterator so that its next epoch starts fresh workers.
+
+    With ``persistent_workers=True`` the workers (and their copy of the dataset and pipeline) live
+    across epochs. This is the trick of mmdet3d's ``DisableObjectSampleHook``: clear the private
+    ``__initialized`` flag, drop ``_iterator`` (its ``__del__`` shuts the old workers down), set
+    the flag back. Returns True when an iterator was dropped.
+    """
+    if getattr(loader, "_iterator", None) is None:
+        return False
+    loader._DataLoader__initialized = False
+    loader._iterator = None
+    loader._DataLoader__initialized = True
+    return True
+
+
+def predict_with_model(model: Any, loader: Any) -> Dict[Any, Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Run ``model.test_step`` (eval mode, no grad) over ``loader``; returns ``sample_idx ->
+    (bboxes_3d (M, 7|9), scores_3d (M,), labels_3d (M,))`` numpy, from each output's
+    ``metainfo['sample_idx']`` and ``pred_instances_3d.{bboxes_3d, scores_3d, labels_3d}``
+    (``Det3DDataSample``; ``bboxes_3d`` may be ``LiDARInstance3DBoxes`` or a tensor). The model's
+    training mode is restored."""
+    import torch
+
+    was_training = model.training
+    model.eval()
+    out: Dict[Any, Tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    try:
+        with torch.no_grad():
+            for batch in loader:
+                for k, sample in enumerate(model.test_step(batch)):
+                    meta = getattr(sample, "metainfo", None)
+                    if meta is None or "sample_idx" not in meta:
+                        raise ValueError(f"model.test_step: output {k} has no metainfo['sample_idx'] (keep 'sample_idx' "
+                                         f"in Pack3DDetInputs.meta_keys of the target loader)")
+                    pred = getattr(sample, "pred_instances_3d", None)
+                    if pred is None:
+                        raise ValueError(f"model.test_step: output for sample {meta['sample_idx']!r} has no "
+                                         f"pred_instances_3d")
+                    out[meta["sample_idx"]] = (as_array(pred.bboxes_3d, "bboxes_3d").astype(np.float32),
+                                               as_array(pred.scores_3d, "scores_3d").astype(np.float32),
+                                               as_array(pred.labels_3d, "labels_3d").astype(np.int64))
+    finally:
+        model.train(was_training)
+    return out
+
+
+def _gather_predictions(preds: Mapping[Any, Any]) -> Dict[Any, Any]:
+    from ..distributed import dist_info
+
+    _, world = dist_info()
+    if world == 1:
+        return dict(preds)
+    import torch.distributed as dist
+
+    parts: List[Any] = [None] * world
+    dist.all_gather_object(parts, dict(preds))
+    merged: Dict[Any, Any] = {}
+    for p in parts:  # samples duplicated by a padding sampler carry the same prediction
+        merged.update(p)
+    return merged
+
+
+class SimFuseRefreshHook(Hook):
+    """Refresh the target pseudo labels with the current model and repair them (method.md §2-§4)
+    at ``before_train_epoch`` on a schedule; publish them to :class:`ApplySimFuseEdits`.
+
+    memory_dir: the Object Memory directory (``ObjectMemory.save``); each rank opens it
+        memory-mapped, read-only, at every refresh
+    load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path) — the scan as the
+        training pipeline has it right after ``LoadAnnotations3D`` (same loader, ``use_dim``, sweeps)
+    out_dir: the refresh directory (give the transform the same ``refresh_dir``); on a filesystem
+        every rank sees
+    predict: ``predict(runner) -> {sample_idx: (bboxes_3d bottom centre (M, 7|9), scores_3d (M,),
+        labels_3d (M,) 0-based)}`` (callable or import path); its result is all-gathered and
+        merged over ranks, so each rank may return only its shard
+    dataloader: instead of ``predict``: the target loader (a DataLoader or an mmengine dataloader
+        config: test pipeline, ``shuffle=False`` sampler, ``sample_idx`` in the meta keys); the
+        hook runs ``runner.model.test_step`` over it in eval mode (:func:`predict_with_model`).
+        Exactly one of ``predict`` / ``dataloader``.
+    refresh_epochs: 0-based epochs that refresh (default ``(0,)``)
+    refresh_interval: also refresh when ``epoch % interval == 0 and epoch != 0`` — ST3D's rule
+        (``UPDATE_PSEUDO_LABEL: [0]``, ``UPDATE_PSEUDO_LABEL_INTERVAL: 4`` -> 0, 4, 8, ...)
+    score_thr: drop predictions below it (float or one per 0-based class) before repair
+    origin: (3,) sensor position, or a callable / import path ``sample_idx -> (3,)``
+    repair_config: :class:`~simfuse.repair.RepairConfig` (default ``RepairConfig()``)
+    memory_config: dict of query-time memory settings (``delta_1``, ``delta_n``, ``k``, ...) or
+        a :class:`~simfuse.memory.MemoryConfig`
+    reset_train_loader: after a refresh, make a persistent-worker train loader restart its workers
+        (:func:`reset_dataloader_workers`)
+
+    ``before_train`` (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
+    E < S on disk when resuming, none for a fresh run (a stale pointer of an earlier run is never
+    applied). After each refresh ``self.refreshed`` lists ``(epoch, refresh_id)`` and
+    ``self.last_refresh`` holds the :class:`Mmdet3dRefresh`.
+    """
+
+    priority = "ABOVE_NORMAL"  # before other before_train_epoch hooks that may rebuild the loader
+
+    def __init__(self, memory_dir: Any, load_points: Any, out_dir: Any, *, predict: Any = None, dataloader: Any = None,
+                 refresh_epochs: Sequence[int] = (0,), refresh_interval: Optional[int] = None,
+                 score_thr: Union[float, Sequence[float]] = 0.0, origin: Any = (0.0, 0.0, 0.0),
+                 repair_config: Optional[RepairConfig] = None, memory_config: Any = None, chunk_frames: int = 64,
+                 progress: bool = False, reset_train_loader: bool = True) -> None:
+        if not isinstance(memory_dir, (str, os.PathLike)) or not os.path.isdir(memory_dir):
+            raise ValueError(f"memory_dir: expected an existing memory directory (ObjectMemory.save), got "
+                             f"{memory_dir!r}")
+        if not isinstance(out_dir, (str, os.PathLike)) or str(out_dir) == "":
+            raise TypeError(f"out_dir: expected a str or os.PathLike directory, got {out_dir!r}")
+        if (predict is None) == (dataloader is None):
+            raise ValueError("SimFuseRefreshHook: give exactly one of predict (a callable) or dataloader (the target "
+                             "loader the model predicts on)")
+        self.memory_dir = os.fspath(memory_dir)
+        self.out_dir = os.fspath(out_dir)
+        self.load_points = resolve_callable(load_points, "load_points")
+        self.predict = resolve_callable(predict, "predict") if predict is not None else None
+        self.dataloader = dataloader
+        if isinstance(refresh_epochs, (int, np.integer)):
+            refresh_epochs = (int(refresh_epochs),)
+        self.refresh_epochs = frozenset(check_int(e, "refresh_epochs[]", minimum=0) for e in refresh_epochs)
+        self.refresh_interval = None if refresh_interval is None else check_int(refresh_interval, "refresh_interval",
+                                                                                 minimum=1)
+        self.score_thr = score_thr
+        self.origin = origin if isinstance(origin, (tuple, list, np.ndarray)) else resolve_callable(origin, "origin")
+        if repair_config is not None and not isinstance(repair_config, RepairConfig):
+            raise TypeError(f"repair_config: expected a RepairConfig or None, got {type(repair_config).__name__}")
+        self.repair_config = repair_config or RepairConfig()
+        self.memory_config = memory_config
+        self.chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
+        self.progress = bool(progress)
+        self.reset_train_loader = bool(reset_train_loader)
+        self.refreshed: List[Tuple[int, str]] = []
+        self.last_refresh = None
+        self._loader = None
+
+    def is_refresh_epoch(self, epoch: int) -> bool:
+        """True when ``epoch`` (0-based) refreshes (class docstring)."""
+        if epoch in self.refresh_epochs:
+            return True
+        return self.refresh_interval is not None and epoch != 0 and epoch % self.refresh_interval == 0
+
+    # ------------------------------------------------------------------------------ hooks
+    def before_train(self, runner: Any) -> None:
+        from ..distributed import dist_info
+
+        rank, world = dist_info()
+        if rank == 0:
+            start = int(runner.epoch)
+            older = [e for e in find_refreshes(self.out_dir) if e < start]
+            if older:
+                e = older[-1]
+                from .mmdet3d_labels import load_refresh
+
+                state = load_refresh(self.out_dir, e)  # validates the files before pointing at them
+                publish_refresh(self.out_dir, e, refresh_id=state.refresh_id, memory_id=state.store.memory_id)
+            else:
+                clear_refresh(self.out_dir)
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    def before_train_epoch(self, runner: Any) -> None:
+        epoch = int(runner.epoch)
+        if not self.is_refresh_epoch(epoch):
+            return
+        preds = _gather_predictions(self._predictions(runner))
+        res = repair_predictions(preds, self.load_points, self.memory_dir, epoch=epoch, out_dir=self.out_dir,
+                                 config=self.repair_config, memory_config=self.memory_config,
+                                 score_thr=self.score_thr, origin=self.origin, chunk_frames=self.chunk_frames,
+                                 progress=self.progress)
+        self.last_refresh = res
+        self.refreshed.append((epoch, res.store.refresh_id))
+        m = res.store.meta
+        runner.logger.info(f"simfuse: refresh {res.store.refresh_id}: {m.get('samples')} samples, "
+                           f"{m.get('boxes_kept')} boxes, {m.get('simulated')} simulated -> {self.out_dir}")
+        if self.reset_train_loader:
+            reset_dataloader_workers(runner.train_loop.dataloader)
+
+    def _predictions(self, runner: Any) -> Mapping[Any, Any]:
+        if self.predict is not None:
+            preds = self.predict(runner)
+            if not isinstance(preds, Mapping):
+                raise TypeError(f"predict: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "
+                                f"{type(preds).__name__}")
+            return preds
+        if self._loader is None:
+            self._loader = (runner.build_dataloader(self.dataloader, seed=runner.seed)
+                            if isinstance(self.dataloader, dict) else self.dataloader)
+        return predict_with_model(runner.model, self._loader)

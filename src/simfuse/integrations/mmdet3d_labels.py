@@ -1,0 +1,416 @@
+"""MMDetection3D: conversions at the edge, refresh-time repair and the refresh files.
+
+Part of :mod:`simfuse.integrations.mmdet3d` (import from there). Pure numpy; torch tensors are
+accepted where documented and never required; neither mmdet3d nor mmengine is imported here.
+
+MMDetection3D conventions translated here (integration notes §3.2, §4; method.md §1):
+
+- boxes ``bboxes_3d`` / ``gt_bboxes_3d`` are ``LiDARInstance3DBoxes``: ``(M, 7)``
+  ``[x, y, z_bottom, dx, dy, dz, yaw]`` or ``(M, 9)`` with ``(vx, vy)`` (nuScenes) — the *bottom*
+  centre; simfuse's core gets centre boxes ``(M, 7)``;
+- labels ``labels_3d`` / ``gt_labels_3d`` are 0-based class indices; simfuse's are ``>= 1``
+  (``simfuse = mmdet3d + 1``; the memory's label 1 is the dataset's class 0);
+- ``sample_idx`` (int or str) names a sample; simfuse frame ids are ``str(sample_idx)``.
+
+A refresh at epoch E (:func:`repair_predictions`) writes, into one directory:
+
+- ``simfuse_e{E}.npz`` — the :class:`~simfuse.edit_store.EditStore` (refresh id ``"e{E}"``; the
+  edits' ``rows`` index the sample's rows in the pseudo-label file);
+- ``simfuse_e{E}_labels.npz`` — the repaired pseudo labels of every predicted sample, in
+  MMDetection3D's conventions (format in :func:`save_pseudo_labels`);
+- ``simfuse_latest.json`` — the pointer to the current refresh, written last (the commit point);
+  :class:`~simfuse.integrations.mmdet3d.ApplySimFuseEdits` follows it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .._validation import check_array, check_int, check_points, check_vector, is_torch_tensor
+from ..boxes import boxes_from_bottom_center, boxes_to_bottom_center
+from ..edit_store import EditStore, EditStoreError
+from ..io._atomic import as_path, atomic_write_bytes, atomic_write_text
+from ..refresh import Frame
+from ..repair import RepairConfig, ScanEdit, empty_edit
+
+__all__ = ["iter_gt_database", "as_array", "frame_from_predictions", "labels_to_mmdet3d", "PseudoLabels",
+           "Mmdet3dRefresh", "RefreshState", "repair_predictions", "store_path", "labels_path", "POINTER_NAME",
+           "save_pseudo_labels", "load_pseudo_labels", "publish_refresh", "clear_refresh", "load_refresh",
+           "find_refreshes"]
+
+POINTER_NAME = "simfuse_latest.json"
+"""The pointer file of a refresh directory (module docstring)."""
+_LABELS_MAGIC = "simfuse-mmdet3d-labels"
+_POINTER_MAGIC = "simfuse-mmdet3d-refresh"
+_FORMAT_VERSION = 1
+
+
+def iter_gt_database(dbinfos: Any, root: Any = None, *, classes: Optional[Sequence[str]] = None, min_points: int = 1,
+                     num_point_features: int = 4):
+    """Source instances from an MMDetection3D gt database (``{prefix}_dbinfos_train.pkl``):
+    :func:`simfuse.io.iter_mmdet3d_gt_database` (bottom-centre boxes and points converted to the
+    centre convention; class label = position in ``classes`` + 1, i.e. mmdet3d's 0-based index
+    + 1 when ``classes`` is the config's ``class_names``)."""
+    from ..io import iter_mmdet3d_gt_database
+
+    return iter_mmdet3d_gt_database(dbinfos, root, classes=classes, min_points=min_points,
+                                    num_point_features=num_point_features)
+
+
+# ------------------------------------------------------------------------------ conversions
+def as_array(x: Any, name: str) -> np.ndarray:
+    """A numpy view of ``x``: a numpy array, a torch tensor (any device), or an mmdet3d structure
+    with a ``.tensor`` (``LiDARInstance3DBoxes``, ``LiDARPoints``)."""
+    if hasattr(x, "tensor") and not isinstance(x, np.ndarray):
+        x = x.tensor
+    if is_torch_tensor(x):
+        return x.detach().cpu().numpy()
+    if isinstance(x, (np.ndarray, list, tuple)):
+        return np.asarray(x)
+    raise TypeError(f"{name}: expected a numpy array, a torch tensor or an object with .tensor, got {type(x).__name__}")
+
+
+def _check_predictions(bboxes_3d: Any, scores_3d: Any, labels_3d: Any, where: str):
+    b = as_array(bboxes_3d, f"{where} bboxes_3d")
+    if b.ndim != 2 or b.shape[1] not in (7, 9):
+        raise ValueError(f"{where} bboxes_3d: expected shape (M, 7) or (M, 9) (LiDARInstance3DBoxes, bottom centre), "
+                         f"got {tuple(b.shape)}")
+    boxes = check_array(b, f"{where} bboxes_3d", shape=(None, b.shape[1]))
+    m = boxes.shape[0]
+    if m and np.any(boxes[:, 3:6] <= 0):
+        raise ValueError(f"{where} bboxes_3d: non-positive sizes dx, dy, dz in rows "
+                         f"{np.nonzero(np.any(boxes[:, 3:6] <= 0, axis=1))[0][:5].tolist()}")
+    scores = check_array(as_array(scores_3d, f"{where} scores_3d"), f"{where} scores_3d", shape=(m,))
+    if m and (scores.min() < 0 or scores.max() > 1):
+        raise ValueError(f"{where} scores_3d: expected values in [0, 1], got range [{scores.min():.6g}, "
+                         f"{scores.max():.6g}]")
+    labels = check_array(as_array(labels_3d, f"{where} labels_3d"), f"{where} labels_3d", shape=(m,), dtype=np.int64,
+                         kind="int")
+    if m and labels.min() < 0:
+        raise ValueError(f"{where} labels_3d: expected 0-based class indices >= 0 (mmdet3d), got minimum "
+                         f"{int(labels.min())}")
+    return boxes, scores, labels
+
+
+def frame_from_predictions(sample_idx: Any, points: Any, bboxes_3d: Any, scores_3d: Any, labels_3d: Any, *,
+                           origin: Any = (0.0, 0.0, 0.0)) -> Frame:
+    """One sample's mmdet3d predictions as a simfuse :class:`~simfuse.Frame`.
+
+    points: (N, 3+C) float32 (numpy, tensor or ``LiDARPoints``) — the scan as the training
+        pipeline sees it right after ``LoadAnnotations3D`` (the frame the boxes are in)
+    bboxes_3d: (M, 7|9) — bottom-centre boxes (velocity columns are dropped for the core)
+    scores_3d: (M,) in [0, 1]; labels_3d: (M,) int, 0-based
+    origin: (3,) sensor position in the points' frame
+    returns ``Frame(str(sample_idx), points, centre boxes (M, 7), labels + 1, scores, origin)``.
+    """
+    where = f"predictions[{sample_idx!r}]"
+    boxes, scores, labels = _check_predictions(bboxes_3d, scores_3d, labels_3d, where)
+    pts = check_points(as_array(points, f"points of {sample_idx!r}"), f"points of {sample_idx!r}")
+    return Frame(str(sample_idx), pts, boxes_from_bottom_center(boxes[:, :7]), labels + 1, scores,
+                 check_vector(origin, "origin"))
+
+
+def labels_to_mmdet3d(boxes: Any, labels: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """simfuse centre boxes (M, 7) and labels >= 1 -> mmdet3d bottom-centre boxes (M, 7) float64
+    and 0-based labels (M,) int64."""
+    b = boxes_to_bottom_center(check_array(boxes, "boxes", shape=(None, 7)))
+    lab = check_array(labels, "labels", shape=(b.shape[0],), dtype=np.int64, kind="int")
+    if lab.size and lab.min() < 1:
+        raise ValueError(f"labels: expected simfuse labels >= 1, got minimum {int(lab.min())}")
+    return b, lab - 1
+
+
+# ------------------------------------------------------------------------------ files
+class PseudoLabels(NamedTuple):
+    """One sample's repaired pseudo labels in MMDetection3D's conventions (M boxes)."""
+
+    boxes_3d: np.ndarray
+    """(M, D) float32 — bottom-centre boxes, D = 7 or 9 as predicted; simulated rows hold the
+    repaired box in columns 0-6 (velocity kept)."""
+    labels_3d: np.ndarray
+    """(M,) int64 — 0-based classes (the voted class in simulated rows)."""
+    scores_3d: np.ndarray
+    """(M,) float32 — teacher scores, 1.0 in simulated rows."""
+    simulated: np.ndarray
+    """(M,) bool — rows replaced by Target Simulation (CMLR weight 1)."""
+
+
+def store_path(out_dir: Any, epoch: int) -> Path:
+    """``out_dir / f"simfuse_e{epoch}.npz"`` (the edit store of the refresh at ``epoch``)."""
+    return as_path(out_dir, "out_dir") / f"simfuse_e{check_int(epoch, 'epoch', minimum=0)}.npz"
+
+
+def labels_path(out_dir: Any, epoch: int) -> Path:
+    """``out_dir / f"simfuse_e{epoch}_labels.npz"`` (its pseudo labels)."""
+    return as_path(out_dir, "out_dir") / f"simfuse_e{check_int(epoch, 'epoch', minimum=0)}_labels.npz"
+
+
+def save_pseudo_labels(path: Any, labels: Mapping[str, PseudoLabels], *, refresh_id: str, memory_id: str) -> Path:
+    """Write pseudo labels atomically as one ``.npz``: ``header`` (JSON: magic, version,
+    refresh_id, memory_id, box_dim), ``frame_ids (F,)``, ``offsets (F+1,)``, ``boxes_3d (P, D)``
+    float32, ``labels_3d (P,)`` int64, ``scores_3d (P,)`` float32, ``simulated (P,)`` bool."""
+    path = as_path(path, "path")
+    fids = list(labels)
+    dims = {int(labels[f].boxes_3d.shape[1]) for f in fids if labels[f].boxes_3d.shape[0]}
+    if len(dims) > 1:
+        raise ValueError(f"labels: boxes of different widths {sorted(dims)} (7 or 9, one per dataset)")
+    d = dims.pop() if dims else 7
+    def pick(k: str, dt: Any, shape: tuple) -> np.ndarray:
+        if not fids:
+            return np.zeros(tuple(max(s, 0) for s in shape), dt)
+        return np.concatenate([np.asarray(getattr(labels[f], k)).reshape(shape) for f in fids]).astype(dt)
+    counts = np.array([labels[f].boxes_3d.shape[0] for f in fids], np.int64)
+    header = {"magic": _LABELS_MAGIC, "format_version": _FORMAT_VERSION, "refresh_id": refresh_id,
+              "memory_id": memory_id, "box_dim": d}
+    buf = io.BytesIO()
+    np.savez(buf, header=np.array(json.dumps(header, sort_keys=True)),
+             frame_ids=np.array(fids, dtype=str) if fids else np.zeros(0, "<U1"),
+             offsets=np.r_[0, np.cumsum(counts)].astype(np.int64), boxes_3d=pick("boxes_3d", np.float32, (-1, d)),
+             labels_3d=pick("labels_3d", np.int64, (-1,)), scores_3d=pick("scores_3d", np.float32, (-1,)),
+             simulated=pick("simulated", bool, (-1,)))
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def load_pseudo_labels(path: Any) -> Tuple[dict, Dict[str, PseudoLabels]]:
+    """Read :func:`save_pseudo_labels` output -> ``(header, {frame_id: PseudoLabels})``.
+    Raises :class:`~simfuse.edit_store.EditStoreError` naming the file when it is missing,
+    corrupt or foreign."""
+    path = as_path(path, "path")
+    if not path.is_file():
+        raise EditStoreError(f"pseudo labels: file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        header = json.loads(str(data["header"]))
+        if header.get("magic") != _LABELS_MAGIC or header.get("format_version") != _FORMAT_VERSION:
+            raise EditStoreError(f"pseudo labels: {path} is not a simfuse mmdet3d pseudo-label file (version "
+                                 f"{_FORMAT_VERSION})")
+        off = data["offsets"].astype(np.int64)
+        fids = [str(f) for f in data["frame_ids"]]
+        n = data["boxes_3d"].shape[0]
+        if off.shape != (len(fids) + 1,) or off[0] != 0 or off[-1] != n or np.any(np.diff(off) < 0) or any(
+                data[k].shape[0] != n for k in ("labels_3d", "scores_3d", "simulated")):
+            raise ValueError("offsets do not match the packed arrays")
+    except EditStoreError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, json.JSONDecodeError) as exc:
+        raise EditStoreError(f"pseudo labels: {path} is corrupt ({type(exc).__name__}: {exc})") from None
+    out = {f: PseudoLabels(data["boxes_3d"][off[i]:off[i + 1]], data["labels_3d"][off[i]:off[i + 1]],
+                           data["scores_3d"][off[i]:off[i + 1]], data["simulated"][off[i]:off[i + 1]])
+           for i, f in enumerate(fids)}
+    return header, out
+
+
+def publish_refresh(out_dir: Any, epoch: int, *, refresh_id: str, memory_id: str) -> Path:
+    """Atomically point ``out_dir / simfuse_latest.json`` at the refresh of ``epoch`` (both of
+    its files must exist)."""
+    out_dir = as_path(out_dir, "out_dir")
+    sp, lp = store_path(out_dir, epoch), labels_path(out_dir, epoch)
+    for p in (sp, lp):
+        if not p.is_file():
+            raise EditStoreError(f"publish_refresh: {p} does not exist")
+    text = json.dumps({"magic": _POINTER_MAGIC, "format_version": _FORMAT_VERSION, "epoch": int(epoch),
+                       "refresh_id": refresh_id, "memory_id": memory_id, "store": sp.name, "labels": lp.name},
+                      sort_keys=True)
+    return atomic_write_text(out_dir / POINTER_NAME, text)
+
+
+def clear_refresh(out_dir: Any) -> None:
+    """Remove the pointer (the refresh files stay): transforms then pass samples through."""
+    try:
+        os.unlink(as_path(out_dir, "out_dir") / POINTER_NAME)
+    except FileNotFoundError:
+        pass
+
+
+def find_refreshes(out_dir: Any) -> list:
+    """Epochs E with both ``simfuse_e{E}.npz`` and ``simfuse_e{E}_labels.npz`` in ``out_dir``, sorted."""
+    out_dir = as_path(out_dir, "out_dir")
+    if not out_dir.is_dir():
+        return []
+    eps = []
+    for p in out_dir.glob("simfuse_e*_labels.npz"):
+        e = p.name[len("simfuse_e"):-len("_labels.npz")]
+        if e.isdigit() and store_path(out_dir, int(e)).is_file():
+            eps.append(int(e))
+    return sorted(eps)
+
+
+class RefreshState(NamedTuple):
+    """What a transform applies: the current refresh of a directory."""
+
+    epoch: int
+    refresh_id: str
+    store: EditStore
+    labels: Dict[str, PseudoLabels]
+
+
+def load_refresh(out_dir: Any, epoch: Optional[int] = None) -> Optional[RefreshState]:
+    """The refresh the pointer names (``epoch=None``; ``None`` when there is no pointer) or the
+    refresh of ``epoch``. Checks that the store and the labels come from the same refresh and
+    memory; :class:`~simfuse.edit_store.EditStoreError` naming the file otherwise."""
+    out_dir = as_path(out_dir, "out_dir")
+    if epoch is None:
+        ptr = out_dir / POINTER_NAME
+        try:
+            text = ptr.read_text()
+        except FileNotFoundError:
+            return None
+        try:
+            p = json.loads(text)
+            if p.get("magic") != _POINTER_MAGIC:
+                raise ValueError("not a simfuse refresh pointer")
+            epoch = int(p["epoch"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise EditStoreError(f"refresh pointer: {ptr} is corrupt ({type(exc).__name__}: {exc})") from None
+    rid = f"e{check_int(epoch, 'epoch', minimum=0)}"
+    store = EditStore.load(store_path(out_dir, epoch), refresh_id=rid)
+    header, labels = load_pseudo_labels(labels_path(out_dir, epoch))
+    if header.get("refresh_id") != rid or header.get("memory_id") != store.memory_id:
+        raise EditStoreError(f"pseudo labels: {labels_path(out_dir, epoch)} is from refresh "
+                             f"{header.get('refresh_id')!r} / memory {header.get('memory_id')}, the store from "
+                             f"{rid!r} / {store.memory_id}")
+    missing = [f for f in store if f not in labels]
+    if missing:
+        raise EditStoreError(f"pseudo labels: {labels_path(out_dir, epoch)} lacks samples {missing[:5]} of the store")
+    return RefreshState(int(epoch), rid, store, labels)
+
+
+# ------------------------------------------------------------------------------ refresh
+class Mmdet3dRefresh(NamedTuple):
+    """Result of :func:`repair_predictions`."""
+
+    store: EditStore
+    """str(sample_idx) -> ScanEdit (rows index ``pseudo_labels[sid]`` rows); refresh id ``"e{E}"``."""
+    pseudo_labels: Dict[str, PseudoLabels]
+    """str(sample_idx) -> repaired pseudo labels (every predicted sample, sorted by sample_idx)."""
+
+
+def _sort_key(k: Any):
+    return (0, int(k), "") if isinstance(k, (int, np.integer)) and not isinstance(k, bool) else (1, 0, str(k))
+
+
+def _thresholds(score_thr: Union[float, Sequence[float]]) -> Callable[[np.ndarray], np.ndarray]:
+    if isinstance(score_thr, (int, float, np.floating, np.integer)) and not isinstance(score_thr, bool):
+        t = float(score_thr)
+        if not 0.0 <= t <= 1.0:
+            raise ValueError(f"score_thr: expected a value in [0, 1], got {score_thr!r}")
+        return lambda labels: np.full(labels.shape, t)
+    arr = check_array(list(score_thr), "score_thr", shape=(None,))
+    if arr.size == 0 or arr.min() < 0 or arr.max() > 1:
+        raise ValueError(f"score_thr: expected one value in [0, 1] per class, got {arr.tolist()}")
+
+    def per_class(labels: np.ndarray) -> np.ndarray:
+        if labels.size and labels.max() >= arr.size:
+            raise ValueError(f"score_thr: {arr.size} per-class thresholds, predicted class {int(labels.max())}")
+        return arr[labels]
+
+    return per_class
+
+
+def repair_predictions(
+    predictions: Mapping[Any, Tuple[Any, Any, Any]],
+    load_points: Callable[[Any], Any],
+    memory: Any,
+    *,
+    epoch: int,
+    out_dir: Any = None,
+    config: RepairConfig = RepairConfig(),
+    memory_config: Any = None,
+    score_thr: Union[float, Sequence[float]] = 0.0,
+    origin: Any = (0.0, 0.0, 0.0),
+    chunk_frames: int = 64,
+    progress: bool = False,
+    group: Any = None,
+) -> Mmdet3dRefresh:
+    """Repair one refresh's mmdet3d predictions (method.md §2.4, §3), sharded over the ranks of a
+    ``torch.distributed`` group when one is initialised (:mod:`simfuse.distributed`).
+
+    predictions: ``sample_idx -> (bboxes_3d (M, 7|9) bottom centre, scores_3d (M,), labels_3d
+        (M,) 0-based)`` — numpy, tensors or ``LiDARInstance3DBoxes``; the same on every rank
+    load_points: ``sample_idx -> (N, 3+C) float32`` — the scan exactly as
+        :class:`ApplySimFuseEdits` will see ``results['points']`` (after ``LoadPointsFromFile`` /
+        ``LoadPointsFromMultiSweeps``, same ``use_dim``); called only for samples with a box left
+    memory: the memory directory (each rank opens it memory-mapped, read-only) or an ObjectMemory;
+        its labels are the dataset's 0-based classes + 1
+    epoch: the refresh epoch E (refresh id ``"e{E}"``)
+    out_dir: when given, rank 0 writes ``simfuse_e{E}.npz``, ``simfuse_e{E}_labels.npz`` and then
+        the pointer (all atomic, only after every sample was repaired; on failure nothing is
+        published); other ranks wait for it (barrier)
+    config, memory_config, chunk_frames, progress, group: as
+        :func:`simfuse.distributed.repair_frames_distributed`
+    score_thr: boxes below it (a float, or one per 0-based class) are dropped from the pseudo labels
+    origin: (3,) sensor position, or a callable ``sample_idx -> (3,)``
+    """
+    from ..distributed import dist_info, repair_frames_distributed
+
+    if not isinstance(predictions, Mapping):
+        raise TypeError(f"predictions: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "
+                        f"{type(predictions).__name__}")
+    if not callable(load_points):
+        raise TypeError(f"load_points: expected a callable sample_idx -> points, got {type(load_points).__name__}")
+    epoch = check_int(epoch, "epoch", minimum=0)
+    thr = _thresholds(score_thr)
+    keys = sorted(predictions, key=_sort_key)
+    if len({str(k) for k in keys}) != len(keys):
+        raise ValueError("predictions: two sample_idx have the same str() (frame ids must be unique)")
+    kept: Dict[str, Tuple[Any, np.ndarray, np.ndarray, np.ndarray]] = {}
+    for k in keys:
+        pred = predictions[k]
+        if not isinstance(pred, (tuple, list)) or len(pred) != 3:
+            raise TypeError(f"predictions[{k!r}]: expected a tuple (bboxes_3d, scores_3d, labels_3d)")
+        b, s, lab = _check_predictions(*pred, where=f"predictions[{k!r}]")
+        keep = s >= thr(lab)
+        kept[str(k)] = (k, b[keep], s[keep], lab[keep])
+    active = [k for k in keys if kept[str(k)][1].shape[0]]
+
+    def load_frame(k):
+        _, b, s, lab = kept[str(k)]
+        org = origin(k) if callable(origin) else origin
+        return frame_from_predictions(k, load_points(k), b, s, lab, origin=org)
+
+    res = repair_frames_distributed(active, load_frame, memory, config=config, refresh_id=f"e{epoch}",
+                                    memory_config=memory_config, chunk_frames=chunk_frames, progress=progress,
+                                    group=group)
+    n_cols = res.store.n_columns
+    edits: Dict[str, ScanEdit] = {}
+    out: Dict[str, PseudoLabels] = {}
+    for k in keys:
+        sid = str(k)
+        _, b, s, lab = kept[sid]
+        boxes = b.astype(np.float32)
+        labels, scores, sim = lab.copy(), s.astype(np.float32), np.zeros(b.shape[0], bool)
+        if sid in res.labels:
+            r = res.labels[sid]
+            sim = r.simulated.copy()
+            bottom, lab0 = labels_to_mmdet3d(r.boxes[sim], r.labels[sim])
+            boxes[sim, :7] = bottom.astype(np.float32)
+            labels[sim] = lab0
+            scores[sim] = 1.0
+            edits[sid] = res.store[sid]
+        else:
+            edits[sid] = empty_edit(n_cols)
+        out[sid] = PseudoLabels(boxes, labels.astype(np.int64), scores, sim)
+    meta = dict(res.store.meta)
+    meta.update({"adapter": "mmdet3d", "epoch": epoch, "samples": len(keys),
+                 "boxes_kept": int(sum(v[1].shape[0] for v in kept.values()))})
+    store = EditStore(edits, refresh_id=f"e{epoch}", memory_id=res.store.memory_id, n_columns=n_cols, meta=meta)
+    if out_dir is not None:
+        rank, world = dist_info(group)
+        if rank == 0:
+            save_pseudo_labels(labels_path(out_dir, epoch), out, refresh_id=store.refresh_id, memory_id=store.memory_id)
+            store.save(store_path(out_dir, epoch))
+            publish_refresh(out_dir, epoch, refresh_id=store.refresh_id, memory_id=store.memory_id)
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.barrier(group=group)
+    return Mmdet3dRefresh(store, out)

@@ -1,0 +1,160 @@
+"""The MMDetection3D pipeline transform that applies a refresh (integration notes §4).
+
+Part of :mod:`simfuse.integrations.mmdet3d` (import from there). Imports neither mmcv nor
+mmdet3d: it is a plain class with mmcv's ``BaseTransform`` calling convention
+(``__call__(results) -> results``, the work in ``transform``) and is registered in mmengine's
+``TRANSFORMS`` registry (the parent of mmdet3d's) when :mod:`simfuse.integrations.mmdet3d` is
+imported, so a config names it ``dict(type='ApplySimFuseEdits', refresh_dir=...)``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from .._validation import check_points
+from ..cmlr import CMLRConfig
+from ..edit_store import EditStoreError
+from ..repair import apply_edit
+from .mmdet3d_labels import POINTER_NAME, RefreshState, as_array, load_refresh
+
+__all__ = ["ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY"]
+
+GT_WEIGHTS_KEY = "gt_weights_3d"
+"""(M,) float32 CMLR weights aligned with ``gt_bboxes_3d`` (packed as ``gt_instances_3d.weights_3d``
+by a ``Pack3DDetInputs`` whose ``INSTANCEDATA_3D_KEYS`` include it; examples/mmdet3d/README.md)."""
+REFRESH_ID_KEY = "simfuse_refresh_id"
+"""The refresh id applied to a sample (``None`` before the first refresh); informational."""
+
+
+class ApplySimFuseEdits:
+    """Replace a sample's annotations by the current refresh's repaired pseudo labels and its
+    points by the repaired scan (method.md §3 Eq. 6), and add CMLR weights (method.md §4).
+
+    Insert right after ``LoadAnnotations3D`` (before any filter or augmentation), in the *target*
+    training pipeline.
+
+    refresh_dir: the :class:`SimFuseRefreshHook`'s ``out_dir``. The transform follows its
+        ``simfuse_latest.json`` pointer: every call ``stat``\\ s it and reloads the store and
+        labels when it changed (so persistent workers, spawned workers and resumed runs all
+        apply the newest published refresh); before the first refresh (no pointer) samples pass
+        through with weight 1.
+    gamma, omega_min, beta: CMLR parameters (:class:`~simfuse.cmlr.CMLRConfig`; defaults there)
+    on_missing: a sample the refresh did not predict: ``"raise"`` (default, ``KeyError`` naming
+        it — a target sample without pseudo labels is a configuration error) or ``"keep"`` (pass
+        it through unchanged, weight 1)
+
+    On ``results`` (mmcv style: the dict is updated in place and returned; arrays the caller
+    passed in are never modified):
+
+    - ``points``: the repaired scan. A numpy ``(N, 3+C)`` array stays a numpy array; an object
+      with ``.tensor`` (``LiDARPoints``) is rebuilt with its own ``new_point(array)`` (same class,
+      ``points_dim`` and ``attribute_dims``; the inserted points carry the scan's columns).
+    - ``gt_bboxes_3d``: the refresh's boxes (bottom centre), same kind as before — ``new_box`` of
+      the existing ``LiDARInstance3DBoxes`` (its box_dim: velocity columns are zero-padded or
+      dropped to match), else ``results['box_type_3d'](array, box_dim=D)`` when the dataset put
+      the box class there, else a float32 numpy ``(M, D)``.
+    - ``gt_labels_3d``: (M,) int64, 0-based; ``gt_weights_3d``: (M,) float32 (1 for simulated
+      rows); ``simfuse_refresh_id``: the refresh id.
+    """
+
+    def __init__(self, refresh_dir: Any, *, gamma: Optional[float] = None, omega_min: Optional[float] = None,
+                 beta: Optional[float] = None, on_missing: str = "raise") -> None:
+        if not isinstance(refresh_dir, (str, os.PathLike)) or isinstance(refresh_dir, bytes) or str(refresh_dir) == "":
+            raise TypeError(f"refresh_dir: expected a non-empty str or os.PathLike, got {refresh_dir!r}")
+        if on_missing not in ("raise", "keep"):
+            raise ValueError(f"on_missing: expected 'raise' or 'keep', got {on_missing!r}")
+        given = {k: v for k, v in (("gamma", gamma), ("omega_min", omega_min), ("beta", beta)) if v is not None}
+        self.refresh_dir = os.fspath(refresh_dir)
+        self.weights_config = CMLRConfig(**given)
+        self.on_missing = on_missing
+        self._key: Optional[Tuple[int, int, int]] = None
+        self._state: Optional[RefreshState] = None
+
+    def __repr__(self) -> str:
+        c = self.weights_config
+        return (f"ApplySimFuseEdits(refresh_dir={self.refresh_dir!r}, gamma={c.gamma}, omega_min={c.omega_min}, "
+                f"beta={c.beta}, on_missing={self.on_missing!r})")
+
+    def __getstate__(self) -> dict:  # workers reload the refresh themselves
+        d = dict(self.__dict__)
+        d["_key"], d["_state"] = None, None
+        return d
+
+    # ------------------------------------------------------------------------------ state
+    def current(self) -> Optional[RefreshState]:
+        """The refresh applied now (reloaded when the pointer file changed), or ``None``."""
+        ptr = os.path.join(self.refresh_dir, POINTER_NAME)
+        try:
+            st = os.stat(ptr)
+        except FileNotFoundError:
+            self._key, self._state = None, None
+            return None
+        key = (st.st_mtime_ns, st.st_size, st.st_ino)
+        if key != self._key:
+            state = load_refresh(self.refresh_dir)
+            self._key, self._state = key, state
+        return self._state
+
+    # ------------------------------------------------------------------------------ transform
+    def __call__(self, results: dict) -> dict:
+        return self.transform(results)
+
+    def transform(self, results: dict) -> dict:
+        """Apply the current refresh to one sample (class docstring)."""
+        if not isinstance(results, dict):
+            raise TypeError(f"results: expected the pipeline's dict, got {type(results).__name__}")
+        if "sample_idx" not in results or "points" not in results:
+            lacks = [k for k in ("sample_idx", "points") if k not in results]
+            raise KeyError(f"ApplySimFuseEdits: results lacks {lacks} (insert it after LoadPointsFromFile and "
+                           f"LoadAnnotations3D)")
+        state = self.current()
+        sid = str(results["sample_idx"])
+        if state is None or sid not in state.labels:
+            if state is not None and self.on_missing == "raise":
+                raise KeyError(f"ApplySimFuseEdits: sample {sid!r} has no pseudo labels in refresh {state.refresh_id!r} "
+                               f"({self.refresh_dir}); is the hook's target loader the training dataset? "
+                               f"(on_missing='keep' passes such samples through)")
+            if "gt_bboxes_3d" in results:
+                n = as_array(results["gt_bboxes_3d"], "results['gt_bboxes_3d']").shape[0]
+                results[GT_WEIGHTS_KEY] = np.ones(n, np.float32)
+            results[REFRESH_ID_KEY] = None
+            return results
+        lab = state.labels[sid]
+        edit = state.store.get(sid)
+        if edit is not None and edit.n_objects:
+            if edit.rows.size and int(edit.rows.max()) >= lab.boxes_3d.shape[0]:
+                raise EditStoreError(f"ApplySimFuseEdits: refresh {state.refresh_id!r}: edit rows of sample {sid!r} "
+                                     f"exceed its {lab.boxes_3d.shape[0]} pseudo labels (files out of step)")
+            raw = results["points"]
+            pts = check_points(as_array(raw, "results['points']"), "results['points']")
+            if pts.shape[1] != state.store.n_columns:
+                raise ValueError(f"results['points']: {pts.shape[1]} columns, the refresh {state.refresh_id!r} was "
+                                 f"made on scans with {state.store.n_columns} (the hook's load_points must return "
+                                 f"the columns this pipeline loads)")
+            new = apply_edit(pts, edit)
+            results["points"] = raw.new_point(new) if hasattr(raw, "new_point") else new
+        results["gt_bboxes_3d"] = self._boxes(results, np.array(lab.boxes_3d, np.float32))
+        results["gt_labels_3d"] = np.array(lab.labels_3d, np.int64)
+        results[GT_WEIGHTS_KEY] = self.weights_config.weights(lab.scores_3d.astype(np.float64),
+                                                              simulated=lab.simulated).astype(np.float32)
+        results[REFRESH_ID_KEY] = state.refresh_id
+        return results
+
+    @staticmethod
+    def _boxes(results: dict, boxes: np.ndarray) -> Any:
+        old = results.get("gt_bboxes_3d")
+        if old is not None and hasattr(old, "new_box") and hasattr(old, "tensor"):
+            d = int(old.tensor.shape[-1])
+            if boxes.shape[1] != d:
+                fixed = np.zeros((boxes.shape[0], d), np.float32)
+                c = min(d, boxes.shape[1])
+                fixed[:, :c] = boxes[:, :c]
+                boxes = fixed
+            return old.new_box(boxes)
+        box_type = results.get("box_type_3d")
+        if callable(box_type):
+            return box_type(boxes, box_dim=boxes.shape[1])
+        return boxes

@@ -1,0 +1,157 @@
+"""simfuse.distributed: a sharded refresh over two gloo processes equals the single-process run.
+
+The two ranks are real ``torch.distributed`` processes (``torch.multiprocessing.spawn``, gloo on
+CPU, ``file://`` rendezvous); each opens the saved memory memory-mapped and writes its merged
+store to disk; the test compares both with :func:`simfuse.repair_frames` in this process.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import time
+
+import numpy as np
+import pytest
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from simfuse.distributed import DistributedRepairError, dist_info, repair_frames_distributed
+from simfuse.edit_store import EditStore
+from simfuse.io import instances_from_scenes
+from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.refresh import Frame, repair_frames
+
+from .helpers import hand_scene
+
+N_FRAMES = 7  # odd: the ranks get 4 and 3 frames
+
+
+def _pseudo_frame(seed: int) -> Frame:
+    """A hand scene with teacher-like pseudo boxes: jittered, slightly enlarged, random scores."""
+    scene = hand_scene(100 + seed, n_boxes=3)
+    rng = np.random.default_rng(seed)
+    boxes = scene.boxes.copy()
+    boxes[:, :2] += rng.normal(0, 0.1, (boxes.shape[0], 2))
+    boxes[:, 3:6] *= 1.1
+    return Frame(f"f{seed:03d}", scene.points, boxes, np.ones(boxes.shape[0], np.int64),
+                 rng.uniform(0.2, 0.9, boxes.shape[0]), (0.0, 0.0, 0.0))
+
+
+def _load_frame(fid: str) -> Frame:
+    return _pseudo_frame(int(fid[1:]))
+
+
+def _failing_load_frame(fid: str) -> Frame:
+    if fid == "f003":  # rank 1's second frame
+        raise OSError("scan file unreadable")
+    return _load_frame(fid)
+
+
+@pytest.fixture(scope="module")
+def memory_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mem") / "memory"
+    scenes = [hand_scene(s, n_boxes=4) for s in range(6)]
+    mem = ObjectMemory.build(instances_from_scenes(scenes), config=MemoryConfig(index="exact"), progress=False)
+    mem.with_config(delta_1=-1.0, delta_n=-1.0).save(d)  # accepts every encodable query
+    return d
+
+
+def _ids():
+    return [f"f{i:03d}" for i in range(N_FRAMES)]
+
+
+def _assert_same_repair(a, b):
+    assert list(a.store) == list(b.store)
+    assert a.store.refresh_id == b.store.refresh_id and a.store.memory_id == b.store.memory_id
+    assert a.store.n_columns == b.store.n_columns and a.store.meta == b.store.meta
+    for fid in a.store:
+        for x, y in zip(a.store[fid], b.store[fid]):
+            np.testing.assert_array_equal(x, y)
+    assert list(a.labels) == list(b.labels)
+    for fid in a.labels:
+        for x, y in zip(a.labels[fid], b.labels[fid]):
+            np.testing.assert_array_equal(x, y)
+
+
+# ------------------------------------------------------------------------------ two gloo ranks
+def _worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None:
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        assert dist_info() == (rank, world)
+        res = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="e4", chunk_frames=2)
+        res.store.save(os.path.join(out, f"store_rank{rank}.npz"))
+        with open(os.path.join(out, f"labels_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(res.labels, f)
+        errors = {}
+        for name, ids, load in (("load", _ids(), _failing_load_frame),
+                                ("ids", _ids() if rank == 0 else _ids()[::-1], _load_frame)):
+            try:
+                repair_frames_distributed(ids, load, memory_dir, refresh_id="e4")
+                errors[name] = None
+            except DistributedRepairError as exc:
+                errors[name] = str(exc)
+        with open(os.path.join(out, f"errors_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(errors, f)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_gloo_ranks_equal_single_process(tmp_path, memory_dir):
+    t0 = time.perf_counter()
+    init = f"file://{tmp_path / 'rendezvous'}"
+    mp.spawn(_worker, args=(2, init, str(memory_dir), str(tmp_path)), nprocs=2, join=True)
+    elapsed = time.perf_counter() - t0
+    print(f"two gloo ranks: {elapsed:.1f} s")
+
+    single = repair_frames([_load_frame(f) for f in _ids()], ObjectMemory.load(memory_dir), refresh_id="e4",
+                           progress=False)
+    assert sum(e.n_objects for e in single.store.values()) > 0          # the comparison is not vacuous
+    for rank in (0, 1):
+        store = EditStore.load(tmp_path / f"store_rank{rank}.npz", refresh_id="e4")
+        with open(tmp_path / f"labels_rank{rank}.pkl", "rb") as f:
+            labels = pickle.load(f)
+        _assert_same_repair(type(single)(store, labels), single)
+        with open(tmp_path / f"errors_rank{rank}.pkl", "rb") as f:
+            errors = pickle.load(f)
+        # a failure on rank 1 is raised on both ranks, naming rank 1 and its error
+        assert "rank 1 failed" in errors["load"] and "scan file unreadable" in errors["load"]
+        assert "different frame lists" in errors["ids"]
+
+
+# ------------------------------------------------------------------------------ one process
+def test_without_process_group_equals_repair_frames(memory_dir):
+    assert not dist.is_initialized() and dist_info() == (0, 1)
+    mem = ObjectMemory.load(memory_dir)
+    want = repair_frames([_load_frame(f) for f in _ids()], mem, refresh_id="r", progress=False)
+    got = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="r")
+    _assert_same_repair(got, want)
+    got2 = repair_frames_distributed([_load_frame(f) for f in _ids()], None, mem, refresh_id="r")
+    _assert_same_repair(got2, want)
+
+
+def test_memory_config_overrides(memory_dir):
+    strict = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir, memory_config={"delta_1": 1.0})
+    assert sum(e.n_objects for e in strict.store.values()) == 0          # no crop of another scene reaches cosine 1
+    loose = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir)
+    assert sum(e.n_objects for e in loose.store.values()) > 0
+
+
+def test_bad_input(memory_dir):
+    with pytest.raises(ValueError, match="duplicate frame id 'f001'"):
+        repair_frames_distributed(["f000", "f001", "f001"], _load_frame, memory_dir)
+    with pytest.raises(TypeError, match="load_frame: required"):
+        repair_frames_distributed(["f000"], None, memory_dir)
+    with pytest.raises(TypeError, match="frames: expected a sequence"):
+        repair_frames_distributed(iter(["f000"]), _load_frame, memory_dir)
+    with pytest.raises(TypeError, match=r"frames\[1\]: expected Frame records or frame ids"):
+        repair_frames_distributed(["f000", 1.5], _load_frame, memory_dir)
+    with pytest.raises(TypeError, match="memory: expected a memory directory"):
+        repair_frames_distributed(["f000"], _load_frame, 42)
+    with pytest.raises(ValueError, match="returned frame id 'f000', expected 'f001'"):
+        repair_frames_distributed(["f001"], lambda fid: _load_frame("f000"), memory_dir)
+    with pytest.raises(TypeError, match="expected a simfuse.Frame"):
+        repair_frames_distributed(["f001"], lambda fid: (1, 2), memory_dir)
+    with pytest.raises(TypeError, match="memory_config"):
+        repair_frames_distributed(["f001"], _load_frame, memory_dir, memory_config=3)

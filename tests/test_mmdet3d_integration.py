@@ -1,0 +1,421 @@
+"""simfuse.integrations.mmdet3d: conversions, refresh files, the pipeline transform, the loss
+recipe, and the refresh hook driven by a real ``mmengine.runner.Runner``.
+
+mmdet3d is not installed: samples are plain dicts shaped like mmdet3d's pipeline ``results``
+(numpy points and bottom-centre boxes, 0-based labels) and the tiny model returns
+``pred_instances_3d`` in mmengine ``InstanceData`` as ``Det3DDataSample`` does. mmengine itself is
+the real package.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("mmengine", reason="the mmdet3d adapter needs mmengine (test extra)")
+
+from mmengine.dataset import Compose, pseudo_collate  # noqa: E402
+from mmengine.model import BaseModel  # noqa: E402
+from mmengine.runner import Runner  # noqa: E402
+from mmengine.structures import BaseDataElement, InstanceData  # noqa: E402
+
+import simfuse.integrations.mmdet3d as sm  # noqa: E402
+from simfuse.boxes import boxes_from_bottom_center, boxes_to_bottom_center  # noqa: E402
+from simfuse.cmlr import CMLRConfig  # noqa: E402
+from simfuse.edit_store import EditStoreError  # noqa: E402
+from simfuse.io import instances_from_scenes  # noqa: E402
+from simfuse.memory import MemoryConfig, ObjectMemory  # noqa: E402
+from simfuse.repair import apply_edit  # noqa: E402
+
+from .helpers import hand_scene  # noqa: E402
+
+SAMPLES = [0, 1, 2, 3]
+
+
+# ------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mm3d")
+    mem_dir = root / "memory"
+    src = [hand_scene(s, n_boxes=4) for s in range(6)]
+    mem = ObjectMemory.build(instances_from_scenes(src), config=MemoryConfig(index="exact"), progress=False)
+    mem.with_config(delta_1=-1.0, delta_n=-1.0).save(mem_dir)   # accepts every encodable box
+    scans, teacher = root / "scans", {}
+    scans.mkdir()
+    for i in SAMPLES:
+        scene = hand_scene(200 + i, n_boxes=3)
+        np.save(scans / f"{i}.npy", scene.points)
+        rng = np.random.default_rng(i)
+        boxes = scene.boxes.copy()
+        boxes[:, :2] += rng.normal(0, 0.1, (3, 2))
+        boxes[:, 3:6] *= 1.1
+        teacher[i] = (boxes_to_bottom_center(boxes).astype(np.float32),        # what mmdet3d predicts
+                      rng.uniform(0.3, 0.9, 3).astype(np.float32), np.zeros(3, np.int64))
+    # one low-score box, to be dropped by score_thr
+    b, s, lab = teacher[3]
+    teacher[3] = (b, np.r_[s[:2], np.float32(0.05)], lab)
+    return {"root": root, "memory_dir": mem_dir, "scans": scans, "teacher": teacher}
+
+
+def _load_points_from(scans):
+    def load_points(sample_idx):                                      # LoadPointsFromFile
+        return np.load(os.path.join(scans, f"{sample_idx}.npy"))
+    return load_points
+
+
+# ------------------------------------------------------------------------------ conversions
+def test_frame_from_predictions_converts_at_the_edge(world):
+    b, s, lab = world["teacher"][0]
+    pts = np.load(world["scans"] / "0.npy")
+    f = sm.frame_from_predictions(0, torch.from_numpy(pts), torch.from_numpy(b), s, torch.from_numpy(lab))
+    assert f.frame_id == "0"
+    np.testing.assert_allclose(f.boxes, boxes_from_bottom_center(b.astype(np.float64)))
+    np.testing.assert_allclose(f.boxes[:, 2], b[:, 2] + b[:, 5] / 2, atol=1e-6)   # centre = bottom + dz/2
+    np.testing.assert_array_equal(f.labels, lab + 1)                             # 0-based -> >= 1
+    nine = np.c_[b, np.ones((3, 2), np.float32)]                                  # nuScenes velocity dropped
+    np.testing.assert_allclose(sm.frame_from_predictions(0, pts, nine, s, lab).boxes, f.boxes)
+    back, lab0 = sm.labels_to_mmdet3d(f.boxes, f.labels)
+    np.testing.assert_allclose(back, b, atol=1e-6)
+    np.testing.assert_array_equal(lab0, lab)
+
+
+def test_conversion_errors(world):
+    b, s, lab = world["teacher"][0]
+    pts = np.load(world["scans"] / "0.npy")
+    with pytest.raises(ValueError, match=r"bboxes_3d: expected shape \(M, 7\) or \(M, 9\)"):
+        sm.frame_from_predictions(0, pts, b[:, :6], s, lab)
+    with pytest.raises(ValueError, match="labels_3d: expected 0-based class indices >= 0"):
+        sm.frame_from_predictions(0, pts, b, s, lab - 1)
+    with pytest.raises(ValueError, match=r"scores_3d: expected values in \[0, 1\]"):
+        sm.frame_from_predictions(0, pts, b, s + 1, lab)
+    with pytest.raises(ValueError, match=r"scores_3d: expected shape \(3,\)"):
+        sm.frame_from_predictions(0, pts, b, s[:2], lab)
+    with pytest.raises(ValueError, match="labels: expected simfuse labels >= 1"):
+        sm.labels_to_mmdet3d(boxes_from_bottom_center(b.astype(np.float64)), lab)
+
+
+# ------------------------------------------------------------------------------ refresh + transform
+@pytest.fixture(scope="module")
+def refreshed(world):
+    out = world["root"] / "refresh_unit"
+    res = sm.repair_predictions(world["teacher"], _load_points_from(world["scans"]), world["memory_dir"], epoch=4,
+                                out_dir=out, score_thr=0.1)
+    return out, res
+
+
+def test_repair_predictions_files_and_labels(world, refreshed):
+    out, res = refreshed
+    assert {p.name for p in out.iterdir()} == {"simfuse_e4.npz", "simfuse_e4_labels.npz", sm.POINTER_NAME}
+    assert json.loads((out / sm.POINTER_NAME).read_text())["epoch"] == 4
+    assert list(res.store) == [str(i) for i in SAMPLES] and res.store.refresh_id == "e4"
+    assert res.pseudo_labels["3"].boxes_3d.shape[0] == 2                       # score 0.05 < score_thr dropped
+    n_sim = 0
+    for i in SAMPLES:
+        lab, e = res.pseudo_labels[str(i)], res.store[str(i)]
+        b, s, _ = world["teacher"][i]
+        keep = s >= 0.1
+        np.testing.assert_array_equal(np.nonzero(lab.simulated)[0], e.rows)
+        np.testing.assert_allclose(lab.boxes_3d[e.rows], boxes_to_bottom_center(e.boxes), atol=1e-5)  # bottom centre
+        np.testing.assert_array_equal(e.clear_boxes, boxes_from_bottom_center(b[keep].astype(np.float64))[e.rows])
+        np.testing.assert_array_equal(lab.labels_3d[e.rows], e.labels - 1)
+        assert np.all(lab.scores_3d[lab.simulated] == 1.0)
+        np.testing.assert_array_equal(lab.scores_3d[~lab.simulated], s[keep][~lab.simulated])
+        np.testing.assert_array_equal(lab.boxes_3d[~lab.simulated], b[keep][~lab.simulated])
+        n_sim += e.n_objects
+    assert n_sim > 0
+    state = sm.load_refresh(out)
+    assert state.refresh_id == "e4" and list(state.labels) == list(res.pseudo_labels)
+    for k, v in res.pseudo_labels.items():
+        for x, y in zip(state.labels[k], v):
+            np.testing.assert_array_equal(x, y)
+
+
+class _Points:
+    """Shaped like mmdet3d's LiDARPoints (``.tensor``, ``new_point``) — mmdet3d is not installed."""
+
+    def __init__(self, tensor, points_dim=4):
+        self.tensor, self.points_dim = torch.as_tensor(tensor), points_dim
+
+    def new_point(self, data):
+        return _Points(self.tensor.new_tensor(data), self.points_dim)
+
+
+class _Boxes:
+    """Shaped like LiDARInstance3DBoxes (``.tensor``, ``new_box``)."""
+
+    def __init__(self, tensor):
+        self.tensor = torch.as_tensor(tensor, dtype=torch.float32)
+
+    def new_box(self, data):
+        return _Boxes(self.tensor.new_tensor(data))
+
+
+def test_transform_applies_refresh(world, refreshed):
+    out, res = refreshed
+    t = Compose([dict(type="ApplySimFuseEdits", refresh_dir=str(out), beta=0.8)]).transforms[0]   # via the registry
+    assert isinstance(t, sm.ApplySimFuseEdits)
+    for i in SAMPLES:
+        raw = np.load(world["scans"] / f"{i}.npy")
+        raw_copy = raw.copy()
+        b = world["teacher"][i][0]
+        r = t({"sample_idx": i, "points": raw, "gt_bboxes_3d": b, "gt_labels_3d": np.zeros(3, np.int64)})
+        np.testing.assert_array_equal(raw, raw_copy)                              # caller's array untouched
+        lab = res.pseudo_labels[str(i)]
+        np.testing.assert_array_equal(r["points"], apply_edit(raw, res.store[str(i)]))
+        np.testing.assert_array_equal(r["gt_bboxes_3d"], lab.boxes_3d)
+        np.testing.assert_array_equal(r["gt_labels_3d"], lab.labels_3d)
+        want = CMLRConfig(beta=0.8).weights(lab.scores_3d.astype(np.float64), simulated=lab.simulated)
+        np.testing.assert_allclose(r[sm.GT_WEIGHTS_KEY], want, rtol=1e-6)
+        assert np.all(r[sm.GT_WEIGHTS_KEY][lab.simulated] == 1.0) and r[sm.REFRESH_ID_KEY] == "e4"
+        # LiDARPoints / LiDARInstance3DBoxes-like objects keep their kind (9-dim boxes: velocity padded)
+        r2 = t({"sample_idx": i, "points": _Points(raw), "gt_bboxes_3d": _Boxes(np.zeros((3, 9)))})
+        assert isinstance(r2["points"], _Points) and isinstance(r2["gt_bboxes_3d"], _Boxes)
+        np.testing.assert_array_equal(r2["points"].tensor.numpy(), r["points"])
+        assert r2["gt_bboxes_3d"].tensor.shape == (lab.boxes_3d.shape[0], 9)
+        np.testing.assert_array_equal(r2["gt_bboxes_3d"].tensor[:, :7].numpy(), lab.boxes_3d)
+
+
+def test_transform_errors_and_pass_through(world, refreshed, tmp_path):
+    out, _ = refreshed
+    t = sm.ApplySimFuseEdits(out)
+    raw = np.load(world["scans"] / "0.npy")
+    with pytest.raises(KeyError, match="sample '9' has no pseudo labels in refresh 'e4'"):
+        t({"sample_idx": 9, "points": raw})
+    keep = sm.ApplySimFuseEdits(out, on_missing="keep")
+    kept = keep({"sample_idx": 9, "points": raw, "gt_bboxes_3d": np.zeros((2, 7))})
+    assert kept[sm.REFRESH_ID_KEY] is None and kept[sm.GT_WEIGHTS_KEY].tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="results\\['points'\\]: 5 columns, the refresh 'e4' was made on scans with 4"):
+        t({"sample_idx": 0, "points": np.c_[raw, raw[:, :1]]})
+    with pytest.raises(KeyError, match="results lacks \\['sample_idx'\\]"):
+        t({"points": raw})
+    empty = sm.ApplySimFuseEdits(tmp_path)                                         # no pointer yet: pass through
+    r = empty({"sample_idx": 0, "points": raw, "gt_bboxes_3d": np.zeros((3, 7))})
+    assert r["points"] is raw and r[sm.GT_WEIGHTS_KEY].tolist() == [1.0] * 3
+    (tmp_path / sm.POINTER_NAME).write_text("{not json")
+    with pytest.raises(EditStoreError, match="refresh pointer: .* is corrupt"):
+        empty({"sample_idx": 0, "points": raw})
+    with pytest.raises(ValueError, match="on_missing"):
+        sm.ApplySimFuseEdits(out, on_missing="skip")
+    with pytest.raises(ValueError, match=r"beta: expected a value in \[0, 1\]"):
+        sm.ApplySimFuseEdits(out, beta=2.0)
+
+
+def test_repair_predictions_bad_input_writes_nothing(world, tmp_path):
+    lp = _load_points_from(world["scans"])
+    bad = dict(world["teacher"])
+    b, s, lab = bad[2]
+    bad[2] = (b, s, lab.astype(np.float64) + 0.5)
+    with pytest.raises(TypeError, match=r"predictions\[2\] labels_3d: expected integer values"):
+        sm.repair_predictions(bad, lp, world["memory_dir"], epoch=0, out_dir=tmp_path)
+    def broken(i):
+        if i == 2:
+            raise OSError("disk gone")
+        return lp(i)
+    with pytest.raises(OSError, match="disk gone"):
+        sm.repair_predictions(world["teacher"], broken, world["memory_dir"], epoch=0, out_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []                                          # nothing half-written
+    empty = sm.repair_predictions({}, lp, world["memory_dir"], epoch=0, out_dir=tmp_path / "empty")
+    assert len(empty.store) == 0 and sm.load_refresh(tmp_path / "empty").labels == {}
+    with pytest.raises(ValueError, match="score_thr: 1 per-class thresholds, predicted class 1"):
+        t = dict(world["teacher"])
+        t[0] = (t[0][0], t[0][1], np.array([0, 1, 0]))
+        sm.repair_predictions(t, lp, world["memory_dir"], epoch=0, score_thr=[0.2])
+
+
+# ------------------------------------------------------------------------------ loss recipe
+def test_rcnn_bbox_weights_reproduce_upstream_normalisation():
+    g = torch.Generator().manual_seed(0)
+    reg_masks, inds, ws = [], [], []
+    for n_roi, n_pos, n_gt in ((8, 3, 2), (6, 0, 1), (5, 5, 4)):
+        m = torch.zeros(n_roi, dtype=torch.long)
+        m[:n_pos] = 1                                    # sampling results put positives first
+        reg_masks.append(m)
+        inds.append(torch.randint(0, n_gt, (n_pos,), generator=g))
+        ws.append(torch.rand(n_gt, generator=g))
+    # upstream (PartA2BboxHead.get_targets): bbox_weights = cat(reg_mask > 0).float(); /= clamp(sum, 1)
+    upstream = torch.cat([(m > 0).float() for m in reg_masks], 0)
+    upstream /= torch.clamp(upstream.sum(), min=1.0)
+    ones = sm.rcnn_bbox_weights(reg_masks, inds, [torch.ones_like(w) for w in ws])
+    assert torch.equal(ones, upstream)
+    w = sm.rcnn_bbox_weights(reg_masks, inds, ws)
+    loss = torch.rand(w.shape[0], 7, generator=g)
+    per_roi_w = torch.zeros(w.shape[0])
+    per_roi_w[torch.cat(reg_masks) > 0] = torch.cat([wb[i] for wb, i in zip(ws, inds)])
+    want = (per_roi_w[:, None] * loss).sum() / torch.clamp(per_roi_w.sum(), min=1.0)     # method.md §4
+    torch.testing.assert_close((w[:, None] * loss).sum(), want)
+    with pytest.raises(ValueError, match=r"pos_assigned_gt_inds\[0\]: expected 3 entries"):
+        sm.rcnn_bbox_weights(reg_masks, [inds[0][:2]] + inds[1:], ws)
+    with pytest.raises(ValueError, match=r"expected gt rows in \[0, 2\)"):
+        sm.rcnn_bbox_weights(reg_masks[0], inds[0] + 5, ws[0])
+
+
+def test_anchor_bbox_weights_and_avg_factor():
+    g = torch.Generator().manual_seed(1)
+    n_anchor, code = 20, 7
+    bbox_weights, targets_w, total_pos_upstream = [], [], 0
+    for n_gt in (3, 2):
+        pos_inds = torch.randperm(n_anchor, generator=g)[:5]
+        gt_inds = torch.randint(0, n_gt, (5,), generator=g)
+        gw = torch.rand(n_gt, generator=g)
+        up = torch.zeros(n_anchor, code)
+        up[pos_inds, :] = 1.0                                           # upstream anchor_target_single_assigner
+        ours1 = torch.zeros(n_anchor, code)
+        ours1[pos_inds, :] = sm.anchor_bbox_weights(torch.ones(5, code), gt_inds, torch.ones(n_gt))
+        assert torch.equal(ours1, up)
+        ours = torch.zeros(n_anchor, code)
+        ours[pos_inds, :] = sm.anchor_bbox_weights(torch.ones(5, code), gt_inds, gw)
+        torch.testing.assert_close(ours[pos_inds, 0], gw[gt_inds])
+        bbox_weights.append(ours)
+        targets_w.append(up)
+        total_pos_upstream += max(5, 1)                                  # num_total_pos = sum max(num_pos, 1)
+    assert float(sm.anchor_avg_factor(targets_w)) == total_pos_upstream   # unit weights: upstream's avg_factor
+    loss = torch.rand(2 * n_anchor, code, generator=g)
+    w = torch.cat(bbox_weights)
+    got = (loss * w).sum() / sm.anchor_avg_factor(bbox_weights)          # mmdet weighted loss with avg_factor
+    torch.testing.assert_close(got, (loss * w).sum() / torch.clamp(w[:, 0].sum(), min=1.0))
+    assert float(sm.anchor_avg_factor(torch.zeros(4, code))) == 1.0
+    with pytest.raises(ValueError, match=r"pos_assigned_gt_inds: expected shape \(5,\)"):
+        sm.anchor_bbox_weights(torch.ones(5, code), torch.zeros(4, dtype=torch.long), torch.ones(2))
+    with pytest.raises(ValueError, match="gt_weights: expected finite values >= 0"):
+        sm.anchor_bbox_weights(torch.ones(1, code), torch.zeros(1, dtype=torch.long), torch.tensor([-1.0]))
+
+
+# ------------------------------------------------------------------------------ hook + Runner
+class TargetDataset(torch.utils.data.Dataset):
+    """Target samples as an mmdet3d Det3DDataset + Pack3DDetInputs would deliver them."""
+
+    metainfo = {"classes": ("Car",)}
+
+    def __init__(self, scans, teacher, pipeline=None):
+        self.scans, self.teacher = str(scans), teacher
+        self.pipeline = Compose(pipeline) if pipeline else None
+
+    def __len__(self):
+        return len(SAMPLES)
+
+    def __getitem__(self, i):
+        sid = SAMPLES[i]
+        b, s, lab = self.teacher[sid]
+        results = {"sample_idx": sid, "points": np.load(os.path.join(self.scans, f"{sid}.npy")),
+                   "gt_bboxes_3d": b.copy(), "gt_labels_3d": lab.copy()}       # epoch-0 (offline) labels
+        if self.pipeline is not None:
+            results = self.pipeline(results)
+        ds = BaseDataElement(metainfo={"sample_idx": sid, "pid": os.getpid(),
+                                       "refresh": results.get(sm.REFRESH_ID_KEY)})
+        ds.gt_instances_3d = InstanceData(bboxes_3d=torch.as_tensor(results["gt_bboxes_3d"]),
+                                          labels_3d=torch.as_tensor(results["gt_labels_3d"]),
+                                          weights_3d=torch.as_tensor(results.get(sm.GT_WEIGHTS_KEY,
+                                                                                 np.ones(b.shape[0], np.float32))))
+        ds.teacher = InstanceData(bboxes_3d=torch.as_tensor(b), scores_3d=torch.as_tensor(s),
+                                  labels_3d=torch.as_tensor(lab))
+        return {"inputs": torch.as_tensor(results["points"]), "data_samples": ds}
+
+
+class TinyDetector(BaseModel):
+    """A few parameters; 'loss' records what the pipeline delivered, 'predict' emits the teacher."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(4))
+        self.records = []
+
+    def forward(self, inputs, data_samples=None, mode="tensor"):
+        if mode == "loss":
+            loss = 0
+            for pts, ds in zip(inputs, data_samples):
+                self.records.append({**ds.metainfo, "points": pts.numpy().copy(),
+                                     "boxes": ds.gt_instances_3d.bboxes_3d.numpy().copy(),
+                                     "labels": ds.gt_instances_3d.labels_3d.numpy().copy(),
+                                     "weights": ds.gt_instances_3d.weights_3d.numpy().copy()})
+                loss = loss + ((pts.mean(0) * self.w).sum() * ds.gt_instances_3d.weights_3d.sum()) ** 2
+            return {"loss": loss}
+        if mode == "predict":
+            return [BaseDataElement(metainfo={"sample_idx": ds.metainfo["sample_idx"]},
+                                    pred_instances_3d=InstanceData(bboxes_3d=ds.teacher.bboxes_3d,
+                                                                   scores_3d=ds.teacher.scores_3d,
+                                                                   labels_3d=ds.teacher.labels_3d))
+                    for ds in data_samples]
+        return self.w
+
+
+@pytest.mark.slow
+def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
+    out = tmp_path / "simfuse"
+    lp = _load_points_from(world["scans"])
+    # a stale refresh of an earlier run in the same directory must not be applied at epoch 0
+    sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=5, out_dir=out)
+    train = TargetDataset(world["scans"], world["teacher"], [dict(type="ApplySimFuseEdits", refresh_dir=str(out))])
+    train_loader = torch.utils.data.DataLoader(train, batch_size=2, shuffle=False, num_workers=1,
+                                               persistent_workers=True, collate_fn=pseudo_collate)
+    target_loader = torch.utils.data.DataLoader(TargetDataset(world["scans"], world["teacher"]), batch_size=3,
+                                                shuffle=False, collate_fn=pseudo_collate)
+    model = TinyDetector()
+    runner = Runner(model=model, work_dir=str(tmp_path / "work"), train_dataloader=train_loader,
+                    train_cfg=dict(by_epoch=True, max_epochs=3),
+                    optim_wrapper=dict(optimizer=dict(type="SGD", lr=0.01)),
+                    default_hooks=dict(checkpoint=None),
+                    custom_hooks=[dict(type="SimFuseRefreshHook", memory_dir=str(world["memory_dir"]), load_points=lp,
+                                       out_dir=str(out), dataloader=target_loader, refresh_epochs=[1],
+                                       score_thr=0.1)],
+                    log_level="WARNING")
+    runner.train()
+    hook = next(h for h in runner.hooks if isinstance(h, sm.SimFuseRefreshHook))
+    assert hook.refreshed == [(1, "e1")]
+    assert json.loads((out / sm.POINTER_NAME).read_text())["refresh_id"] == "e1"
+    state = sm.load_refresh(out)
+    assert state.refresh_id == "e1" and (out / "simfuse_e1.npz").is_file()
+    assert sum(e.n_objects for e in state.store.values()) > 0
+
+    recs = model.records
+    assert len(recs) == 3 * len(SAMPLES)
+    epochs = [recs[k * len(SAMPLES):(k + 1) * len(SAMPLES)] for k in range(3)]
+    for r in epochs[0]:                                             # before the first refresh: pass through
+        b = world["teacher"][r["sample_idx"]][0]
+        assert r["refresh"] is None and np.array_equal(r["boxes"], b) and np.all(r["weights"] == 1)
+        np.testing.assert_array_equal(r["points"], lp(r["sample_idx"]))
+    for ep in epochs[1:]:                                           # the refresh of epoch 1 is applied
+        for r in ep:
+            sid = str(r["sample_idx"])
+            lab = state.labels[sid]
+            assert r["refresh"] == "e1"
+            np.testing.assert_array_equal(r["points"], apply_edit(lp(r["sample_idx"]), state.store[sid]))
+            np.testing.assert_array_equal(r["boxes"], lab.boxes_3d)
+            np.testing.assert_array_equal(r["labels"], lab.labels_3d)
+            np.testing.assert_allclose(r["weights"], CMLRConfig().weights(lab.scores_3d.astype(np.float64),
+                                                                          simulated=lab.simulated), rtol=1e-6)
+    pids = [{r["pid"] for r in ep} for ep in epochs]
+    assert all(len(p) == 1 for p in pids)
+    assert pids[1] != pids[0]                  # the refresh restarted the persistent worker
+    assert pids[2] == pids[1]                  # no refresh: the worker persisted
+    assert pids[0] != {os.getpid()}
+
+
+def test_hook_schedule_and_arguments(world, tmp_path):
+    lp = _load_points_from(world["scans"])
+    h = sm.SimFuseRefreshHook(str(world["memory_dir"]), lp, str(tmp_path), predict=lambda runner: {},
+                              refresh_epochs=[0], refresh_interval=4)
+    assert [e for e in range(13) if h.is_refresh_epoch(e)] == [0, 4, 8, 12]   # ST3D's rule
+    with pytest.raises(ValueError, match="exactly one of predict"):
+        sm.SimFuseRefreshHook(str(world["memory_dir"]), lp, str(tmp_path))
+    with pytest.raises(ValueError, match="memory_dir: expected an existing memory directory"):
+        sm.SimFuseRefreshHook(str(tmp_path / "nope"), lp, str(tmp_path), predict=lambda r: {})
+    with pytest.raises(ValueError, match="load_points: cannot import 'nowhere_pkg:fn'"):
+        sm.SimFuseRefreshHook(str(world["memory_dir"]), "nowhere_pkg:fn", str(tmp_path), predict=lambda r: {})
+    assert sm.resolve_callable("os.path:join", "x") is os.path.join
+    assert sm.resolve_callable("os.path.join", "x") is os.path.join
+
+
+def test_import_pulls_in_no_detection_framework():
+    code = ("import sys, importlib, simfuse, simfuse.distributed; "
+            "assert 'mmengine' not in sys.modules, 'the core imported mmengine'; "
+            "import simfuse.integrations.mmdet3d as m; "
+            "bad = [k for k in sys.modules if k.split('.')[0] in ('mmdet3d', 'mmcv', 'mmdet', 'pcdet')]; "
+            "assert not bad, bad; "
+            "importlib.reload(m)")  # re-registration must not fail
+    subprocess.run([sys.executable, "-c", code], check=True)
