@@ -22,6 +22,7 @@ importer, then repair 4-column KITTI-like targets (intensity rescaled by 1/255).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import sys
@@ -61,7 +62,7 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(0.5 * (d1.mean() + d2.mean()))
 
 
-def source_memory(source: str, n_frames: int, seed: int, progress: bool) -> Tuple[ObjectMemory, RepairConfig]:
+def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_config: MemoryConfig) -> Tuple[ObjectMemory, RepairConfig]:
     scenes = generate_scenes(source, list(range(seed, seed + n_frames)), progress=progress)
     if source == "nuscenes_hdl32":
         with tempfile.TemporaryDirectory() as tmp:
@@ -72,7 +73,7 @@ def source_memory(source: str, n_frames: int, seed: int, progress: bool) -> Tupl
     else:
         instances = list(instances_from_scenes(scenes))
         scale = None
-    memory = ObjectMemory.build(instances, config=MemoryConfig(), progress=progress)
+    memory = ObjectMemory.build(instances, config=memory_config, progress=progress)
     return memory, RepairConfig(feature_scale=scale)
 
 
@@ -127,26 +128,27 @@ def evaluate(frames, memory, base: RepairConfig, sims: Dict[str, SimulationConfi
             acc.add(scene.boxes, pl.boxes, r.boxes, r.simulated, scene.points, r.points, origin=scene.origin)
             fid += _fidelity(r, scene, pl)
         f = np.asarray(fid)
-        out[name] = {"config": {k: (round(v / DEG, 2) if k != "n_min" else v) for k, v in sim.__dict__.items()},
+        out[name] = {"config": {k: (round(v / DEG, 2) if isinstance(v, float) else v) for k, v in sim.__dict__.items()},
                      "fidelity_chamfer_median_m": round(float(np.median(f)), 4) if f.size else None,
                      "fidelity_n": int(f.size), "report": acc.report().as_dict()}
     return out
 
 
-def grid_configs(quick: bool) -> Dict[str, SimulationConfig]:
+def grid_configs(quick: bool, heading: str = "aligned") -> Dict[str, SimulationConfig]:
     grid = GRID if not quick else {k: v[::2] for k, v in GRID.items()}
     cfgs = {}
     for ta, te, nm, ph in itertools.product(grid["tau_az"], grid["tau_el"], grid["n_min"], grid["phi_max"]):
         cfgs[f"az{ta / DEG:.0f}_el{te / DEG:.0f}_n{nm}_phi{ph / DEG:.0f}"] = SimulationConfig(
-            tau_az=ta, tau_el=te, n_min=nm, phi_max=ph)
+            tau_az=ta, tau_el=te, n_min=nm, phi_max=ph, heading=heading)
     return cfgs
 
 
-def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool) -> dict:
+def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool,
+             memory_config: MemoryConfig, heading: str = "aligned") -> dict:
     t0 = time.perf_counter()
-    memory, base = source_memory(source, n_src, seed, progress)
+    memory, base = source_memory(source, n_src, seed, progress, memory_config)
     frames = target_frames(target, n_tgt, seed, progress) if target != "kitti_real" else [kitti_frame()]
-    sims = {"default": SimulationConfig(), **grid_configs(quick)}
+    sims = {"default": SimulationConfig(heading=heading), **grid_configs(quick, heading)}
     res = evaluate(frames, memory, base, sims)
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
     best = min(scored, key=lambda k: scored[k]["fidelity_chamfer_median_m"]) if scored else "default"
@@ -155,7 +157,9 @@ def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick:
         # the beyond-the-paper visibility filter, measured on top of the winner
         vis = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
         extra = evaluate(frames, memory, vis, {f"{best}+visibility": sims[best]})
-    return {"pair": f"{source}->{target}", "memory_entries": len(memory), "frames": len(frames),
+    return {"pair": f"{source}->{target}", "memory_entries": len(memory), "frame": memory.config.descriptor.frame,
+            "heading": heading,
+            "delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n, "frames": len(frames),
             "best": best, "best_result": res[best], "default_result": res["default"],
             "visibility_result": next(iter(extra.values()), None),
             "grid": {k: v["fidelity_chamfer_median_m"] for k, v in res.items()},
@@ -171,15 +175,22 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="half the grid")
     ap.add_argument("--out", type=Path, default=Path("out/repair_quality.json"))
+    ap.add_argument("--frame", choices=("box_center", "ray"), default=None,
+                    help="descriptor frame (default: MemoryConfig()'s)")
+    ap.add_argument("--heading", choices=("aligned", "pseudo"), default="aligned",
+                    help="replacement heading (SimulationConfig.heading)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
+    mcfg = MemoryConfig()
+    if a.frame is not None:
+        mcfg = dataclasses.replace(mcfg, descriptor=dataclasses.replace(mcfg.descriptor, frame=a.frame))
     results = []
     for pair in a.pairs:
         src, tgt = pair.split(":")
         if tgt == "kitti_real" and not (SHARED / "data" / "kitti_000008").is_dir():
             print(f"skipping {pair}: {SHARED / 'data/kitti_000008'} not found")
             continue
-        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet)
+        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
         results.append(r)
         b, d = r["best_result"], r["default_result"]
         print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['frames']} target frames, {r['seconds']} s")

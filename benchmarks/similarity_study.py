@@ -8,8 +8,11 @@ The paper gives no values. This script measures, on the synthetic world:
    teacher pseudo objects, split into *true* (3D IoU >= 0.5 to a GT car), *poor* (a car, IoU < 0.5)
    and *false* (false positives on clutter);
 
-and prints the threshold that best separates true from false pseudo objects (Youden's J), the
-acceptance rates around it, and the recommended defaults.
+and prints the threshold that best separates real cars (true and poor: Target Simulation fixes
+the size and heading of both) from false pseudo objects (Youden's J), the acceptance rates around
+it, and the recommended defaults: ``delta_1`` = that threshold floored to 0.01, ``delta_n`` = the
+5 % quantile of the K-th leave-one-out neighbour's similarity (a voter must be as similar as the
+source's own neighbours usually are), capped at ``delta_1``.
 
     python benchmarks/similarity_study.py --source vehicle --target drone --out out/similarity_study.json
 """
@@ -17,6 +20,7 @@ acceptance rates around it, and the recommended defaults.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -51,10 +55,13 @@ def youden(pos: np.ndarray, neg: np.ndarray) -> tuple:
     return best
 
 
-def run(source: str, target: str, n_source: int, n_target: int, seed: int, progress: bool) -> dict:
+def run(source: str, target: str, n_source: int, n_target: int, seed: int, progress: bool,
+        frame: str = "box_center") -> dict:
     t0 = time.perf_counter()
     src = generate_scenes(source, list(range(seed, seed + n_source)), progress=progress)
-    memory = ObjectMemory.build(instances_from_scenes(src), config=MemoryConfig(), progress=progress)
+    cfg = MemoryConfig()
+    cfg = dataclasses.replace(cfg, descriptor=dataclasses.replace(cfg.descriptor, frame=frame))
+    memory = ObjectMemory.build(instances_from_scenes(src), config=cfg, progress=progress)
     k = memory.config.k
     loo = memory.similarity_study(n_queries=min(3000, len(memory)), seed=seed)
     loo_top1 = np.asarray(loo.similarity)[:, 0]
@@ -79,7 +86,11 @@ def run(source: str, target: str, n_source: int, n_target: int, seed: int, progr
     true_ = (~is_fp) & (ious >= 0.5)
     poor = (~is_fp) & (ious < 0.5)
     enc_ok = np.isfinite(top1)
-    j, t_star = youden(top1[true_ & enc_ok], top1[is_fp & enc_ok])
+    # The gate should pass real cars (well- or poorly-localised: Target Simulation fixes the size
+    # and heading of both) and stop false positives on clutter.
+    car = ~is_fp
+    j, t_star = youden(top1[car & enc_ok], top1[is_fp & enc_ok])
+    j_true, t_true = youden(top1[true_ & enc_ok], top1[is_fp & enc_ok])
     sweep = {}
     for t in np.round(np.arange(0.70, 1.0, 0.02), 2):
         sweep[f"{t:.2f}"] = {
@@ -90,15 +101,16 @@ def run(source: str, target: str, n_source: int, n_target: int, seed: int, progr
     delta_1 = float(np.floor(t_star * 100) / 100)
     # A voter must itself be an acceptable match in the source's own distribution: the 5 % quantile
     # of the K-th leave-one-out neighbour, but never above delta_1 (method.md §2.4, docs/decisions.md).
-    delta_n = float(min(delta_1, np.floor(np.quantile(loo_topk, 0.05) * 100) / 100))
+    delta_n = float(min(delta_1, np.floor(float(np.quantile(loo_topk.astype(np.float64), 0.05)) * 100) / 100))
     return {
-        "source": source, "target": target, "source_frames": n_source, "target_frames": n_target, "seed": seed,
+        "source": source, "target": target, "frame": frame, "source_frames": n_source, "target_frames": n_target, "seed": seed,
         "memory_entries": len(memory), "memory_skipped": int(memory.n_skipped), "k": k,
         "source_loo_top1": _q(loo_top1), "source_loo_topk": _q(loo_topk),
         "target_true_top1": _q(top1[true_]), "target_poor_top1": _q(top1[poor]), "target_false_top1": _q(top1[is_fp]),
         "counts": {"true": int(true_.sum()), "poor": int(poor.sum()), "false": int(is_fp.sum()),
                    "unencodable": int((~enc_ok).sum())},
-        "youden_j": round(j, 4), "youden_threshold": round(t_star, 4),
+        "youden_j_cars_vs_false": round(j, 4), "youden_threshold_cars_vs_false": round(t_star, 4),
+        "youden_j_true_vs_false": round(j_true, 4), "youden_threshold_true_vs_false": round(t_true, 4),
         "acceptance_sweep": sweep,
         "recommended": {"delta_1": delta_1, "delta_n": delta_n},
         "seconds": round(time.perf_counter() - t0, 1),
@@ -113,9 +125,10 @@ def main(argv=None) -> int:
     ap.add_argument("--target-frames", type=int, default=80)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--frame", choices=("box_center", "ray"), default="box_center", help="descriptor frame")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
-    rep = run(a.source, a.target, a.source_frames, a.target_frames, a.seed, not a.quiet)
+    rep = run(a.source, a.target, a.source_frames, a.target_frames, a.seed, not a.quiet, a.frame)
     text = json.dumps(rep, indent=2)
     print(text)
     if a.out is not None:

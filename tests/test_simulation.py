@@ -187,3 +187,18 @@ def test_inputs_not_modified_and_errors():
 
 def test_wrap_angle():
     np.testing.assert_allclose(wrap_angle([np.pi, -np.pi, 3 * np.pi, 0.1 - 2 * np.pi]), [np.pi, np.pi, np.pi, 0.1])
+
+
+def test_heading_pseudo_keeps_the_pseudo_axis():
+    rng = np.random.default_rng(9)
+    src = _source(rng, center=np.array([10.0, 0.0, -0.9]), yaw=0.4, n=80)
+    box_t = np.array([0.0, 12.0, -0.9, 4.2, 1.8, 1.5, -1.1])
+    cfg = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, heading="pseudo")
+    out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=cfg)
+    # the replacement heading is the pseudo box's, possibly flipped by pi
+    assert abs(float(wrap_angle(2 * (out.box[6] - box_t[6])))) < 1e-9
+    aligned = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=WIDE)
+    # of the two flips, the one closer to the ray-aligned rotation is chosen
+    assert abs(float(wrap_angle(out.d_yaw - aligned.d_yaw))) <= np.pi / 2 + 1e-9
+    with pytest.raises(ValueError, match="config.heading"):
+        SimulationConfig(heading="gt")

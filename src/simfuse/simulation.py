@@ -74,6 +74,13 @@ class SimulationConfig:
     phi_max: float = 0.0
     """Bound of the pitch correction ``d_pitch`` (step 3); 0 disables it, the cross-dataset default
     of method.md §3. Cross-platform presets set it."""
+    heading: str = "aligned"
+    """Where the replacement heading comes from. ``"aligned"`` (method.md §3 steps 2, 5, 6, the
+    paper): the source heading rotated by the ray azimuth difference, ``yaw_s + d_yaw``.
+    ``"pseudo"`` (beyond the paper, off by default): the pseudo box's own heading — the source is
+    rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``, whichever is closer to ``d_yaw`` (so the
+    side the source sensor saw still faces the target sensor as well as it can). Measured in
+    benchmarks/repair_quality.py (docs/decisions.md D10)."""
 
     def __post_init__(self) -> None:
         for name in ("tau_az", "tau_el"):
@@ -86,6 +93,8 @@ class SimulationConfig:
         if v > np.pi / 2:
             raise ValueError(f"config.phi_max: expected an angle in [0, pi/2] radians, got {v!r}")
         object.__setattr__(self, "phi_max", v)
+        if self.heading not in ("aligned", "pseudo"):
+            raise ValueError(f"config.heading: expected 'aligned' or 'pseudo', got {self.heading!r}")
 
 
 #: Measured presets per (source platform, target platform), chosen by
@@ -113,7 +122,9 @@ class SimulatedObject(NamedTuple):
     box: np.ndarray
     """(7,) float64 — replacement box: target BEV centre and bottom face, source size, aligned yaw."""
     d_yaw: float
-    """Azimuth difference of the target and source rays, wrapped (Eq. 4), radians."""
+    """The yaw rotation applied to the source, wrapped, radians: the azimuth difference of the
+    target and source rays (Eq. 4), or with ``heading="pseudo"`` the rotation onto the pseudo
+    box's heading."""
     d_pitch: float
     """Clipped elevation difference applied about the source box's x axis (step 3), radians."""
     filtered: bool
@@ -198,6 +209,10 @@ def simulate_target(
         raise TypeError(f"config: expected a SimulationConfig, got {type(config).__name__}")
 
     d_yaw, d_pitch = viewpoint_angles(pts_s, o_s, tgt, b_t, o_t, config.phi_max)
+    if config.heading == "pseudo":
+        turn = float(wrap_angle(b_t[6] - b_s[6]))
+        flip = float(wrap_angle(turn + np.pi))
+        d_yaw = turn if abs(float(wrap_angle(turn - d_yaw))) <= abs(float(wrap_angle(flip - d_yaw))) else flip
     x, y, z, h = b_t[0], b_t[1], b_t[2], b_t[5]
     c_s, yaw_s, h_s = b_s[:3], b_s[6], b_s[5]
     # Step 4: target BEV centre and bottom face, source height.
