@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) examples/synthetic_world.py --out out/demo
+	$(PY) -m simfuse demo --out out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -327,7 +327,7 @@ BAD = [
     (sb.enlarge_boxes, (BOX, float("nan")), ValueError, r"margin"),
     (sb.enlarge_boxes, (BOX, "0.3"), TypeError, r"margin: expected a number, got str"),
     (sb.enlarge_boxes, (BOX, np.array([0.3])), TypeError, r"margin"),
-    (sb.points_to_box_frame, (PTS, BOX), ValueError, r"box: expected shape \(7\), got \(1, 7\)"),
+    (sb.points_to_box_frame, (PTS, BOX), ValueError, r"box: expected shape \(7,\), got \(1, 7\)"),
     (sb.points_to_box_frame, (np.zeros((3, 2)), BOX[0]), ValueError, r"points: expected shape"),
     (sb.points_from_box_frame, (np.zeros((3, 2)), BOX[0]), ValueError, r"local: expected shape"),
     (sb.points_from_box_frame, (PTS, np.array([0, 0, 0, 0, 1, 1, 0.0])), ValueError, r"box: expected positive"),

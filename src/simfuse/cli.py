@@ -1,16 +1,29 @@
-"""The ``simfuse`` command-line tool.
+"""The ``simfuse`` command-line tool (also ``python -m simfuse``).
 
-Errors are printed as one readable line (``simfuse: error: ...``) with exit code 2; ``--quiet``
-turns progress bars off.
+::
+
+    simfuse memory build    gt database (OpenPCDet / MMDetection3D) -> Object Memory directory
+    simfuse memory inspect  summary of a saved memory (classes, points, similarity quantiles)
+    simfuse repair          ST3D ps_label_e{E}.pkl + scans -> repaired pkl + simfuse_e{E}.npz edit store
+    simfuse report          paper Fig. 5 reliability table and repair metrics of a pseudo-label pkl vs GT
+    simfuse demo            the whole method on the synthetic world, report.json + pictures
+
+Every command's ``--help`` ends with an example. Errors are printed as one readable line
+(``simfuse: error: ...``) with exit code 2; ``--quiet`` (before or after the command) turns
+progress bars off.
+
+>>> main(["demo", "--frames", "0"])
+2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import sys
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import Any, Dict, List, NoReturn, Optional, Sequence
 
 import numpy as np
 
@@ -21,6 +34,26 @@ class _CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one line (``simfuse: error: ...``), exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        msg = " ".join(str(message).split())
+        sys.stderr.write(f"simfuse: error: {msg} (see `{self.prog} --help`)\n")
+        sys.exit(2)
+
+
+_MAIN_EXAMPLE = """examples:
+  simfuse demo --out out/demo
+  simfuse memory build --dbinfos data/kitti/kitti_dbinfos_train.pkl --classes Car --out memories/kitti_car
+  simfuse repair --pseudo-labels ps_label/ps_label_e0.pkl --points data/drone/training/velodyne \\
+      --memory memories/kitti_car --out ps_label
+  simfuse report --pseudo-labels ps_label/ps_label_e0.pkl --gt data/drone --edits ps_label/simfuse_e0.npz
+"""
+_MEMORY_EXAMPLE = """example:
+  simfuse memory build --dbinfos data/kitti/kitti_dbinfos_train.pkl --classes Car --out memories/kitti_car
+  simfuse memory inspect memories/kitti_car
+"""
 _MEMORY_BUILD_EXAMPLE = """example:
   simfuse memory build --dbinfos data/kitti/kitti_dbinfos_train.pkl --root data/kitti \\
       --classes Car --out memories/kitti_car
@@ -28,28 +61,66 @@ _MEMORY_BUILD_EXAMPLE = """example:
 _MEMORY_INSPECT_EXAMPLE = """example:
   simfuse memory inspect memories/kitti_car
 """
+_REPAIR_EXAMPLE = """example:
+  simfuse repair --pseudo-labels output/ps_label/ps_label_e0.pkl \\
+      --points data/drone/training/velodyne --memory memories/vehicle_car \\
+      --preset vehicle:drone --out output/ps_label
+  (writes output/ps_label/ps_label_e0_repaired.pkl and output/ps_label/simfuse_e0.npz; ST3D keeps
+  reading the raw ps_label_e0.pkl and applies simfuse_e0.npz at load time, examples/openpcdet/README.md)
+"""
+_REPORT_EXAMPLE = """example:
+  simfuse report --pseudo-labels output/ps_label/ps_label_e0.pkl --gt data/drone \\
+      --edits output/ps_label/simfuse_e0.npz --plot out/reliability.png
+  (--gt: a KITTI-style dataset directory, its training/velodyne is the default --points; or an
+  OpenPCDet infos pkl / a pkl dict frame_id -> (G, 7) boxes, with --points)
+"""
+_DEMO_EXAMPLE = """example:
+  simfuse demo --source vehicle --target drone --frames 30 --source-frames 100 --seed 0 --out out/demo
+"""
+
+
+def _quiet(p: argparse.ArgumentParser) -> None:
+    # SUPPRESS: a subcommand's --quiet only sets the attribute when given, so it never resets the
+    # global one (simfuse --quiet demo == simfuse demo --quiet).
+    p.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+
+
+def _sub(sub: Any, name: str, help_: str, example: str, description: Optional[str] = None) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help=help_, description=description or help_, epilog=example,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _quiet(p)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``simfuse`` (exposed for documentation and tests)."""
-    parser = argparse.ArgumentParser(
+    """The argument parser of ``simfuse`` (exposed for documentation and tests).
+
+    >>> build_parser().parse_args(["--quiet", "memory", "inspect", "m"]).quiet
+    True
+    """
+    from .synthetic import PRESETS
+
+    parser = _Parser(
         prog="simfuse",
-        description="Repair target-domain pseudo labels for cross-platform LiDAR 3D detection.",
+        description="Repair target-domain pseudo labels for cross-platform LiDAR 3D detection (SimFuse3D).",
+        epilog=_MAIN_EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"simfuse {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    mem = sub.add_parser("memory", help="build or inspect an Object Memory")
+    mem = sub.add_parser("memory", help="build or inspect an Object Memory", epilog=_MEMORY_EXAMPLE,
+                         description="Build or inspect an Object Memory (method.md §2).",
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    _quiet(mem)
     mem_sub = mem.add_subparsers(dest="memory_command", metavar="ACTION")
     mem_sub.required = True
 
-    b = mem_sub.add_parser(
-        "build",
-        help="build an Object Memory from a gt database",
-        epilog=_MEMORY_BUILD_EXAMPLE,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    b = _sub(mem_sub, "build", "build an Object Memory from a gt database", _MEMORY_BUILD_EXAMPLE)
     b.add_argument("--dbinfos", required=True, type=Path, help="*_dbinfos_*.pkl of the gt database")
     b.add_argument("--root", type=Path, default=None, help="directory the records' paths are relative to (default: the pkl's)")
     b.add_argument("--classes", nargs="+", default=None, help="class names to keep, in label order (default: all)")
@@ -57,21 +128,64 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--num-point-features", type=int, default=4, help="columns per stored point (KITTI 4, nuScenes 5)")
     b.add_argument("--min-points", type=int, default=1, help="skip records with fewer points")
     b.add_argument("--out", required=True, type=Path, help="output directory of the memory")
-    b.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
 
-    i = mem_sub.add_parser(
-        "inspect",
-        help="summarise a saved Object Memory",
-        epilog=_MEMORY_INSPECT_EXAMPLE,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    i = _sub(mem_sub, "inspect", "summarise a saved Object Memory", _MEMORY_INSPECT_EXAMPLE)
     i.add_argument("directory", type=Path, help="a directory written by `simfuse memory build`")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
     i.add_argument("--study-queries", type=int, default=500, help="entries used for the leave-one-out similarity quantiles")
-    i.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+
+    r = _sub(sub, "repair", "repair ST3D / OpenPCDet pseudo labels with an Object Memory", _REPAIR_EXAMPLE,
+             "Repair an ST3D pseudo-label pkl (rows with label > 0) against an Object Memory: gated retrieval "
+             "(method.md §2.4) and Target Simulation (§3). Writes the repaired records and the edit store.")
+    r.add_argument("--pseudo-labels", required=True, type=Path, metavar="PKL", help="ST3D ps_label_e{E}.pkl")
+    r.add_argument("--points", required=True, type=Path, metavar="DIR",
+                   help="directory of {frame_id}.bin float32 scans, the frame the pseudo boxes were predicted in")
+    r.add_argument("--num-point-features", type=int, default=4, help="columns per point in the .bin files (default 4)")
+    r.add_argument("--memory", required=True, type=Path, metavar="DIR", help="a directory written by `simfuse memory build`")
+    r.add_argument("--epoch", type=int, default=None, help="refresh epoch E (default: read from ps_label_e{E}.pkl)")
+    r.add_argument("--out", required=True, type=Path, metavar="DIR",
+                   help="output directory: ps_label_e{E}_repaired.pkl and simfuse_e{E}.npz")
+    r.add_argument("--preset", default=None, metavar="SOURCE:TARGET",
+                   help="Target Simulation preset of a platform pair, e.g. vehicle:drone (default: SimulationConfig())")
+    r.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                   help="sensor position in the scans' frame (ST3D SHIFT_COOR), default 0 0 0")
+    r.add_argument("--chunk-frames", type=int, default=64, help="frames encoded and queried together (default 64)")
+
+    p = _sub(sub, "report", "reliability table (paper Fig. 5) and repair metrics of pseudo labels vs GT",
+             _REPORT_EXAMPLE,
+             "Measure an ST3D pseudo-label pkl (rows with label > 0) against ground truth: the paper's Fig. 5 "
+             "table (fraction with IoU >= 0.5 by confidence x in-box points), IoU, yaw error, points per object, "
+             "box-point consistency; before/after repair when --edits is given.")
+    p.add_argument("--pseudo-labels", required=True, type=Path, metavar="PKL", help="ST3D ps_label_e{E}.pkl (the raw one)")
+    p.add_argument("--gt", required=True, type=Path, metavar="DIR_OR_PKL",
+                   help="KITTI-style dataset directory (label_2 + calib), OpenPCDet infos pkl, or pkl dict frame_id -> boxes")
+    p.add_argument("--points", type=Path, default=None, metavar="DIR",
+                   help="directory of {frame_id}.bin scans (default: the --gt dataset's velodyne/)")
+    p.add_argument("--num-point-features", type=int, default=4, help="columns per point in the .bin files (default 4)")
+    p.add_argument("--edits", type=Path, default=None, metavar="NPZ", help="simfuse_e{E}.npz from `simfuse repair`")
+    p.add_argument("--gt-classes", nargs="+", default=None, metavar="NAME", help="GT class names to keep (default: all)")
+    p.add_argument("--iou-threshold", type=float, default=0.5, help="3D IoU of a reliable box (default 0.5)")
+    p.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                   help="sensor position in the scans' frame, default 0 0 0")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG", help="also write the Fig. 5 heat map (.png/.svg/.pdf)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    d = _sub(sub, "demo", "the whole method on the synthetic world, measured against GT", _DEMO_EXAMPLE,
+             "Build a memory from SOURCE scenes, emulate teacher pseudo labels on TARGET scenes, repair them with "
+             "the documented presets and report against GT (report.json + PNG pictures in --out).")
+    d.add_argument("--source", default="vehicle", choices=sorted(PRESETS), help="source platform (default vehicle)")
+    d.add_argument("--target", default="drone", choices=sorted(PRESETS), help="target platform (default drone)")
+    from .demo import DEFAULT_FRAMES, DEFAULT_SOURCE_FRAMES
+
+    d.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help=f"target scenes (default {DEFAULT_FRAMES})")
+    d.add_argument("--source-frames", type=int, default=DEFAULT_SOURCE_FRAMES,
+                   help=f"source scenes in the memory (default {DEFAULT_SOURCE_FRAMES})")
+    d.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    d.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)")
     return parser
 
 
+# ------------------------------------------------------------------------------------ memory
 def _cmd_memory_build(args: argparse.Namespace) -> int:
     from .io.gt_database import iter_mmdet3d_gt_database, iter_openpcdet_gt_database
     from .memory import MemoryConfig, ObjectMemory
@@ -101,10 +215,16 @@ def _histogram_lines(counts: np.ndarray) -> List[str]:
     return lines
 
 
-def _cmd_memory_inspect(args: argparse.Namespace) -> int:
+def _load_memory(path: Path) -> Any:
     from .memory import ObjectMemory
 
-    memory = ObjectMemory.load(args.directory)
+    if not Path(path).exists():
+        raise _CliError(f"memory: no such directory: {path}")
+    return ObjectMemory.load(path)
+
+
+def _cmd_memory_inspect(args: argparse.Namespace) -> int:
+    memory = _load_memory(args.directory)
     labels = np.asarray(memory.labels)
     counts = np.asarray(memory.points_per_entry)
     per_class = {int(c): int(n) for c, n in zip(*np.unique(labels, return_counts=True))}
@@ -136,20 +256,174 @@ def _cmd_memory_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ repair
+def _read_ps(path: Path) -> Dict[str, dict]:
+    from .integrations.openpcdet import read_pseudo_labels
+
+    if not Path(path).is_file():
+        raise _CliError(f"--pseudo-labels: file not found: {path}")
+    try:
+        return read_pseudo_labels(path)
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+        raise _CliError(f"--pseudo-labels: cannot unpickle {path}: {type(exc).__name__}: {exc}") from None
+
+
+def _preset(spec: Optional[str]) -> Any:
+    from .simulation import SimulationConfig, simulation_preset
+    from .synthetic import PRESETS
+
+    if spec is None:
+        return SimulationConfig()
+    parts = spec.split(":")
+    if len(parts) != 2 or not all(parts):
+        raise _CliError(f"--preset: expected SOURCE:TARGET (e.g. vehicle:drone), got {spec!r}")
+    bad = [p for p in parts if p not in PRESETS]
+    if bad:
+        raise _CliError(f"--preset: unknown platform {bad[0]!r}; expected one of {sorted(PRESETS)}")
+    return simulation_preset(parts[0], parts[1])
+
+
+def _cmd_repair(args: argparse.Namespace) -> int:
+    from ._cli_io import epoch_from_name, points_loader
+    from .integrations.openpcdet import repair_pseudo_labels, store_path, write_pseudo_labels
+    from .repair import RepairConfig
+
+    epoch = args.epoch if args.epoch is not None else epoch_from_name(args.pseudo_labels)
+    if epoch is None:
+        raise _CliError(f"--epoch: required, the file name {args.pseudo_labels.name!r} is not ps_label_e{{E}}.pkl")
+    out_pkl = args.out / f"ps_label_e{epoch}_repaired.pkl"
+    if out_pkl.resolve() == args.pseudo_labels.resolve():
+        raise _CliError(f"--out: would overwrite the input {args.pseudo_labels}")
+    ps = _read_ps(args.pseudo_labels)
+    load = points_loader(args.points, args.num_point_features)
+    config = RepairConfig(simulation=_preset(args.preset))
+    memory = _load_memory(args.memory)
+    res = repair_pseudo_labels(ps, load, memory, epoch=epoch, config=config, origin=tuple(args.origin),
+                               chunk_frames=args.chunk_frames, progress=not args.quiet)
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = res.store.save(store_path(args.out, epoch))
+    write_pseudo_labels(res.pseudo_labels, out_pkl)
+    meta = res.store.meta
+    n_sim = sum(e.n_objects for e in res.store.values())
+    print(f"simfuse: repaired {n_sim} of {meta.get('eligible_boxes', 0)} eligible boxes in {len(ps)} frames "
+          f"(memory {res.store.memory_id})")
+    print(f"  repaired pseudo labels  {out_pkl}")
+    print(f"  edit store              {store}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ report
+def _cmd_report(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from ._cli_io import kitti_points_dir, points_loader, read_ground_truth
+    from ._repair_eval import RepairEvaluation, format_summary
+    from .edit_store import EditStore
+    from .metrics import plot_reliability
+    from .repair import apply_edit
+
+    if not 0.0 <= args.iou_threshold <= 1.0:
+        raise _CliError(f"--iou-threshold: expected a value in [0, 1], got {args.iou_threshold}")
+    if args.plot is not None:
+        if args.plot.suffix.lower() not in (".png", ".svg", ".pdf"):
+            raise _CliError(f"--plot: expected a .png, .svg or .pdf file name, got {str(args.plot)!r}")
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise _CliError("--plot needs matplotlib: pip install 'simfuse[viz]'") from None
+    ps = _read_ps(args.pseudo_labels)
+    gt = read_ground_truth(args.gt, args.gt_classes)
+    points_dir = args.points if args.points is not None else kitti_points_dir(args.gt)
+    if points_dir is None:
+        raise _CliError("--points: required (the in-box point counts of Fig. 5 need the scans) unless --gt is a "
+                        "KITTI-style dataset with velodyne/")
+    load = points_loader(points_dir, args.num_point_features)
+    missing = [f for f in ps if f not in gt]
+    if missing:
+        raise _CliError(f"--gt: no ground truth for {len(missing)} of {len(ps)} frames, e.g. {missing[0]!r} "
+                        f"(GT has e.g. {next(iter(gt), None)!r})")
+    store = EditStore.load(args.edits) if args.edits is not None else None
+    ev = RepairEvaluation(iou_threshold=args.iou_threshold)
+    for fid, rec in tqdm(ps.items(), desc="simfuse report", unit="frame", disable=args.quiet):
+        gb = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)
+        pos = gb[:, 7] > 0
+        boxes, scores = gb[:, :7], np.clip(gb[:, 8], 0.0, 1.0)
+        pts = load(fid)
+        rep_boxes, rep_scores, sim, after = boxes.copy(), scores.copy(), np.zeros(gb.shape[0], bool), pts
+        edit = store.get(fid) if store is not None else None
+        if edit is not None and edit.n_objects:
+            if edit.points.shape[1] != pts.shape[1]:
+                raise _CliError(f"--edits: {args.edits} has {edit.points.shape[1]}-column points, the scans of "
+                                f"frame {fid!r} have {pts.shape[1]}")
+            if edit.rows.max() >= gb.shape[0]:
+                raise _CliError(f"--edits: {args.edits} edits row {int(edit.rows.max())} of frame {fid!r}, which "
+                                f"has {gb.shape[0]} rows (not made from this pkl?)")
+            rep_boxes[edit.rows] = edit.boxes
+            rep_scores[edit.rows] = 1.0
+            sim[edit.rows] = True
+            after = apply_edit(pts, edit)
+        ev.add(gt[fid], boxes[pos], scores[pos], rep_boxes[pos], rep_scores[pos], sim[pos], pts, after,
+               origin=tuple(args.origin))
+    report = {"pseudo_labels": str(args.pseudo_labels), "gt": str(args.gt), "edits": None if store is None
+              else str(args.edits), **ev.result()}
+    if store is None:
+        report["reliability"].pop("after")
+        report["cmlr"].pop("weights_after")
+    if args.plot is not None:
+        tables = ev.tables()
+        plot_reliability(tables["before"], args.plot, title=f"{args.pseudo_labels.name}")
+        report["files"] = {"reliability_plot": str(args.plot)}
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    text = format_summary(report, before_only=store is None)
+    print(f"simfuse report: {args.pseudo_labels} vs {args.gt}" + (f", edits {args.edits}" if store is not None else ""))
+    print(text)
+    return 0
+
+
+# ------------------------------------------------------------------------------------ demo
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import format_summary, run_demo
+
+    report = run_demo(args.source, args.target, frames=args.frames, source_frames=args.source_frames,
+                      seed=args.seed, out=args.out, progress=not args.quiet)
+    print(format_summary(report))
+    return 0
+
+
+_COMMANDS = {
+    ("memory", "build"): _cmd_memory_build,
+    ("memory", "inspect"): _cmd_memory_inspect,
+    ("repair", None): _cmd_repair,
+    ("report", None): _cmd_report,
+    ("demo", None): _cmd_demo,
+}
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of the ``simfuse`` console script; returns the exit code."""
+    """Entry point of the ``simfuse`` console script; returns the exit code (0, or 2 on an error,
+    which is printed as one line ``simfuse: error: ...`` on stderr).
+
+    argv: the arguments after ``simfuse`` (default ``sys.argv[1:]``)
+
+    >>> main(["report", "--pseudo-labels", "missing.pkl", "--gt", "missing_dir"])
+    2
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == "memory" and args.memory_command == "build":
-            return _cmd_memory_build(args)
-        if args.command == "memory" and args.memory_command == "inspect":
-            return _cmd_memory_inspect(args)
-        raise _CliError(f"unknown command {args.command!r}")
-    except (_CliError, ValueError, TypeError, FileNotFoundError, OSError) as exc:
-        msg = " ".join(str(exc).split())
+        cmd = _COMMANDS.get((args.command, getattr(args, "memory_command", None)))
+        if cmd is None:
+            raise _CliError(f"unknown command {args.command!r}")
+        return cmd(args)
+    except (_CliError, ValueError, TypeError, KeyError, ImportError, OSError) as exc:
+        msg = " ".join(str(exc.args[0] if isinstance(exc, KeyError) and exc.args else exc).split())
         print(f"simfuse: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("simfuse: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,175 @@
+"""File inputs of ``simfuse repair`` / ``simfuse report`` (private; :mod:`simfuse.cli` calls these).
+
+- scans: a directory of KITTI-style ``{frame_id}.bin`` files, float32 ``(N, F)`` rows
+  (:func:`points_loader`);
+- ground truth (:func:`read_ground_truth`): a KITTI-style object dataset (``label_2/`` + ``calib/``,
+  directly under the directory or under its ``training/``, as :func:`simfuse.io.write_kitti_dataset`
+  writes it; frame id = file stem), or a pickle: an OpenPCDet infos list (KITTI
+  ``info['point_cloud']['lidar_idx']`` + ``info['annos']['gt_boxes_lidar']`` / ``['name']``, or
+  nuScenes-style ``info['token']`` + ``info['gt_boxes']`` / ``info['gt_names']``), or a dict
+  ``frame_id -> (G, >=7) boxes``.
+
+Every problem raises ``ValueError`` with one readable message naming the file.
+"""
+
+from __future__ import annotations
+
+import pickle
+import re
+from pathlib import Path
+from typing import Callable, Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+__all__ = ["points_loader", "read_ground_truth", "kitti_points_dir", "epoch_from_name"]
+
+GroundTruth = Dict[str, Tuple[np.ndarray, Optional[np.ndarray]]]  # frame id -> ((G, 7) boxes, (G,) names or None)
+
+
+def points_loader(directory: Path, num_point_features: int) -> Callable[[str], np.ndarray]:
+    """``frame_id -> (N, num_point_features) float32`` reading ``directory / f"{frame_id}.bin"``.
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> np.arange(8, dtype=np.float32).tofile(d / "000000.bin")
+    >>> points_loader(d, 4)("000000").shape
+    (2, 4)
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ValueError(f"--points: not a directory: {directory}")
+    if num_point_features < 3:
+        raise ValueError(f"--num-point-features: expected >= 3 (x, y, z, features), got {num_point_features}")
+
+    def load(frame_id: str) -> np.ndarray:
+        path = directory / f"{frame_id}.bin"
+        if not path.is_file():
+            raise ValueError(f"--points: no scan {path} for frame {frame_id!r}")
+        raw = np.fromfile(path, dtype=np.float32)
+        if raw.size % num_point_features:
+            raise ValueError(f"--points: {path} holds {raw.size} float32 values, not a multiple of "
+                             f"--num-point-features {num_point_features}")
+        return raw.reshape(-1, num_point_features)
+
+    return load
+
+
+def epoch_from_name(path: Path) -> Optional[int]:
+    """The E of an ST3D ``ps_label_e{E}.pkl`` file name, else None.
+
+    >>> epoch_from_name(Path("out/ps_label_e12.pkl")), epoch_from_name(Path("labels.pkl"))
+    (12, None)
+    """
+    m = re.fullmatch(r"ps_label_e(\d+)\.pkl", Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+def _kitti_base(path: Path) -> Optional[Path]:
+    for base in (path, path / "training"):
+        if (base / "label_2").is_dir() and (base / "calib").is_dir():
+            return base
+    return None
+
+
+def kitti_points_dir(gt: Path) -> Optional[Path]:
+    """``velodyne/`` beside the KITTI labels of ``gt`` (None when ``gt`` is no KITTI dataset).
+
+    >>> import tempfile
+    >>> root = Path(tempfile.mkdtemp())
+    >>> for d in ("label_2", "calib", "velodyne"):
+    ...     (root / "training" / d).mkdir(parents=True)
+    >>> kitti_points_dir(root) == root / "training" / "velodyne", kitti_points_dir(root / "training" / "calib")
+    (True, None)
+    """
+    base = _kitti_base(Path(gt)) if Path(gt).is_dir() else None
+    return base / "velodyne" if base is not None and (base / "velodyne").is_dir() else None
+
+
+def _boxes7(a: object, where: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros((0, 7))
+    if arr.ndim != 2 or arr.shape[1] < 7:
+        raise ValueError(f"--gt: {where}: expected (G, >=7) boxes, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr[:, :7])):
+        raise ValueError(f"--gt: {where}: boxes are not finite")
+    return arr[:, :7].copy()
+
+
+def _from_pickle(path: Path) -> GroundTruth:
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)
+    except Exception as exc:  # any unpickling failure is a bad input file
+        raise ValueError(f"--gt: cannot unpickle {path}: {type(exc).__name__}: {exc}") from None
+    out: GroundTruth = {}
+    if isinstance(data, dict):
+        for fid, boxes in data.items():
+            out[str(fid)] = (_boxes7(boxes, f"{path}[{fid!r}]"), None)
+        return out
+    if not isinstance(data, list):
+        raise ValueError(f"--gt: {path}: expected an OpenPCDet infos list or a dict frame_id -> boxes, "
+                         f"got {type(data).__name__}")
+    for n, info in enumerate(data):
+        if not isinstance(info, dict):
+            raise ValueError(f"--gt: {path}[{n}]: expected an info dict, got {type(info).__name__}")
+        if "annos" in info and "point_cloud" in info:
+            fid = str(info["point_cloud"]["lidar_idx"])
+            boxes = _boxes7(info["annos"].get("gt_boxes_lidar", np.zeros((0, 7))), f"{path}[{n}]")
+            names = np.asarray(info["annos"].get("name", []))[: boxes.shape[0]]
+        elif "gt_boxes" in info:
+            fid = str(info.get("frame_id", info.get("token", n)))
+            boxes = _boxes7(info["gt_boxes"], f"{path}[{n}]")
+            names = np.asarray(info.get("gt_names", []))[: boxes.shape[0]]
+        else:
+            raise ValueError(f"--gt: {path}[{n}]: an info needs 'annos'+'point_cloud' (KITTI) or 'gt_boxes' "
+                             f"(nuScenes), got keys {sorted(info)[:8]}")
+        out[fid] = (boxes, names.astype(str) if names.size == boxes.shape[0] else None)
+    return out
+
+
+def _from_kitti(base: Path) -> GroundTruth:
+    from .io import read_kitti_labels
+
+    out: GroundTruth = {}
+    for label in sorted((base / "label_2").glob("*.txt")):
+        calib = base / "calib" / label.name
+        if not calib.is_file():
+            raise ValueError(f"--gt: no calib file {calib} for {label}")
+        lab = read_kitti_labels(label, calib)
+        out[label.stem] = (lab.boxes, np.asarray(lab.names, dtype=str))
+    if not out:
+        raise ValueError(f"--gt: {base / 'label_2'} holds no label files")
+    return out
+
+
+def read_ground_truth(path: Path, classes: Optional[Sequence[str]] = None) -> Dict[str, np.ndarray]:
+    """``frame_id -> (G, 7) float64`` GT boxes (method.md §1) from ``path`` (module docstring),
+    keeping only the class names in ``classes`` when given.
+
+    >>> import tempfile
+    >>> f = Path(tempfile.mkdtemp()) / "gt.pkl"
+    >>> f.write_bytes(pickle.dumps({"000000": np.zeros((2, 9)) + [0, 0, 0, 4, 2, 1.5, 0, 0, 0]})) > 0
+    True
+    >>> read_ground_truth(f)["000000"].shape
+    (2, 7)
+    """
+    path = Path(path)
+    if path.is_dir():
+        base = _kitti_base(path)
+        if base is None:
+            raise ValueError(f"--gt: {path} is not a KITTI-style dataset (no label_2/ and calib/ in it or in "
+                             f"its training/)")
+        gt = _from_kitti(base)
+    elif path.is_file():
+        gt = _from_pickle(path)
+    else:
+        raise ValueError(f"--gt: no such file or directory: {path}")
+    out: Dict[str, np.ndarray] = {}
+    for fid, (boxes, names) in gt.items():
+        if classes:
+            if names is None:
+                raise ValueError(f"--gt-classes: {path} has no class names to filter by")
+            boxes = boxes[np.isin(names, list(classes))]
+        out[fid] = boxes
+    return out
