@@ -177,11 +177,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/repair_quality.json"))
     ap.add_argument("--frame", choices=("box_center", "ray"), default=None,
                     help="descriptor frame (default: MemoryConfig()'s)")
+    ap.add_argument("--delta-1", type=float, default=None, help="gate threshold (default: MemoryConfig()'s)")
+    ap.add_argument("--delta-n", type=float, default=None, help="voter threshold (default: MemoryConfig()'s)")
     ap.add_argument("--heading", choices=("aligned", "pseudo"), default="aligned",
                     help="replacement heading (SimulationConfig.heading)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     mcfg = MemoryConfig()
+    if a.delta_1 is not None or a.delta_n is not None:
+        mcfg = dataclasses.replace(mcfg, delta_1=a.delta_1 if a.delta_1 is not None else mcfg.delta_1,
+                                   delta_n=a.delta_n if a.delta_n is not None else mcfg.delta_n)
     if a.frame is not None:
         mcfg = dataclasses.replace(mcfg, descriptor=dataclasses.replace(mcfg.descriptor, frame=a.frame))
     results = []

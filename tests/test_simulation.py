@@ -195,8 +195,10 @@ def test_heading_pseudo_keeps_the_pseudo_axis():
     box_t = np.array([0.0, 12.0, -0.9, 4.2, 1.8, 1.5, -1.1])
     cfg = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, heading="pseudo")
     out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=cfg)
-    # the replacement heading is the pseudo box's, possibly flipped by pi
-    assert abs(float(wrap_angle(2 * (out.box[6] - box_t[6])))) < 1e-9
+    # the replacement heading is the pseudo box's; the points may be turned by the flipped angle
+    assert out.box[6] == pytest.approx(float(wrap_angle(box_t[6])))
+    assert abs(float(wrap_angle(2 * (src.box[6] + out.d_yaw - box_t[6])))) < 1e-9
+    assert points_in_boxes_mask(out.points, out.box[None])[0].all()
     aligned = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=WIDE)
     # of the two flips, the one closer to the ray-aligned rotation is chosen
     assert abs(float(wrap_angle(out.d_yaw - aligned.d_yaw))) <= np.pi / 2 + 1e-9

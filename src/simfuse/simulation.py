@@ -77,9 +77,10 @@ class SimulationConfig:
     heading: str = "aligned"
     """Where the replacement heading comes from. ``"aligned"`` (method.md §3 steps 2, 5, 6, the
     paper): the source heading rotated by the ray azimuth difference, ``yaw_s + d_yaw``.
-    ``"pseudo"`` (beyond the paper, off by default): the pseudo box's own heading — the source is
-    rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``, whichever is closer to ``d_yaw`` (so the
-    side the source sensor saw still faces the target sensor as well as it can). Measured in
+    ``"pseudo"`` (beyond the paper, off by default): the replacement box takes the pseudo box's own
+    heading; the source points are rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``,
+    whichever is closer to ``d_yaw`` (so the side the source sensor saw still faces the target
+    sensor as well as it can; the box is the same solid either way). Measured in
     benchmarks/repair_quality.py (docs/decisions.md D10)."""
 
     def __post_init__(self) -> None:
@@ -222,7 +223,10 @@ def simulate_target(
     aligned = pts_s.copy()
     aligned[:, :3] = ((pts_s[:, :3].astype(np.float64) - c_s) @ rot.T + c).astype(np.float32)
     # Step 6: replacement box.
-    new_box = np.array([x, y, c[2], b_s[3], b_s[4], b_s[5], float(wrap_angle(yaw_s + d_yaw))])
+    # With heading="pseudo" the label keeps the teacher's heading exactly, also when the points were
+    # turned by the flipped angle (a box is the same solid under yaw + pi).
+    yaw_new = float(wrap_angle(b_t[6])) if config.heading == "pseudo" else float(wrap_angle(yaw_s + d_yaw))
+    new_box = np.array([x, y, c[2], b_s[3], b_s[4], b_s[5], yaw_new])
     # Step 7: angular filter around the centre ray seen from the target origin.
     rays = aligned[:, :3].astype(np.float64) - o_t
     c_ray = c - o_t
