@@ -1,0 +1,136 @@
+"""End-to-end repair speed against a 100k-entry memory (issue 4, "Performance").
+
+1. One synthetic 64-beam vehicle-sensor frame with 30 pseudo boxes: median ms per frame and the
+   split between crop, encode, retrieve, simulate and replace.
+2. A refresh: ``repair_frames`` over F frames with 5 pseudo boxes each, frames/s, and the time
+   projected for 7,000 frames (the paper's Pi3DET Vehicle->Drone refresh; goal < 2 min here).
+   Baseline in the same run: the same frames through ``repair_scan`` one at a time (one memory
+   query per frame instead of one per chunk).
+
+The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
+default 5,000), each replicated with a small seeded perturbation of its descriptor (renormalised)
+so that the index holds 100k distinct, realistically structured vectors; the replicas share
+their source points.
+
+    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from simfuse.boxes import points_in_boxes_mask
+from simfuse.descriptor import encode_crops
+from simfuse.io import instances_from_scenes
+from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.refresh import Frame, repair_frames
+from simfuse.repair import apply_edit, repair_scan
+from simfuse.simulation import simulate_target, simulation_preset
+from simfuse.synthetic import emulate_teacher, generate_scenes
+from simfuse.repair import RepairConfig
+
+
+def build_memory(n_entries: int, n_real: int, seed: int) -> ObjectMemory:
+    scenes, inst, s = [], [], 0
+    while len(inst) < n_real:
+        batch = generate_scenes("vehicle", list(range(s, s + 40)), progress=False)
+        inst += list(instances_from_scenes(batch))
+        s += 40
+    inst = inst[:n_real]
+    cfg = MemoryConfig()
+    t = time.perf_counter()
+    real = ObjectMemory.build(inst, config=MemoryConfig(index="exact"), progress=False)
+    t_enc = time.perf_counter() - t
+    z = np.asarray(real.descriptors)
+    rng = np.random.default_rng(seed)
+    reps = int(np.ceil(n_entries / z.shape[0]))
+    zz = np.concatenate([z] + [z + rng.normal(0, 0.003, z.shape).astype(np.float32) for _ in range(reps - 1)])[:n_entries]
+    zz /= np.linalg.norm(zz, axis=1, keepdims=True)
+    insts = [real.instance(j % len(real)) for j in range(n_entries)]
+    t = time.perf_counter()
+    mem = ObjectMemory.from_descriptors(zz.astype(np.float32), insts, config=cfg, progress=False)
+    print(f"memory: {len(mem)} entries ({n_real} real, encoded in {t_enc:.1f} s = {n_real / t_enc:.0f} obj/s; "
+          f"index built in {time.perf_counter() - t:.1f} s)")
+    return mem
+
+
+def one_frame_split(mem: ObjectMemory, repeats: int) -> None:
+    scene = generate_scenes("vehicle", [900_000], progress=False)[0]
+    pl = emulate_teacher(scene, seed=1)
+    boxes = scene.boxes[:30] + np.random.default_rng(0).normal(0, 0.1, (min(30, scene.boxes.shape[0]), 7)) * [1, 1, 0.2, 0, 0, 0, 0.5]
+    scores = np.full(boxes.shape[0], 0.6)
+    labels = np.ones(boxes.shape[0], np.int64)
+    sim_cfg = simulation_preset("vehicle", "drone")
+    t = {k: [] for k in ("crop", "encode", "retrieve", "simulate", "replace", "total")}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        crops = points_in_boxes_mask(scene.points, boxes)
+        t1 = time.perf_counter()
+        enc = encode_crops(scene.points, boxes, origin=scene.origin, config=mem.config.descriptor)
+        t2 = time.perf_counter()
+        q = mem.query_descriptors(enc.descriptors, valid=enc.valid)
+        t3 = time.perf_counter()
+        for r in np.nonzero(np.asarray(q.accepted))[0]:
+            inst = mem.instance(int(q.index[r]))
+            simulate_target(boxes[r], inst, (inst.origin, scene.origin), target_points=scene.points[crops[r]],
+                            config=sim_cfg)
+        t4 = time.perf_counter()
+        out = repair_scan(scene.points, boxes, labels, scores, mem, origin=scene.origin,
+                          config=RepairConfig(simulation=sim_cfg), query=q)
+        apply_edit(scene.points, out.edit)
+        t5 = time.perf_counter()
+        # encode_crops does its own crop: report encode without it
+        for k, v in (("crop", t1 - t0), ("encode", max(0.0, (t2 - t1) - (t1 - t0))), ("retrieve", t3 - t2),
+                     ("simulate", t4 - t3), ("replace", t5 - t4), ("total", (t1 - t0) + (t2 - t1) + (t3 - t2) + (t5 - t4))):
+            t[k].append(v * 1000)
+    print(f"\none frame: {scene.points.shape[0]} points, {boxes.shape[0]} pseudo boxes, "
+          f"{int(np.sum(q.accepted))} accepted (median of {repeats})")
+    tot = np.median(t["total"])
+    for k in ("crop", "encode", "retrieve", "simulate", "replace"):
+        print(f"  {k:<9} {np.median(t[k]):8.2f} ms  ({100 * np.median(t[k]) / tot:4.1f} %)")
+    print(f"  {'total':<9} {tot:8.2f} ms   (replace = repair_scan's simulate + Eq. 6 + edit replay)")
+
+
+def refresh(mem: ObjectMemory, n_frames: int) -> None:
+    scenes = generate_scenes("drone", list(range(700_000, 700_000 + n_frames)), progress=False)
+    frames = []
+    for i, s in enumerate(scenes):
+        pl = emulate_teacher(s, seed=i)
+        k = min(5, pl.boxes.shape[0])
+        frames.append(Frame(s.frame_id, s.points, pl.boxes[:k], pl.labels[:k], pl.scores[:k], s.origin))
+    cfg = RepairConfig(simulation=simulation_preset("vehicle", "drone"))
+    t0 = time.perf_counter()
+    res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
+    t_batch = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for f in frames:
+        repair_scan(f.points, f.boxes, f.labels, f.scores, mem, origin=f.origin, config=cfg)
+    t_loop = time.perf_counter() - t0
+    n_boxes = sum(f.boxes.shape[0] for f in frames)
+    print(f"\nrefresh: {n_frames} drone frames, {n_boxes} pseudo boxes, {res.store.meta['simulated']} simulated")
+    print(f"  repair_frames (one query per 64 frames) {t_batch:7.2f} s  {n_frames / t_batch:7.1f} frames/s  "
+          f"-> 7,000 frames in {7000 / (n_frames / t_batch) / 60:.2f} min")
+    print(f"  repair_scan loop (baseline)             {t_loop:7.2f} s  {n_frames / t_loop:7.1f} frames/s  "
+          f"ratio {t_loop / t_batch:.2f}x")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--entries", type=int, default=100_000)
+    ap.add_argument("--real", type=int, default=5_000)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    mem = build_memory(a.entries, a.real, a.seed)
+    one_frame_split(mem, a.repeats)
+    refresh(mem, a.frames)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
