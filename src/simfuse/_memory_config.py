@@ -1,0 +1,196 @@
+"""Settings and result types of :mod:`simfuse.memory` (private; re-exported there)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+from ._validation import check_int
+from .descriptor import DescriptorConfig
+
+__all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
+           "QUERY_FIELDS", "config_diff"]
+
+_INDEX_KINDS = ("hnsw_pca", "hnsw", "exact")
+#: MemoryConfig fields that only affect queries; a loaded memory may take new values for them.
+QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "num_threads")
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """Settings of an :class:`ObjectMemory`. Frozen; validated on construction."""
+
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    """Crop and descriptor settings, shared by entries and queries (method.md §2.1, §2.2)."""
+    k: int = 5
+    """Neighbours K voting in the gate: paper §IV ("Object Memory retrieves K = 5 neighbors")."""
+    delta_1: float = 0.98
+    """Top-1 acceptance threshold of the gate (method.md §2.4; the paper gives no value). Measured
+    by ``python benchmarks/similarity_study.py`` (docs/decisions.md D10): on the synthetic
+    vehicle -> drone transfer (200 source scenes, 4,766 entries; 80 target scenes, 1,772 teacher
+    pseudo objects) the Youden-optimal cut between real cars and false positives on clutter is
+    0.9825 (J = 0.64), floored to 0.98: it accepts 97 % of well-localised cars (IoU >= 0.5), 69 % of
+    poorly localised ones and 21 % of false positives. vehicle -> quadruped gives the same value
+    (0.9815), and so does the ``frame="ray"`` descriptor (0.9822)."""
+    delta_n: float = 0.95
+    """Minimum similarity of a voting neighbour (method.md §2.4): the 5 % quantile (0.9565) of the
+    K-th leave-one-out neighbour's similarity in the same study, floored to 0.01 — a voter must be
+    as similar as the source's own neighbours usually are."""
+    index: str = "hnsw_pca"
+    """Candidate search: ``"hnsw_pca"`` (HNSW on a ``pca_dim`` projection, then exact re-ranking),
+    ``"hnsw"`` (HNSW on the full descriptors) or ``"exact"`` (brute force). Chosen by
+    benchmarks/bench_retrieval.py: the projection makes the index ~10x smaller and faster to build
+    at the same recall on structured descriptors (docs/decisions.md)."""
+    pca_dim: int = 256
+    """Dimensions of the index projection (``"hnsw_pca"``); benchmarks/bench_retrieval.py."""
+    pca_sample: int = 20000
+    """Entries (seeded sample) the projection is fitted on."""
+    hnsw_m: int = 12
+    """HNSW graph degree M. With ``ef_search``, chosen on 100k structured descriptors
+    (benchmarks/bench_retrieval.py; /tmp sweeps summarised in docs/decisions.md): M = 8/12/16 all
+    reach recall@5 1.0 at ef 192-256; M = 12 at ef = 192 was about 2x faster per query than
+    M = 16 at ef = 256 and builds faster, with the same misses on real descriptors (2 of 934 drone
+    queries differ from exact at rank 5)."""
+    ef_construction: int = 200
+    """HNSW build beam width (hnswlib default)."""
+    ef_search: int = 192
+    """HNSW query beam width; the effective value is ``max(ef_search, K')``. hnswlib does not save
+    it, the manifest does. ef = 128 missed exact top-5 neighbours of outlying queries in
+    tests/test_memory.py's structured set and gave recall@5 0.9998 at 100k; 192 found all there."""
+    num_threads: int = 2
+    """Threads for index build and query (the 2-core machines here). With more than one build
+    thread the graph can depend on scheduling; ``num_threads=1`` builds bit-reproducibly."""
+    seed: int = 0
+    """Seeds the index build (hnswlib ``random_seed``) and the projection's fitting sample."""
+    chunk_size: int = 512
+    """Instances encoded per call during :meth:`ObjectMemory.build`."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.descriptor, DescriptorConfig):
+            raise TypeError(f"config.descriptor: expected a DescriptorConfig, got {type(self.descriptor).__name__}")
+        for name, lo in (("k", 1), ("pca_dim", 1), ("pca_sample", 1), ("hnsw_m", 2), ("ef_construction", 1),
+                         ("ef_search", 1), ("num_threads", 1), ("seed", 0), ("chunk_size", 1)):
+            object.__setattr__(self, name, check_int(getattr(self, name), f"config.{name}", minimum=lo))
+        for name in ("delta_1", "delta_n"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise TypeError(f"config.{name}: expected a number, got {type(v).__name__}")
+            if not np.isfinite(v) or not -1.0 <= float(v) <= 1.0:
+                raise ValueError(f"config.{name}: expected a cosine similarity in [-1, 1], got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if not isinstance(self.index, str) or self.index not in _INDEX_KINDS:
+            raise ValueError(f"config.index: expected one of {_INDEX_KINDS}, got {self.index!r}")
+        if self.index == "hnsw_pca" and self.pca_dim >= self.descriptor.dim:
+            raise ValueError(f"config.pca_dim: expected < descriptor dim {self.descriptor.dim}, got {self.pca_dim}")
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict (the descriptor config nested), inverse of :meth:`from_dict`."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["descriptor"] = self.descriptor.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "MemoryConfig":
+        """Config from :meth:`to_dict` output; unknown fields are an error."""
+        if not isinstance(d, Mapping):
+            raise TypeError(f"d: expected a mapping, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"d: unknown MemoryConfig fields {unknown}; expected a subset of {sorted(names)}")
+        kw = dict(d)
+        if "descriptor" in kw:
+            kw["descriptor"] = DescriptorConfig.from_dict(kw["descriptor"])
+        return cls(**kw)
+
+
+class SourceInstance(NamedTuple):
+    """One labelled source object (method.md §2.3)."""
+
+    points: Any
+    """(P, 3+C) float32 — all points inside the source box, source sensor frame, then C features."""
+    box: Any
+    """(7,) float — the source GT box ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1)."""
+    label: int
+    """Class id >= 1."""
+    origin: Any
+    """(3,) float — source sensor position in the frame of ``points``."""
+    frame_id: str
+    """Source frame (scan) id."""
+    box_index: int
+    """Index of the box in its frame's GT."""
+    context: Any = None
+    """Optional (P', 3+C) float32 — candidate points for the descriptor crop, e.g. the points in the
+    box grown by ``sparse_margin``. Only a sparse crop (method.md §2.1 step 2) looks past the box; with
+    ``None`` it is encoded from ``points`` alone (queries are cropped from the whole scan). Not
+    stored. Always ``None`` on instances returned by :meth:`ObjectMemory.instance`."""
+
+
+class QueryResult(NamedTuple):
+    """Outcome of the §2.4 gate for Q queries."""
+
+    accepted: Any
+    """(Q,) bool — the gate accepted (top-1 similarity >= delta_1 and N_i not empty)."""
+    index: Any
+    """(Q,) int64 — the top-1 entry (goes to Target Simulation) when accepted, else -1."""
+    similarity: Any
+    """(Q,) float32 — a_top1, the best exact cosine (also for rejected queries); -1.0 when the query
+    had no candidate (unencodable crop, empty memory)."""
+    label: Any
+    """(Q,) int64 — the voted class when accepted, else 0."""
+    neighbours: Any
+    """(Q, K) int64 — N_i (top-K re-ranked entries with similarity >= delta_n), best first, padded
+    with -1 (reported for rejected queries too)."""
+
+
+class SearchResult(NamedTuple):
+    """Raw re-ranked neighbours, no gate."""
+
+    index: Any
+    """(Q, k) int64 — entries by decreasing exact cosine, -1 padded."""
+    similarity: Any
+    """(Q, k) float32 — their cosines, -inf where padded."""
+
+
+class SimilarityStudy(NamedTuple):
+    """Leave-one-out similarities of a memory against itself (:meth:`ObjectMemory.similarity_study`)."""
+
+    query_index: np.ndarray
+    """(S,) int64 — the sampled entries used as queries."""
+    similarity: np.ndarray
+    """(S, K) float32 — their top-K exact cosines to other entries (other frames), -inf padded."""
+    neighbours: np.ndarray
+    """(S, K) int64 — those entries."""
+    same_label: np.ndarray
+    """(S, K) bool — neighbour has the query's label."""
+    quantiles: tuple
+    """The quantile levels used in :meth:`as_dict`."""
+
+    def as_dict(self) -> dict:
+        """``{"top1": {q: v}, "topK": {q: v}, "n_queries": S, "k": K}`` (JSON-able)."""
+        top1 = self.similarity[:, 0] if self.similarity.shape[1] else np.zeros(0)
+        topk = self.similarity[:, -1] if self.similarity.shape[1] else np.zeros(0)
+
+        def qs(v):
+            v = v[np.isfinite(v)]
+            return {f"{q:g}": (float(np.quantile(v, q)) if v.size else None) for q in self.quantiles}
+
+        return {"n_queries": int(self.query_index.size), "k": int(self.similarity.shape[1]),
+                "top1": qs(top1), f"top{self.similarity.shape[1]}": qs(topk),
+                "top1_same_label": float(self.same_label[:, 0].mean()) if self.same_label.size else None}
+
+
+def config_diff(a: MemoryConfig, b: MemoryConfig, skip: Sequence[str] = ()) -> list:
+    da, db = a.to_dict(), b.to_dict()
+    out = []
+    for key in da:
+        if key in skip or da[key] == db[key]:
+            continue
+        if key == "descriptor":
+            out += [f"descriptor.{k}: {da[key][k]!r} vs {db[key][k]!r}" for k in da[key] if da[key][k] != db[key][k]]
+        else:
+            out.append(f"{key}: {da[key]!r} vs {db[key]!r}")
+    return out

@@ -1,0 +1,360 @@
+"""On-disk format of :class:`simfuse.ObjectMemory` (private): a directory of ``.npy`` files, an
+optional hnswlib index file and a versioned ``manifest.json``.
+
+Layout (format version 1)::
+
+    manifest.json    format name and version, simfuse version, MemoryConfig (with its
+                     DescriptorConfig), counts, index parameters (ef is not in hnswlib's file),
+                     and per file: byte size, sha256, npy shape and dtype
+    descriptors.npy  (N, D) float32 unit descriptors
+    points.npy       (sum P, 3+C) float32 packed source points, entry j = points[offsets[j]:offsets[j+1]]
+    offsets.npy      (N+1,) int64
+    boxes.npy        (N, 7) float64
+    labels.npy       (N,) int64
+    origins.npy      (N, 3) float64
+    frame_ids.npy    (N,) fixed-width unicode
+    box_index.npy    (N,) int64
+    projection.npy   (D, r) float32, PCA-projected index only
+    index.bin        hnswlib index, unless the memory is exact-only
+
+Every ``.npy`` can be opened with ``np.load(mmap_mode='r')``, so a large memory need not sit in RAM.
+
+Writing is atomic at directory level: everything goes into a hidden sibling directory, each file
+and the directory are fsync'ed, the manifest is written last, then the directory is renamed onto
+the target (an existing memory is swapped out with ``renameat2(RENAME_EXCHANGE)`` where Linux
+offers it, else renamed aside first and restored on failure) and only then deleted. A failure at
+any point before the swap leaves the target untouched and removes the temporary directory.
+
+Reading checks, naming the offending file in every error: the manifest parses and is ours and not
+from a newer format; every listed file exists with the recorded byte size (truncation) and npy
+header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s here, so a 340k-entry
+nuScenes memory of ~5 GB takes ~4 s); the index file is always hashed, because hnswlib does not
+validate what it loads.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import errno
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any, Callable, Dict, Optional, Tuple
+
+import numpy as np
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MANIFEST",
+    "INDEX_FILE",
+    "MemoryFormatError",
+    "write_store",
+    "read_store",
+    "sha256_file",
+    "read_manifest",
+    "save_memory",
+    "load_memory",
+]
+
+FORMAT_NAME = "simfuse.ObjectMemory"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+INDEX_FILE = "index.bin"
+_CHUNK = 8 << 20
+
+
+class MemoryFormatError(ValueError):
+    """A memory directory is missing, corrupt, truncated, foreign, from a newer format, or was built
+    with another configuration. ``path`` is the offending file."""
+
+    def __init__(self, path: Any, message: str) -> None:
+        self.path = os.fspath(path)
+        super().__init__(f"{self.path}: {message}")
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(_CHUNK)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def _is_store(path: Path) -> bool:
+    try:
+        with open(path / MANIFEST, "r", encoding="utf-8") as f:
+            return json.load(f).get("format") == FORMAT_NAME
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths with renameat2(RENAME_EXCHANGE); False when unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), os.fspath(b))
+
+
+def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
+                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
+    """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
+    ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
+    target = Path(os.fspath(path)).absolute()
+    if target.exists():
+        if not target.is_dir():
+            raise FileExistsError(f"{target}: exists and is not a directory")
+        if any(target.iterdir()) and not _is_store(target):
+            raise FileExistsError(f"{target}: exists, is not empty and is not a simfuse ObjectMemory "
+                                  f"directory; refusing to replace it")
+        if not overwrite:
+            raise FileExistsError(f"{target}: exists (pass overwrite=True to replace it)")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:12]}"
+    tmp.mkdir()
+    try:
+        files: Dict[str, Dict[str, Any]] = {}
+        for name, arr in arrays.items():
+            fn = tmp / f"{name}.npy"
+            with open(fn, "wb") as f:
+                np.save(f, arr, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            files[fn.name] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn),
+                              "shape": list(arr.shape), "dtype": np.dtype(arr.dtype).str}
+        if index_writer is not None:
+            fn = tmp / INDEX_FILE
+            index_writer(os.fspath(fn))
+            _fsync_file(fn)
+            files[INDEX_FILE] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn)}
+        full = dict(manifest)
+        full["files"] = files
+        with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
+            json.dump(full, f, indent=1, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(tmp)
+        if not target.exists():
+            os.rename(tmp, target)
+        elif _exchange(tmp, target):
+            pass  # tmp now holds the old memory
+        else:
+            old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:12]}"
+            os.rename(target, old)
+            try:
+                os.rename(tmp, target)
+            except BaseException:
+                os.rename(old, target)
+                raise
+            os.rename(old, tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(target.parent)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def read_manifest(path: Any) -> Tuple[Path, Dict[str, Any]]:
+    root = Path(os.fspath(path))
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: no such memory directory")
+    if not root.is_dir():
+        raise MemoryFormatError(root, "not a directory (an ObjectMemory is saved as a directory)")
+    mf = root / MANIFEST
+    if not mf.is_file():
+        raise MemoryFormatError(mf, "missing: not a simfuse ObjectMemory directory (or an unfinished save)")
+    try:
+        with open(mf, "r", encoding="utf-8") as f:
+            manifest = json.load(f)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise MemoryFormatError(mf, f"corrupt: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise MemoryFormatError(mf, f"foreign: format is {got!r}, expected {FORMAT_NAME!r}")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version < 1:
+        raise MemoryFormatError(mf, f"corrupt: bad format_version {version!r}")
+    if version > FORMAT_VERSION:
+        raise MemoryFormatError(mf, f"format version {version} is newer than this simfuse reads "
+                                    f"(up to {FORMAT_VERSION}); upgrade simfuse")
+    if not isinstance(manifest.get("files"), dict):
+        raise MemoryFormatError(mf, "corrupt: no 'files' table")
+    return root, manifest
+
+
+def _check_file(root: Path, name: str, info: Dict[str, Any], verify: bool) -> Path:
+    fn = root / name
+    if not fn.is_file():
+        raise MemoryFormatError(fn, "missing (listed in manifest.json)")
+    size = fn.stat().st_size
+    if size != info.get("bytes"):
+        what = "truncated" if size < int(info.get("bytes", 0)) else "wrong size"
+        raise MemoryFormatError(fn, f"{what}: {size} bytes, manifest.json says {info.get('bytes')}")
+    if verify and sha256_file(fn) != info.get("sha256"):
+        raise MemoryFormatError(fn, "corrupt: sha256 does not match manifest.json")
+    return fn
+
+
+def read_store(path: Any, names: Tuple[str, ...], optional: Tuple[str, ...] = (), *, mmap: bool = True,
+               verify: bool = True, need_index: bool = False) -> Tuple[Dict[str, Any], Dict[str, np.ndarray], Optional[str]]:
+    """Open a memory directory: ``(manifest, arrays, index_path or None)``; see the module docstring."""
+    root, manifest = read_manifest(path)
+    files = manifest["files"]
+    arrays: Dict[str, np.ndarray] = {}
+    for name in names + optional:
+        key = f"{name}.npy"
+        if key not in files:
+            if name in optional:
+                continue
+            raise MemoryFormatError(root / MANIFEST, f"corrupt: does not list required file {key}")
+        info = files[key]
+        fn = _check_file(root, key, info, verify)
+        try:
+            arr = np.load(fn, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except Exception as exc:
+            raise MemoryFormatError(fn, f"corrupt: not a readable .npy file ({exc})") from None
+        if list(arr.shape) != list(info.get("shape", [])) or np.dtype(arr.dtype).str != info.get("dtype"):
+            raise MemoryFormatError(fn, f"corrupt: holds {arr.dtype.str}{list(arr.shape)}, manifest.json "
+                                        f"says {info.get('dtype')}{info.get('shape')}")
+        if not mmap:
+            arr.setflags(write=False)
+        arrays[name] = arr
+    index_path = None
+    if need_index:
+        if INDEX_FILE not in files:
+            raise MemoryFormatError(root / MANIFEST, f"corrupt: does not list the index file {INDEX_FILE}")
+        index_path = os.fspath(_check_file(root, INDEX_FILE, files[INDEX_FILE], verify=True))
+    return manifest, arrays, index_path
+
+
+# ----------------------------------------------------------------------- ObjectMemory <-> store
+_ARRAYS = ("descriptors", "points", "offsets", "boxes", "labels", "origins", "frame_ids", "box_index")
+
+
+def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
+    """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout)."""
+    from ._version import __version__
+
+    cfg = memory.config
+    arrays = {name: memory._a[name] for name in _ARRAYS}
+    if memory._projection is not None:
+        arrays["projection"] = memory._projection
+    index = memory._index
+    manifest = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "simfuse_version": __version__,
+        "config": cfg.to_dict(),
+        "counts": {"entries": len(memory), "points": int(arrays["points"].shape[0]),
+                   "features": memory.n_features, "dim": memory.dim, "skipped": memory.n_skipped},
+        "build_info": {k: v for k, v in memory.build_info.items() if isinstance(v, (int, float, str))},
+        "index": None if index is None else {"kind": cfg.index, "library": "hnswlib", "space": "ip",
+                                             "dim": index.dim, "ef_search": cfg.ef_search,
+                                             "M": cfg.hnsw_m, "ef_construction": cfg.ef_construction,
+                                             "seed": cfg.seed, "file": INDEX_FILE},
+    }
+    return write_store(path, arrays, manifest, index_writer=None if index is None else index.save,
+                       overwrite=overwrite)
+
+
+def _fail(root: Path, name: str, message: str) -> MemoryFormatError:
+    return MemoryFormatError(root / name, message)
+
+
+def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -> Any:
+    """Open a directory written by :func:`save_memory` as ``cls`` (an ObjectMemory)."""
+    from ._memory_config import QUERY_FIELDS, MemoryConfig, config_diff
+    from ._retrieval import HnswIndex
+
+    root, manifest = read_manifest(path)
+    try:
+        stored = MemoryConfig.from_dict(manifest["config"])
+        counts = manifest["counts"]
+        n, n_points = int(counts["entries"]), int(counts["points"])
+        n_features, dim, skipped = int(counts["features"]), int(counts["dim"]), int(counts["skipped"])
+    except Exception as exc:
+        raise _fail(root, MANIFEST, f"corrupt: bad config or counts ({type(exc).__name__}: {exc})") from None
+    if config is not None:
+        if not isinstance(config, MemoryConfig):
+            raise TypeError(f"config: expected a MemoryConfig, got {type(config).__name__}")
+        diff = config_diff(stored, config, skip=QUERY_FIELDS)
+        if diff:
+            raise _fail(root, MANIFEST, "built with another configuration (stored vs requested: "
+                                        + "; ".join(diff) + ")")
+        stored = dataclasses.replace(stored, **{f: getattr(config, f) for f in QUERY_FIELDS})
+    need_index = stored.index != "exact" and n > 0
+    _, arrays, index_path = read_store(root, _ARRAYS, ("projection",), mmap=mmap, verify=verify,
+                                       need_index=need_index)
+    d = stored.descriptor.dim
+    expect = {"descriptors": (n, d), "points": (n_points, 3 + n_features), "offsets": (n + 1,),
+              "boxes": (n, 7), "labels": (n,), "origins": (n, 3), "frame_ids": (n,), "box_index": (n,)}
+    for name, shape in expect.items():
+        if tuple(arrays[name].shape) != shape:
+            raise _fail(root, f"{name}.npy", f"inconsistent: shape {tuple(arrays[name].shape)}, expected {shape} "
+                                              f"from manifest.json counts")
+    if dim != d:
+        raise _fail(root, MANIFEST, f"inconsistent: counts.dim {dim} but descriptor config gives {d}")
+    off = np.asarray(arrays["offsets"])
+    if off.size and (off[0] != 0 or off[-1] != n_points or np.any(np.diff(off) < 0)):
+        raise _fail(root, "offsets.npy", "inconsistent: offsets must start at 0, never decrease and end at "
+                                         f"the point count {n_points}")
+    projection, index = None, None
+    if need_index:
+        if stored.index == "hnsw_pca":
+            if "projection" not in arrays or tuple(arrays["projection"].shape) != (d, stored.pca_dim):
+                raise _fail(root, "projection.npy", f"missing or wrong shape (expected {(d, stored.pca_dim)})")
+            projection = np.array(arrays["projection"], dtype=np.float32)
+            projection.setflags(write=False)
+        idim = stored.pca_dim if stored.index == "hnsw_pca" else d
+        info = manifest.get("index") or {}
+        if info.get("dim") != idim:
+            raise _fail(root, MANIFEST, f"inconsistent: index dim {info.get('dim')}, expected {idim}")
+        try:
+            index = HnswIndex.load(index_path, dim=idim, n=n)
+        except Exception as exc:
+            raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
+    build_info = dict(manifest.get("build_info") or {})
+    build_info["loaded_from"] = os.fspath(root)
+    return cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
+                           index=index, info=build_info)

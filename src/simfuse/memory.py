@@ -1,0 +1,412 @@
+"""Object Memory: labelled source instances, their descriptors, and gated retrieval
+(method.md §2.3, §2.4; paper §III-B).
+
+- :class:`MemoryConfig` — frozen, validated settings (descriptor, index, ``k``, ``delta_1``, ``delta_n``).
+- :class:`SourceInstance` — one labelled source object: the points inside its box, in its sensor frame.
+- :class:`ObjectMemory` — ``ObjectMemory.build(instances, config)`` encodes and indexes;
+  :meth:`~ObjectMemory.query` / :meth:`~ObjectMemory.query_descriptors` apply the §2.4 gate and
+  return a :class:`QueryResult`; :meth:`~ObjectMemory.search` gives the raw re-ranked neighbours;
+  :meth:`~ObjectMemory.save` / :meth:`~ObjectMemory.load` persist it (memory-mappable directory,
+  :mod:`simfuse._memory_store`).
+
+Retrieval (method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
+of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
+blocked numpy brute force (``"exact"``, and ``exact=True`` on any query), then exact full-dimension
+cosine re-ranking (float32 values, float64 accumulation; ties to the smaller entry index) and the
+gate (:mod:`simfuse._retrieval`). The approximate modes answer exactly like the brute force whenever
+the index's ``K'`` candidates contain the exact top ``K``; benchmarks/bench_retrieval.py measures it.
+
+"No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
+crop with no points (method.md §2.1 step 4), and every query to an empty memory. An empty memory
+is legal (built from no encodable instance; it saves and loads).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Dict, Iterable, Optional, Sequence
+
+import numpy as np
+
+from . import _retrieval as _r
+from ._memory_build import Packer, check_instance, unit_rows
+from ._memory_config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
+                             SourceInstance, config_diff)
+from ._memory_store import MemoryFormatError
+from ._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
+from .descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
+
+__all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
+           "ObjectMemory", "MemoryFormatError"]
+
+_log = logging.getLogger("simfuse.memory")
+
+
+class ObjectMemory:
+    """The Object Memory of method.md §2.3-§2.4. Make one with :meth:`build`, :meth:`from_descriptors`
+    or :meth:`load`; it is immutable afterwards.
+
+    Example:
+        >>> memory = ObjectMemory.build(instances, config=MemoryConfig(), progress=False)  # doctest: +SKIP
+        >>> res = memory.query(scan_points, pseudo_boxes)                                   # doctest: +SKIP
+        >>> src = memory.instance(int(res.index[0])) if res.accepted[0] else None           # doctest: +SKIP
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        raise TypeError("ObjectMemory is made with ObjectMemory.build(...), ObjectMemory.from_descriptors(...) "
+                        "or ObjectMemory.load(...)")
+
+    # ------------------------------------------------------------------------------ construction
+    @classmethod
+    def _from_state(cls, config: MemoryConfig, arrays: Dict[str, np.ndarray], *, n_skipped: int,
+                    n_features: int, projection: Optional[np.ndarray], index: Any, info: dict) -> "ObjectMemory":
+        self = object.__new__(cls)
+        self._config = config
+        for name, arr in arrays.items():
+            if isinstance(arr, np.ndarray) and arr.flags.writeable:
+                arr.setflags(write=False)
+        self._a = arrays
+        self._n_skipped = int(n_skipped)
+        self._n_features = int(n_features)
+        self._projection = projection
+        self._index = index
+        self._info = dict(info)
+        return self
+
+    @classmethod
+    def build(cls, instances: Iterable[Any], config: Optional[MemoryConfig] = None, *,
+              progress: bool = True) -> "ObjectMemory":
+        """Encode ``instances`` (an iterable of :class:`SourceInstance`) and index them.
+
+        Entries whose crop is empty (no points) or that the encoder marks invalid are skipped and
+        counted (:attr:`n_skipped`, :attr:`build_info`); bad input (NaN points, label < 1,
+        non-positive box sizes, differing feature columns) raises ``ValueError`` naming the instance.
+        Encodes ``config.chunk_size`` instances per call with a tqdm bar (``progress=False`` hides it).
+        """
+        config = cls._check_config(config)
+        return cls._assemble(instances, config, None, progress)
+
+    @classmethod
+    def from_descriptors(cls, descriptors: Any, instances: Sequence[Any], config: Optional[MemoryConfig] = None,
+                         *, progress: bool = True) -> "ObjectMemory":
+        """Like :meth:`build` with precomputed descriptors (e.g. encoded on a GPU).
+
+        descriptors: (N, D) float32 — unit rows, row j for ``instances[j]``, computed with
+          ``config.descriptor`` (the caller vouches for that); zero rows mark unencodable entries.
+        """
+        config = cls._check_config(config)
+        dim = config.descriptor.dim
+        if (isinstance(descriptors, np.ndarray) and descriptors.dtype == np.float32 and descriptors.ndim == 2
+                and descriptors.shape[1] == dim):
+            z = descriptors  # no copy of a large input (rows are copied into the memory below)
+            for s in range(0, z.shape[0], 16384):
+                if not np.all(np.isfinite(z[s:s + 16384])):
+                    raise ValueError("descriptors: expected finite values, got NaN/inf entries")
+        else:
+            z = check_array(descriptors, "descriptors", shape=(None, dim), dtype=np.float32)
+        if z.shape[0] != len(instances):
+            raise ValueError(f"descriptors: expected one row per instance ({len(instances)}), got {z.shape[0]}")
+        unit_rows(z, "descriptors", allow_zero=True)
+        return cls._assemble(instances, config, z, progress)
+
+    @staticmethod
+    def _check_config(config: Any) -> MemoryConfig:
+        if config is None:
+            return MemoryConfig()
+        if not isinstance(config, MemoryConfig):
+            raise TypeError(f"config: expected a MemoryConfig, got {type(config).__name__}")
+        return config
+
+    @classmethod
+    def _assemble(cls, instances: Iterable[Any], config: MemoryConfig, given: Optional[np.ndarray],
+                  progress: bool) -> "ObjectMemory":
+        from tqdm.auto import tqdm
+
+        t0 = time.perf_counter()
+        try:
+            total = len(instances)  # type: ignore[arg-type]
+        except TypeError:
+            total = None
+        packer = Packer(config.descriptor.dim, total)
+        n_seen = n_empty = n_unenc = 0
+        chunk: list = []
+        bar = tqdm(total=total, desc="ObjectMemory: encoding", unit="obj", disable=not progress)
+
+        def flush() -> None:
+            nonlocal n_empty, n_unenc
+            if not chunk:
+                return
+            keep = [c for c in chunk if c[1][0].shape[0] > 0]
+            n_empty += len(chunk) - len(keep)
+            if keep:
+                if given is None:
+                    crops = [c[1][6] if c[1][6] is not None else c[1][0] for c in keep]
+                    sizes = np.array([p.shape[0] for p in crops], np.int64)
+                    off = np.zeros(len(crops) + 1, np.int64)
+                    np.cumsum(sizes, out=off[1:])
+                    width = min(p.shape[1] for p in crops)
+                    pts = np.concatenate([p[:, :width] for p in crops], axis=0)
+                    enc = encode_crops_packed(pts, off, np.stack([c[1][1] for c in keep]),
+                                              origin=np.stack([c[1][3] for c in keep]), config=config.descriptor)
+                    z, ok = enc.descriptors, np.asarray(enc.valid, bool)
+                    ok &= unit_rows(z, "descriptors (encoder output)", allow_zero=True)
+                else:
+                    z = given[[c[0] for c in keep]]
+                    ok = np.any(z != 0, axis=1)
+                n_unenc += int(np.count_nonzero(~ok))
+                packer.add(z[ok], [c[1] for c, o in zip(keep, ok) if o])
+            bar.update(len(chunk))
+            chunk.clear()
+
+        try:
+            for i, inst in enumerate(instances):
+                checked = check_instance(inst, i, SourceInstance)
+                packer.check_features(checked[0], f"instances[{i}] (frame {checked[4]!r})")
+                chunk.append((i, checked))
+                n_seen += 1
+                if len(chunk) >= config.chunk_size:
+                    flush()
+            flush()
+        finally:
+            bar.close()
+        arrays = packer.finish()
+        t1 = time.perf_counter()
+        projection, index = cls._build_index(arrays["descriptors"], config, progress)
+        t2 = time.perf_counter()
+        n = arrays["labels"].shape[0]
+        info = {"received": n_seen, "entries": n, "skipped_empty": n_empty, "skipped_unencodable": n_unenc,
+                "encode_seconds": t1 - t0, "index_seconds": t2 - t1}
+        _log.info("ObjectMemory.build: %d entries from %d instances (skipped %d empty, %d unencodable), "
+                  "%.1f s encoding, %.1f s indexing", n, n_seen, n_empty, n_unenc, t1 - t0, t2 - t1)
+        return cls._from_state(config, arrays, n_skipped=n_empty + n_unenc, n_features=packer.n_features or 0,
+                               projection=projection, index=index, info=info)
+
+    @staticmethod
+    def _build_index(z: np.ndarray, config: MemoryConfig, progress: bool):
+        if config.index == "exact" or z.shape[0] == 0:
+            return None, None
+        from tqdm.auto import tqdm
+
+        projection = None
+        vectors = z
+        if config.index == "hnsw_pca":
+            projection = _r.fit_projection(z, config.pca_dim, sample=config.pca_sample, seed=config.seed)
+            projection.setflags(write=False)
+            vectors = _r.project(z, projection)
+        with tqdm(total=z.shape[0], desc="ObjectMemory: indexing", unit="obj", disable=not progress) as bar:
+            index = _r.HnswIndex.build(vectors, m=config.hnsw_m, ef_construction=config.ef_construction,
+                                       seed=config.seed, num_threads=config.num_threads, progress=bar)
+        return projection, index
+
+    # -------------------------------------------------------------------------------- accessors
+    def __len__(self) -> int:
+        return int(self._a["labels"].shape[0])
+
+    def __repr__(self) -> str:
+        return (f"ObjectMemory({len(self)} entries, D={self.dim}, C={self._n_features} features, "
+                f"index={self._config.index!r}, k={self._config.k}, delta_1={self._config.delta_1}, "
+                f"delta_n={self._config.delta_n})")
+
+    config = property(lambda self: self._config, doc="The :class:`MemoryConfig`.")
+    n_skipped = property(lambda self: self._n_skipped, doc="Instances skipped at build (empty or unencodable).")
+    n_features = property(lambda self: self._n_features, doc="Feature columns C of the stored points.")
+    dim = property(lambda self: self._config.descriptor.dim, doc="Descriptor length D.")
+    build_info = property(lambda self: dict(self._info), doc="Counts and timings of the build.")
+    descriptors = property(lambda self: self._a["descriptors"], doc="(N, D) float32 unit descriptors (read-only).")
+    boxes = property(lambda self: self._a["boxes"], doc="(N, 7) float64 source boxes (read-only).")
+    labels = property(lambda self: self._a["labels"], doc="(N,) int64 class ids (read-only).")
+    origins = property(lambda self: self._a["origins"], doc="(N, 3) float64 source origins (read-only).")
+    frame_ids = property(lambda self: self._a["frame_ids"], doc="(N,) unicode source frame ids (read-only).")
+    box_index = property(lambda self: self._a["box_index"], doc="(N,) int64 box index in the frame (read-only).")
+
+    @property
+    def points_per_entry(self) -> np.ndarray:
+        """(N,) int64 — stored points per entry."""
+        return np.diff(np.asarray(self._a["offsets"]))
+
+    def instance(self, j: int) -> SourceInstance:
+        """Entry ``j`` as a :class:`SourceInstance` (points: a read-only view, all feature columns)."""
+        j = check_int(j, "j")
+        if not 0 <= j < len(self):
+            raise IndexError(f"j: entry index out of range [0, {len(self)}), got {j}")
+        off = self._a["offsets"]
+        return SourceInstance(points=self._a["points"][int(off[j]):int(off[j + 1])],
+                              box=np.array(self._a["boxes"][j]), label=int(self._a["labels"][j]),
+                              origin=np.array(self._a["origins"][j]), frame_id=str(self._a["frame_ids"][j]),
+                              box_index=int(self._a["box_index"][j]))
+
+    def with_config(self, **changes: Any) -> "ObjectMemory":
+        """The same memory (arrays shared) with new query-time settings (``k``, ``delta_1``,
+        ``delta_n``, ``ef_search``, ``num_threads``), e.g. for a threshold sweep."""
+        bad = sorted(set(changes) - set(QUERY_FIELDS))
+        if bad:
+            raise ValueError(f"with_config: only query-time fields {QUERY_FIELDS} can change, got {bad}")
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new._config = dataclasses.replace(self._config, **changes)
+        return new
+
+    # ---------------------------------------------------------------------------------- queries
+    def _check_queries(self, z: Any, valid: Any, descriptor_config: Any):
+        if descriptor_config is not None:
+            if not isinstance(descriptor_config, DescriptorConfig):
+                raise TypeError(f"descriptor_config: expected a DescriptorConfig, got {type(descriptor_config).__name__}")
+            if descriptor_config != self._config.descriptor:
+                diff = config_diff(dataclasses.replace(self._config, descriptor=descriptor_config), self._config)
+                raise ValueError(f"descriptor_config: the queries were encoded with another descriptor config than "
+                                 f"the memory's ({'; '.join(diff)}); their similarities would be meaningless")
+        if isinstance(z, EncodedCrops):
+            z, valid = z.descriptors, z.valid if valid is None else valid
+        arr, restore = to_numpy(z, "z")
+        if np.ndim(arr) == 2 and arr.shape[1] != self.dim:
+            raise ValueError(f"z: expected shape (Q, {self.dim}) (the memory's descriptor dim), got {tuple(arr.shape)}")
+        q = check_array(arr, "z", shape=(None, self.dim), dtype=np.float32)
+        ok = unit_rows(q, "z", allow_zero=True)
+        if valid is not None:
+            v, _ = to_numpy(valid, "valid")
+            v = check_array(v, "valid", shape=(q.shape[0],), dtype=bool, kind="int")
+            ok &= v
+        return q, ok, restore
+
+    def _candidates(self, q: np.ndarray, kc: int, exact: bool) -> np.ndarray:
+        n = len(self)
+        kc = min(kc, n)
+        if kc == 0 or q.shape[0] == 0:
+            return np.full((q.shape[0], kc), -1, np.int64)
+        if exact or self._index is None:
+            return _r.exact_candidates(self._a["descriptors"], q, kc)
+        x = _r.project(q, self._projection)
+        try:
+            return self._index.knn(x, kc, ef=max(self._config.ef_search, kc), num_threads=self._config.num_threads)
+        except RuntimeError as exc:  # hnswlib could not return kc results: answer exactly instead
+            import warnings
+
+            warnings.warn(f"ObjectMemory: HNSW search failed ({exc}); falling back to exact search", RuntimeWarning)
+            return _r.exact_candidates(self._a["descriptors"], q, kc)
+
+    def _ranked(self, q: np.ndarray, ok: np.ndarray, k: int, exact: bool):
+        width = min(_r.candidate_count(k), len(self))
+        idx = np.full((q.shape[0], width), -1, np.int64)
+        sim = np.full((q.shape[0], width), -np.inf)
+        rows = np.nonzero(ok)[0]
+        if rows.size and width:
+            cand = self._candidates(q[rows], width, exact)
+            idx[rows], sim[rows] = _r.rerank(self._a["descriptors"], q[rows], cand)
+        return idx, sim
+
+    def search(self, z: Any, k: Optional[int] = None, *, exact: bool = False, valid: Any = None,
+               descriptor_config: Optional[DescriptorConfig] = None) -> SearchResult:
+        """The top ``k`` (default ``config.k``) re-ranked entries per query, no gate: the input of
+        a similarity study (e.g. true vs false pseudo boxes). Arguments as :meth:`query_descriptors`."""
+        k = self._config.k if k is None else check_int(k, "k", minimum=1)
+        q, ok, restore = self._check_queries(z, valid, descriptor_config)
+        idx, sim = self._ranked(q, ok, k, exact)
+        out_i = np.full((q.shape[0], k), -1, np.int64)
+        out_s = np.full((q.shape[0], k), -np.inf, np.float32)
+        w = min(k, idx.shape[1])
+        out_i[:, :w], out_s[:, :w] = idx[:, :w], sim[:, :w]
+        return SearchResult(restore(out_i), restore(out_s))
+
+    def query_descriptors(self, z: Any, *, exact: bool = False, valid: Any = None,
+                          descriptor_config: Optional[DescriptorConfig] = None) -> QueryResult:
+        """The §2.4 gate for precomputed query descriptors.
+
+        z: (Q, D) float32 unit rows (zero rows = unencodable crop -> no match), or an
+          :class:`~simfuse.descriptor.EncodedCrops` (its ``valid`` is used).
+        exact: brute-force candidates instead of the index (the reference answer).
+        valid: optional (Q,) bool; False rows are "no match".
+        descriptor_config: the config the queries were encoded with; must equal the memory's.
+        numpy in -> numpy out; torch in -> torch out on the same device.
+        """
+        q, ok, restore = self._check_queries(z, valid, descriptor_config)
+        return self._gate(q, ok, exact, restore)
+
+    def _gate(self, q: np.ndarray, ok: np.ndarray, exact: bool, restore: Any) -> QueryResult:
+        c = self._config
+        idx, sim = self._ranked(q, ok, c.k, exact)
+        g = _r.gate(idx, sim, np.asarray(self._a["labels"]), c.k, c.delta_1, c.delta_n)
+        return QueryResult(*(restore(a) for a in g))
+
+    def query(self, points: Any, boxes: Any, *, origin: Any = None, exact: bool = False) -> QueryResult:
+        """Crop, encode (``config.descriptor``, method.md §2.1-§2.2) and gate (§2.4) Q boxes of one scan.
+
+        points: (N, 3+C) float32 — the target scan, xyz in metres in its sensor frame, then C features.
+        boxes: (Q, 7) float — pseudo boxes ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1).
+        origin: (3,) float — the scan's sensor position (default zeros; used by ``frame="ray"``).
+        A box whose crop has no points is "no match". numpy in -> numpy out, torch in -> torch out.
+        """
+        arr, restore = to_numpy(points, "points")
+        pts = check_points(arr, "points")
+        bx = check_boxes(boxes, "boxes")
+        org = None if origin is None else check_vector(origin, "origin", 3)
+        enc = encode_crops(pts, bx, origin=org, config=self._config.descriptor)
+        return self._gate(np.asarray(enc.descriptors), np.asarray(enc.valid, bool), exact, restore)
+
+    def apply_gate(self, search: SearchResult, *, delta_1: Optional[float] = None,
+                   delta_n: Optional[float] = None) -> QueryResult:
+        """The gate on a :meth:`search` result with ``k >= config.k``, optionally with other
+        thresholds (a sweep without searching again). Equals :meth:`query_descriptors` for the same
+        thresholds."""
+        c = dataclasses.replace(self._config,
+                                delta_1=self._config.delta_1 if delta_1 is None else delta_1,
+                                delta_n=self._config.delta_n if delta_n is None else delta_n)
+        idx = np.asarray(search.index)
+        sim = np.asarray(search.similarity, np.float64)
+        if idx.ndim != 2 or idx.shape[1] < c.k or sim.shape != idx.shape:
+            raise ValueError(f"search: expected a SearchResult with k >= {c.k} columns, got {idx.shape}")
+        return QueryResult(*_r.gate(idx, sim, np.asarray(self._a["labels"]), c.k, c.delta_1, c.delta_n))
+
+    def similarity_study(self, n_queries: int = 2000, *, seed: int = 0, exclude_same_frame: bool = True,
+                         quantiles: Sequence[float] = (0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99)
+                         ) -> SimilarityStudy:
+        """Leave-one-out similarities of the memory against itself: ``n_queries`` seeded entries,
+        each against all entries except itself and (``exclude_same_frame``) entries of its own
+        frame, exact brute force (``O(n_queries N D)``), top ``config.k``. Calibration input for
+        ``delta_1`` / ``delta_n`` (method.md §2.4)."""
+        n = len(self)
+        s = min(check_int(n_queries, "n_queries", minimum=1), n)
+        rng = make_rng(seed)
+        rows = np.sort(rng.choice(n, size=s, replace=False)) if s else np.zeros(0, np.int64)
+        if exclude_same_frame:
+            _, groups = np.unique(np.asarray(self._a["frame_ids"]), return_inverse=True)
+        else:
+            groups = np.arange(n)
+        z = self._a["descriptors"]
+        q = np.asarray(z[rows], np.float32)
+        k = self._config.k
+        cand = _r.exact_candidates(z, q, _r.candidate_count(k), exclude=(groups[rows], groups))
+        idx, sim = _r.rerank(z, q, cand)
+        out_i = np.full((s, k), -1, np.int64)
+        out_s = np.full((s, k), -np.inf, np.float32)
+        w = min(k, idx.shape[1])
+        out_i[:, :w], out_s[:, :w] = idx[:, :w], sim[:, :w]
+        labels = np.asarray(self._a["labels"])
+        same = (out_i >= 0) & (labels[np.maximum(out_i, 0)] == labels[rows][:, None])
+        return SimilarityStudy(rows.astype(np.int64), out_s, out_i, same, tuple(float(x) for x in quantiles))
+
+    # ---------------------------------------------------------------------------------- storage
+    def save(self, path: Any, *, overwrite: bool = True) -> None:
+        """Write the memory to directory ``path`` atomically (:mod:`simfuse._memory_store`)."""
+        from ._memory_store import save_memory
+
+        save_memory(self, path, overwrite=overwrite)
+
+    @classmethod
+    def load(cls, path: Any, *, mmap: bool = True, verify: bool = True,
+             config: Optional[MemoryConfig] = None) -> "ObjectMemory":
+        """Open a memory directory written by :meth:`save`.
+
+        mmap: memory-map the ``.npy`` files (read-only) instead of reading them into RAM.
+        verify: check every file's sha256 (sizes and npy headers are always checked, the index
+          file always hashed).
+        config: when given, must match the stored build-time settings (else
+          :class:`MemoryFormatError` naming manifest.json); its query-time fields (``k``,
+          ``delta_1``, ``delta_n``, ``ef_search``, ``num_threads``) replace the stored ones.
+        Raises :class:`MemoryFormatError` (a ``ValueError``) naming the offending file for a
+        missing, corrupt, truncated, foreign or newer-format directory.
+        """
+        from ._memory_store import load_memory
+
+        return load_memory(cls, path, mmap=mmap, verify=verify, config=config)
