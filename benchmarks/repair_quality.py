@@ -40,8 +40,8 @@ from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.metrics import RepairAccumulator, match_to_gt
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import SimulationConfig
-from simfuse.synthetic import Scene, emulate_teacher, generate_scenes
-from simfuse.view_filters import Visibility
+from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
+from simfuse.view_filters import BeamPattern, Visibility
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0
@@ -152,16 +152,22 @@ def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick:
     res = evaluate(frames, memory, base, sims)
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
     best = min(scored, key=lambda k: scored[k]["fidelity_chamfer_median_m"]) if scored else "default"
-    extra = {}
+    extra, extra_bp = {}, {}
     if best in res:
         # the beyond-the-paper visibility filter, measured on top of the winner
         vis = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
         extra = evaluate(frames, memory, vis, {f"{best}+visibility": sims[best]})
+        # the beyond-the-paper beam-pattern filter, with the target sensor's nominal (level) beams
+        sensor = sensor_preset("kitti_hdl64" if target == "kitti_real" else target)
+        bp = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale,
+                          beam_pattern=BeamPattern(elevations=tuple(np.asarray(sensor.beam_elevations))))
+        extra_bp = evaluate(frames, memory, bp, {f"{best}+beam_pattern": sims[best]})
     return {"pair": f"{source}->{target}", "memory_entries": len(memory), "frame": memory.config.descriptor.frame,
             "heading": heading,
             "delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n, "frames": len(frames),
             "best": best, "best_result": res[best], "default_result": res["default"],
             "visibility_result": next(iter(extra.values()), None),
+            "beam_pattern_result": next(iter(extra_bp.values()), None) if extra else None,
             "grid": {k: v["fidelity_chamfer_median_m"] for k, v in res.items()},
             "seconds": round(time.perf_counter() - t0, 1)}
 
@@ -203,6 +209,8 @@ def main(argv=None) -> int:
               f"{d['fidelity_chamfer_median_m']} m)")
         if r["visibility_result"]:
             print(f"  + visibility filter: chamfer {r['visibility_result']['fidelity_chamfer_median_m']} m")
+        if r["beam_pattern_result"]:
+            print(f"  + beam-pattern filter: chamfer {r['beam_pattern_result']['fidelity_chamfer_median_m']} m")
         print(json.dumps(b["report"], indent=1)[:3000])
     a.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = a.out.with_suffix(".tmp")

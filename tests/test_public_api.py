@@ -15,7 +15,7 @@ TOP_LEVEL = {
     "points_in_boxes", "points_in_boxes_mask", "iou_bev", "iou_3d", "farthest_point_sampling", "fixed_size_indices",
     "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
     "QueryResult", "MemoryFormatError",
-    "SimulationConfig", "SimulatedObject", "simulate_target", "RepairConfig", "RepairedScan", "ScanEdit",
+    "SimulationConfig", "SimulatedObject", "simulate_target", "simulation_preset", "RepairConfig", "RepairedScan", "ScanEdit",
     "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
     "repair_frames_distributed", "EditStore",
     "EditStoreError", "memory_fingerprint", "CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",

@@ -24,7 +24,7 @@ from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, 
 from .refresh import Frame, FramesRepair, RepairedLabels, repair_frames
 from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
 from .sampling import farthest_point_sampling, fixed_size_indices
-from .simulation import SimulatedObject, SimulationConfig, simulate_target
+from .simulation import SimulatedObject, SimulationConfig, simulate_target, simulation_preset
 
 __all__ = [
     "__version__",
@@ -55,6 +55,7 @@ __all__ = [
     "SimulationConfig",
     "SimulatedObject",
     "simulate_target",
+    "simulation_preset",
     "RepairConfig",
     "RepairedScan",
     "ScanEdit",
