@@ -204,3 +204,15 @@ def test_heading_pseudo_keeps_the_pseudo_axis():
     assert abs(float(wrap_angle(out.d_yaw - aligned.d_yaw))) <= np.pi / 2 + 1e-9
     with pytest.raises(ValueError, match="config.heading"):
         SimulationConfig(heading="gt")
+
+
+def test_presets_are_valid_and_fall_back():
+    from simfuse.simulation import SIMULATION_PRESETS, simulation_preset
+
+    assert ("vehicle", "drone") in SIMULATION_PRESETS
+    for cfg in SIMULATION_PRESETS.values():
+        assert isinstance(cfg, SimulationConfig)
+    assert simulation_preset("vehicle", "drone") is SIMULATION_PRESETS[("vehicle", "drone")]
+    assert simulation_preset("drone", "vehicle") == SimulationConfig()
+    with pytest.raises(TypeError):
+        simulation_preset(1, "drone")

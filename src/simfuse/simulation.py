@@ -98,9 +98,19 @@ class SimulationConfig:
             raise ValueError(f"config.heading: expected 'aligned' or 'pseudo', got {self.heading!r}")
 
 
-#: Measured presets per (source platform, target platform), chosen by
-#: ``benchmarks/repair_quality.py`` (docs/presets.md). Pairs not listed use ``SimulationConfig()``.
-SIMULATION_PRESETS: Mapping[Tuple[str, str], SimulationConfig] = MappingProxyType({})
+_D = float(np.pi / 180.0)
+#: Measured presets per (source platform, target platform): the lowest median Chamfer distance
+#: between inserted points and the target sensor's real view of the car, over a 4 x 4 x 2 x 3 grid
+#: of ``tau_az, tau_el, n_min, phi_max`` (``python benchmarks/repair_quality.py``; docs/decisions.md
+#: D11). ``heading="pseudo"`` in all of them: the paper's heading rule lost 30 deg of heading on
+#: every synthetic pair (D10). Pairs not listed use ``SimulationConfig()``.
+SIMULATION_PRESETS: Mapping[Tuple[str, str], SimulationConfig] = MappingProxyType({
+    ("vehicle", "drone"): SimulationConfig(tau_az=20 * _D, tau_el=12 * _D, n_min=8, phi_max=0.0, heading="pseudo"),
+    ("vehicle", "quadruped"): SimulationConfig(tau_az=15 * _D, tau_el=15 * _D, n_min=8, phi_max=0.0,
+                                               heading="pseudo"),
+    ("nuscenes_hdl32", "kitti_hdl64"): SimulationConfig(tau_az=10 * _D, tau_el=12 * _D, n_min=32, phi_max=0.0,
+                                                        heading="pseudo"),
+})
 
 
 def simulation_preset(source: str, target: str) -> SimulationConfig:
