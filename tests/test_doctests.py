@@ -20,7 +20,21 @@ MODULES = sorted(m.name for m in pkgutil.walk_packages(simfuse.__path__, "simfus
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 #: Modules whose every public function / class has a docstring example (enforced below).
-FULLY_DOCUMENTED = ("simfuse.cli", "simfuse.demo", "simfuse._demo_plots", "simfuse._cli_io")
+FULLY_DOCUMENTED = (
+    "simfuse.cli", "simfuse.demo", "simfuse._demo_plots", "simfuse._cli_io",
+    "simfuse.boxes", "simfuse._iou", "simfuse.sampling", "simfuse.descriptor",
+    "simfuse.memory", "simfuse._memory_config", "simfuse.simulation", "simfuse.repair",
+    "simfuse.refresh", "simfuse.edit_store", "simfuse.view_filters", "simfuse.cmlr",
+    "simfuse.metrics", "simfuse._ap", "simfuse._consistency", "simfuse._recall", "simfuse._reliability",
+    "simfuse.distributed",
+    "simfuse.synthetic", "simfuse.synthetic.world", "simfuse.synthetic.sensors", "simfuse.synthetic.scene",
+    "simfuse.synthetic.teacher", "simfuse.synthetic.raycast",
+    "simfuse.io", "simfuse.io.kitti", "simfuse.io.openpcdet", "simfuse.io.mmdet3d", "simfuse.io.gt_database",
+    "simfuse.integrations.openpcdet", "simfuse.integrations.openpcdet_records",
+    "simfuse.integrations.openpcdet_labels", "simfuse.integrations.openpcdet_losses",
+    "simfuse.integrations.mmdet3d", "simfuse.integrations.mmdet3d_labels", "simfuse.integrations.mmdet3d_hook",
+    "simfuse.integrations.mmdet3d_transform", "simfuse.integrations.mmdet3d_losses",
+)
 
 
 def test_every_module_is_walked():

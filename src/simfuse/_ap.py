@@ -195,6 +195,16 @@ class APResult(NamedTuple):
 
     ap: {(class, kind, threshold): AP in percent (``nan`` for a class without GT)}
     n_gt: {class: GTs not ignored}; n_pred: {class: predictions}
+
+    >>> import numpy as np
+    >>> gt = np.array([[0, 0, 0, 4, 2, 1.5, 0]], float)
+    >>> r = average_precision([(gt, np.array([0.9]), np.array([1]))], [(gt, np.array([1]))], kinds=("bev",))
+    >>> r.get(1, "bev", 0.5), r.n_gt, r.as_dict()["classes"]["1"]["bev@0.7"]
+    (100.0, {1: 1}, 100.0)
+    >>> print(r.table(names={1: "Car"}))
+    class  #GT  AP_BEV@0.7  AP_BEV@0.5
+    Car      1      100.00      100.00
+    <BLANKLINE>
     """
 
     ap: Dict[Tuple[int, str, float], float]
@@ -299,7 +309,16 @@ def average_precision_naive(predictions: Any, ground_truths: Any, *, iou_thresho
                             kinds: Sequence[str] = ("bev", "3d"), classes: Optional[Sequence[int]] = None,
                             recall_positions: int = 40) -> APResult:
     """Plain-Python reference of :func:`average_precision` (loops, exact fractions for recall,
-    the pure-Python IoU references). Slow: for tests."""
+    the pure-Python IoU references). Slow: for tests.
+
+    predictions, ground_truths: as for :func:`average_precision`. Returns :class:`APResult`.
+
+    >>> import numpy as np
+    >>> gt = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0]], float)
+    >>> preds = [(gt[:1], np.array([0.9]), np.array([1]))]
+    >>> average_precision_naive(preds, [(gt, np.array([1, 1]))]).get(1, "3d", 0.7)
+    50.0
+    """
     preds = _check_predictions(predictions)
     gts = _check_ground_truths(ground_truths, len(preds))
     thr, kinds, cls, r = _check_options(iou_thresholds, kinds, classes, recall_positions, gts)

@@ -166,7 +166,20 @@ def box_point_consistency(points: Any, boxes: Any, *, origin: Any = (0.0, 0.0, 0
 
 def box_point_consistency_naive(points: Any, boxes: Any, *, origin: Any = (0.0, 0.0, 0.0), cell: float = 0.2,
                                 band: float = 0.2) -> Any:
-    """Slow cell-centric reference of :func:`box_point_consistency` (same definition)."""
+    """Slow cell-centric reference of :func:`box_point_consistency` (same definition).
+
+    points: (N, 3+C) float — xyz in metres in the sensor frame, then C feature columns (ignored).
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (M,) float64 in [0, 1].
+
+    >>> import numpy as np
+    >>> box = np.array([[10.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]])
+    >>> g = np.arange(-0.9, 0.0, 0.2)  # cell centres of a quarter of the sensor-facing -x face
+    >>> face = np.array([[9.0, y, z] for y in g for z in g], np.float32)
+    >>> naive, fast = box_point_consistency_naive(face, box), box_point_consistency(face, box)
+    >>> naive.round(6).tolist(), fast.round(6).tolist()
+    ([0.25], [0.25])
+    """
     restore, xyz, b, o, cell, band = _inputs(points, boxes, origin, cell, band)
     out = np.zeros(b.shape[0], dtype=np.float64)
     for j in range(b.shape[0]):

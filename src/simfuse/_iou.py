@@ -142,6 +142,12 @@ def iou_bev(a: Any, b: Any) -> Any:
     a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1 (z, dz ignored).
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1] (torch ``a`` -> torch out on ``a``'s device).
+
+    >>> import numpy as np
+    >>> a = np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64)
+    >>> b = np.array([[1, 0, 5, 2, 2, 2, 0], [0, 0, 0, 2, 2, 2, np.pi / 2]])
+    >>> np.round(iou_bev(a, b), 6).tolist()  # z is ignored in BEV
+    [[0.333333, 1.0]]
     """
     restore, aa, bb = _pair_inputs(a, b)
     return restore(_iou_bev_kernel(aa, bb))
@@ -153,6 +159,12 @@ def iou_3d(a: Any, b: Any) -> Any:
     a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1] (torch ``a`` -> torch out on ``a``'s device).
+
+    >>> import numpy as np
+    >>> a = np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64)
+    >>> b = np.array([[1, 0, 0, 2, 2, 2, 0], [0, 0, 5, 2, 2, 2, 0]])
+    >>> np.round(iou_3d(a, b), 6).tolist()
+    [[0.333333, 0.0]]
     """
     restore, aa, bb = _pair_inputs(a, b)
     return restore(_iou_3d_kernel(aa, bb))
@@ -229,10 +241,30 @@ def _iou_naive(a: Any, b: Any, three_d: bool) -> Any:
 
 
 def iou_bev_naive(a: Any, b: Any) -> Any:
-    """Slow pure-Python reference of :func:`iou_bev` (a different intersection algorithm)."""
+    """Slow pure-Python reference of :func:`iou_bev` (a different intersection algorithm).
+
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1 (z, dz ignored).
+    b: (K, 7) float — boxes, same convention.
+    Returns (M, K) float64 in [0, 1].
+
+    >>> import numpy as np
+    >>> a = np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64)
+    >>> round(float(iou_bev_naive(a, a + [[1, 0, 0, 0, 0, 0, 0]])[0, 0]), 6)
+    0.333333
+    """
     return _iou_naive(a, b, False)
 
 
 def iou_3d_naive(a: Any, b: Any) -> Any:
-    """Slow pure-Python reference of :func:`iou_3d` (a different intersection algorithm)."""
+    """Slow pure-Python reference of :func:`iou_3d` (a different intersection algorithm).
+
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    b: (K, 7) float — boxes, same convention.
+    Returns (M, K) float64 in [0, 1].
+
+    >>> import numpy as np
+    >>> a = np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64)
+    >>> round(float(iou_3d_naive(a, a + [[0, 0, 1, 0, 0, 0, 0]])[0, 0]), 6)
+    0.333333
+    """
     return _iou_naive(a, b, True)

@@ -21,7 +21,14 @@ QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "num_threads")
 
 @dataclass(frozen=True)
 class MemoryConfig:
-    """Settings of an :class:`ObjectMemory`. Frozen; validated on construction."""
+    """Settings of an :class:`ObjectMemory`. Frozen; validated on construction.
+
+    >>> cfg = MemoryConfig(k=3, index="exact")
+    >>> cfg.k, cfg.delta_1, cfg.descriptor.dim
+    (3, 0.98, 2304)
+    >>> MemoryConfig.from_dict(cfg.to_dict()) == cfg
+    True
+    """
 
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     """Crop and descriptor settings, shared by entries and queries (method.md §2.1, §2.2)."""
@@ -108,7 +115,14 @@ class MemoryConfig:
 
 
 class SourceInstance(NamedTuple):
-    """One labelled source object (method.md §2.3)."""
+    """One labelled source object (method.md §2.3).
+
+    >>> import numpy as np
+    >>> inst = SourceInstance(np.zeros((5, 4), np.float32), np.array([10.0, 0, 0, 4, 2, 1.5, 0]), 1,
+    ...                       np.zeros(3), "000001", 0)
+    >>> inst.points.shape, inst.label, inst.context is None
+    ((5, 4), 1, True)
+    """
 
     points: Any
     """(P, 3+C) float32 — all points inside the source box, source sensor frame, then C features."""
@@ -130,7 +144,14 @@ class SourceInstance(NamedTuple):
 
 
 class QueryResult(NamedTuple):
-    """Outcome of the §2.4 gate for Q queries."""
+    """Outcome of the §2.4 gate for Q queries.
+
+    >>> import numpy as np
+    >>> r = QueryResult(np.array([True]), np.array([7]), np.float32([0.99]), np.array([1]),
+    ...                 np.array([[7, 3, -1]]))
+    >>> r.accepted.tolist(), r.index.tolist(), r.neighbours.shape
+    ([True], [7], (1, 3))
+    """
 
     accepted: Any
     """(Q,) bool — the gate accepted (top-1 similarity >= delta_1 and N_i not empty)."""
@@ -147,7 +168,13 @@ class QueryResult(NamedTuple):
 
 
 class SearchResult(NamedTuple):
-    """Raw re-ranked neighbours, no gate."""
+    """Raw re-ranked neighbours, no gate.
+
+    >>> import numpy as np
+    >>> r = SearchResult(np.array([[4, -1]]), np.float32([[0.97, -np.inf]]))
+    >>> r.index.tolist(), bool(np.isinf(r.similarity[0, 1]))
+    ([[4, -1]], True)
+    """
 
     index: Any
     """(Q, k) int64 — entries by decreasing exact cosine, -1 padded."""
@@ -156,7 +183,15 @@ class SearchResult(NamedTuple):
 
 
 class SimilarityStudy(NamedTuple):
-    """Leave-one-out similarities of a memory against itself (:meth:`ObjectMemory.similarity_study`)."""
+    """Leave-one-out similarities of a memory against itself (:meth:`ObjectMemory.similarity_study`).
+
+    >>> import numpy as np
+    >>> s = SimilarityStudy(np.array([0, 1]), np.float32([[0.99, 0.9], [0.97, 0.95]]),
+    ...                     np.array([[1, 2], [0, 2]]), np.array([[True, False], [True, True]]), (0.5,))
+    >>> d = s.as_dict()
+    >>> d["n_queries"], d["k"], round(d["top1"]["0.5"], 3), d["top1_same_label"]
+    (2, 2, 0.98, 1.0)
+    """
 
     query_index: np.ndarray
     """(S,) int64 — the sampled entries used as queries."""
@@ -184,6 +219,14 @@ class SimilarityStudy(NamedTuple):
 
 
 def config_diff(a: MemoryConfig, b: MemoryConfig, skip: Sequence[str] = ()) -> list:
+    """``["field: a_value vs b_value", ...]`` for the fields (descriptor fields as
+    ``descriptor.name``) where ``a`` and ``b`` differ, except those in ``skip``.
+
+    >>> config_diff(MemoryConfig(), MemoryConfig(k=3, descriptor=DescriptorConfig(k=16)))
+    ['descriptor.k: 24 vs 16', 'k: 5 vs 3']
+    >>> config_diff(MemoryConfig(), MemoryConfig(k=3), skip=("k",))
+    []
+    """
     da, db = a.to_dict(), b.to_dict()
     out = []
     for key in da:

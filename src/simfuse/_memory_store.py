@@ -70,7 +70,12 @@ _CHUNK = 8 << 20
 
 class MemoryFormatError(ValueError):
     """A memory directory is missing, corrupt, truncated, foreign, from a newer format, or was built
-    with another configuration. ``path`` is the offending file."""
+    with another configuration. ``path`` is the offending file.
+
+    >>> err = MemoryFormatError("mem/manifest.json", "not a simfuse memory")
+    >>> str(err), isinstance(err, ValueError)
+    ('mem/manifest.json: not a simfuse memory', True)
+    """
 
     def __init__(self, path: Any, message: str) -> None:
         self.path = os.fspath(path)

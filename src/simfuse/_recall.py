@@ -25,6 +25,12 @@ class RecallBySupport(NamedTuple):
     n_recalled: (B+1,) int64 — of those, matched by a prediction
     recall: (B+1,) float64 — percent, ``nan`` for an empty bin
     median_distance: (B+1,) float64 — median distance of the GT centres from ``origin``, metres
+
+    >>> import numpy as np
+    >>> r = RecallBySupport(("0-15", "all"), np.array([2, 2]), np.array([1, 1]), np.array([50.0, 50.0]),
+    ...                     np.array([12.0, 12.0]))
+    >>> r.as_dict()["all"]
+    {'n_gt': 2, 'n_recalled': 1, 'recall': 50.0, 'median_distance': 12.0}
     """
 
     labels: Tuple[str, ...]

@@ -28,6 +28,11 @@ class ReliabilityTable(NamedTuple):
     q: (S, B) float64 — ``hits / counts`` (``nan`` for an empty cell)
     q_by_score, counts_by_score: (S,) — row marginals; q_by_points, counts_by_points: (B,)
     q_all: the overall fraction; n_excluded: values outside the bin edges
+
+    >>> t = reliability_table([0.8, 0.2], [0.95, 0.4], [40, 3], score_bins=(0, 0.5, 1),
+    ...                       point_bins=(0, 16, 1000))
+    >>> t.counts.tolist(), t.score_labels, t.point_labels, t.q_by_score.tolist()
+    ([[1, 0], [0, 1]], ('0-0.5', '0.5-1'), ('0-15', '16-1000'), [0.0, 1.0])
     """
 
     score_bins: Tuple[float, ...]
@@ -144,6 +149,15 @@ def plot_reliability(table: ReliabilityTable, path: Any, *, title: str = "Pseudo
     """Write ``table`` as a heat map (cells: Q in percent and n), atomically; returns the Path.
 
     The format follows the suffix of ``path`` (``.png``, ``.svg``, ``.pdf``).
+
+    table: a :class:`ReliabilityTable`; path: the output file (``.png``, ``.svg`` or ``.pdf``).
+
+    >>> import os, tempfile
+    >>> t = reliability_table([0.8, 0.2, 0.6], [0.95, 0.95, 0.1], [40, 40, 3])
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = plot_reliability(t, os.path.join(d, "reliability.svg"))
+    ...     p.name, p.stat().st_size > 1000
+    ('reliability.svg', True)
     """
     from .io._atomic import as_path, atomic_write_bytes
 

@@ -74,6 +74,11 @@ def box_corners(boxes: Any) -> Any:
 
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
     Returns (M, 8, 3) float64 — world xyz of each corner (torch in -> torch out).
+
+    >>> import numpy as np
+    >>> c = box_corners(np.array([[0.0, 0.0, 1.0, 4.0, 2.0, 2.0, 0.0]]))
+    >>> c.shape, c[0, 0].tolist(), c[0, 6].tolist()
+    ((1, 8, 3), [2.0, -1.0, 0.0], [-2.0, 1.0, 2.0])
     """
     _, restore = to_numpy(boxes, "boxes")
     b = check_boxes(boxes, "boxes")
@@ -172,6 +177,12 @@ def points_in_boxes(points: Any, boxes: Any) -> Any:
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
     Returns (N,) int64 — where boxes overlap, the lowest index of the boxes containing the point.
     numpy in -> numpy out; torch ``points`` -> torch out on the same device.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [5, 0, 0], [9, 9, 9]], dtype=np.float32)
+    >>> boxes = np.array([[0, 0, 0, 2, 2, 2, 0], [5, 0, 0, 2, 2, 2, 0.3]], dtype=np.float64)
+    >>> points_in_boxes(pts, boxes).tolist()
+    [0, 1, -1]
     """
     restore, xyz, bx = _in_box_inputs(points, boxes)
     return restore(_points_in_boxes_kernel(*xyz, *bx))
@@ -183,6 +194,11 @@ def points_in_boxes_mask(points: Any, boxes: Any) -> Any:
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored); N may be 0.
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
     Returns (M, N) bool. numpy in -> numpy out; torch ``points`` -> torch out on the same device.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [9, 9, 9]], dtype=np.float32)
+    >>> points_in_boxes_mask(pts, np.array([[0, 0, 0, 2, 2, 2, 0]])).tolist()  # faces are inside
+    [[True, True, False]]
     """
     restore, xyz, bx = _in_box_inputs(points, boxes)
     return restore(_points_in_boxes_mask_kernel(*xyz, *bx))
@@ -190,7 +206,17 @@ def points_in_boxes_mask(points: Any, boxes: Any) -> Any:
 
 def points_in_boxes_mask_naive(points: Any, boxes: Any) -> Any:
     """Plain numpy broadcasting reference of :func:`points_in_boxes_mask` (same float64
-    arithmetic, bit-identical results). Memory ``O(M N)`` float64 temporaries."""
+    arithmetic, bit-identical results). Memory ``O(M N)`` float64 temporaries.
+
+    points: (N, 3+C) float — xyz in metres, then C feature columns (ignored).
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (M, N) bool.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1.5, 0, 0]], dtype=np.float32)
+    >>> points_in_boxes_mask_naive(pts, np.array([[0, 0, 0, 2, 2, 2, 0]])).tolist()
+    [[True, False]]
+    """
     restore, (x, y, z), (cx, cy, cz, cos, sin, hx, hy, hz) = _in_box_inputs(points, boxes)
     ddx = x[None, :] - cx[:, None]
     ddy = y[None, :] - cy[:, None]
@@ -202,7 +228,17 @@ def points_in_boxes_mask_naive(points: Any, boxes: Any) -> Any:
 
 
 def points_in_boxes_naive(points: Any, boxes: Any) -> Any:
-    """Plain numpy broadcasting reference of :func:`points_in_boxes`."""
+    """Plain numpy broadcasting reference of :func:`points_in_boxes`.
+
+    points: (N, 3+C) float — xyz in metres, then C feature columns (ignored).
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    Returns (N,) int64 — lowest index of a containing box, else -1.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1.5, 0, 0]], dtype=np.float32)
+    >>> points_in_boxes_naive(pts, np.array([[0, 0, 0, 2, 2, 2, 0], [0, 0, 0, 4, 4, 4, 0]])).tolist()
+    [0, 1]
+    """
     _, restore = to_numpy(points, "points")
     mask = np.asarray(points_in_boxes_mask_naive(check_points(points, "points", dtype=np.float64), boxes))
     idx = np.full(mask.shape[1], -1, dtype=np.int64)
@@ -222,6 +258,10 @@ def enlarge_boxes(boxes: Any, margin: float) -> Any:
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
     margin: metres, finite, ``>= 0``.
     Returns (M, 7) float64 — same centre and yaw (torch in -> torch out).
+
+    >>> import numpy as np
+    >>> enlarge_boxes(np.array([[1.0, 2.0, 0.5, 4.0, 2.0, 1.5, 0.3]]), 0.25).tolist()
+    [[1.0, 2.0, 0.5, 4.5, 2.5, 2.0, 0.3]]
     """
     _, restore = to_numpy(boxes, "boxes")
     b = check_boxes(boxes, "boxes")
@@ -245,6 +285,12 @@ def points_to_box_frame(points: Any, box: Any) -> Any:
     box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
     Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
     Inverse: :func:`points_from_box_frame`.
+
+    >>> import numpy as np
+    >>> box = np.array([1.0, 0.0, 0.0, 4.0, 2.0, 1.0, np.pi / 2])
+    >>> local = points_to_box_frame(np.array([[1, 2, 0.5, 7]], dtype=np.float32), box)
+    >>> local.dtype, np.round(local, 6).tolist()
+    (dtype('float32'), [[2.0, 0.0, 0.5, 7.0]])
     """
     restore, p, b, out_dtype = _frame_inputs(points, box, "points")
     c, s = np.cos(b[6]), np.sin(b[6])
@@ -263,6 +309,11 @@ def points_from_box_frame(local: Any, box: Any) -> Any:
     local: (N, 3+C) float — box-local xyz in metres, then C feature columns (copied untouched).
     box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
     Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
+
+    >>> import numpy as np
+    >>> box = np.array([1.0, 0.0, 0.0, 4.0, 2.0, 1.0, np.pi / 2])
+    >>> np.round(points_from_box_frame(np.array([[2, 0, 0.5, 7]], dtype=np.float32), box), 6).tolist()
+    [[1.0, 2.0, 0.5, 7.0]]
     """
     restore, p, b, out_dtype = _frame_inputs(local, box, "local")
     c, s = np.cos(b[6]), np.sin(b[6])
@@ -291,6 +342,10 @@ def boxes_to_bottom_center(boxes: Any) -> Any:
 
     boxes: (M, 7) or (M, 9) float — ``[x, y, z, dx, dy, dz, yaw(, vx, vy)]``, z the centre.
     Returns the same shape, float64, with ``z - dz/2``; other columns (velocity too) unchanged.
+
+    >>> import numpy as np
+    >>> boxes_to_bottom_center(np.array([[1.0, 2.0, 1.0, 4.0, 2.0, 1.5, 0.0]])).tolist()
+    [[1.0, 2.0, 0.25, 4.0, 2.0, 1.5, 0.0]]
     """
     restore, b = _mmdet_boxes(boxes)
     b[:, 2] -= 0.5 * b[:, 5]
@@ -302,6 +357,10 @@ def boxes_from_bottom_center(boxes: Any) -> Any:
 
     boxes: (M, 7) or (M, 9) float — ``[x, y, z_bottom, dx, dy, dz, yaw(, vx, vy)]``.
     Returns the same shape, float64, with ``z_bottom + dz/2``; other columns unchanged.
+
+    >>> import numpy as np
+    >>> boxes_from_bottom_center(np.array([[1.0, 2.0, 0.25, 4.0, 2.0, 1.5, 0.0, 0.5, 0.0]])).tolist()
+    [[1.0, 2.0, 1.0, 4.0, 2.0, 1.5, 0.0, 0.5, 0.0]]
     """
     restore, b = _mmdet_boxes(boxes)
     b[:, 2] += 0.5 * b[:, 5]

@@ -51,7 +51,12 @@ def _check_params(gamma: Any, omega_min: Any, beta: Any) -> tuple:
 
 @dataclass(frozen=True)
 class CMLRConfig:
-    """Parameters of :func:`cmlr_weights` (method.md §4). Frozen; validated on construction."""
+    """Parameters of :func:`cmlr_weights` (method.md §4). Frozen; validated on construction.
+
+    >>> cfg = CMLRConfig(beta=1.0)
+    >>> cfg.gamma, cfg.omega_min, cfg.weights([0.05, 0.8]).tolist()
+    (1.0, 0.1, [0.1, 0.8])
+    """
 
     gamma: float = DEFAULT_GAMMA
     """Score exponent, ``> 0``. PROVISIONAL default, see :data:`DEFAULT_GAMMA`."""
@@ -88,6 +93,13 @@ def cmlr_weights(scores: Any, *, simulated: Any = None, gamma: float = DEFAULT_G
     its device, detached (weights are constants of the loss).
     Raises ``ValueError`` for scores outside [0, 1] or NaN, a ``simulated`` of another shape, or
     a parameter out of range.
+
+    >>> import numpy as np
+    >>> cmlr_weights(np.array([0.0, 0.5, 1.0, 0.2]), simulated=np.array([False, False, False, True])).tolist()
+    [0.55, 0.75, 1.0, 1.0]
+    >>> import torch
+    >>> cmlr_weights(torch.tensor([0.5]), beta=1.0, gamma=2.0)
+    tensor([0.2500])
     """
     g, o, b = _check_params(gamma, omega_min, beta)
     if is_torch_tensor(scores):
@@ -147,6 +159,15 @@ def weighted_loss(losses: Any, weights: Any, *, validate: bool = True) -> Any:
     (numpy weights are moved to their device), a numpy float64 scalar otherwise. Units with
     weight 0 contribute exactly 0 even if their loss is inf/NaN, and zero total weight gives 0
     with a zero (not NaN) gradient.
+
+    >>> import numpy as np
+    >>> float(weighted_loss(np.array([1.0, 3.0, np.inf]), np.array([1.0, 0.5, 0.0])))  # (1 + 1.5) / 1.5
+    1.6666666666666667
+    >>> import torch
+    >>> L = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)  # (U, C)
+    >>> loss = weighted_loss(L, torch.tensor([1.0, 1.0]))
+    >>> loss.item(), loss.requires_grad
+    (5.0, True)
     """
     if is_torch_tensor(losses):
         import torch
@@ -189,6 +210,11 @@ def unit_weights(object_weights: Any, assigned_gt: Any, positive: Any) -> Any:
     returns (U,) / (B, U) weights: ``object_weights[assigned_gt]`` where positive, 0 elsewhere
     (negatives and ignored units). Type follows ``object_weights`` (tensor: same device).
     Raises ``ValueError`` for shape mismatches or a positive unit assigned outside ``[0, G)``.
+
+    >>> import numpy as np
+    >>> w = np.array([0.6, 0.9])  # two pseudo objects
+    >>> unit_weights(w, np.array([1, -1, 0, 1]), np.array([True, False, True, False])).tolist()
+    [0.9, 0.0, 0.6, 0.0]
     """
     if is_torch_tensor(object_weights):
         import torch

@@ -40,7 +40,16 @@ _BACKENDS = ("auto", "numba", "torch")
 
 @dataclass(frozen=True)
 class DescriptorConfig:
-    """Descriptor and crop settings (method.md §2.1, §2.2). Frozen; validated on construction."""
+    """Descriptor and crop settings (method.md §2.1, §2.2). Frozen; validated on construction.
+
+    >>> cfg = DescriptorConfig()
+    >>> cfg.n_points, cfg.dim
+    (256, 2304)
+    >>> DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4).dim
+    48
+    >>> DescriptorConfig.from_dict(cfg.to_dict()) == cfg
+    True
+    """
 
     n_points: int = 256
     """Points per object after resampling: method.md §2.1 step 4 (paper: 256)."""
@@ -105,7 +114,13 @@ class DescriptorConfig:
 
 
 class EncodedCrops(NamedTuple):
-    """Result of :func:`encode_crops` / :func:`encode_crops_packed` for M boxes."""
+    """Result of :func:`encode_crops` / :func:`encode_crops_packed` for M boxes.
+
+    >>> import numpy as np
+    >>> r = EncodedCrops(np.zeros((2, 48), np.float32), np.array([True, False]), np.array([20, 0]))
+    >>> r.descriptors.shape, r.valid.tolist(), r.n_points.tolist()
+    ((2, 48), [True, False], [20, 0])
+    """
 
     descriptors: Any
     """(M, D) float32 — unit descriptors; rows of invalid crops are zeros."""
@@ -186,6 +201,15 @@ def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backen
     _chunk: private — objects per torch chunk (default 32 on CPU, 256 on CUDA), for tests.
     Returns (B, D) float32, unit rows (D = ``config.dim``): numpy for numpy input, a tensor on the
     input's device for torch input. A row never depends on the other rows.
+
+    >>> import numpy as np
+    >>> cfg = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)  # tiny; the default D is 2,304
+    >>> pts = np.random.default_rng(0).normal(size=(2, 16, 3)).astype(np.float32)
+    >>> d = encode(pts, config=cfg)
+    >>> d.shape, d.dtype, np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
+    ((2, 48), dtype('float32'), True)
+    >>> bool(np.array_equal(encode(pts[1:], config=cfg)[0], d[1]))  # rows do not depend on batch-mates
+    True
     """
     config = _check_config(config)
     if backend not in _BACKENDS:
@@ -211,6 +235,12 @@ def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, 
     points: (B, n_points, 3) float — centred point sets (numpy or torch).
     dtype: ``np.float32`` (the spec) or ``np.float64`` (every step in float64, for error studies).
     Returns (B, D) float32 unit rows (torch in -> torch out on the same device).
+
+    >>> import numpy as np
+    >>> cfg = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> pts = np.random.default_rng(0).normal(size=(2, 16, 3)).astype(np.float32)
+    >>> bool(np.allclose(encode_naive(pts, cfg), encode(pts, config=cfg), atol=1e-4))
+    True
     """
     from ._descriptor_naive import encode_one_naive
 
@@ -298,6 +328,15 @@ def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
     resampled to ``config.n_points`` (:func:`simfuse.sampling.fixed_size_indices`, FPS starting at
     the crop's first point in scan order); encoded. Returns :class:`EncodedCrops` (numpy, or
     tensors on the points' device for torch input; CUDA points are encoded on the GPU).
+
+    >>> import numpy as np
+    >>> cfg = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4, sparse_threshold=4)
+    >>> xyz = np.random.default_rng(0).uniform(-0.9, 0.9, size=(40, 3))
+    >>> scan = np.hstack([xyz, np.zeros((40, 1))]).astype(np.float32)  # xyz + intensity
+    >>> boxes = np.array([[0, 0, 0, 2, 2, 2, 0], [9, 9, 0, 1, 1, 1, 0]], dtype=np.float64)
+    >>> r = encode_crops(scan, boxes, config=cfg)
+    >>> r.descriptors.shape, r.valid.tolist(), r.n_points.tolist()  # the second box is empty
+    ((2, 48), [True, False], [40, 0])
     """
     from .boxes import enlarge_boxes, points_in_boxes_mask
 
@@ -349,6 +388,15 @@ def encode_crops_packed(points: Any, offsets: Any, boxes: Any, *, origin: Any = 
     config: :class:`DescriptorConfig`.
     Box b's crop is taken from its own candidates only (in-box test, then the sparse enlargement),
     then centred, resampled and encoded as in :func:`encode_crops`. Returns :class:`EncodedCrops`.
+
+    >>> import numpy as np
+    >>> cfg = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4, sparse_threshold=4)
+    >>> xyz = np.random.default_rng(0).uniform(-0.9, 0.9, size=(40, 3))
+    >>> scan = np.hstack([xyz, np.zeros((40, 1))]).astype(np.float32)
+    >>> box = np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64)
+    >>> r = encode_crops_packed(scan, np.array([0, 40]), box, config=cfg)
+    >>> bool(np.allclose(r.descriptors, encode_crops(scan, box, config=cfg).descriptors))
+    True
     """
     from .sampling import _check_offsets
 

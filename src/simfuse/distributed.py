@@ -40,12 +40,23 @@ __all__ = ["repair_frames_distributed", "dist_info", "DistributedRepairError"]
 
 
 class DistributedRepairError(RuntimeError):
-    """A rank failed during :func:`repair_frames_distributed` (raised on every rank)."""
+    """A rank failed during :func:`repair_frames_distributed` (raised on every rank).
+
+    >>> raise DistributedRepairError("repair_frames_distributed: rank 1 failed: ValueError: bad frame")
+    Traceback (most recent call last):
+        ...
+    simfuse.distributed.DistributedRepairError: repair_frames_distributed: rank 1 failed:
+    ValueError: bad frame
+    """
 
 
 def dist_info(group: Any = None) -> Tuple[int, int]:
     """``(rank, world_size)`` in ``group`` (default group); ``(0, 1)`` when ``torch.distributed``
-    is not initialised (or torch was never imported: then it cannot be)."""
+    is not initialised (or torch was never imported: then it cannot be).
+
+    >>> dist_info()  # no process group initialised
+    (0, 1)
+    """
     if "torch" not in sys.modules:
         return 0, 1
     import torch.distributed as dist
@@ -143,6 +154,21 @@ def repair_frames_distributed(
     Raises :class:`DistributedRepairError` on every rank when any rank fails (the message names
     the rank and repeats its error); ``TypeError``/``ValueError`` for bad arguments (before any
     collective, the same on every rank when the arguments are).
+
+    Example (no process group: runs in-process; a one-entry memory with a tiny descriptor):
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> load = lambda fid: Frame(fid, obj, box[None], np.array([2]), np.array([0.4]))
+    >>> out = repair_frames_distributed(["a", "b"], load, memory, refresh_id="e2")
+    >>> list(out.store), out.store.refresh_id, out.labels["b"].simulated.tolist()
+    (['a', 'b'], 'e2', [True])
     """
     if isinstance(frames, (str, bytes)) or not isinstance(frames, Sequence):
         raise TypeError(f"frames: expected a sequence (list/tuple) of frame ids or Frames, the same on every rank, "

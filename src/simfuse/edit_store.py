@@ -33,7 +33,15 @@ _MAGIC = "simfuse-edit-store"
 
 
 class EditStoreError(ValueError):
-    """A missing, corrupt, foreign or mismatched edit-store file (the message names it)."""
+    """A missing, corrupt, foreign or mismatched edit-store file (the message names it).
+
+    >>> import os, tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     EditStore.load(os.path.join(d, "missing.npz"))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    simfuse.edit_store.EditStoreError: edit store: file not found: .../missing.npz
+    """
 
 
 def memory_fingerprint(memory: Any) -> str:
@@ -42,6 +50,18 @@ def memory_fingerprint(memory: Any) -> str:
     Hashes the entry count, the configuration, the labels, the boxes and a strided sample of
     at most 1,024 descriptor rows — cheap for a memory-mapped 340k-entry memory, and unchanged by
     save/load.
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> fp = memory_fingerprint(memory)
+    >>> len(fp), fp == memory_fingerprint(memory.with_config(k=1))  # query-time settings do not count
+    (16, True)
     """
     h = hashlib.sha256()
     n = len(memory)
@@ -68,6 +88,20 @@ class EditStore(Mapping):
 
     A frame that was processed but had no accepted match maps to an empty edit; a frame that was
     never processed raises ``KeyError`` (use ``store.get(frame_id)``).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.repair import ScanEdit, empty_edit
+    >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> edit = ScanEdit(np.array([0]), box, box, np.array([1]), np.array([0]), np.float32([[11, 0, 0, 0.5]]),
+    ...                 np.array([0, 1]))
+    >>> store = EditStore({"a": edit, "b": empty_edit(4)}, refresh_id="e4", memory_id="0123456789abcdef")
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     back = EditStore.load(store.save(os.path.join(d, "edits.npz")), refresh_id="e4")
+    >>> back
+    EditStore(refresh_id='e4', memory_id='0123456789abcdef', frames=2, edited_objects=1)
+    >>> back["a"].points.tolist(), back["b"].n_objects, back.get("c") is None
+    ([[11.0, 0.0, 0.0, 0.5]], 0, True)
     """
 
     def __init__(self, edits: Mapping[str, ScanEdit], *, refresh_id: str, memory_id: str,

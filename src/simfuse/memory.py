@@ -48,10 +48,21 @@ class ObjectMemory:
     """The Object Memory of method.md §2.3-§2.4. Make one with :meth:`build`, :meth:`from_descriptors`
     or :meth:`load`; it is immutable afterwards.
 
-    Example:
-        >>> memory = ObjectMemory.build(instances, config=MemoryConfig(), progress=False)  # doctest: +SKIP
-        >>> res = memory.query(scan_points, pseudo_boxes)                                   # doctest: +SKIP
-        >>> src = memory.instance(int(res.index[0])) if res.accepted[0] else None           # doctest: +SKIP
+    Example (a tiny descriptor and brute-force index, to stay fast):
+        >>> import numpy as np
+        >>> cfg = MemoryConfig(descriptor=DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4),
+        ...                    index="exact")
+        >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+        >>> pts = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+        >>> instances = [SourceInstance(pts, box, 1, np.zeros(3), f"frame{i}", 0) for i in range(3)]
+        >>> memory = ObjectMemory.build(instances, config=cfg, progress=False)
+        >>> len(memory), memory.config.descriptor.dim
+        (3, 48)
+        >>> res = memory.query(pts, box[None])  # the same object seen again: accepted, voted label 1
+        >>> res.accepted.tolist(), res.label.tolist(), res.neighbours.tolist()
+        ([True], [1], [[0, 1, 2, -1, -1]])
+        >>> memory.instance(int(res.index[0])).frame_id
+        'frame0'
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:

@@ -55,6 +55,11 @@ class MatchResult(NamedTuple):
 
     gt_index: (M,) int64 — the GT row of highest IoU (ties: the lower row), -1 when no GT overlaps
     iou: (M,) float64 — that IoU, 0 where ``gt_index == -1``
+
+    >>> import numpy as np
+    >>> m = MatchResult(np.array([1, -1]), np.array([0.8, 0.0]))
+    >>> m.gt_index.tolist(), m.iou.tolist()
+    ([1, -1], [0.8, 0.0])
     """
 
     gt_index: np.ndarray
@@ -134,7 +139,12 @@ def yaw_error(boxes: Any, gt_boxes: Any, *, flip_invariant: bool = False) -> Any
 
 
 class Summary(NamedTuple):
-    """Mean and median of n values (``nan`` when n == 0)."""
+    """Mean and median of n values (``nan`` when n == 0).
+
+    >>> s = Summary.of([1.0, 2.0, 6.0])
+    >>> s, Summary.of([]).as_dict()
+    (Summary(mean=3.0, median=2.0, n=3), {'mean': None, 'median': None, 'n': 0})
+    """
 
     mean: float
     median: float
@@ -163,6 +173,14 @@ class GroupStats(NamedTuple):
 
     IoU and yaw fields summarise the rows with an assigned GT (see :class:`RepairReport`); points
     (in-box point counts) and consistency (:func:`box_point_consistency`) summarise every row.
+
+    >>> import numpy as np
+    >>> gt = np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)
+    >>> no_points = np.zeros((0, 4), np.float32)
+    >>> shifted = gt + [0.5, 0, 0, 0, 0, 0, 0]
+    >>> g = repair_report(gt, shifted, gt, np.array([True]), no_points, no_points).simulated
+    >>> g.n, g.n_with_gt, round(g.iou_bev_before.mean, 4), g.iou_bev_after.median, g.points_after.mean
+    (1, 1, 0.7778, 1.0, 0.0)
     """
 
     n: int
@@ -193,6 +211,17 @@ class RepairReport:
     most; else it has no GT (a false positive) and is left out of the IoU and yaw summaries. Before
     and after are measured against the same GT, so each object is a paired comparison.
     ``match_rate`` = simulated / pseudo objects (the fraction Target Simulation replaced).
+
+    >>> import numpy as np
+    >>> gt = np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)
+    >>> pseudo = np.array([[10.5, 0, 0, 4, 2, 1.5, 0], [40, 0, 0, 4, 2, 1.5, 0]])  # the 2nd is a false positive
+    >>> no_points = np.zeros((0, 4), np.float32)
+    >>> repaired = np.vstack([gt, pseudo[1:]])
+    >>> r = repair_report(gt, pseudo, repaired, np.array([True, False]), no_points, no_points)
+    >>> r.n_pseudo, r.n_simulated, r.match_rate, r.kept.n, r.kept.n_with_gt
+    (2, 1, 0.5, 1, 0)
+    >>> r.as_dict()["all"]["iou_3d_after"]
+    {'mean': 1.0, 'median': 1.0, 'n': 1}
     """
 
     n_frames: int
@@ -308,6 +337,15 @@ def repair_report(gt_boxes: Any, pseudo_boxes: Any, repaired_boxes: Any, simulat
     origin: (3,) float — sensor position; cell, band: as for :func:`box_point_consistency`.
     Lists (one entry per frame) of each of the six arguments are accepted too.
     Returns :class:`RepairReport`.
+
+    >>> import numpy as np
+    >>> gt = np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)
+    >>> scan = np.float32([[8.0, 0, 0, 0.5], [9.0, 0.5, 0, 0.5]])  # both points in the repaired box only
+    >>> r = repair_report(gt, gt + [1.5, 0, 0, 0, 0, 0, 0], gt, np.array([True]), scan, scan)
+    >>> r.all.points_before.mean, r.all.points_after.mean, round(r.all.iou_3d_before.mean, 4)
+    (0.0, 2.0, 0.4545)
+    >>> repair_report([gt, gt], [gt, gt], [gt, gt], [np.array([False])] * 2, [scan] * 2, [scan] * 2).n_frames
+    2
     """
     acc = RepairAccumulator()
     if isinstance(gt_boxes, list):

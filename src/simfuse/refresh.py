@@ -21,7 +21,14 @@ __all__ = ["Frame", "RepairedLabels", "FramesRepair", "repair_frames"]
 
 
 class Frame(NamedTuple):
-    """One target scan with its pseudo labels (M boxes)."""
+    """One target scan with its pseudo labels (M boxes).
+
+    >>> import numpy as np
+    >>> f = Frame("000001", np.zeros((10, 4), np.float32), np.array([[10.0, 0, 0, 4, 2, 1.5, 0]]),
+    ...           np.array([1]), np.array([0.7]))
+    >>> f.frame_id, f.points.shape, f.origin
+    ('000001', (10, 4), (0.0, 0.0, 0.0))
+    """
 
     frame_id: str
     """Unique frame id (the key of the edit store)."""
@@ -38,7 +45,14 @@ class Frame(NamedTuple):
 
 
 class RepairedLabels(NamedTuple):
-    """The repaired pseudo labels of one frame (M boxes); the points are in the edit store."""
+    """The repaired pseudo labels of one frame (M boxes); the points are in the edit store.
+
+    >>> import numpy as np
+    >>> r = RepairedLabels(np.zeros((1, 7)), np.array([1]), np.array([1.0]), np.array([True]), np.array([0]),
+    ...                    np.float32([0.99]))
+    >>> r.simulated.tolist(), r.memory_index.tolist()
+    ([True], [0])
+    """
 
     boxes: np.ndarray
     """(M, 7) float64."""
@@ -55,7 +69,13 @@ class RepairedLabels(NamedTuple):
 
 
 class FramesRepair(NamedTuple):
-    """Result of :func:`repair_frames`."""
+    """Result of :func:`repair_frames`.
+
+    >>> from simfuse.repair import empty_edit
+    >>> res = FramesRepair(EditStore({"000001": empty_edit(4)}, refresh_id="e4", memory_id="0123"), {})
+    >>> res.store.refresh_id, len(res.store), res.labels
+    ('e4', 1, {})
+    """
 
     store: EditStore
     """frame id -> ScanEdit, with the refresh and memory ids in its header."""
@@ -94,6 +114,24 @@ def repair_frames(
     progress: show a tqdm bar (``total`` frames, when known)
 
     The result equals calling :func:`repair_scan` frame by frame (tested).
+
+    Example (a one-entry memory with a tiny descriptor; frame "a" shows the object, "b" shows nothing):
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> frames = [Frame("a", obj, box[None], np.array([2]), np.array([0.4])),
+    ...           Frame("b", obj[:5] - 20, box[None], np.array([1]), np.array([0.9]))]
+    >>> out = repair_frames(frames, memory, refresh_id="e4", progress=False)
+    >>> out.labels["a"].simulated.tolist(), out.labels["b"].simulated.tolist()
+    ([True], [False])
+    >>> out.store["a"].n_objects, out.store["b"].n_objects, out.store.memory_id == memory_fingerprint(memory)
+    (1, 0, True)
     """
     chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
     if not isinstance(config, RepairConfig):

@@ -33,7 +33,12 @@ __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edi
 
 @dataclass(frozen=True)
 class RepairConfig:
-    """Settings of :func:`repair_scan`. Frozen; validated on construction."""
+    """Settings of :func:`repair_scan`. Frozen; validated on construction.
+
+    >>> cfg = RepairConfig(feature_scale=[1 / 255])
+    >>> round(cfg.feature_scale[0], 6), cfg.simulation.phi_max, cfg.visibility is None
+    (0.003922, 0.0, True)
+    """
 
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     """Target Simulation parameters (method.md §3)."""
@@ -66,6 +71,13 @@ class ScanEdit(NamedTuple):
     """What a repair did to one scan; :func:`apply_edit` replays it on the raw scan.
 
     E edited objects, P inserted points, C_t target feature columns.
+
+    >>> import numpy as np
+    >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> edit = ScanEdit(np.array([0]), box, box, np.array([1]), np.array([3]),
+    ...                 np.float32([[10, 0, 0, 0.5], [11, 0, 0, 0.2]]), np.array([0, 2]))
+    >>> edit.n_objects, edit.points.shape
+    (1, (2, 4))
     """
 
     rows: np.ndarray
@@ -90,13 +102,25 @@ class ScanEdit(NamedTuple):
 
 
 def empty_edit(n_columns: int) -> ScanEdit:
-    """A :class:`ScanEdit` that changes nothing, for scans of ``n_columns`` (= 3 + C) columns."""
+    """A :class:`ScanEdit` that changes nothing, for scans of ``n_columns`` (= 3 + C) columns.
+
+    >>> e = empty_edit(4)
+    >>> e.n_objects, e.points.shape, e.offsets.tolist()
+    (0, (0, 4), [0])
+    """
     return ScanEdit(np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros((0, 7)), np.zeros(0, np.int64),
                     np.zeros(0, np.int64), np.zeros((0, n_columns), np.float32), np.zeros(1, np.int64))
 
 
 class RepairedScan(NamedTuple):
-    """Result of :func:`repair_scan` for a scan with M pseudo boxes."""
+    """Result of :func:`repair_scan` for a scan with M pseudo boxes.
+
+    >>> import numpy as np
+    >>> r = RepairedScan(np.zeros((5, 4), np.float32), np.zeros((1, 7)), np.array([1]), np.array([1.0]),
+    ...                  np.array([True]), np.array([0]), np.float32([0.99]), empty_edit(4))
+    >>> r.points.shape, r.simulated.tolist(), r.edit.n_objects
+    ((5, 4), [True], 0)
+    """
 
     points: np.ndarray
     """(N', 3+C) float32 — the repaired scan (kept raw points first, then the inserted ones)."""
@@ -120,6 +144,13 @@ def adapt_features(points: np.ndarray, n_columns: int, feature_scale: Optional[T
     """Give inserted points the target's column count (policy in the module docstring).
 
     points: (P, 3+C_s) float32 — source points; n_columns: 3 + C_t.
+
+    >>> import numpy as np
+    >>> src = np.float32([[1, 2, 3, 200]])  # 1 source feature column (intensity 0-255)
+    >>> adapt_features(src, 5, feature_scale=(1 / 200, 1.0)).tolist()  # 2 target columns, the 2nd zero
+    [[1.0, 2.0, 3.0, 1.0, 0.0]]
+    >>> adapt_features(src, 3).tolist()
+    [[1.0, 2.0, 3.0]]
     """
     out = np.zeros((points.shape[0], n_columns), np.float32)
     c = min(points.shape[1], n_columns)
@@ -149,6 +180,14 @@ def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
 
     points: (N, 3+C) float32 — the raw scan, in the frame the edit was made in
     returns (N', 3+C) float32; the same array :func:`repair_scan` returned for that scan.
+
+    >>> import numpy as np
+    >>> scan = np.float32([[10, 0, 0], [10.5, 0.5, 0], [0, 10, 0]])
+    >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> edit = ScanEdit(np.array([0]), box, box, np.array([1]), np.array([0]), np.float32([[11, 0, 0]]),
+    ...                 np.array([0, 1]))
+    >>> apply_edit(scan, edit).tolist()  # the two points in the box are replaced by the inserted one
+    [[0.0, 10.0, 0.0], [11.0, 0.0, 0.0]]
     """
     pts = check_points(points, "points")
     _check_edit(edit, pts.shape[1])
@@ -184,6 +223,23 @@ def repair_scan(
     Overlapping pseudo boxes: all matched boxes are cleared first, then every simulated object is
     inserted, so inserted points are never removed by a neighbour. A match whose simulated crop
     is empty keeps its original box and points (nothing would be left to learn from).
+
+    Example (a one-entry memory with a tiny descriptor; the scan shows the same object again):
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> scan = np.vstack([obj, [[0, 10, 0], [-5, 0, 0]]]).astype(np.float32)
+    >>> r = repair_scan(scan, box[None], np.array([2]), np.array([0.4]), memory)
+    >>> r.simulated.tolist(), r.labels.tolist(), r.scores.tolist(), r.points.shape
+    ([True], [1], [1.0], (52, 3))
+    >>> bool(np.array_equal(apply_edit(scan, r.edit), r.points))
+    True
     """
     pts = check_points(points, "points")
     bx = check_boxes(boxes, "boxes")

@@ -185,6 +185,11 @@ def farthest_point_sampling(points: Any, n_samples: int) -> Any:
     n_samples: int, 1 <= n_samples <= N.
     Returns ``(n_samples,) int64`` indices into ``points`` (numpy, or a torch tensor on the input's
     device for torch input). Semantics and arithmetic: see the module docstring.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]], dtype=np.float32)
+    >>> farthest_point_sampling(pts, 3).tolist()
+    [0, 3, 2]
     """
     arr, restore = to_numpy(points, "points")
     pts = check_points(arr)
@@ -204,6 +209,11 @@ def farthest_point_sampling_packed(points: Any, offsets: Any, n_samples: int) ->
     n_samples: int >= 1; every crop must hold at least n_samples points.
     Returns ``(B, n_samples) int64`` indices LOCAL to each crop (row b equals
     ``farthest_point_sampling(crop_b, n_samples)``). numpy/torch as ``points``.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [10, 0, 0], [5, 5, 0], [5, 6, 0], [5, 9, 0]], dtype=np.float32)
+    >>> farthest_point_sampling_packed(pts, np.array([0, 3, 6]), 2).tolist()  # indices local to each crop
+    [[0, 2], [0, 2]]
     """
     arr, restore = to_numpy(points, "points")
     pts = check_points(arr)
@@ -232,6 +242,11 @@ def fixed_size_indices(points: Any, offsets: Any, size: int = 256) -> Any:
     size: int >= 1 — points per crop after resampling (method.md §2.1: 256).
     Returns ``(B, size) int64`` LOCAL indices: n > size -> FPS down to size; n == size -> arange;
     0 < n < size -> ``arange(size) % n``; n == 0 -> all -1 (the crop cannot be encoded).
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [10, 0, 0], [5, 5, 0]], dtype=np.float32)
+    >>> fixed_size_indices(pts, np.array([0, 3, 4, 4]), size=2).tolist()  # FPS, repeat, empty crop
+    [[0, 2], [0, 0], [-1, -1]]
     """
     arr, restore = to_numpy(points, "points")
     pts = check_points(arr)
@@ -264,7 +279,16 @@ def _fps_naive_np(xyz: np.ndarray, k: int) -> np.ndarray:
 
 
 def farthest_point_sampling_naive(points: Any, n_samples: int) -> Any:
-    """Plain numpy reference for :func:`farthest_point_sampling` (same arguments, same result)."""
+    """Plain numpy reference for :func:`farthest_point_sampling` (same arguments, same result).
+
+    points: (N, 3+C) float32 — xyz in metres, then C feature columns (only xyz is used).
+    Returns (n_samples,) int64 indices into ``points``.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]], dtype=np.float32)
+    >>> farthest_point_sampling_naive(pts, 3).tolist()
+    [0, 3, 2]
+    """
     arr, restore = to_numpy(points, "points")
     pts = check_points(arr)
     k = _check_n_samples(n_samples, pts.shape[0])
@@ -272,7 +296,17 @@ def farthest_point_sampling_naive(points: Any, n_samples: int) -> Any:
 
 
 def fixed_size_indices_naive(points: Any, offsets: Any, size: int = 256) -> Any:
-    """Plain numpy/Python reference for :func:`fixed_size_indices` (one crop at a time)."""
+    """Plain numpy/Python reference for :func:`fixed_size_indices` (one crop at a time).
+
+    points: (N, 3+C) float32 — all crops' points concatenated (xyz used).
+    offsets: (B+1,) int64 — crop b is ``points[offsets[b]:offsets[b+1]]`` (empty crops allowed).
+    Returns (B, size) int64 LOCAL indices, -1 rows for empty crops.
+
+    >>> import numpy as np
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [10, 0, 0]], dtype=np.float32)
+    >>> fixed_size_indices_naive(pts, np.array([0, 3, 3]), size=4).tolist()
+    [[0, 1, 2, 0], [-1, -1, -1, -1]]
+    """
     arr, restore = to_numpy(points, "points")
     pts = check_points(arr)
     off = _check_offsets(offsets, pts.shape[0])

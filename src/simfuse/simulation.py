@@ -34,20 +34,41 @@ __all__ = [
 
 
 def wrap_angle(a: Any) -> Any:
-    """Wrap angles (radians) to ``(-pi, pi]`` (method.md §1)."""
+    """Wrap angles (radians) to ``(-pi, pi]`` (method.md §1).
+
+    a: array-like float — angles in radians, any shape. Returns float64 of the same shape.
+
+    >>> import numpy as np
+    >>> np.round(wrap_angle([np.pi, -np.pi, 3 * np.pi / 2, 0.5]), 6).tolist()
+    [3.141593, 3.141593, -1.570796, 0.5]
+    """
     a = np.asarray(a, dtype=np.float64)
     w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
     return np.where(w == -np.pi, np.pi, w)
 
 
 def azimuth(v: Any) -> Any:
-    """``atan2(v_y, v_x)`` of ``(..., 3)`` vectors."""
+    """``atan2(v_y, v_x)`` of ``(..., 3)`` vectors.
+
+    v: (..., 3) float — vectors. Returns (...) float64 radians.
+
+    >>> import numpy as np
+    >>> np.round(azimuth(np.array([[1.0, 1.0, 5.0], [0.0, -2.0, 0.0]])), 6).tolist()
+    [0.785398, -1.570796]
+    """
     v = np.asarray(v, dtype=np.float64)
     return np.arctan2(v[..., 1], v[..., 0])
 
 
 def elevation(v: Any) -> Any:
-    """``atan2(v_z, hypot(v_x, v_y))`` of ``(..., 3)`` vectors."""
+    """``atan2(v_z, hypot(v_x, v_y))`` of ``(..., 3)`` vectors.
+
+    v: (..., 3) float — vectors. Returns (...) float64 radians.
+
+    >>> import numpy as np
+    >>> round(float(elevation(np.array([3.0, 4.0, 5.0]))), 6)
+    0.785398
+    """
     v = np.asarray(v, dtype=np.float64)
     return np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
 
@@ -60,6 +81,11 @@ class SimulationConfig:
     platform pair measured on the synthetic benchmark. Until that study (issue 4's repair-quality
     benchmark) has run, the defaults below are PROVISIONAL and chosen to change as little as
     possible: a wide cone, the cross-dataset ``phi_max = 0``.
+
+    >>> import numpy as np
+    >>> cfg = SimulationConfig(tau_az=float(np.deg2rad(20)), n_min=4)
+    >>> round(float(np.rad2deg(cfg.tau_az)), 6), cfg.n_min, cfg.phi_max, cfg.heading
+    (20.0, 4, 0.0, 'aligned')
     """
 
     tau_az: float = float(np.deg2rad(15.0))
@@ -126,7 +152,14 @@ def simulation_preset(source: str, target: str) -> SimulationConfig:
 
 
 class SimulatedObject(NamedTuple):
-    """Result of :func:`simulate_target`."""
+    """Result of :func:`simulate_target`.
+
+    >>> import numpy as np
+    >>> box = np.array([0, 12, 0, 4, 2, 1.5, 1.6])
+    >>> o = SimulatedObject(np.zeros((3, 4), np.float32), box, 0.1, 0.0, True, 5)
+    >>> o.points.shape, o.filtered, o.n_aligned
+    ((3, 4), True, 5)
+    """
 
     points: np.ndarray
     """(P, 3+C) float32 — aligned, view-filtered source points cropped to ``box`` (features kept)."""
@@ -161,6 +194,19 @@ def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, targe
 
     ``mu_s`` = coordinate-wise median of the source points, ``mu_t`` = that of the target crop or
     the target box centre when the crop is empty or absent.
+
+    source_points: (P, 3+C) float — source object points (xyz used), source sensor frame.
+    source_origin: (3,) float — source sensor position.
+    target_points: optional (Q, 3+C') float — the target crop (xyz used), or None.
+    target_box: (7,) float — the target pseudo box ``[x, y, z, dx, dy, dz, yaw]``.
+    target_origin: (3,) float — target sensor position.
+
+    >>> import numpy as np
+    >>> src = np.array([[10.0, 0.0, 0.0]])
+    >>> box = np.array([0.0, 12.0, 0.0, 4.0, 2.0, 1.5, 0.0])
+    >>> d_yaw, d_pitch = viewpoint_angles(src, np.zeros(3), None, box, np.zeros(3), phi_max=0.0)
+    >>> round(d_yaw, 6), d_pitch  # the target ray is 90 degrees anticlockwise of the source ray
+    (1.570796, 0.0)
     """
     mu_s = np.median(source_points[:, :3].astype(np.float64), axis=0)
     if target_points is None or target_points.shape[0] == 0:

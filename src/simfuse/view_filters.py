@@ -29,7 +29,13 @@ __all__ = ["BeamPattern", "Visibility", "beam_pattern_mask", "beam_pattern_mask_
 @dataclass(frozen=True)
 class BeamPattern:
     """The target sensor's beam elevations (radians, in the scan's gravity-aligned frame) and the
-    tolerance a point's elevation may differ from the nearest beam."""
+    tolerance a point's elevation may differ from the nearest beam.
+
+    >>> import numpy as np
+    >>> p = BeamPattern(elevations=np.deg2rad([2.0, -1.0, 0.0]))
+    >>> np.round(np.rad2deg(p.elevations), 6).tolist(), round(float(np.rad2deg(p.tolerance)), 6)  # sorted
+    ([-1.0, 0.0, 2.0], 0.15)
+    """
 
     elevations: Tuple[float, ...]
     """Beam elevation angles in radians (any order)."""
@@ -47,7 +53,12 @@ class BeamPattern:
 
 @dataclass(frozen=True)
 class Visibility:
-    """Angular z-buffer parameters (radians, metres)."""
+    """Angular z-buffer parameters (radians, metres).
+
+    >>> v = Visibility(depth_tol=0.3)
+    >>> v.depth_tol, round(float(v.az_resolution), 6)
+    (0.3, 0.006109)
+    """
 
     az_resolution: float = float(np.deg2rad(0.35))
     """Azimuth cell size: one OS1-64 step (360 deg / 1024)."""
@@ -74,6 +85,11 @@ def beam_pattern_mask(points: Any, origin: Any, pattern: BeamPattern) -> np.ndar
     """(N,) bool — points within ``pattern.tolerance`` of a beam elevation seen from ``origin``.
 
     points: (N, 3+C) float — xyz in metres, then features; origin: (3,) float.
+
+    >>> import numpy as np
+    >>> pts = np.float32([[10, 0, 0], [10, 0, 0.1746], [10, 0, 0.0873]])  # elevations 0, 1 and 0.5 deg
+    >>> beam_pattern_mask(pts, np.zeros(3), BeamPattern(np.deg2rad([0.0, 0.5]), np.deg2rad(0.2))).tolist()
+    [True, False, True]
     """
     pts = check_points(points, "points")
     o = check_vector(origin, "origin")
@@ -89,7 +105,15 @@ def beam_pattern_mask(points: Any, origin: Any, pattern: BeamPattern) -> np.ndar
 
 
 def beam_pattern_mask_naive(points: Any, origin: Any, pattern: BeamPattern) -> np.ndarray:
-    """Reference for :func:`beam_pattern_mask`: distance to every beam, minimum."""
+    """Reference for :func:`beam_pattern_mask`: distance to every beam, minimum.
+
+    points: (N, 3+C) float — xyz in metres, then features; origin: (3,) float. Returns (N,) bool.
+
+    >>> import numpy as np
+    >>> pts = np.float32([[10, 0, 0], [10, 0, 0.1746], [10, 0, 0.0873]])
+    >>> beam_pattern_mask_naive(pts, np.zeros(3), BeamPattern(np.deg2rad([0.0, 0.5]), np.deg2rad(0.2))).tolist()
+    [True, False, True]
+    """
     pts = check_points(points, "points")
     o = check_vector(origin, "origin")
     _, el, _ = _angles(pts, o)
@@ -100,6 +124,11 @@ def visibility_mask(points: Any, origin: Any, visibility: Visibility) -> np.ndar
     """(N,) bool — points a LiDAR at ``origin`` could return (angular z-buffer, see module doc).
 
     points: (N, 3+C) float — xyz in metres, then features; origin: (3,) float.
+
+    >>> import numpy as np
+    >>> pts = np.float32([[10, 0, 0], [12, 0, 0], [10.1, 0, 0], [0, 10, 0]])  # the 2nd is hidden by the 1st
+    >>> visibility_mask(pts, np.zeros(3), Visibility()).tolist()
+    [True, False, True, True]
     """
     pts = check_points(points, "points")
     o = check_vector(origin, "origin")
@@ -118,7 +147,15 @@ def visibility_mask(points: Any, origin: Any, visibility: Visibility) -> np.ndar
 
 
 def visibility_mask_naive(points: Any, origin: Any, visibility: Visibility) -> np.ndarray:
-    """Reference for :func:`visibility_mask`: compare every pair of points."""
+    """Reference for :func:`visibility_mask`: compare every pair of points.
+
+    points: (N, 3+C) float — xyz in metres, then features; origin: (3,) float. Returns (N,) bool.
+
+    >>> import numpy as np
+    >>> pts = np.float32([[10, 0, 0], [12, 0, 0], [10.1, 0, 0], [0, 10, 0]])
+    >>> visibility_mask_naive(pts, np.zeros(3), Visibility()).tolist()
+    [True, False, True, True]
+    """
     pts = check_points(points, "points")
     o = check_vector(origin, "origin")
     az, el, rng = _angles(pts, o)

@@ -27,7 +27,11 @@ __all__ = ["SimFuseRefreshHook", "resolve_callable", "reset_dataloader_workers",
 
 def resolve_callable(obj: Any, name: str) -> Callable:
     """``obj`` if callable, else import ``"package.module:function"`` (or ``"package.module.function"``)
-    — config files name functions by import path."""
+    — config files name functions by import path.
+
+    >>> resolve_callable("math:sqrt", "fn")(9.0), resolve_callable("os.path.basename", "fn")("a/b.bin")
+    (3.0, 'b.bin')
+    """
     if callable(obj):
         return obj
     if not isinstance(obj, str) or not obj:
@@ -51,6 +55,11 @@ def reset_dataloader_workers(loader: Any) -> bool:
     across epochs. This is the trick of mmdet3d's ``DisableObjectSampleHook``: clear the private
     ``__initialized`` flag, drop ``_iterator`` (its ``__del__`` shuts the old workers down), set
     the flag back. Returns True when an iterator was dropped.
+
+    >>> from types import SimpleNamespace
+    >>> loader = SimpleNamespace(_iterator=object())  # stands in for a DataLoader with live workers
+    >>> reset_dataloader_workers(loader), loader._iterator, reset_dataloader_workers(loader)
+    (True, None, False)
     """
     if getattr(loader, "_iterator", None) is None:
         return False
@@ -65,7 +74,20 @@ def predict_with_model(model: Any, loader: Any) -> Dict[Any, Tuple[np.ndarray, n
     (bboxes_3d (M, 7|9), scores_3d (M,), labels_3d (M,))`` numpy, from each output's
     ``metainfo['sample_idx']`` and ``pred_instances_3d.{bboxes_3d, scores_3d, labels_3d}``
     (``Det3DDataSample``; ``bboxes_3d`` may be ``LiDARInstance3DBoxes`` or a tensor). The model's
-    training mode is restored."""
+    training mode is restored.
+
+    >>> import torch
+    >>> from types import SimpleNamespace as NS
+    >>> class Model(torch.nn.Module):  # stands in for a detector; test_step returns Det3DDataSample-likes
+    ...     def test_step(self, batch):
+    ...         pred = NS(bboxes_3d=torch.ones(1, 7), scores_3d=torch.tensor([0.5]),
+    ...                   labels_3d=torch.tensor([0]))
+    ...         return [NS(metainfo={"sample_idx": i}, pred_instances_3d=pred) for i in batch]
+    >>> model = Model().train()
+    >>> preds = predict_with_model(model, [[0, 1], [2]])
+    >>> sorted(preds), preds[2][0].shape, preds[2][1].tolist(), model.training
+    ([0, 1, 2], (1, 7), [0.5], True)
+    """
     import torch
 
     was_training = model.training
@@ -139,6 +161,13 @@ class SimFuseRefreshHook(Hook):
     E < S on disk when resuming, none for a fresh run (a stale pointer of an earlier run is never
     applied). After each refresh ``self.refreshed`` lists ``(epoch, refresh_id)`` and
     ``self.last_refresh`` holds the :class:`Mmdet3dRefresh`.
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as memory_dir:  # an ObjectMemory.save directory in practice
+    ...     hook = SimFuseRefreshHook(memory_dir, "numpy:zeros", "work_dirs/refresh", predict=lambda runner: {},
+    ...                               refresh_epochs=(0,), refresh_interval=4)
+    >>> [e for e in range(10) if hook.is_refresh_epoch(e)]  # ST3D's schedule
+    [0, 4, 8]
     """
 
     priority = "ABOVE_NORMAL"  # before other before_train_epoch hooks that may rebuild the loader

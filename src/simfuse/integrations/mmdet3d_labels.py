@@ -57,7 +57,20 @@ def iter_gt_database(dbinfos: Any, root: Any = None, *, classes: Optional[Sequen
     """Source instances from an MMDetection3D gt database (``{prefix}_dbinfos_train.pkl``):
     :func:`simfuse.io.iter_mmdet3d_gt_database` (bottom-centre boxes and points converted to the
     centre convention; class label = position in ``classes`` + 1, i.e. mmdet3d's 0-based index
-    + 1 when ``classes`` is the config's ``class_names``)."""
+    + 1 when ``classes`` is the config's ``class_names``).
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.io import write_mmdet3d_gt_database
+    >>> from simfuse.synthetic import Scene
+    >>> pts = np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [30, 0, 0, 0.1]])
+    >>> scene = Scene(pts, [[10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]], [1], [2], np.zeros(3), "vehicle", "f0",
+    ...               1.8, 0.0, 0.0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     (inst,) = iter_gt_database(write_mmdet3d_gt_database([scene], d), classes=["Car"])
+    >>> inst.label, inst.points.shape, inst.box.round(4).tolist()  # centre z again
+    (1, (2, 4), [10.0, 0.0, -1.05, 4.4, 1.8, 1.5, 0.3])
+    """
     from ..io import iter_mmdet3d_gt_database
 
     return iter_mmdet3d_gt_database(dbinfos, root, classes=classes, min_points=min_points,
@@ -67,7 +80,13 @@ def iter_gt_database(dbinfos: Any, root: Any = None, *, classes: Optional[Sequen
 # ------------------------------------------------------------------------------ conversions
 def as_array(x: Any, name: str) -> np.ndarray:
     """A numpy view of ``x``: a numpy array, a torch tensor (any device), or an mmdet3d structure
-    with a ``.tensor`` (``LiDARInstance3DBoxes``, ``LiDARPoints``)."""
+    with a ``.tensor`` (``LiDARInstance3DBoxes``, ``LiDARPoints``).
+
+    >>> import torch
+    >>> from types import SimpleNamespace
+    >>> as_array(torch.ones(2, 7), "b").shape, as_array(SimpleNamespace(tensor=torch.zeros(3, 4)), "p").dtype
+    ((2, 7), dtype('float32'))
+    """
     if hasattr(x, "tensor") and not isinstance(x, np.ndarray):
         x = x.tensor
     if is_torch_tensor(x):
@@ -109,6 +128,12 @@ def frame_from_predictions(sample_idx: Any, points: Any, bboxes_3d: Any, scores_
     scores_3d: (M,) in [0, 1]; labels_3d: (M,) int, 0-based
     origin: (3,) sensor position in the points' frame
     returns ``Frame(str(sample_idx), points, centre boxes (M, 7), labels + 1, scores, origin)``.
+
+    >>> import numpy as np
+    >>> f = frame_from_predictions(7, np.zeros((5, 4), np.float32), np.array([[10, 0, -1.8, 4, 2, 1.5, 0]]),
+    ...                            np.array([0.6]), np.array([0]))
+    >>> f.frame_id, f.boxes.tolist(), f.labels.tolist()  # centre z, labels + 1
+    ('7', [[10.0, 0.0, -1.05, 4.0, 2.0, 1.5, 0.0]], [1])
     """
     where = f"predictions[{sample_idx!r}]"
     boxes, scores, labels = _check_predictions(bboxes_3d, scores_3d, labels_3d, where)
@@ -119,7 +144,13 @@ def frame_from_predictions(sample_idx: Any, points: Any, bboxes_3d: Any, scores_
 
 def labels_to_mmdet3d(boxes: Any, labels: Any) -> Tuple[np.ndarray, np.ndarray]:
     """simfuse centre boxes (M, 7) and labels >= 1 -> mmdet3d bottom-centre boxes (M, 7) float64
-    and 0-based labels (M,) int64."""
+    and 0-based labels (M,) int64.
+
+    >>> import numpy as np
+    >>> b, lab = labels_to_mmdet3d(np.array([[10, 0, -1.05, 4, 2, 1.5, 0]]), np.array([2]))
+    >>> b.tolist(), lab.tolist()
+    ([[10.0, 0.0, -1.8, 4.0, 2.0, 1.5, 0.0]], [1])
+    """
     b = boxes_to_bottom_center(check_array(boxes, "boxes", shape=(None, 7)))
     lab = check_array(labels, "labels", shape=(b.shape[0],), dtype=np.int64, kind="int")
     if lab.size and lab.min() < 1:
@@ -129,7 +160,13 @@ def labels_to_mmdet3d(boxes: Any, labels: Any) -> Tuple[np.ndarray, np.ndarray]:
 
 # ------------------------------------------------------------------------------ files
 class PseudoLabels(NamedTuple):
-    """One sample's repaired pseudo labels in MMDetection3D's conventions (M boxes)."""
+    """One sample's repaired pseudo labels in MMDetection3D's conventions (M boxes).
+
+    >>> import numpy as np
+    >>> p = PseudoLabels(np.zeros((1, 9), np.float32), np.array([0]), np.float32([1.0]), np.array([True]))
+    >>> p.boxes_3d.shape, p.simulated.tolist()
+    ((1, 9), [True])
+    """
 
     boxes_3d: np.ndarray
     """(M, D) float32 — bottom-centre boxes, D = 7 or 9 as predicted; simulated rows hold the
@@ -143,19 +180,38 @@ class PseudoLabels(NamedTuple):
 
 
 def store_path(out_dir: Any, epoch: int) -> Path:
-    """``out_dir / f"simfuse_e{epoch}.npz"`` (the edit store of the refresh at ``epoch``)."""
+    """``out_dir / f"simfuse_e{epoch}.npz"`` (the edit store of the refresh at ``epoch``).
+
+    >>> store_path("work_dirs/refresh", 3).as_posix()
+    'work_dirs/refresh/simfuse_e3.npz'
+    """
     return as_path(out_dir, "out_dir") / f"simfuse_e{check_int(epoch, 'epoch', minimum=0)}.npz"
 
 
 def labels_path(out_dir: Any, epoch: int) -> Path:
-    """``out_dir / f"simfuse_e{epoch}_labels.npz"`` (its pseudo labels)."""
+    """``out_dir / f"simfuse_e{epoch}_labels.npz"`` (its pseudo labels).
+
+    >>> labels_path("work_dirs/refresh", 3).as_posix()
+    'work_dirs/refresh/simfuse_e3_labels.npz'
+    """
     return as_path(out_dir, "out_dir") / f"simfuse_e{check_int(epoch, 'epoch', minimum=0)}_labels.npz"
 
 
 def save_pseudo_labels(path: Any, labels: Mapping[str, PseudoLabels], *, refresh_id: str, memory_id: str) -> Path:
     """Write pseudo labels atomically as one ``.npz``: ``header`` (JSON: magic, version,
     refresh_id, memory_id, box_dim), ``frame_ids (F,)``, ``offsets (F+1,)``, ``boxes_3d (P, D)``
-    float32, ``labels_3d (P,)`` int64, ``scores_3d (P,)`` float32, ``simulated (P,)`` bool."""
+    float32, ``labels_3d (P,)`` int64, ``scores_3d (P,)`` float32, ``simulated (P,)`` bool.
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> labels = {"7": PseudoLabels(np.ones((2, 7), np.float32), np.array([0, 1]), np.float32([0.5, 1.0]),
+    ...                             np.array([False, True]))}
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = save_pseudo_labels(os.path.join(d, "l.npz"), labels, refresh_id="e0", memory_id="0123abcd")
+    ...     header, back = load_pseudo_labels(p)
+    >>> header["refresh_id"], header["box_dim"], back["7"].labels_3d.tolist(), back["7"].simulated.tolist()
+    ('e0', 7, [0, 1], [False, True])
+    """
     path = as_path(path, "path")
     fids = list(labels)
     dims = {int(labels[f].boxes_3d.shape[1]) for f in fids if labels[f].boxes_3d.shape[0]}
@@ -182,7 +238,15 @@ def save_pseudo_labels(path: Any, labels: Mapping[str, PseudoLabels], *, refresh
 def load_pseudo_labels(path: Any) -> Tuple[dict, Dict[str, PseudoLabels]]:
     """Read :func:`save_pseudo_labels` output -> ``(header, {frame_id: PseudoLabels})``.
     Raises :class:`~simfuse.edit_store.EditStoreError` naming the file when it is missing,
-    corrupt or foreign."""
+    corrupt or foreign.
+
+    >>> import os, tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     load_pseudo_labels(os.path.join(d, "missing.npz"))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    simfuse.edit_store.EditStoreError: pseudo labels: file not found: .../missing.npz
+    """
     path = as_path(path, "path")
     if not path.is_file():
         raise EditStoreError(f"pseudo labels: file not found: {path}")
@@ -211,7 +275,19 @@ def load_pseudo_labels(path: Any) -> Tuple[dict, Dict[str, PseudoLabels]]:
 
 def publish_refresh(out_dir: Any, epoch: int, *, refresh_id: str, memory_id: str) -> Path:
     """Atomically point ``out_dir / simfuse_latest.json`` at the refresh of ``epoch`` (both of
-    its files must exist)."""
+    its files must exist).
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.repair import empty_edit
+    >>> mid = "0123456789abcdef"
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     _ = EditStore({"7": empty_edit(4)}, refresh_id="e2", memory_id=mid).save(store_path(d, 2))
+    ...     lab = PseudoLabels(np.ones((1, 7), np.float32), np.array([0]), np.float32([0.5]), np.array([False]))
+    ...     _ = save_pseudo_labels(labels_path(d, 2), {"7": lab}, refresh_id="e2", memory_id=mid)
+    ...     print(publish_refresh(d, 2, refresh_id="e2", memory_id=mid).name, load_refresh(d).refresh_id)
+    simfuse_latest.json e2
+    """
     out_dir = as_path(out_dir, "out_dir")
     sp, lp = store_path(out_dir, epoch), labels_path(out_dir, epoch)
     for p in (sp, lp):
@@ -224,7 +300,20 @@ def publish_refresh(out_dir: Any, epoch: int, *, refresh_id: str, memory_id: str
 
 
 def clear_refresh(out_dir: Any) -> None:
-    """Remove the pointer (the refresh files stay): transforms then pass samples through."""
+    """Remove the pointer (the refresh files stay): transforms then pass samples through.
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.repair import empty_edit
+    >>> mid = "0123456789abcdef"
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     _ = EditStore({}, refresh_id="e2", memory_id=mid).save(store_path(d, 2))
+    ...     _ = save_pseudo_labels(labels_path(d, 2), {}, refresh_id="e2", memory_id=mid)
+    ...     _ = publish_refresh(d, 2, refresh_id="e2", memory_id=mid)
+    ...     clear_refresh(d)
+    ...     print(load_refresh(d), load_refresh(d, 2).epoch)  # no pointer; the files stay
+    None 2
+    """
     try:
         os.unlink(as_path(out_dir, "out_dir") / POINTER_NAME)
     except FileNotFoundError:
@@ -232,7 +321,18 @@ def clear_refresh(out_dir: Any) -> None:
 
 
 def find_refreshes(out_dir: Any) -> list:
-    """Epochs E with both ``simfuse_e{E}.npz`` and ``simfuse_e{E}_labels.npz`` in ``out_dir``, sorted."""
+    """Epochs E with both ``simfuse_e{E}.npz`` and ``simfuse_e{E}_labels.npz`` in ``out_dir``, sorted.
+
+    >>> import tempfile
+    >>> mid = "0123456789abcdef"
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     for e in (4, 0):
+    ...         _ = EditStore({}, refresh_id=f"e{e}", memory_id=mid).save(store_path(d, e))
+    ...         _ = save_pseudo_labels(labels_path(d, e), {}, refresh_id=f"e{e}", memory_id=mid)
+    ...     _ = EditStore({}, refresh_id="e8", memory_id=mid).save(store_path(d, 8))  # no labels: incomplete
+    ...     print(find_refreshes(d))
+    [0, 4]
+    """
     out_dir = as_path(out_dir, "out_dir")
     if not out_dir.is_dir():
         return []
@@ -245,7 +345,12 @@ def find_refreshes(out_dir: Any) -> list:
 
 
 class RefreshState(NamedTuple):
-    """What a transform applies: the current refresh of a directory."""
+    """What a transform applies: the current refresh of a directory.
+
+    >>> s = RefreshState(2, "e2", EditStore({}, refresh_id="e2", memory_id="0123456789abcdef"), {})
+    >>> s.epoch, s.refresh_id, len(s.store)
+    (2, 'e2', 0)
+    """
 
     epoch: int
     refresh_id: str
@@ -256,7 +361,18 @@ class RefreshState(NamedTuple):
 def load_refresh(out_dir: Any, epoch: Optional[int] = None) -> Optional[RefreshState]:
     """The refresh the pointer names (``epoch=None``; ``None`` when there is no pointer) or the
     refresh of ``epoch``. Checks that the store and the labels come from the same refresh and
-    memory; :class:`~simfuse.edit_store.EditStoreError` naming the file otherwise."""
+    memory; :class:`~simfuse.edit_store.EditStoreError` naming the file otherwise.
+
+    >>> import tempfile
+    >>> mid = "0123456789abcdef"
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     print(load_refresh(d))  # nothing published yet
+    ...     _ = EditStore({}, refresh_id="e1", memory_id=mid).save(store_path(d, 1))
+    ...     _ = save_pseudo_labels(labels_path(d, 1), {}, refresh_id="e1", memory_id=mid)
+    ...     print(load_refresh(d, 1).refresh_id)
+    None
+    e1
+    """
     out_dir = as_path(out_dir, "out_dir")
     if epoch is None:
         ptr = out_dir / POINTER_NAME
@@ -286,7 +402,12 @@ def load_refresh(out_dir: Any, epoch: Optional[int] = None) -> Optional[RefreshS
 
 # ------------------------------------------------------------------------------ refresh
 class Mmdet3dRefresh(NamedTuple):
-    """Result of :func:`repair_predictions`."""
+    """Result of :func:`repair_predictions`.
+
+    >>> r = Mmdet3dRefresh(EditStore({}, refresh_id="e0", memory_id="0123456789abcdef"), {})
+    >>> r.store.refresh_id, r.pseudo_labels
+    ('e0', {})
+    """
 
     store: EditStore
     """str(sample_idx) -> ScanEdit (rows index ``pseudo_labels[sid]`` rows); refresh id ``"e{E}"``."""
@@ -349,6 +470,28 @@ def repair_predictions(
         :func:`simfuse.distributed.repair_frames_distributed`
     score_thr: boxes below it (a float, or one per 0-based class) are dropped from the pseudo labels
     origin: (3,) sensor position, or a callable ``sample_idx -> (3,)``
+
+    Example (a one-entry memory with a tiny descriptor; sample 7 shows the same object again):
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> preds = {7: (np.array([[10, 0, -0.75, 4, 2, 1.5, 0], [30, 0, -0.75, 4, 2, 1.5, 0]]),  # bottom centre
+    ...              np.array([0.4, 0.05]), np.array([0, 0]))}
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     res = repair_predictions(preds, lambda sid: obj, memory, epoch=0, out_dir=d, score_thr=0.1)
+    ...     files = sorted(os.listdir(d))
+    >>> files
+    ['simfuse_e0.npz', 'simfuse_e0_labels.npz', 'simfuse_latest.json']
+    >>> p = res.pseudo_labels["7"]  # the low-score box was dropped; the other one simulated
+    >>> p.boxes_3d.shape, p.simulated.tolist(), p.scores_3d.tolist(), res.store["7"].n_objects
+    ((1, 7), [True], [1.0], 1)
     """
     from ..distributed import dist_info, repair_frames_distributed
 

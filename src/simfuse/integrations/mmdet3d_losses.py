@@ -41,6 +41,10 @@ def positive_gt_weights(pos_assigned_gt_inds: Any, gt_weights: Any):
 
     pos_assigned_gt_inds: (P,) int — ``sampling_result.pos_assigned_gt_inds`` (rows in [0, G))
     gt_weights: (G,) float >= 0 — the sample's ``gt_instances_3d.weights_3d``
+
+    >>> import torch
+    >>> positive_gt_weights(torch.tensor([1, 1, 0]), torch.tensor([0.5, 0.25])).tolist()
+    [0.25, 0.25, 0.5]
     """
     import torch
 
@@ -65,6 +69,10 @@ def anchor_bbox_weights(bbox_weights: Any, pos_assigned_gt_inds: Any, gt_weights
     pos_assigned_gt_inds: (P,) int; gt_weights: (G,) float >= 0 (module docstring)
     returns ``bbox_weights * gt_weights[pos_assigned_gt_inds, None]`` (a new tensor, dtype and
     device of ``bbox_weights``).
+
+    >>> import torch
+    >>> anchor_bbox_weights(torch.ones(2, 3), torch.tensor([1, 0]), torch.tensor([0.5, 0.25])).tolist()
+    [[0.25, 0.25, 0.25], [0.5, 0.5, 0.5]]
     """
     bw = _tensor(bbox_weights, "bbox_weights", 2)
     idx = _tensor(pos_assigned_gt_inds, "pos_assigned_gt_inds", 1)
@@ -82,6 +90,11 @@ def anchor_avg_factor(bbox_weights: Union[Any, Sequence[Any]]):
     bbox_weights: (..., C) float, or a list of them (per level / per sample) — the batch's
         ``bbox_weights`` before ``code_weight`` (rows of negatives are 0; column 0 is the weight)
     returns a 0-d float tensor (``float(...)`` for a Python number).
+
+    >>> import torch
+    >>> bw = torch.tensor([[0.25, 0.25], [0.0, 0.0], [0.5, 0.5]])  # (A, C); a negative anchor in the middle
+    >>> float(anchor_avg_factor(bw)), float(anchor_avg_factor([bw, bw * 2]))
+    (1.0, 2.25)
     """
     import torch
 
@@ -109,6 +122,12 @@ def rcnn_bbox_weights(reg_mask: Union[Any, List[Any]], pos_assigned_gt_inds: Uni
     gt_weights: (G,) per sample (``gt_instances_3d.weights_3d``); a list for a batch
     normalize: apply upstream's ``bbox_weights /= clamp(bbox_weights.sum(), min=1.0)``
     returns (sum R,) float: with all weights 1 exactly upstream's ``bbox_weights``.
+
+    >>> import torch
+    >>> t = torch.tensor
+    >>> w = rcnn_bbox_weights([t([1, 0, 1]), t([1])], [t([0, 1]), t([0])], [t([1.0, 0.5]), t([0.5])])
+    >>> w.tolist()  # (1, 0, 0.5, 0.5) / 2
+    [0.5, 0.0, 0.25, 0.25]
     """
     import torch
 

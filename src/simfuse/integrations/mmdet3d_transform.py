@@ -58,6 +58,33 @@ class ApplySimFuseEdits:
       the box class there, else a float32 numpy ``(M, D)``.
     - ``gt_labels_3d``: (M,) int64, 0-based; ``gt_weights_3d``: (M,) float32 (1 for simulated
       rows); ``simfuse_refresh_id``: the refresh id.
+
+    Example (a refresh written by hand: sample 7's box 0 is replaced by one inserted point):
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.edit_store import EditStore
+    >>> from simfuse.integrations.mmdet3d_labels import (PseudoLabels, labels_path, publish_refresh,
+    ...                                                  save_pseudo_labels, store_path)
+    >>> from simfuse.repair import ScanEdit
+    >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> edit = ScanEdit(np.array([0]), box, box, np.array([1]), np.array([0]), np.float32([[11, 0, 0, 0.5]]),
+    ...                 np.array([0, 1]))
+    >>> labels = {"7": PseudoLabels(np.float32([[10, 0, -0.75, 4, 2, 1.5, 0], [30, 0, -0.75, 4, 2, 1.5, 0]]),
+    ...                             np.array([0, 0]), np.float32([1.0, 0.6]), np.array([True, False]))}
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     mid = "0123456789abcdef"
+    ...     _ = EditStore({"7": edit}, refresh_id="e0", memory_id=mid).save(store_path(d, 0))
+    ...     _ = save_pseudo_labels(labels_path(d, 0), labels, refresh_id="e0", memory_id=mid)
+    ...     _ = publish_refresh(d, 0, refresh_id="e0", memory_id=mid)
+    ...     scan = np.float32([[10, 0, 0, 0.25], [0, 10, 0, 0.5]])
+    ...     out = ApplySimFuseEdits(d)({"sample_idx": 7, "points": scan})
+    >>> out["points"].tolist(), out["simfuse_refresh_id"]
+    ([[0.0, 10.0, 0.0, 0.5], [11.0, 0.0, 0.0, 0.5]], 'e0')
+    >>> out["gt_bboxes_3d"].shape, out["gt_labels_3d"].tolist()
+    ((2, 7), [0, 0])
+    >>> [round(w, 4) for w in out["gt_weights_3d"].tolist()]  # 1 where simulated, CMLR of the score elsewhere
+    [1.0, 0.8]
     """
 
     def __init__(self, refresh_dir: Any, *, gamma: Optional[float] = None, omega_min: Optional[float] = None,

@@ -52,16 +52,36 @@ __all__ = ["StaleEditWarning", "StaleEditError", "PseudoLabelRepair", "repair_ps
 
 
 class StaleEditWarning(UserWarning):
-    """An edited object's original box is no longer in the record it is applied to (skipped)."""
+    """An edited object's original box is no longer in the record it is applied to (skipped).
+
+    >>> import warnings
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warnings.warn("frame '000001': 1 of 1 edited objects are stale", StaleEditWarning)
+    >>> caught[0].category.__name__, issubclass(StaleEditWarning, UserWarning)
+    ('StaleEditWarning', True)
+    """
 
 
 class StaleEditError(ValueError):
-    """Raised instead of :class:`StaleEditWarning` with ``on_mismatch="raise"``."""
+    """Raised instead of :class:`StaleEditWarning` with ``on_mismatch="raise"``.
+
+    >>> raise StaleEditError("apply_edits: frame '000001': 1 of 1 edited objects ... refusing")
+    Traceback (most recent call last):
+        ...
+    simfuse.integrations.openpcdet_labels.StaleEditError: apply_edits: frame '000001':
+    1 of 1 edited objects ... refusing
+    """
 
 
 # ------------------------------------------------------------------------------------ refresh
 class PseudoLabelRepair(NamedTuple):
-    """Result of :func:`repair_pseudo_labels`."""
+    """Result of :func:`repair_pseudo_labels`.
+
+    >>> r = PseudoLabelRepair({}, EditStore({}, refresh_id="e4", memory_id="0123456789abcdef"))
+    >>> r.pseudo_labels, r.store.refresh_id
+    ({}, 'e4')
+    """
 
     pseudo_labels: Dict[str, dict]
     """frame id -> a new ST3D record (same 4 keys, ensemble-compatible): repaired boxes, voted
@@ -102,6 +122,24 @@ def repair_pseudo_labels(
     chunk_frames, progress: as :func:`simfuse.repair_frames`
 
     Only rows with label > 0 are eligible; ignored (negative) rows are never repaired.
+
+    Example (a one-entry memory with a tiny descriptor; the frame shows the same object again):
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> gb = np.float32([[*box, 1, 0.4], [30, 0, 0, 4, 2, 1.5, 0, -1, 0.2]])  # the ignored row is left alone
+    >>> ps = {"000001": {"gt_boxes": gb, "cls_scores": None, "iou_scores": None, "memory_counter": np.zeros(2)}}
+    >>> res = repair_pseudo_labels(ps, lambda fid: obj, memory, epoch=4, progress=False)
+    >>> res.pseudo_labels["000001"]["gt_boxes"][:, 7:].tolist()  # row 0 simulated: score 1.0
+    [[1.0, 1.0], [-1.0, 0.20000000298023224]]
+    >>> res.store.refresh_id, res.store["000001"].rows.tolist()
+    ('e4', [0])
     """
     check_pseudo_labels(ps_dict)
     epoch = check_int(epoch, "epoch", minimum=0)
@@ -162,6 +200,15 @@ def load_edit_store(ps_label_dir: Any, epoch: int, *, memory: Any = None, memory
     ``f"e{epoch}"``; the memory (``memory`` or ``memory_id``) when given; and, given the records
     it will be applied to (``pseudo_labels``, e.g. ST3D's ``PSEUDO_LABELS`` after loading
     ``ps_label_e{epoch}.pkl``), that it was made from exactly those records.
+
+    >>> import tempfile
+    >>> from simfuse.repair import empty_edit
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     store = EditStore({"000001": empty_edit(4)}, refresh_id="e4", memory_id="0123456789abcdef")
+    ...     _ = store.save(store_path(d, 4))
+    ...     store = load_edit_store(d, 4, memory_id="0123456789abcdef")
+    >>> store
+    EditStore(refresh_id='e4', memory_id='0123456789abcdef', frames=1, edited_objects=0)
     """
     path = store_path(ps_label_dir, epoch)
     store = EditStore.load(path, refresh_id=f"e{epoch}", memory=memory, memory_id=memory_id)
@@ -235,6 +282,20 @@ def apply_edits(
     ``gt_classes``, ``gt_scores``, ``gt_names`` (when given) replaced and ``gt_weights`` (M,)
     float32 added: 1 for simulated rows, CMLR of the score elsewhere (ignored rows included;
     they are never regressed). Simulated rows get the repaired box, the voted label and score 1.0.
+
+    >>> import numpy as np
+    >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> edit = ScanEdit(np.array([0]), box, box + [0, 0, 0.1, 0, 0, 0, 0], np.array([1]), np.array([0]),
+    ...                 np.float32([[11, 0, 0, 0.5]]), np.array([0, 1]))
+    >>> store = EditStore({"000001": edit}, refresh_id="e4", memory_id="0123456789abcdef")
+    >>> d = {"frame_id": "000001", "points": np.float32([[10, 0, 0, 0.25], [0, 10, 0, 0.5]]),
+    ...      "gt_boxes": np.vstack([box, [[30, 0, 0, 4, 2, 1.5, 0]]]), "gt_classes": np.array([1, 1]),
+    ...      "gt_scores": np.array([0.4, 0.6])}
+    >>> out = apply_edits(d, store)
+    >>> out["points"].tolist(), out["gt_boxes"][:, 2].tolist(), out["gt_scores"].tolist()
+    ([[0.0, 10.0, 0.0, 0.5], [11.0, 0.0, 0.0, 0.5]], [0.1, 0.0], [1.0, 0.6])
+    >>> [round(w, 4) for w in out["gt_weights"].tolist()]  # 1 where simulated, CMLR of the score elsewhere
+    [1.0, 0.8]
     """
     if not isinstance(data_dict, Mapping):
         raise TypeError(f"data_dict: expected a dict, got {type(data_dict).__name__}")

@@ -79,6 +79,10 @@ def remap_gt_index(local_index: Any, subset_mask: Any):
         class-masked gts of ``AxisAlignedTargetAssigner.assign_targets``); -1 = unmatched
     subset_mask: (G,) bool — that ``mask`` over the sample's gt rows
     returns (A,) long — the row in the sample's gt (and ``gt_weights``) rows, -1 kept.
+
+    >>> import torch
+    >>> remap_gt_index(torch.tensor([1, -1, 0]), torch.tensor([False, True, False, True])).tolist()
+    [3, -1, 1]
     """
     import torch
 
@@ -96,7 +100,12 @@ def remap_gt_index(local_index: Any, subset_mask: Any):
 def anchor_gt_index(labels: Any, anchor_to_gt_argmax: Any):
     """(A,) long — the gt (within the gts passed to ``assign_targets_single``) each positive
     anchor regresses to, -1 elsewhere. ``labels`` (A,) int are the assigner's final anchor labels
-    (> 0 positive); ``anchor_to_gt_argmax`` (A,) is the index its ``bbox_targets`` use."""
+    (> 0 positive); ``anchor_to_gt_argmax`` (A,) is the index its ``bbox_targets`` use.
+
+    >>> import torch
+    >>> anchor_gt_index(torch.tensor([1, 0, 2, -1]), torch.tensor([0, 1, 1, 0])).tolist()
+    [0, -1, 1, -1]
+    """
     import torch
 
     lab = _tensor(labels, "labels", 1)
@@ -120,6 +129,12 @@ def anchor_reg_weights(box_cls_labels: Any, anchor_gt_index: Any, gt_weights: An
         objects of the sample); with unit weights this is a mean over objects of the mean over
         their anchors — *not* upstream's normalisation.
     returns (B, A) float, to use as ``reg_weights`` for the loc (and direction) loss.
+
+    >>> import torch
+    >>> t = torch.tensor
+    >>> w = anchor_reg_weights(t([[1, 0, 1]]), t([[0, -1, 1]]), t([[1.0, 0.5]]))
+    >>> [round(v, 4) for v in w[0].tolist()]  # (1, 0, 0.5) / 1.5
+    [0.6667, 0.0, 0.3333]
     """
     import torch
 
@@ -159,6 +174,11 @@ def roi_reg_weights(reg_valid_mask: Any, gt_assignment: Any, gt_weights: Any, *,
         ``max(fg_sum, 1)``; with all weights 1 the result equals ``fg_mask / max(fg_sum, 1)``
     returns (B, R) float; the loss is ``(rcnn_loss_reg.view(B*R, -1) * w.view(-1, 1)).sum()``
     and the corner loss ``(loss_corner * w.view(-1)[fg_mask]).sum()``.
+
+    >>> import torch
+    >>> w = roi_reg_weights(torch.tensor([[1, 1, 0]]), torch.tensor([[1, 0, 0]]), torch.tensor([[1.0, 0.5]]))
+    >>> [round(v, 4) for v in w[0].tolist()]  # (0.5, 1, 0) / 1.5
+    [0.3333, 0.6667, 0.0]
     """
     import torch
 
@@ -183,6 +203,11 @@ def centerhead_slot_weights(gt_weights: Any, head_gt_mask: Any, num_max_objs: in
     num_max_objs: K — the head's ``NUM_MAX_OBJS``
     returns (B, K) float: slot k holds the weight of the head's k-th gt (as ``ret_boxes``/``mask``
     are filled), 0 beyond.
+
+    >>> import torch
+    >>> t = torch.tensor
+    >>> centerhead_slot_weights(t([[0.5, 1.0, 0.25]]), t([[True, False, True]]), 4).tolist()
+    [[0.5, 0.25, 0.0, 0.0]]
     """
     import torch
 
@@ -205,6 +230,10 @@ def centerhead_weight_mask(mask: Any, slot_weights: Any):
 
     mask: (B, K) long/bool — ``target_dicts['masks'][head]``
     slot_weights: (B, K) float — :func:`centerhead_slot_weights`
+
+    >>> import torch
+    >>> centerhead_weight_mask(torch.tensor([[1, 1, 0, 0]]), torch.tensor([[0.5, 0.25, 0.0, 0.0]])).tolist()
+    [[0.5, 0.25, 0.0, 0.0]]
     """
     import torch
 
@@ -226,6 +255,11 @@ def centerhead_reg_loss(pred: Any, target: Any, weight_mask: Any):
     weight_mask: (B, K) float >= 0 — :func:`centerhead_weight_mask` (or the long ``mask``)
     returns (C,) — ``sum_{b,k} w |pred - target| / max(1, sum_{b,k} w)`` per code dimension;
     with the long mask it equals upstream ``_reg_loss``.
+
+    >>> import torch
+    >>> pred, target = torch.zeros(1, 4, 2), torch.full((1, 4, 2), 2.0)
+    >>> centerhead_reg_loss(pred, target, torch.tensor([[0.5, 0.25, 0.0, 0.0]])).tolist()  # 0.75 * 2 / 1
+    [1.5, 1.5]
     """
     import torch
 

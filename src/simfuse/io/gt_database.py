@@ -48,6 +48,15 @@ def read_dbinfos(path: PathLike) -> Dict[str, List[dict]]:
     """Load a ``*_dbinfos_*.pkl``: ``{class_name: [record, ...]}``.
 
     Raises ``ValueError`` naming the file when it is missing, not a pickle, or not that layout.
+
+    path: a ``*_dbinfos_*.pkl`` file.
+
+    >>> import os, tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     read_dbinfos(os.path.join(d, "missing.pkl"))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+        ...
+    ValueError: dbinfos: file not found: .../missing.pkl
     """
     path = Path(path)
     if not path.is_file():
@@ -164,9 +173,21 @@ def iter_openpcdet_gt_database(
     num_point_features: columns per stored point (KITTI 4, nuScenes 5, Waymo 5/6)
     fakelidar: boxes are ST3D's old ``[x, y, z_bottom, w, l, h, r]`` layout
 
-    Example:
-        >>> from simfuse.io import iter_openpcdet_gt_database
-        >>> # instances = list(iter_openpcdet_gt_database("data/kitti/kitti_dbinfos_train.pkl", classes=["Car"]))
+    Example (a database written from one hand-made scene):
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from simfuse.io import write_openpcdet_gt_database
+        >>> from simfuse.synthetic import Scene
+        >>> pts = np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [30, 0, 0, 0.1]])
+        >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+        >>> scene = Scene(pts, [box], [1], [2], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     dbinfos = write_openpcdet_gt_database([scene], d)
+        ...     instances = list(iter_openpcdet_gt_database(dbinfos, classes=["Car"]))
+        >>> [(i.label, i.frame_id, i.points.shape) for i in instances]
+        [(1, '000000', (2, 4))]
+        >>> bool(np.allclose(instances[0].points, pts[:2], atol=1e-5)), bool(np.allclose(instances[0].box, box))
+        (True, True)
     """
     return _iter_gt_database(dbinfos, root, classes=classes, min_points=min_points,
                              num_point_features=num_point_features, bottom_center=False, fakelidar=fakelidar)
@@ -184,6 +205,20 @@ def iter_mmdet3d_gt_database(
 
     Same arguments as :func:`iter_openpcdet_gt_database`; boxes and points are stored relative to
     the box bottom centre and converted here to the centre convention of method.md §1.
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.io import write_mmdet3d_gt_database
+    >>> from simfuse.synthetic import Scene
+    >>> pts = np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [30, 0, 0, 0.1]])
+    >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+    >>> scene = Scene(pts, [box], [1], [2], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     (inst,) = iter_mmdet3d_gt_database(write_mmdet3d_gt_database([scene], d))
+    >>> inst.label, inst.frame_id, bool(np.allclose(inst.box, box))
+    (1, '0', True)
+    >>> bool(np.allclose(inst.points, pts[:2], atol=1e-5))  # back in the sensor frame
+    True
     """
     return _iter_gt_database(dbinfos, root, classes=classes, min_points=min_points,
                              num_point_features=num_point_features, bottom_center=True, fakelidar=False)
@@ -198,6 +233,14 @@ def instances_from_scenes(scenes: Iterable[Any], *, min_points: int = 1,
         points inside its box enlarged by this margin, which the descriptor uses for sparse
         entries exactly as for queries (method.md §2.1 step 2; default = ``sparse_margin``).
         ``None`` leaves ``context`` unset (the behaviour of gt-database imports).
+
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> pts = np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [12.3, 0, -1, 0.1]])
+    >>> boxes = [[10, 0, -1.05, 4.4, 1.8, 1.5, 0], [30, 0, -1.05, 4.4, 1.8, 1.5, 0]]  # the 2nd box is empty
+    >>> scene = Scene(pts, boxes, [1, 1], [2, 0], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+    >>> [(i.frame_id, i.box_index, len(i.points), len(i.context)) for i in instances_from_scenes([scene])]
+    [('f0', 0, 2, 3)]
     """
     from ..boxes import enlarge_boxes, points_in_boxes_mask
 

@@ -63,6 +63,11 @@ class KittiLabels(NamedTuple):
 
     boxes: (M, 7) float64 — method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
     names: list of M str — the label lines' ``type`` ("Car", ...); DontCare lines are skipped
+
+    >>> import numpy as np
+    >>> lab = KittiLabels(np.zeros((1, 7)), ["Car"])
+    >>> lab.boxes.shape, lab.names
+    ((1, 7), ['Car'])
     """
 
     boxes: np.ndarray
@@ -78,7 +83,13 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 def kitti_calibration() -> dict:
     """The fixed calibration :func:`write_kitti_dataset` writes, as float64 arrays:
-    ``P0..P3`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4)."""
+    ``P0..P3`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4).
+
+    >>> import numpy as np
+    >>> c = kitti_calibration()
+    >>> sorted(c), c["P2"].shape, bool(np.array_equal(c["R0_rect"], np.eye(3)))
+    (['P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_imu_to_velo', 'Tr_velo_to_cam'], (3, 4), True)
+    """
     k = np.array([[_F, 0.0, _CX, 0.0], [0.0, _F, _CY, 0.0], [0.0, 0.0, 1.0, 0.0]])
     k_right = k.copy()
     k_right[0, 3] = -_F * _BASELINE
@@ -103,7 +114,19 @@ def _calib_text(calib: dict) -> str:
 
 def read_kitti_calibration(calib_path: PathLike) -> dict:
     """Parse a KITTI calib file into float64 arrays (``P0..P3`` (3, 4), ``R0_rect`` (3, 3),
-    ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4) where present)."""
+    ``Tr_velo_to_cam`` (3, 4), ``Tr_imu_to_velo`` (3, 4) where present).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5]]), [box], [1], [1], np.zeros(3), "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     base = write_kitti_dataset([scene], d)
+    ...     calib = read_kitti_calibration(base / "calib" / "000000.txt")
+    >>> bool(np.allclose(calib["Tr_velo_to_cam"], kitti_calibration()["Tr_velo_to_cam"]))
+    True
+    """
     path = as_path(calib_path, "calib_path")
     out = {}
     for line in path.read_text().splitlines():
@@ -230,6 +253,22 @@ def write_kitti_dataset(
     Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
     swapped in together (replacing earlier contents), then the ImageSets file is replaced last.
     A failure leaves the previous dataset (or nothing) in place.
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> pts = np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3]])
+    >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+    >>> scene = Scene(pts, [box], [1], [2], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     base = write_kitti_dataset([scene], d)
+    ...     files = sorted(str(p.relative_to(d)) for p in Path(d).rglob("*.*"))
+    ...     scan = np.fromfile(base / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    >>> files
+    ['ImageSets/train.txt', 'training/calib/000000.txt', 'training/label_2/000000.txt',
+     'training/velodyne/000000.bin']
+    >>> scan.shape
+    (2, 4)
     """
     scenes = _check_scenes(scenes)
     _check_class_labels(scenes)
@@ -262,6 +301,17 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
     The bottom centre is mapped to the LiDAR frame through ``inv(R0_rect @ Tr_velo_to_cam)``,
     then ``z += h/2``; ``(dx, dy, dz) = (l, w, h)``; ``yaw = -ry - pi/2`` wrapped to ``(-pi, pi]``
     (the OpenPCDet ``boxes3d_kitti_camera_to_lidar`` conversion).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5]]), [box], [1], [1], np.zeros(3), "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     base = write_kitti_dataset([scene], d)
+    ...     lab = read_kitti_labels(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
+    >>> lab.names, bool(np.allclose(lab.boxes, [box], atol=1e-6))  # round trip
+    (['Car'], True)
     """
     lpath = as_path(label_path, "label_path")
     calib = read_kitti_calibration(calib_path)

@@ -63,6 +63,17 @@ def write_mmdet3d_gt_database(
 
     Atomic like :func:`simfuse.io.write_openpcdet_gt_database`: the database directory is staged
     and swapped in, the pkl renamed into place last.
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.io import read_dbinfos
+    >>> from simfuse.synthetic import Scene
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [30, 0, 0, 0.1]]),
+    ...               [[10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]], [1], [2], np.zeros(3), "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     rec = read_dbinfos(write_mmdet3d_gt_database([scene], d, prefix="nuscenes"))["car"][0]
+    >>> rec["path"], rec["num_points_in_gt"], rec["box3d_lidar"].astype(float).round(4).tolist()  # bottom z
+    ('nuscenes_gt_database/0_car_0.bin', 2, [10.0, 0.0, -1.8, 4.4, 1.8, 1.5, 0.3, 0.0, 0.0])
     """
     if prefix not in MMDET3D_PREFIXES:
         raise ValueError(f"prefix: expected one of {sorted(MMDET3D_PREFIXES)}, got {prefix!r}")

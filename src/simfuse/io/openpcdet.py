@@ -90,6 +90,18 @@ def write_openpcdet_gt_database(
 
     Atomic: the database directory is written into a temp directory and swapped in (replacing an
     earlier one), then the pkl, written to a temp file beforehand, is renamed into place last.
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.io import read_dbinfos
+    >>> from simfuse.synthetic import Scene
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5], [10.5, 0.2, -0.8, 0.3], [30, 0, 0, 0.1]]),
+    ...               [[10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]], [1], [2], np.zeros(3), "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     infos = read_dbinfos(write_openpcdet_gt_database([scene], d))
+    >>> rec = infos["Car"][0]
+    >>> rec["path"], rec["image_idx"], rec["num_points_in_gt"], rec["box3d_lidar"].shape
+    ('gt_database/000000_Car_0.bin', '000000', 2, (7,))
     """
     if dataset not in OPENPCDET_LAYOUTS:
         raise ValueError(f"dataset: expected one of {sorted(OPENPCDET_LAYOUTS)}, got {dataset!r}")

@@ -43,6 +43,11 @@ class RayHits(NamedTuple):
     t: (R,) float64 — distance along each (unit) ray to its nearest hit, ``inf`` for a miss
     hit: (R,) int64 — index of the primitive hit, :data:`GROUND` (-1) or :data:`MISS` (-2)
     cos_incidence: (R,) float64 — ``|cos|`` of the angle between ray and surface normal, 0 for a miss
+
+    >>> import numpy as np
+    >>> h = RayHits(np.array([9.0, np.inf]), np.array([0, MISS]), np.array([1.0, 0.0]))
+    >>> h.hit.tolist(), h.t.tolist()
+    ([0, -2], [9.0, inf])
     """
 
     t: np.ndarray
@@ -238,6 +243,13 @@ def cast_rays(dirs, prims, ground_z: float, max_range: float, *, parallel: bool 
     ground_z: z of the ground plane (< 0); max_range: hits farther than this are misses (m).
     parallel: False runs a one-thread kernel that releases the GIL, safe to call from several
         Python threads at once (numba's parallel kernels are not); results are identical.
+
+    >>> import numpy as np
+    >>> dirs = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # at the box, down, into the void
+    >>> prims = np.array([[10.0, 0, 0, 2, 2, 2, 0, BOX]])
+    >>> h = cast_rays(dirs, prims, -1.8, 100.0)
+    >>> h.t.tolist(), h.hit.tolist(), h.cos_incidence.tolist()
+    ([9.0, 1.8, inf], [0, -1, -2], [1.0, 1.0, 0.0])
     """
     return _cast_checked_inputs(*_check_inputs(dirs, prims, ground_z, max_range), parallel)
 
@@ -251,7 +263,17 @@ def _cast_checked_inputs(dirs, prims, ground_z, max_range, parallel=True) -> Ray
 
 def cast_rays_naive(dirs, prims, ground_z: float, max_range: float) -> RayHits:
     """Obviously correct per-ray reference of :func:`cast_rays`: a Python loop over rays, numpy over
-    primitives, no culling. Slow (use a few thousand rays)."""
+    primitives, no culling. Slow (use a few thousand rays).
+
+    dirs: (R, 3) float — unit ray directions; prims: (P, 8) float — primitives (module docstring).
+
+    >>> import numpy as np
+    >>> dirs = np.array([[1.0, 0, 0], [0, 0.6, -0.8]])
+    >>> prims = np.array([[10.0, 0, 0, 1.0, 1.0, 1.0, 0, ELLIPSOID]])  # a unit sphere
+    >>> h = cast_rays_naive(dirs, prims, -1.8, 100.0)
+    >>> h.t.round(6).tolist(), h.hit.tolist()
+    ([9.0, 2.25], [0, -1])
+    """
     dirs, prims, g, mr = _check_inputs(dirs, prims, ground_z, max_range)
     n = dirs.shape[0]
     t_out = np.full(n, np.inf)

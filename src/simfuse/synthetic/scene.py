@@ -37,6 +37,13 @@ class Scene:
     clutter_boxes: (K, 7) float64 — tight boxes of the clutter (poles, walls, bushes), for
         false-positive emulation and analysis; not ground truth
     seed: the seed the scene was generated from (scenes are deterministic for a seed)
+
+    >>> import numpy as np
+    >>> scene = Scene(points=np.zeros((2, 4)), boxes=np.array([[10.0, 0, -1.05, 4.4, 1.8, 1.5, 0]]), labels=[1],
+    ...               num_points=[0], origin=np.zeros(3), platform="vehicle", frame_id="vehicle_000000",
+    ...               sensor_height=1.8, roll=0.0, pitch=0.0)
+    >>> scene.points.dtype, scene.ground_z, scene.points.flags.writeable
+    (dtype('float32'), -1.8, False)
     """
 
     points: np.ndarray

@@ -50,6 +50,13 @@ class SensorConfig:
     ``(cos e cos a, cos e sin a, sin e)``) and then tilted by the frame's attitude,
     ``R = Ry(pitch) Rx(roll)``; ``pitch > 0`` tilts the forward beams down. Points are returned in the
     gravity-aligned frame of :class:`~simfuse.synthetic.Scene`.
+
+    >>> import numpy as np
+    >>> s = SensorConfig(num_beams=4, fov_up=float(np.radians(3)), fov_down=float(np.radians(-3)))
+    >>> s.name, np.degrees(s.beam_elevations).round(6).tolist()
+    ('vehicle', [3.0, 1.0, -1.0, -3.0])
+    >>> s.replace(dropout=0.0).dropout
+    0.0
     """
 
     name: str = "vehicle"
@@ -199,6 +206,10 @@ def sensor_preset(name: str, **overrides: Any) -> SensorConfig:
     ``sensor_preset("drone", height_range=(4.0, 4.0), dropout=0.0)``.
 
     Unknown names raise ``ValueError`` and unknown fields ``TypeError``, both listing the valid ones.
+
+    >>> s = sensor_preset("drone", height_range=(4.0, 4.0), dropout=0.0)
+    >>> s.name, s.height_range, s.num_beams, s.dropout
+    ('drone', (4.0, 4.0), 64, 0.0)
     """
     if not isinstance(name, str) or name not in PRESETS:
         raise ValueError(f"unknown sensor preset {name!r}; valid presets: {list(PRESETS)}")

@@ -54,6 +54,10 @@ class TeacherConfig:
     No published teacher statistics exist for these platforms; every default below is a design
     choice made to look like an early cross-platform self-training teacher (ST3D round 0), checked
     by the measurements in tests/test_teacher.py (median IoU bands, miss rates by point count).
+
+    >>> cfg = TeacherConfig(fp_prob=0.0)
+    >>> cfg.fp_prob, cfg.recall_max
+    (0.0, 0.95)
     """
 
     recall_max: float = 0.95
@@ -143,6 +147,11 @@ class PseudoLabels(NamedTuple):
     scores: (P,) float64 — confidences in [0, 1]
     gt_index: (P,) int64 — row of the GT box in ``scene.boxes`` each came from, -1 for a false
         positive
+
+    >>> import numpy as np
+    >>> p = PseudoLabels(np.array([[10.0, 0, -1, 4, 2, 1.5, 0]]), np.array([1]), np.array([0.8]), np.array([0]))
+    >>> p.as_st3d_gt_boxes().tolist()
+    [[10.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0, 1.0, 0.800000011920929]]
     """
 
     boxes: np.ndarray
@@ -256,6 +265,15 @@ def emulate_teacher(scene: Scene, seed: Any, config: TeacherConfig = TeacherConf
     config: :class:`TeacherConfig`
 
     Returns :class:`PseudoLabels` sorted by descending score.
+
+    >>> import numpy as np
+    >>> boxes = np.array([[10.0, 0, -1.05, 4.4, 1.8, 1.5, 0], [20.0, 5, -1.05, 4.4, 1.8, 1.5, 1.0]])
+    >>> scene = Scene(np.zeros((0, 4)), boxes, [1, 1], [300, 300], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+    >>> p = emulate_teacher(scene, seed=0)
+    >>> p.boxes.shape[1], bool(np.all(np.diff(p.scores) <= 0)), set(p.gt_index.tolist()) <= {-1, 0, 1}
+    (7, True, True)
+    >>> bool(np.array_equal(emulate_teacher(scene, seed=0).boxes, p.boxes))  # same seed, same labels
+    True
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a simfuse.synthetic.Scene, got {type(scene).__name__}")

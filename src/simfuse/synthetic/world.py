@@ -77,7 +77,12 @@ def _size_dist(v: Any, name: str) -> Tuple[float, float, float, float]:
 @dataclass(frozen=True)
 class WorldConfig:
     """What a scene contains. Counts are inclusive ``(low, high)`` ranges drawn uniformly per scene;
-    distances are BEV distances of object centres from the sensor (area-uniform in the annulus)."""
+    distances are BEV distances of object centres from the sensor (area-uniform in the annulus).
+
+    >>> w = WorldConfig(num_cars=(3, 3), num_poles=(0, 0), num_walls=(0, 0), num_bushes=(0, 0))
+    >>> w.num_cars, w.car_range
+    ((3, 3), (4.0, 27.0))
+    """
 
     num_cars: Tuple[int, int] = (10, 40)
     """Cars per scene (the issue's 10-40)."""
@@ -165,7 +170,13 @@ def beam_directions(sensor: Union[str, SensorConfig], roll: float = 0.0, pitch: 
                     azimuth_phase: float = 0.0) -> np.ndarray:
     """(num_beams * azimuth_steps, 3) float64 — unit ray directions in the gravity-aligned frame,
     beam-major (all azimuths of the top beam first, starting at azimuth ``-pi + azimuth_phase``).
-    ``roll``, ``pitch``, ``azimuth_phase``: radians (pitch > 0 tilts the forward beams down)."""
+    ``roll``, ``pitch``, ``azimuth_phase``: radians (pitch > 0 tilts the forward beams down).
+
+    >>> import numpy as np
+    >>> d = beam_directions(sensor_preset("vehicle", num_beams=16, azimuth_steps=256))
+    >>> d.shape, bool(np.allclose(np.linalg.norm(d, axis=1), 1.0))
+    ((4096, 3), True)
+    """
     cfg = _resolve_sensor(sensor)
     base = _sensor_frame_dirs(cfg)
     if azimuth_phase:
@@ -248,6 +259,17 @@ def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldC
     seed: non-negative int; the object layout depends only on ``seed`` and ``world``, so every
         platform sees the same cars for the same seed
     frame_id: defaults to ``f"{sensor.name}_{seed:06d}"``
+
+    Example (a 16-beam sensor and three cars, to stay fast):
+
+    >>> import numpy as np
+    >>> sensor = sensor_preset("vehicle", num_beams=16, azimuth_steps=256)
+    >>> world = WorldConfig(num_cars=(3, 3), num_poles=(1, 1), num_walls=(0, 0), num_bushes=(0, 0))
+    >>> scene = generate_scene(sensor, 0, world=world)
+    >>> scene.frame_id, scene.points.shape[1], scene.boxes.shape, scene.labels.tolist()
+    ('vehicle_000000', 4, (3, 7), [1, 1, 1])
+    >>> bool(np.array_equal(generate_scene(sensor, 0, world=world).points, scene.points))  # deterministic
+    True
     """
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
@@ -266,6 +288,12 @@ def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed
         are used: every car stands on the ground, so ``Scene.boxes`` has ``z = -height + dz/2``.
         Each car is built from 2-3 boxes like a generated car (SUV shape when taller than 1.75 m);
         overlaps are the caller's business.
+
+    >>> import numpy as np
+    >>> sensor = sensor_preset("vehicle", num_beams=16, azimuth_steps=256)
+    >>> scene = generate_scene_from_boxes(sensor, np.array([[8.0, 0, 0, 4.4, 1.8, 1.5, 0.3]]), 0)
+    >>> scene.boxes.round(6).tolist(), bool(scene.num_points[0] > 0)  # z: on the ground, 1.8 m below
+    ([[8.0, 0.0, -1.05, 4.4, 1.8, 1.5, 0.3]], True)
     """
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
@@ -282,6 +310,11 @@ def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, w
     the GIL (numpy releases it too), so the scenes of a batch run side by side on the cores;
     ``workers=1`` builds them one after another with the parallel ray caster. The output is
     identical either way (every ray is computed independently). ``progress``: tqdm bar on stderr.
+
+    >>> sensor = sensor_preset("vehicle", num_beams=16, azimuth_steps=256)
+    >>> world = WorldConfig(num_cars=(3, 3), num_poles=(0, 0), num_walls=(0, 0), num_bushes=(0, 0))
+    >>> [s.frame_id for s in generate_scenes(sensor, [0, 1], world=world, progress=False)]
+    ['vehicle_000000', 'vehicle_000001']
     """
     cfg = _resolve_sensor(sensor)
     seeds = [_check_seed(s) for s in seeds]
@@ -311,6 +344,10 @@ class ElevationStats(NamedTuple):
     mean_elevation: mean elevation of the box-centre ray over visible cars
     roll_var, pitch_var: variance of the per-frame roll and pitch over the scenes
     num_boxes: visible cars the mean is taken over; num_scenes
+
+    >>> s = ElevationStats(mean_elevation=-0.065, roll_var=5e-4, pitch_var=4e-4, num_boxes=120, num_scenes=4)
+    >>> s.num_boxes, s.mean_elevation
+    (120, -0.065)
     """
 
     mean_elevation: float
@@ -322,7 +359,17 @@ class ElevationStats(NamedTuple):
 
 def elevation_stats(scenes: Sequence[Scene], *, min_points: int = VISIBLE_MIN_POINTS) -> ElevationStats:
     """Mean box elevation angle (``atan2(z, hypot(x, y))`` of box centres minus origin, method.md §1)
-    over cars with at least ``min_points`` points, and roll/pitch variances over the scenes."""
+    over cars with at least ``min_points`` points, and roll/pitch variances over the scenes.
+
+    scenes: sequence of :class:`~simfuse.synthetic.Scene`. Returns :class:`ElevationStats`.
+
+    >>> import numpy as np
+    >>> boxes = np.array([[10.0, 0, -10.0, 4, 2, 1.5, 0], [5.0, 0, 0, 4, 2, 1.5, 0]])
+    >>> scene = Scene(np.zeros((0, 4)), boxes, [1, 1], [20, 2], np.zeros(3), "vehicle", "f0", 1.8, 0.0, 0.0)
+    >>> s = elevation_stats([scene])  # only the first box has >= 5 points
+    >>> round(float(np.rad2deg(s.mean_elevation)), 6), s.num_boxes, s.num_scenes
+    (-45.0, 1, 1)
+    """
     min_points = check_int(min_points, "min_points", minimum=0)
     if len(scenes) == 0:
         raise ValueError("scenes: expected at least one Scene, got none")
