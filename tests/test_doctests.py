@@ -67,8 +67,15 @@ def _has_example(obj) -> bool:
     doc = inspect.getdoc(obj) or ""
     if ">>>" in doc:
         return True
-    if inspect.isclass(obj):  # an example in the class docstring or in one of its public methods
-        return any(">>>" in (inspect.getdoc(m) or "") for k, m in vars(obj).items() if not k.startswith("_"))
+    if inspect.isclass(obj):  # an example in the class docstring or in one of its own public methods
+        # Only functions, properties and class/static methods count: a dataclass field's default
+        # (an int, say) would otherwise lend the class the docstring of its type.
+        def own(m):
+            if isinstance(m, (staticmethod, classmethod)):
+                m = m.__func__
+            return inspect.isfunction(m) or isinstance(m, property)
+
+        return any(">>>" in (inspect.getdoc(m) or "") for k, m in vars(obj).items() if not k.startswith("_") and own(m))
     return False
 
 
