@@ -28,14 +28,13 @@ from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
 from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.refresh import Frame, repair_frames
-from simfuse.repair import apply_edit, repair_scan
+from simfuse.repair import RepairConfig, apply_edit, repair_scan
 from simfuse.simulation import simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes
-from simfuse.repair import RepairConfig
 
 
 def build_memory(n_entries: int, n_real: int, seed: int) -> ObjectMemory:
-    scenes, inst, s = [], [], 0
+    inst, s = [], 0
     while len(inst) < n_real:
         batch = generate_scenes("vehicle", list(range(s, s + 40)), progress=False)
         inst += list(instances_from_scenes(batch))
@@ -60,7 +59,6 @@ def build_memory(n_entries: int, n_real: int, seed: int) -> ObjectMemory:
 
 def one_frame_split(mem: ObjectMemory, repeats: int) -> None:
     scene = generate_scenes("vehicle", [900_000], progress=False)[0]
-    pl = emulate_teacher(scene, seed=1)
     boxes = scene.boxes[:30] + np.random.default_rng(0).normal(0, 0.1, (min(30, scene.boxes.shape[0]), 7)) * [1, 1, 0.2, 0, 0, 0, 0.5]
     scores = np.full(boxes.shape[0], 0.6)
     labels = np.ones(boxes.shape[0], np.int64)

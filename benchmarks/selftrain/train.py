@@ -96,7 +96,7 @@ def _roi_targets(rois: np.ndarray, gt: np.ndarray, cfg: DetectorConfig):
 
 def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rotation: float) -> Dict[str, torch.Tensor]:
     cfg = model.cfg
-    pts_l, box_l, w_l, grids, heats = [], [], [], [], []
+    pts_l, box_l, w_l, grids = [], [], [], []
     for s in batch:
         p, b = _to_ground(load_points(s), s.boxes, cfg)
         p, b = augment(p, b, rng, rotation)
