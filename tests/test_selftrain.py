@@ -22,7 +22,7 @@ import simfuse  # noqa: E402
 from simfuse.synthetic import generate_scenes  # noqa: E402
 
 from benchmarks.selftrain import ablation  # noqa: E402
-from benchmarks.selftrain.config import DetectorConfig, RunConfig, tiny_config  # noqa: E402
+from benchmarks.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
 from benchmarks.selftrain.data import (augment, heatmap_targets, load_points, pillar_features,  # noqa: E402
                                        pillar_features_naive)
 from benchmarks.selftrain.model import BEVDetector, Detections, decode_residual, encode_residual, nms_bev  # noqa: E402
@@ -119,14 +119,14 @@ def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
 
 
 @pytest.mark.slow
-def test_tiny_ablation_end_to_end(tmp_path):
-    """The whole command at the test size (``--tiny``: the ``--small`` loop, smaller)."""
-    cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--tiny",
+def test_small_ablation_end_to_end(tmp_path):
+    """The whole command at the ``--small`` setting (issue 7: < 3 min; ~25 s on two free cores)."""
+    cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
            "--out", str(tmp_path)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    res = json.loads((tmp_path / "vehicle_drone_tiny.json").read_text())
-    seeds = tiny_config().seeds
+    res = json.loads((tmp_path / "vehicle_drone_small.json").read_text())
+    seeds = small_config().seeds
     assert set(res["summary"]) == set(ablation.ROWS)
     for row in ablation.ROWS:
         assert len(res["per_seed"][row]) == len(seeds)
@@ -141,9 +141,9 @@ def test_tiny_ablation_end_to_end(tmp_path):
             assert res["summary"][row]["ap"][k]["n"] == len(seeds)
     for arm in ablation.ARMS:
         assert len(res["refresh"][arm]) == len(seeds)
-        assert [h["epoch"] for h in res["refresh"][arm][0]] == list(tiny_config().refresh_epochs)
+        assert [h["epoch"] for h in res["refresh"][arm][0]] == list(small_config().refresh_epochs)
     assert res["memory"]["delta_1"] == simfuse.MemoryConfig().delta_1
-    md = (tmp_path / "vehicle_drone_tiny.md").read_text()
+    md = (tmp_path / "vehicle_drone_small.md").read_text()
     assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4
     assert (tmp_path / "ckpt" / "vehicle_drone_seed0_source_only.pt").exists()
 
