@@ -17,6 +17,7 @@ import time
 
 import numba
 import numpy as np
+from _timing import median_s  # benchmarks/_timing.py (scripts run from this folder)
 
 from simfuse.sampling import (
     farthest_point_sampling,
@@ -31,15 +32,6 @@ except ImportError:  # optional: the `bench` extra
     fpsample = None
 
 
-def _median_s(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 def single_crop(repeats: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     print("== 256-of-N FPS, one crop per call (median us per crop) ==")
@@ -52,12 +44,12 @@ def single_crop(repeats: int, seed: int) -> None:
     for n in (300, 1000, 5000, 20000):
         pts = (rng.normal(size=(n, 3)) * 3.0).astype(np.float32)
         fast = farthest_point_sampling(pts, 256)
-        t_fast = _median_s(lambda: farthest_point_sampling(pts, 256), repeats * 4)
-        t_ref = _median_s(lambda: farthest_point_sampling_naive(pts, 256), max(3, repeats // 2))
+        t_fast = median_s(lambda: farthest_point_sampling(pts, 256), repeats * 4)
+        t_ref = median_s(lambda: farthest_point_sampling_naive(pts, 256), max(3, repeats // 2))
         line = f"{n:>6} {t_fast * 1e6:>10.0f} {t_ref * 1e6:>10.0f} {t_ref / t_fast:>10.1f}x"
         if fpsample is not None:
             ref = np.asarray(fpsample.fps_sampling(pts, 256, start_idx=0))
-            t_fp = _median_s(lambda: fpsample.fps_sampling(pts, 256, start_idx=0), repeats * 2)
+            t_fp = median_s(lambda: fpsample.fps_sampling(pts, 256, start_idx=0), repeats * 2)
             line += f" {t_fp * 1e6:>10.0f} {t_fast / t_fp:>15.2f}x {str(bool(np.array_equal(ref, fast))):>8}"
         print(line)
     print("(simfuse/fpsample < 1 means simfuse is faster; the goal is <= 2 for N = 1k-5k.")
@@ -80,14 +72,14 @@ def packed_batch(repeats: int, seed: int, n_crops: int) -> None:
         return [farthest_point_sampling(c, 256) for c in crops]
 
     rows = [
-        ("fixed_size_indices (1 call)", _median_s(lambda: fixed_size_indices(pts, offsets, 256), repeats)),
-        ("farthest_point_sampling_packed", _median_s(lambda: farthest_point_sampling_packed(pts, offsets, 256), repeats)),
-        ("loop of farthest_point_sampling", _median_s(loop_simfuse, max(1, repeats // 2))),
+        ("fixed_size_indices (1 call)", median_s(lambda: fixed_size_indices(pts, offsets, 256), repeats)),
+        ("farthest_point_sampling_packed", median_s(lambda: farthest_point_sampling_packed(pts, offsets, 256), repeats)),
+        ("loop of farthest_point_sampling", median_s(loop_simfuse, max(1, repeats // 2))),
     ]
     same = all(np.array_equal(a, b) for a, b in zip(loop_simfuse(), packed))
     if fpsample is not None:
         rows.append(("loop of fpsample.fps_sampling",
-                     _median_s(lambda: [fpsample.fps_sampling(c[:, :3], 256, start_idx=0) for c in crops], 1)))
+                     median_s(lambda: [fpsample.fps_sampling(c[:, :3], 256, start_idx=0) for c in crops], 1)))
     base = rows[2][1]
     print(f"{'method':<34} {'s/batch':>8} {'crops/s':>9} {'vs loop':>8}")
     for name, t in rows:

@@ -9,9 +9,9 @@ and of the naive reference on 100 x 100 pairs (scaled per pair), with the ratio.
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
+from _timing import median_ms  # benchmarks/_timing.py (scripts run from this folder)
 
 from simfuse.boxes import iou_3d, iou_3d_naive, iou_bev, iou_bev_naive
 
@@ -25,15 +25,6 @@ def make_boxes(m: int, seed: int = 0) -> np.ndarray:
         rng.uniform(3.5, 5.0, m), rng.uniform(1.6, 2.1, m), rng.uniform(1.4, 1.9, m),
         rng.uniform(-np.pi, np.pi, m),
     ])
-
-
-def median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:

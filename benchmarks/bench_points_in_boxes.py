@@ -9,9 +9,9 @@ ratios against the numpy broadcasting baseline.
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
+from _timing import median_ms  # benchmarks/_timing.py (scripts run from this folder)
 
 from simfuse.boxes import (
     points_in_boxes,
@@ -41,15 +41,6 @@ def make_scene(n_points: int = 150_000, n_boxes: int = 40, seed: int = 0):
         axis=1,
     )
     return points, boxes
-
-
-def median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:

@@ -10,23 +10,14 @@ numba ray caster alone (1 thread), and the per-ray Python/numpy reference caster
 from __future__ import annotations
 
 import argparse
-import time
 
 import numba
 import numpy as np
+from _timing import median_ms  # benchmarks/_timing.py (scripts run from this folder)
 
 from simfuse.synthetic import PRESETS, WorldConfig, beam_directions, generate_scene, generate_scenes
 from simfuse.synthetic._layout import sample_layout
 from simfuse.synthetic.raycast import cast_rays, cast_rays_naive
-
-
-def _median_ms(fn, repeats):
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(out))
 
 
 def main() -> None:
@@ -46,17 +37,17 @@ def main() -> None:
         dirs = beam_directions(cfg, 0.0, float(np.mean(cfg.mount_pitch_range)))
         sub = dirs[np.random.default_rng(1).choice(len(dirs), 2000, replace=False)]
         numba.set_num_threads(1)
-        one = _median_ms(lambda: generate_scene(cfg, 0, world=world), args.repeats)
-        cast = _median_ms(lambda: cast_rays(dirs, prims, -h, cfg.max_range), args.repeats)
+        one = median_ms(lambda: generate_scene(cfg, 0, world=world), args.repeats)
+        cast = median_ms(lambda: cast_rays(dirs, prims, -h, cfg.max_range), args.repeats)
         numba.set_num_threads(threads)
-        allt = _median_ms(lambda: generate_scene(cfg, 0, world=world), args.repeats)
-        naive = _median_ms(lambda: cast_rays_naive(sub, prims, -h, cfg.max_range), 1) * len(dirs) / len(sub)
+        allt = median_ms(lambda: generate_scene(cfg, 0, world=world), args.repeats)
+        naive = median_ms(lambda: cast_rays_naive(sub, prims, -h, cfg.max_range), 1) * len(dirs) / len(sub)
         print(f"{name:15s} {len(dirs):7d} {len(prims):6d} {one:8.1f}ms {allt:8.1f}ms {cast:8.1f}ms "
               f"{naive:9.0f}ms {naive / cast:9.0f}x {one / allt:8.2f}x")
     print("median of", args.repeats, "runs; naive = per-ray Python/numpy reference on 2000 rays, scaled")
     seeds = list(range(16))
-    seq = _median_ms(lambda: generate_scenes("vehicle", seeds, world=world, workers=1, progress=False), 3)
-    par = _median_ms(lambda: generate_scenes("vehicle", seeds, world=world, workers=2, progress=False), 3)
+    seq = median_ms(lambda: generate_scenes("vehicle", seeds, world=world, workers=1, progress=False), 3)
+    par = median_ms(lambda: generate_scenes("vehicle", seeds, world=world, workers=2, progress=False), 3)
     print(f"batch of 16 vehicle scenes: workers=1 {seq:.0f} ms, workers=2 {par:.0f} ms, ratio {seq / par:.2f}x")
 
 
