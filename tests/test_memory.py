@@ -433,3 +433,17 @@ def test_config_dict_round_trip():
     assert MemoryConfig.from_dict(d) == cfg
     with pytest.raises(ValueError, match="unknown"):
         MemoryConfig.from_dict({**d, "bogus": 1})
+
+
+def test_build_counts_sparse_entries_without_context():
+    from simfuse.descriptor import DescriptorConfig
+
+    rng = np.random.default_rng(5)
+    box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    few = (rng.uniform(-0.4, 0.4, (5, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    many = (rng.uniform(-0.4, 0.4, (60, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    cfg = MemoryConfig(descriptor=DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4), index="exact")
+    insts = [SourceInstance(few, box, 1, np.zeros(3), "a", 0), SourceInstance(many, box, 1, np.zeros(3), "b", 0),
+             SourceInstance(few, box, 1, np.zeros(3), "c", 0, context=many)]
+    mem = ObjectMemory.build(insts, cfg, progress=False)
+    assert mem.build_info["sparse_without_context"] == 1

@@ -109,3 +109,12 @@ def test_repair_frames_bad_input(memory):
         repair_frames([f[0], g], memory, progress=False)
     with pytest.raises(TypeError, match="Frame"):
         repair_frames([tuple(f[0])], memory, progress=False)
+
+
+def test_store_header_without_ids_is_a_clear_error(tmp_path):
+    import json
+
+    bad = tmp_path / "noid.npz"
+    np.savez(bad, header=np.array(json.dumps({"magic": "simfuse-edit-store", "format_version": 1})))
+    with pytest.raises(EditStoreError, match=r"noid.npz has a header without \['refresh_id', 'memory_id', 'n_columns'\]"):
+        EditStore.load(bad, refresh_id="e1")

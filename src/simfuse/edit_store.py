@@ -201,6 +201,9 @@ class EditStore(Mapping):
             raise EditStoreError(f"edit store: {path} has an unreadable header") from None
         if header.get("magic") != _MAGIC:
             raise EditStoreError(f"edit store: {path} is not a simfuse edit store")
+        missing = [k for k in ("refresh_id", "memory_id", "n_columns") if k not in header]
+        if missing:
+            raise EditStoreError(f"edit store: {path} has a header without {missing}")
         if header.get("format_version") != FORMAT_VERSION:
             raise EditStoreError(f"edit store: {path} has format version {header.get('format_version')}, "
                                  f"this simfuse reads {FORMAT_VERSION}")

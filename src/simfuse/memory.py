@@ -141,7 +141,7 @@ class ObjectMemory:
         except TypeError:
             total = None
         packer = Packer(config.descriptor.dim, total)
-        n_seen = n_empty = n_unenc = 0
+        n_seen = n_empty = n_unenc = n_sparse_no_ctx = 0
         chunk: list = []
         bar = tqdm(total=total, desc="ObjectMemory: encoding", unit="obj", disable=not progress)
 
@@ -175,6 +175,10 @@ class ObjectMemory:
             for i, inst in enumerate(instances):
                 checked = check_instance(inst, i, SourceInstance)
                 packer.check_features(checked[0], f"instances[{i}] (frame {checked[4]!r})")
+                # Queries re-crop sparse boxes from the whole scan (method.md §2.1 step 2); an entry
+                # can only do so when it carries its neighbourhood in `context`.
+                if given is None and checked[6] is None and 0 < checked[0].shape[0] < config.descriptor.sparse_threshold:
+                    n_sparse_no_ctx += 1
                 chunk.append((i, checked))
                 n_seen += 1
                 if len(chunk) >= config.chunk_size:
@@ -188,7 +192,11 @@ class ObjectMemory:
         t2 = time.perf_counter()
         n = arrays["labels"].shape[0]
         info = {"received": n_seen, "entries": n, "skipped_empty": n_empty, "skipped_unencodable": n_unenc,
-                "encode_seconds": t1 - t0, "index_seconds": t2 - t1}
+                "sparse_without_context": n_sparse_no_ctx, "encode_seconds": t1 - t0, "index_seconds": t2 - t1}
+        if n_sparse_no_ctx:
+            _log.warning("ObjectMemory.build: %d sparse entries (< %d points) have no context, so unlike sparse "
+                         "queries they are encoded without the enlarged-box re-crop (method.md §2.1 step 2)",
+                         n_sparse_no_ctx, config.descriptor.sparse_threshold)
         _log.info("ObjectMemory.build: %d entries from %d instances (skipped %d empty, %d unencodable), "
                   "%.1f s encoding, %.1f s indexing", n, n_seen, n_empty, n_unenc, t1 - t0, t2 - t1)
         return cls._from_state(config, arrays, n_skipped=n_empty + n_unenc, n_features=packer.n_features or 0,
@@ -359,7 +367,8 @@ class ObjectMemory:
                    delta_n: Optional[float] = None) -> QueryResult:
         """The gate on a :meth:`search` result with ``k >= config.k``, optionally with other
         thresholds (a sweep without searching again). Equals :meth:`query_descriptors` for the same
-        thresholds."""
+        thresholds up to float32 rounding of the similarities (a :class:`SearchResult` stores them
+        as float32; a similarity within ~1e-7 of a threshold may fall on the other side)."""
         c = dataclasses.replace(self._config,
                                 delta_1=self._config.delta_1 if delta_1 is None else delta_1,
                                 delta_n=self._config.delta_n if delta_n is None else delta_n)

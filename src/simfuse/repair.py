@@ -135,7 +135,8 @@ class RepairedScan(NamedTuple):
     memory_index: np.ndarray
     """(M,) int64 — top-1 memory entry of accepted rows, -1 elsewhere."""
     similarity: np.ndarray
-    """(M,) float32 — top-1 similarity of every row (-inf where nothing could be encoded)."""
+    """(M,) float32 — top-1 similarity of every row (-1.0 where nothing could be encoded or the
+    memory is empty: the gate's no-match value)."""
     edit: ScanEdit
     """The compact record that reproduces ``points`` from the raw scan (:func:`apply_edit`)."""
 

@@ -291,7 +291,8 @@ def simulate_target(
     keep = (az <= config.tau_az) & (el <= config.tau_el)
     filtered = int(keep.sum()) >= config.n_min
     kept = aligned[keep] if filtered else aligned
-    # Step 8: crop to the replacement box.
+    # Step 8: crop to the replacement box, on the float32 points we return, so that every returned
+    # point passes the in-box test; a source point lying on a face may round just outside and go.
     inside = points_in_boxes_mask(kept, new_box[None, :])[0]
     return SimulatedObject(
         points=np.ascontiguousarray(kept[inside]),
