@@ -14,7 +14,8 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q "$(TORCH_PIN)"
+	$(PY) -c "import sys, torch; sys.exit(int(torch.__version__.split('.')[0]) < 2)" 2>/dev/null \
+		|| $(PIP) install -q "$(TORCH_PIN)"
 	$(PIP) install -q -e ".[test,viz,bench]"
 	touch $(STAMP)
 

@@ -77,7 +77,7 @@ def test_memory_build_and_inspect(files, memory_dir, capsys):
 
 
 def test_repair_writes_records_and_store(files, repaired, capsys):
-    new = read_pseudo_labels(repaired / "ps_label_e0_repaired.pkl")
+    new = read_pseudo_labels(repaired / "repaired_ps_label_e0.pkl")
     store = EditStore.load(repaired / "simfuse_e0.npz", refresh_id="e0")
     assert set(new) == set(files["ps_dict"]) == set(store)
     n_edit = 0
@@ -195,3 +195,18 @@ def test_python_dash_m(tmp_path):
     assert r.returncode == 2 and r.stderr.strip().startswith("simfuse: error:")
     r = subprocess.run([sys.executable, "-m", "simfuse", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "simfuse demo" in r.stdout
+
+
+def test_report_gt_nuscenes_infos_keyed_by_lidar_stem(tmp_path):
+    import pickle
+
+    from simfuse._cli_io import read_ground_truth
+
+    infos = [{"token": "abc", "lidar_path": "samples/LIDAR_TOP/n015-2018__LIDAR_TOP__15.pcd.bin",
+              "gt_boxes": np.array([[10, 0, 0, 4, 2, 1.5, 0, 0, 0]], float), "gt_names": np.array(["car"])}]
+    p = tmp_path / "nuscenes_infos_train.pkl"
+    with open(p, "wb") as f:
+        pickle.dump(infos, f)
+    gt = read_ground_truth(p)
+    # ST3D's nuScenes frame ids are Path(lidar_path).stem (integration notes §1.3)
+    assert list(gt) == ["n015-2018__LIDAR_TOP__15.pcd"]

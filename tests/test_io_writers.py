@@ -407,3 +407,20 @@ def test_bad_options(tmp_path, scenes):
     with pytest.raises(TypeError, match="label_path"):
         read_kitti_labels(3, tmp_path / "c.txt")
     assert _tree(tmp_path) == []
+
+
+def test_atomic_writes_get_umask_permissions(tmp_path):
+    import os
+    import stat
+
+    from simfuse.io._atomic import atomic_write_bytes, staged_directory
+
+    old = os.umask(0o022)
+    try:
+        f = atomic_write_bytes(tmp_path / "a.bin", b"x")
+        with staged_directory(tmp_path / "d") as d:
+            (d / "inner.txt").write_text("y")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(f.stat().st_mode) == 0o644  # not mkstemp's private 0600
+    assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o755  # not mkdtemp's 0700

@@ -490,3 +490,12 @@ def test_hook_bad_input():
     with pytest.raises(ValueError, match="gt_weights: expected finite values >= 0"):
         sp.roi_reg_weights(torch.ones(3, 4, dtype=torch.long), torch.zeros(3, 4, dtype=torch.long),
                            torch.tensor([[-1.0]] * 3))
+
+
+def test_read_pseudo_labels_names_a_non_pickle(tmp_path):
+    from simfuse.integrations.openpcdet import read_pseudo_labels
+
+    bad = tmp_path / "ps_label_e0.pkl"
+    bad.write_bytes(b"garbage\n")
+    with pytest.raises(ValueError, match="ps_label_e0.pkl: not a readable pseudo-label pickle"):
+        read_pseudo_labels(bad)

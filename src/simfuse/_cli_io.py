@@ -118,7 +118,13 @@ def _from_pickle(path: Path) -> GroundTruth:
             boxes = _boxes7(info["annos"].get("gt_boxes_lidar", np.zeros((0, 7))), f"{path}[{n}]")
             names = np.asarray(info["annos"].get("name", []))[: boxes.shape[0]]
         elif "gt_boxes" in info:
-            fid = str(info.get("frame_id", info.get("token", n)))
+            # ST3D keys nuScenes frames by the lidar file's stem (integration notes §1.3)
+            if "frame_id" in info:
+                fid = str(info["frame_id"])
+            elif "lidar_path" in info:
+                fid = Path(str(info["lidar_path"])).stem
+            else:
+                fid = str(info.get("token", n))
             boxes = _boxes7(info["gt_boxes"], f"{path}[{n}]")
             names = np.asarray(info.get("gt_names", []))[: boxes.shape[0]]
         else:

@@ -65,7 +65,7 @@ _REPAIR_EXAMPLE = """example:
   simfuse repair --pseudo-labels output/ps_label/ps_label_e0.pkl \\
       --points data/drone/training/velodyne --memory memories/vehicle_car \\
       --preset vehicle:drone --out output/ps_label
-  (writes output/ps_label/ps_label_e0_repaired.pkl and output/ps_label/simfuse_e0.npz; ST3D keeps
+  (writes output/ps_label/repaired_ps_label_e0.pkl and output/ps_label/simfuse_e0.npz; ST3D keeps
   reading the raw ps_label_e0.pkl and applies simfuse_e0.npz at load time, examples/openpcdet/README.md)
 """
 _REPORT_EXAMPLE = """example:
@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--memory", required=True, type=Path, metavar="DIR", help="a directory written by `simfuse memory build`")
     r.add_argument("--epoch", type=int, default=None, help="refresh epoch E (default: read from ps_label_e{E}.pkl)")
     r.add_argument("--out", required=True, type=Path, metavar="DIR",
-                   help="output directory: ps_label_e{E}_repaired.pkl and simfuse_e{E}.npz")
+                   help="output directory: repaired_ps_label_e{E}.pkl and simfuse_e{E}.npz")
     r.add_argument("--preset", default=None, metavar="SOURCE:TARGET",
                    help="Target Simulation preset of a platform pair, e.g. vehicle:drone (default: SimulationConfig())")
     r.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
@@ -291,7 +291,8 @@ def _cmd_repair(args: argparse.Namespace) -> int:
     epoch = args.epoch if args.epoch is not None else epoch_from_name(args.pseudo_labels)
     if epoch is None:
         raise _CliError(f"--epoch: required, the file name {args.pseudo_labels.name!r} is not ps_label_e{{E}}.pkl")
-    out_pkl = args.out / f"ps_label_e{epoch}_repaired.pkl"
+    # Not "ps_label_e*.pkl": ST3D's resume globs that pattern and parses the epoch from the name.
+    out_pkl = args.out / f"repaired_ps_label_e{epoch}.pkl"
     if out_pkl.resolve() == args.pseudo_labels.resolve():
         raise _CliError(f"--out: would overwrite the input {args.pseudo_labels}")
     ps = _read_ps(args.pseudo_labels)

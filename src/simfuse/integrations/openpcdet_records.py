@@ -96,8 +96,11 @@ def read_pseudo_labels(path: Any) -> Dict[str, dict]:
     (['000001'], (1, 9))
     """
     path = as_path(path, "path")
-    with open(path, "rb") as f:
-        data = pickle.load(f)
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError) as exc:
+        raise ValueError(f"{path}: not a readable pseudo-label pickle ({type(exc).__name__}: {exc})") from None
     check_pseudo_labels(data, name=str(path))
     return data
 

@@ -50,11 +50,29 @@ def as_path(path: Any, name: str) -> Path:
     raise TypeError(f"{name}: expected a str or os.PathLike path, got {type(path).__name__}")
 
 
+def _umask() -> int:
+    old = os.umask(0)
+    os.umask(old)
+    return old
+
+
+def _public_file(fd: int) -> None:
+    # mkstemp creates 0600 files; the result should get the usual umask-derived mode (e.g. 0644).
+    os.fchmod(fd, 0o666 & ~_umask())
+
+
+def _public_dir(path: Path) -> Path:
+    # mkdtemp creates 0700 directories; likewise.
+    os.chmod(path, 0o777 & ~_umask())
+    return path
+
+
 def _write_via_temp(path: Path, write: Callable[[Any], None]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=path.parent)
     try:
+        _public_file(fd)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -120,7 +138,7 @@ def staged_directory(target: PathLike) -> Iterator[Path]:
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX + target.name + ".", dir=target.parent))
+    tmp = _public_dir(Path(tempfile.mkdtemp(prefix=_TMP_PREFIX + target.name + ".", dir=target.parent)))
     try:
         yield tmp
         _swap_in(tmp, target)
@@ -141,7 +159,7 @@ class _DirectoryBatch:
     def directory(self, target: Path) -> Path:
         target = Path(target)
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX + target.name + ".", dir=target.parent))
+        tmp = _public_dir(Path(tempfile.mkdtemp(prefix=_TMP_PREFIX + target.name + ".", dir=target.parent)))
         self._dirs.append((tmp, target))
         return tmp
 
@@ -151,6 +169,7 @@ class _DirectoryBatch:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + target.name + ".", dir=target.parent)
         self._files.append((Path(tmp), target))
+        _public_file(fd)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

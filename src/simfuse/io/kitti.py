@@ -251,8 +251,10 @@ def write_kitti_dataset(
     class_name: the label ``type`` of class 1 (default KITTI's ``"Car"``).
 
     Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
-    swapped in together (replacing earlier contents), then the ImageSets file is replaced last.
-    A failure leaves the previous dataset (or nothing) in place.
+    swapped in one after another (each replaced atomically, never half-written), then the
+    ImageSets file — the commit point — is replaced last. A failure while staging leaves the
+    previous dataset (or nothing) in place; a failure between two swaps can leave new and old
+    directories side by side, but never a partial file.
 
     >>> import os, tempfile
     >>> import numpy as np
