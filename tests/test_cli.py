@@ -210,3 +210,18 @@ def test_report_gt_nuscenes_infos_keyed_by_lidar_stem(tmp_path):
     gt = read_ground_truth(p)
     # ST3D's nuScenes frame ids are Path(lidar_path).stem (integration notes §1.3)
     assert list(gt) == ["n015-2018__LIDAR_TOP__15.pcd"]
+
+
+def test_report_gt_pi3det_infos_keyed_by_frame_id(tmp_path):
+    import pickle
+
+    from simfuse._cli_io import read_ground_truth
+
+    infos = [{"frame_id": "drone_seq3_000120", "platform": "drone",
+              "annos": {"gt_names": np.array(["Car"]), "gt_boxes_lidar": np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)}}]
+    p = tmp_path / "pi3det_infos_val.pkl"
+    with open(p, "wb") as f:
+        pickle.dump(infos, f)
+    gt = read_ground_truth(p)
+    assert list(gt) == ["drone_seq3_000120"]
+    assert np.asarray(gt["drone_seq3_000120"]).shape[0] == 1

@@ -5,7 +5,8 @@
 - ground truth (:func:`read_ground_truth`): a KITTI-style object dataset (``label_2/`` + ``calib/``,
   directly under the directory or under its ``training/``, as :func:`simfuse.io.write_kitti_dataset`
   writes it; frame id = file stem), or a pickle: an OpenPCDet infos list (KITTI
-  ``info['point_cloud']['lidar_idx']`` + ``info['annos']['gt_boxes_lidar']`` / ``['name']``, or
+  ``info['point_cloud']['lidar_idx']`` + ``info['annos']['gt_boxes_lidar']`` / ``['name']``, Pi3DET-style
+  ``info['frame_id']`` + ``info['annos']['gt_boxes_lidar']`` / ``['gt_names']``, or
   nuScenes-style ``info['token']`` + ``info['gt_boxes']`` / ``info['gt_names']``), or a dict
   ``frame_id -> (G, >=7) boxes``.
 
@@ -113,10 +114,12 @@ def _from_pickle(path: Path) -> GroundTruth:
     for n, info in enumerate(data):
         if not isinstance(info, dict):
             raise ValueError(f"--gt: {path}[{n}]: expected an info dict, got {type(info).__name__}")
-        if "annos" in info and "point_cloud" in info:
-            fid = str(info["point_cloud"]["lidar_idx"])
+        if "annos" in info and ("point_cloud" in info or "frame_id" in info):
+            # KITTI-style infos name the frame by point_cloud.lidar_idx; Pi3DET's by frame_id, with
+            # annos.gt_names instead of annos.name (integration notes §1.8)
+            fid = str(info["point_cloud"]["lidar_idx"]) if "point_cloud" in info else str(info["frame_id"])
             boxes = _boxes7(info["annos"].get("gt_boxes_lidar", np.zeros((0, 7))), f"{path}[{n}]")
-            names = np.asarray(info["annos"].get("name", []))[: boxes.shape[0]]
+            names = np.asarray(info["annos"].get("name", info["annos"].get("gt_names", [])))[: boxes.shape[0]]
         elif "gt_boxes" in info:
             # ST3D keys nuScenes frames by the lidar file's stem (integration notes §1.3)
             if "frame_id" in info:
