@@ -28,6 +28,7 @@ from __future__ import annotations
 from typing import Any
 
 from .._validation import check_int, is_torch_tensor
+from ..cmlr import unit_weights
 
 __all__ = ["remap_gt_index", "anchor_gt_index", "anchor_reg_weights", "roi_reg_weights",
            "centerhead_slot_weights", "centerhead_weight_mask", "centerhead_reg_loss"]
@@ -53,22 +54,13 @@ def _check_weights(gt_weights: Any, batch: int):
     return w
 
 
-def _gather(gt_weights, index, positive):
-    """(B, U): gt_weights[b, index[b, u]] where positive, else 0 (index checked where positive)."""
-    import torch
-
-    g = gt_weights.shape[1]
-    index = index.to(device=gt_weights.device, dtype=torch.long)
-    positive = positive.to(device=gt_weights.device)
-    bad = positive & ((index < 0) | (index >= g))
-    if bool(bad.any()):
-        raise ValueError(f"gt index: positive units must be matched to gt rows in [0, {g}), got "
-                         f"{index[bad][:5].tolist()}")
-    if g == 0:
-        return torch.zeros(index.shape, dtype=gt_weights.dtype, device=gt_weights.device)
-    safe = torch.where(positive, index, torch.zeros_like(index))
-    vals = torch.gather(gt_weights, 1, safe)
-    return torch.where(positive, vals, torch.zeros_like(vals))
+def _unit(gt_weights, index, positive, name: str):
+    """(B, U) :func:`simfuse.unit_weights`, its error re-worded for the hook argument ``name``."""
+    try:
+        return unit_weights(gt_weights, index, positive)
+    except ValueError as exc:
+        raise ValueError(f"{name}: positive units must be matched to gt rows in [0, {gt_weights.shape[1]}) "
+                         f"({exc})") from None
 
 
 # ------------------------------------------------------------------------------ anchor head
@@ -146,7 +138,7 @@ def anchor_reg_weights(box_cls_labels: Any, anchor_gt_index: Any, gt_weights: An
     if not torch.is_floating_point(w):
         w = w.float()
     positive = lab.to(w.device) > 0
-    u = _gather(w, idx, positive)
+    u = _unit(w, idx, positive, "anchor_gt_index")
     if normalize == "unit":
         return u / torch.clamp(u.sum(1, keepdim=True), min=1.0)
     if normalize == "object":
@@ -189,7 +181,7 @@ def roi_reg_weights(reg_valid_mask: Any, gt_assignment: Any, gt_weights: Any, *,
     w = _check_weights(gt_weights, mask.shape[0])
     if not torch.is_floating_point(w):
         w = w.float()
-    u = _gather(w, idx, mask.to(w.device) > 0)
+    u = _unit(w, idx, mask.to(w.device) > 0, "gt_assignment")
     return u / torch.clamp(u.sum(), min=1.0) if normalize else u
 
 
