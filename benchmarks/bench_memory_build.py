@@ -6,7 +6,7 @@ is its own; "inputs" is the RSS once the inputs exist, before the measured step.
 1. encode: ``ObjectMemory.build`` on the GT cars of ``--scenes`` (200) synthetic vehicle scenes,
    real Point-NN encoding (numba) + PCA projection + HNSW: entries/s of each stage.
 2. 100k: ``ObjectMemory.from_descriptors`` on ``--n`` (100,000) entries with *precomputed* synthetic
-   descriptors (``simfuse._retrieval.structured_unit_vectors``; encoding 100k real crops would take
+   descriptors (``simfuse.memory._retrieval.structured_unit_vectors``; encoding 100k real crops would take
    ~n / (rate of part 1) s on its own, printed as an estimate) and synthetic points, 4 columns, per-entry
    counts resampled from the GT cars of 30 vehicle scenes: validation + packing, PCA + HNSW,
    peak RSS; then ``save`` (with sha256 of every file).
@@ -67,7 +67,7 @@ def part_encode(args) -> dict:
 
 
 def part_100k(args) -> dict:
-    from simfuse import _retrieval as R
+    from simfuse.memory import _retrieval as R
     from simfuse.io.gt_database import instances_from_scenes
     from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
     from simfuse.synthetic import generate_scene
@@ -100,7 +100,7 @@ def part_100k(args) -> dict:
 
 
 def part_load(args, mmap: bool) -> dict:
-    from simfuse import _retrieval as R
+    from simfuse.memory import _retrieval as R
     from simfuse.memory import ObjectMemory
 
     q = R.structured_unit_vectors(args.n + 1000, seed=0)[0][args.n:].copy()

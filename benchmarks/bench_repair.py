@@ -27,7 +27,7 @@ from simfuse.boxes import points_in_boxes_mask
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
 from simfuse.memory import MemoryConfig, ObjectMemory
-from simfuse.refresh import Frame, repair_frames
+from simfuse.repair.frames import Frame, repair_frames
 from simfuse.repair import RepairConfig, apply_edit, repair_scan
 from simfuse.simulation import simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes

@@ -4,7 +4,7 @@ Goals (issue): on >= 100k entries, recall@5 >= 0.99 against exact cosine search 
 than blocked numpy brute force, with the gate's answer identical to exact search.
 
 A. Synthetic, ``--n`` (100,000) entries + ``--queries`` (1,000) queries drawn from the same
-   distribution (``simfuse._retrieval.structured_unit_vectors``, seed 0): clustered unit vectors of
+   distribution (``simfuse.memory._retrieval.structured_unit_vectors``, seed 0): clustered unit vectors of
    low intrinsic dimension, x = w m + B (c_a + 0.7 s e), normalised — a mean direction carrying
    95.5% of the energy, 1,000 clusters in a 512-d subspace with a power-law spectrum
    s_i = (i+1)^-0.6, no isotropic noise. The parameters were calibrated to be a little *harder* than
@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from simfuse import _retrieval as R
+from simfuse.memory import _retrieval as R
 from simfuse.memory import MemoryConfig, ObjectMemory, QueryResult, SourceInstance
 
 BOX = np.array([0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])

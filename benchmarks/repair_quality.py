@@ -41,7 +41,7 @@ from simfuse.metrics import RepairAccumulator, match_to_gt
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import SimulationConfig
 from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
-from simfuse.view_filters import BeamPattern, Visibility
+from simfuse.simulation.view_filters import BeamPattern, Visibility
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0

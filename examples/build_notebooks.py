@@ -98,7 +98,7 @@ display(Image(filename=str(plot_reliability(table, tmp / "reliability.png", titl
     ("md", """## 5. The same, end to end: `simfuse demo`
 `run_demo` (the `simfuse demo` command, what `make demo` runs) does all of the above over many
 frames and writes `report.json` and pictures. Here at a tiny size."""),
-    ("code", """from simfuse.demo import run_demo, format_summary
+    ("code", """from simfuse.cli.demo import run_demo, format_summary
 
 report = run_demo("vehicle", "drone", frames=1, source_frames=3, out=tmp / "demo", progress=False)
 print(format_summary(report))"""),

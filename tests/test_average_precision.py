@@ -1,4 +1,4 @@
-"""KITTI-style R40 AP and recall by GT point support (simfuse.metrics, protocol in simfuse._ap)."""
+"""KITTI-style R40 AP and recall by GT point support (simfuse.metrics, protocol in simfuse.metrics._ap)."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from simfuse.cli import build_parser, main
-from simfuse.edit_store import EditStore
+from simfuse.repair.edit_store import EditStore
 from simfuse.integrations.openpcdet import read_pseudo_labels, write_pseudo_labels
 from simfuse.io import write_kitti_dataset, write_openpcdet_gt_database
 from simfuse.synthetic import emulate_teacher, generate_scene
@@ -200,7 +200,7 @@ def test_python_dash_m(tmp_path):
 def test_report_gt_nuscenes_infos_keyed_by_lidar_stem(tmp_path):
     import pickle
 
-    from simfuse._cli_io import read_ground_truth
+    from simfuse.cli._io import read_ground_truth
 
     infos = [{"token": "abc", "lidar_path": "samples/LIDAR_TOP/n015-2018__LIDAR_TOP__15.pcd.bin",
               "gt_boxes": np.array([[10, 0, 0, 4, 2, 1.5, 0, 0, 0]], float), "gt_names": np.array(["car"])}]
@@ -215,7 +215,7 @@ def test_report_gt_nuscenes_infos_keyed_by_lidar_stem(tmp_path):
 def test_report_gt_pi3det_infos_keyed_by_frame_id(tmp_path):
     import pickle
 
-    from simfuse._cli_io import read_ground_truth
+    from simfuse.cli._io import read_ground_truth
 
     infos = [{"frame_id": "drone_seq3_000120", "platform": "drone",
               "annos": {"gt_names": np.array(["Car"]), "gt_boxes_lidar": np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)}}]

@@ -1,4 +1,4 @@
-"""``simfuse demo`` / :func:`simfuse.demo.run_demo` at a tiny size: report keys, files, seeding."""
+"""``simfuse demo`` / :func:`simfuse.cli.demo.run_demo` at a tiny size: report keys, files, seeding."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from simfuse.cli import main
-from simfuse.demo import RepairEvaluation, format_reliability, format_summary, run_demo
+from simfuse.cli.demo import RepairEvaluation, format_reliability, format_summary, run_demo
 from simfuse.synthetic import emulate_teacher, generate_scene
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

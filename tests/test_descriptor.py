@@ -411,7 +411,7 @@ def test_crops_bad_inputs():
 @pytest.mark.parametrize("kind", ["random", "grid", "duplicates"])
 def test_knn_kernel_matches_stable_sort(kind):
     """The kernel's kNN equals the first k of a stable sort by float32 squared distance."""
-    from simfuse._descriptor_kernels import _knn
+    from simfuse.descriptor._kernels import _knn
 
     rng = np.random.default_rng({"random": 0, "grid": 1, "duplicates": 2}[kind])
     if kind == "random":
@@ -436,7 +436,7 @@ def test_polynomial_sincos_and_gelu():
 
     import numba
 
-    from simfuse._descriptor_math import _gelu, _sincos_table
+    from simfuse.descriptor._math import _gelu, _sincos_table
 
     rng = np.random.default_rng(4)
     u = np.concatenate([rng.uniform(-1, 1, 3000), rng.uniform(-1e4, 1e4, 3000), [0.0, np.pi / 4, -np.pi / 2]])

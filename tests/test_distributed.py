@@ -1,4 +1,4 @@
-"""simfuse.distributed: a sharded refresh over two gloo processes equals the single-process run.
+"""simfuse.repair.distributed: a sharded refresh over two gloo processes equals the single-process run.
 
 The two ranks are real ``torch.distributed`` processes (``torch.multiprocessing.spawn``, gloo on
 CPU, ``file://`` rendezvous); each opens the saved memory memory-mapped and writes its merged
@@ -16,11 +16,11 @@ import pytest
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from simfuse.distributed import DistributedRepairError, dist_info, repair_frames_distributed
-from simfuse.edit_store import EditStore
+from simfuse.repair.distributed import DistributedRepairError, dist_info, repair_frames_distributed
+from simfuse.repair.edit_store import EditStore
 from simfuse.io import instances_from_scenes
 from simfuse.memory import MemoryConfig, ObjectMemory
-from simfuse.refresh import Frame, repair_frames
+from simfuse.repair.frames import Frame, repair_frames
 
 from .helpers import hand_scene
 

@@ -16,17 +16,20 @@ import pytest
 
 import simfuse
 
-MODULES = sorted(m.name for m in pkgutil.walk_packages(simfuse.__path__, "simfuse.") if not m.name.endswith("__main__"))
+#: Thin re-exports at the pre-issue-10 module paths (pinned in test_public_api.py): nothing of their own to test.
+MOVED_SHIMS = {"simfuse.refresh", "simfuse.edit_store", "simfuse.distributed", "simfuse.view_filters", "simfuse.demo"}
+MODULES = sorted(m.name for m in pkgutil.walk_packages(simfuse.__path__, "simfuse.")
+                 if not m.name.endswith("__main__") and m.name not in MOVED_SHIMS)
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 #: Modules whose every public function / class has a docstring example (enforced below).
 FULLY_DOCUMENTED = (
-    "simfuse.cli", "simfuse.demo", "simfuse._demo_plots", "simfuse._cli_io",
+    "simfuse.cli", "simfuse.cli.demo", "simfuse.cli._plots", "simfuse.cli._io",
     "simfuse.boxes", "simfuse._iou", "simfuse.sampling", "simfuse.descriptor",
-    "simfuse.memory", "simfuse._memory_config", "simfuse.simulation", "simfuse.repair",
-    "simfuse.refresh", "simfuse.edit_store", "simfuse.view_filters", "simfuse.cmlr",
-    "simfuse.metrics", "simfuse._ap", "simfuse._consistency", "simfuse._recall", "simfuse._reliability",
-    "simfuse.distributed",
+    "simfuse.memory", "simfuse.memory._config", "simfuse.simulation", "simfuse.repair", "simfuse.repair._scan",
+    "simfuse.repair.frames", "simfuse.repair.edit_store", "simfuse.simulation.view_filters", "simfuse.cmlr",
+    "simfuse.metrics", "simfuse.metrics._ap", "simfuse.metrics._consistency", "simfuse.metrics._recall", "simfuse.metrics._reliability",
+    "simfuse.repair.distributed",
     "simfuse.synthetic", "simfuse.synthetic.world", "simfuse.synthetic.sensors", "simfuse.synthetic.scene",
     "simfuse.synthetic.teacher", "simfuse.synthetic.raycast",
     "simfuse.io", "simfuse.io.kitti", "simfuse.io.openpcdet", "simfuse.io.mmdet3d", "simfuse.io.gt_database",

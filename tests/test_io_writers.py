@@ -23,7 +23,7 @@ from simfuse.io import (
     write_mmdet3d_gt_database,
     write_openpcdet_gt_database,
 )
-from simfuse.io._atomic import atomic_pickle, atomic_write_bytes, staged_directory
+from simfuse._atomic import atomic_pickle, atomic_write_bytes, staged_directory
 from simfuse.synthetic import Scene
 
 
@@ -346,7 +346,7 @@ def test_atomic_helpers(tmp_path):
     def bad_fsync(fd):
         raise _Boom("disk full")
 
-    import simfuse.io._atomic as at
+    import simfuse._atomic as at
 
     at.os.fsync = bad_fsync
     try:
@@ -413,7 +413,7 @@ def test_atomic_writes_get_umask_permissions(tmp_path):
     import os
     import stat
 
-    from simfuse.io._atomic import atomic_write_bytes, staged_directory
+    from simfuse._atomic import atomic_write_bytes, staged_directory
 
     old = os.umask(0o022)
     try:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simfuse import _retrieval as R
+from simfuse.memory import _retrieval as R
 from simfuse.descriptor import DescriptorConfig, encode_crops
 from simfuse.memory import MemoryConfig, ObjectMemory, QueryResult, SourceInstance
 

@@ -8,8 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from simfuse import _memory_store as S
-from simfuse import _retrieval as R
+from simfuse.memory import _store as S
+from simfuse.memory import _retrieval as R
 from simfuse.memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
 
 D = 2304

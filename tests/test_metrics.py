@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import simfuse._ap
-import simfuse._consistency
-import simfuse._recall
-import simfuse._reliability
+import simfuse.metrics._ap
+import simfuse.metrics._consistency
+import simfuse.metrics._recall
+import simfuse.metrics._reliability
 import simfuse.metrics
 from simfuse.boxes import points_from_box_frame, points_in_boxes_mask
 from simfuse.metrics import (RepairAccumulator, RepairReport, box_point_consistency, box_point_consistency_naive,
@@ -29,8 +29,8 @@ def car(x, y=0.0, yaw=0.0, z=0.0):
     return np.r_[x, y, z, CAR, yaw]
 
 
-@pytest.mark.parametrize("module", [simfuse.metrics, simfuse._ap, simfuse._consistency, simfuse._recall,
-                                    simfuse._reliability])
+@pytest.mark.parametrize("module", [simfuse.metrics, simfuse.metrics._ap, simfuse.metrics._consistency, simfuse.metrics._recall,
+                                    simfuse.metrics._reliability])
 def test_doctests(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0

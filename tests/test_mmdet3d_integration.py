@@ -28,7 +28,7 @@ from mmengine.structures import BaseDataElement, InstanceData  # noqa: E402
 import simfuse.integrations.mmdet3d as sm  # noqa: E402
 from simfuse.boxes import boxes_from_bottom_center, boxes_to_bottom_center  # noqa: E402
 from simfuse.cmlr import CMLRConfig  # noqa: E402
-from simfuse.edit_store import EditStoreError  # noqa: E402
+from simfuse.repair.edit_store import EditStoreError  # noqa: E402
 from simfuse.io import instances_from_scenes  # noqa: E402
 from simfuse.memory import MemoryConfig, ObjectMemory  # noqa: E402
 from simfuse.repair import apply_edit  # noqa: E402
@@ -412,7 +412,7 @@ def test_hook_schedule_and_arguments(world, tmp_path):
 
 
 def test_import_pulls_in_no_detection_framework():
-    code = ("import sys, importlib, simfuse, simfuse.distributed; "
+    code = ("import sys, importlib, simfuse, simfuse.repair.distributed; "
             "assert 'mmengine' not in sys.modules, 'the core imported mmengine'; "
             "import simfuse.integrations.mmdet3d as m; "
             "bad = [k for k in sys.modules if k.split('.')[0] in ('mmdet3d', 'mmcv', 'mmdet', 'pcdet')]; "

@@ -17,7 +17,7 @@ import torch
 
 import simfuse.integrations.openpcdet as sp
 from simfuse.cmlr import CMLRConfig, cmlr_weights
-from simfuse.edit_store import EditStoreError
+from simfuse.repair.edit_store import EditStoreError
 from simfuse.io import instances_from_scenes, write_kitti_dataset
 from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.repair import ScanEdit, apply_edit

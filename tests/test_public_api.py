@@ -33,13 +33,15 @@ MODULES = {
     "simfuse.simulation": {"SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "SimulatedObject", "simulate_target", "viewpoint_angles",
                            "wrap_angle", "azimuth", "elevation"},
     "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
-                       "adapt_features"},
-    "simfuse.refresh": {"Frame", "RepairedLabels", "FramesRepair", "repair_frames"},
+                       "adapt_features", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
+                       "repair_frames_distributed", "dist_info", "DistributedRepairError", "EditStore",
+                       "EditStoreError", "memory_fingerprint"},
+    "simfuse.repair.frames": {"Frame", "RepairedLabels", "FramesRepair", "repair_frames"},
     "simfuse.metrics": {"MatchResult", "match_to_gt", "yaw_error", "box_point_consistency",
                         "box_point_consistency_naive", "Summary", "GroupStats", "RepairReport", "RepairAccumulator",
                         "repair_report", "ReliabilityTable", "reliability_table", "plot_reliability", "APResult",
                         "average_precision", "average_precision_naive", "RecallBySupport", "recall_by_support"},
-    "simfuse.view_filters": {"BeamPattern", "Visibility", "beam_pattern_mask", "beam_pattern_mask_naive",
+    "simfuse.simulation.view_filters": {"BeamPattern", "Visibility", "beam_pattern_mask", "beam_pattern_mask_naive",
                              "visibility_mask", "visibility_mask_naive"},
     "simfuse.cmlr": {"CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights", "DEFAULT_GAMMA",
                      "DEFAULT_OMEGA_MIN", "DEFAULT_BETA"},
@@ -50,7 +52,7 @@ MODULES = {
         "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned", "remap_gt_index", "anchor_gt_index",
         "anchor_reg_weights", "roi_reg_weights", "centerhead_slot_weights", "centerhead_weight_mask",
         "centerhead_reg_loss"},
-    "simfuse.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError"},
+    "simfuse.repair.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError"},
     "simfuse.integrations.mmdet3d": {
         "iter_gt_database", "as_array", "frame_from_predictions", "labels_to_mmdet3d", "PseudoLabels",
         "Mmdet3dRefresh", "RefreshState", "repair_predictions", "store_path", "labels_path", "POINTER_NAME",
@@ -60,7 +62,7 @@ MODULES = {
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError"},
-    "simfuse.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
+    "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
 }
 
 
@@ -93,3 +95,38 @@ def test_version_single_source():
     from importlib.metadata import version
 
     assert version("simfuse") == __version__
+
+
+#: Module paths of the flat layout before issue 10 -> where they live now. Each old path still
+#: imports (a thin re-export that warns), and gives the very same objects.
+MOVED = {
+    "simfuse.refresh": "simfuse.repair.frames",
+    "simfuse.edit_store": "simfuse.repair.edit_store",
+    "simfuse.distributed": "simfuse.repair.distributed",
+    "simfuse.view_filters": "simfuse.simulation.view_filters",
+    "simfuse.demo": "simfuse.cli.demo",
+}
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_old_module_paths_still_import_the_same_objects(old):
+    new = MOVED[old]
+    code = ("import importlib, sys, warnings\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            f"    old = importlib.import_module({old!r})\n"
+            f"new = importlib.import_module({new!r})\n"
+            "assert set(old.__all__) == set(new.__all__), (old.__all__, new.__all__)\n"
+            "assert all(getattr(old, n) is getattr(new, n) for n in new.__all__)\n"
+            "msgs = [str(x.message) for x in w if issubclass(x.category, DeprecationWarning)]\n"
+            f"assert any({new!r} in m for m in msgs), msgs\n")
+    # a fresh interpreter: the warning fires on first import only
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+
+
+def test_cli_entry_point_and_main_module_resolve():
+    from simfuse.cli import main
+
+    assert callable(main)
+    out = subprocess.run([sys.executable, "-m", "simfuse", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and simfuse.__version__ in out.stdout + out.stderr

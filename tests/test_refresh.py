@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from simfuse.edit_store import EditStore, EditStoreError, memory_fingerprint
-from simfuse.refresh import Frame, repair_frames
+from simfuse.repair.edit_store import EditStore, EditStoreError, memory_fingerprint
+from simfuse.repair.frames import Frame, repair_frames
 from simfuse.repair import apply_edit, repair_scan
 
 from .test_repair import WIDE, _memory, _scan

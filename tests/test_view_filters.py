@@ -1,4 +1,4 @@
-"""Beam-pattern and visibility filters (simfuse.view_filters) against their references."""
+"""Beam-pattern and visibility filters (simfuse.simulation.view_filters) against their references."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from simfuse.repair import RepairConfig, repair_scan
-from simfuse.view_filters import (BeamPattern, Visibility, beam_pattern_mask, beam_pattern_mask_naive,
+from simfuse.simulation.view_filters import (BeamPattern, Visibility, beam_pattern_mask, beam_pattern_mask_naive,
                                   visibility_mask, visibility_mask_naive)
 
 from .test_repair import WIDE, _memory, _scan

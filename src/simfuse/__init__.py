@@ -17,11 +17,11 @@ from . import boxes, io, metrics, sampling, synthetic
 from ._version import __version__
 from .boxes import iou_3d, iou_bev, points_in_boxes, points_in_boxes_mask
 from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
-from .distributed import repair_frames_distributed
+from .repair.distributed import repair_frames_distributed
 from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
-from .edit_store import EditStore, EditStoreError, memory_fingerprint
+from .repair.edit_store import EditStore, EditStoreError, memory_fingerprint
 from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
-from .refresh import Frame, FramesRepair, RepairedLabels, repair_frames
+from .repair.frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
 from .sampling import farthest_point_sampling, fixed_size_indices
 from .simulation import SimulatedObject, SimulationConfig, simulate_target, simulation_preset

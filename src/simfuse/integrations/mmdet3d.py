@@ -15,7 +15,7 @@ core sees centre boxes and labels >= 1 (:mod:`~simfuse.integrations.mmdet3d_labe
 - conversions: :func:`frame_from_predictions`, :func:`labels_to_mmdet3d`, :func:`as_array`;
 - refresh (:mod:`~simfuse.integrations.mmdet3d_labels`, :mod:`~simfuse.integrations.mmdet3d_hook`):
   :class:`SimFuseRefreshHook` (``before_train_epoch`` on a schedule: predict, repair —
-  sharded over ``torch.distributed`` ranks, :mod:`simfuse.distributed` —, write
+  sharded over ``torch.distributed`` ranks, :mod:`simfuse.repair.distributed` —, write
   ``simfuse_e{E}.npz`` + ``simfuse_e{E}_labels.npz``, publish ``simfuse_latest.json``, restart
   persistent train workers), :func:`repair_predictions`, :func:`load_refresh`,
   :func:`predict_with_model`, :func:`reset_dataloader_workers`;

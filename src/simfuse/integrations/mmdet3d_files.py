@@ -18,8 +18,8 @@ from typing import Any, Dict, Mapping, NamedTuple, Optional, Tuple
 import numpy as np
 
 from .._validation import check_int
-from ..edit_store import EditStore, EditStoreError
-from ..io._atomic import as_path, atomic_write_bytes, atomic_write_text
+from ..repair.edit_store import EditStore, EditStoreError
+from .._atomic import as_path, atomic_write_bytes, atomic_write_text
 
 __all__ = ["POINTER_NAME", "PseudoLabels", "store_path", "labels_path", "save_pseudo_labels",
            "load_pseudo_labels", "publish_refresh", "clear_refresh", "find_refreshes", "RefreshState",
@@ -111,7 +111,7 @@ def save_pseudo_labels(path: Any, labels: Mapping[str, PseudoLabels], *, refresh
 
 def load_pseudo_labels(path: Any) -> Tuple[dict, Dict[str, PseudoLabels]]:
     """Read :func:`save_pseudo_labels` output -> ``(header, {frame_id: PseudoLabels})``.
-    Raises :class:`~simfuse.edit_store.EditStoreError` naming the file when it is missing,
+    Raises :class:`~simfuse.repair.edit_store.EditStoreError` naming the file when it is missing,
     corrupt or foreign.
 
     >>> import os, tempfile
@@ -119,7 +119,7 @@ def load_pseudo_labels(path: Any) -> Tuple[dict, Dict[str, PseudoLabels]]:
     ...     load_pseudo_labels(os.path.join(d, "missing.npz"))  # doctest: +ELLIPSIS
     Traceback (most recent call last):
         ...
-    simfuse.edit_store.EditStoreError: pseudo labels: file not found: .../missing.npz
+    simfuse.repair.edit_store.EditStoreError: pseudo labels: file not found: .../missing.npz
     """
     path = as_path(path, "path")
     if not path.is_file():
@@ -235,7 +235,7 @@ class RefreshState(NamedTuple):
 def load_refresh(out_dir: Any, epoch: Optional[int] = None) -> Optional[RefreshState]:
     """The refresh the pointer names (``epoch=None``; ``None`` when there is no pointer) or the
     refresh of ``epoch``. Checks that the store and the labels come from the same refresh and
-    memory; :class:`~simfuse.edit_store.EditStoreError` naming the file otherwise.
+    memory; :class:`~simfuse.repair.edit_store.EditStoreError` naming the file otherwise.
 
     >>> import tempfile
     >>> mid = "0123456789abcdef"

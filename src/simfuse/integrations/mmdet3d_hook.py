@@ -114,7 +114,7 @@ def predict_with_model(model: Any, loader: Any) -> Dict[Any, Tuple[np.ndarray, n
 
 
 def _gather_predictions(preds: Mapping[Any, Any]) -> Dict[Any, Any]:
-    from ..distributed import dist_info
+    from ..repair.distributed import dist_info
 
     _, world = dist_info()
     if world == 1:
@@ -216,7 +216,7 @@ class SimFuseRefreshHook(Hook):
 
     # ------------------------------------------------------------------------------ hooks
     def before_train(self, runner: Any) -> None:
-        from ..distributed import dist_info
+        from ..repair.distributed import dist_info
 
         rank, world = dist_info()
         if rank == 0:

@@ -15,7 +15,7 @@ MMDetection3D conventions translated here (integration notes §3.2, §4; method.
 
 A refresh at epoch E (:func:`repair_predictions`) writes, into one directory:
 
-- ``simfuse_e{E}.npz`` — the :class:`~simfuse.edit_store.EditStore` (refresh id ``"e{E}"``; the
+- ``simfuse_e{E}.npz`` — the :class:`~simfuse.repair.edit_store.EditStore` (refresh id ``"e{E}"``; the
   edits' ``rows`` index the sample's rows in the pseudo-label file);
 - ``simfuse_e{E}_labels.npz`` — the repaired pseudo labels of every predicted sample, in
   MMDetection3D's conventions (format in :func:`save_pseudo_labels`);
@@ -31,8 +31,8 @@ import numpy as np
 
 from .._validation import check_array, check_int, check_points, check_vector, is_torch_tensor
 from ..boxes import boxes_from_bottom_center, boxes_to_bottom_center
-from ..edit_store import EditStore
-from ..refresh import Frame
+from ..repair.edit_store import EditStore
+from ..repair.frames import Frame
 from ..repair import RepairConfig, ScanEdit, empty_edit
 from .mmdet3d_files import (POINTER_NAME, PseudoLabels, RefreshState, clear_refresh, find_refreshes, labels_path,
                             load_pseudo_labels, load_refresh, publish_refresh, save_pseudo_labels, store_path)
@@ -204,7 +204,7 @@ def repair_predictions(
     group: Any = None,
 ) -> Mmdet3dRefresh:
     """Repair one refresh's mmdet3d predictions (method.md §2.4, §3), sharded over the ranks of a
-    ``torch.distributed`` group when one is initialised (:mod:`simfuse.distributed`).
+    ``torch.distributed`` group when one is initialised (:mod:`simfuse.repair.distributed`).
 
     predictions: ``sample_idx -> (bboxes_3d (M, 7|9) bottom centre, scores_3d (M,), labels_3d
         (M,) 0-based)`` — numpy, tensors or ``LiDARInstance3DBoxes``; the same on every rank
@@ -218,7 +218,7 @@ def repair_predictions(
         the pointer (all atomic, only after every sample was repaired; on failure nothing is
         published); other ranks wait for it (barrier)
     config, memory_config, chunk_frames, progress, group: as
-        :func:`simfuse.distributed.repair_frames_distributed`
+        :func:`simfuse.repair.distributed.repair_frames_distributed`
     score_thr: boxes below it (a float, or one per 0-based class) are dropped from the pseudo labels
     origin: (3,) sensor position, or a callable ``sample_idx -> (3,)``
 
@@ -244,7 +244,7 @@ def repair_predictions(
     >>> p.boxes_3d.shape, p.simulated.tolist(), p.scores_3d.tolist(), res.store["7"].n_objects
     ((1, 7), [True], [1.0], 1)
     """
-    from ..distributed import dist_info, repair_frames_distributed
+    from ..repair.distributed import dist_info, repair_frames_distributed
 
     if not isinstance(predictions, Mapping):
         raise TypeError(f"predictions: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "

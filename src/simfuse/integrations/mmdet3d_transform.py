@@ -16,7 +16,7 @@ import numpy as np
 
 from .._validation import check_points
 from ..cmlr import CMLRConfig
-from ..edit_store import EditStoreError
+from ..repair.edit_store import EditStoreError
 from ..repair import apply_edit
 from .mmdet3d_labels import POINTER_NAME, RefreshState, as_array, load_refresh
 
@@ -63,7 +63,7 @@ class ApplySimFuseEdits:
 
     >>> import tempfile
     >>> import numpy as np
-    >>> from simfuse.edit_store import EditStore
+    >>> from simfuse.repair.edit_store import EditStore
     >>> from simfuse.integrations.mmdet3d_labels import (PseudoLabels, labels_path, publish_refresh,
     ...                                                  save_pseudo_labels, store_path)
     >>> from simfuse.repair import ScanEdit

@@ -14,7 +14,7 @@ Object Memory.
 Workflow (examples/openpcdet/README.md has the patch):
 
 1. refresh: :func:`repair_pseudo_labels` right after ST3D's ``gather_and_dump_pseudo_label_result``
-   → an :class:`~simfuse.edit_store.EditStore` saved as ``simfuse_e{E}.npz`` beside
+   → an :class:`~simfuse.repair.edit_store.EditStore` saved as ``simfuse_e{E}.npz`` beside
    ``ps_label_e{E}.pkl`` (refresh id ``"e{E}"``). ST3D's ``PSEUDO_LABELS`` stay raw: the memory
    ensemble keeps matching detector outputs, and it rebuilds every record with its 4 keys anyway.
 2. resume: :func:`load_edit_store` (checks refresh id, memory fingerprint and — given the records —
@@ -41,9 +41,9 @@ import numpy as np
 
 from .._validation import check_array, check_int, check_points
 from ..cmlr import CMLRConfig
-from ..edit_store import EditStore, EditStoreError
+from ..repair.edit_store import EditStore, EditStoreError
 from .openpcdet_records import GT_WEIGHTS_KEY, check_pseudo_labels, pseudo_labels_fingerprint, store_path
-from ..refresh import Frame, repair_frames
+from ..repair.frames import Frame, repair_frames
 from ..repair import RepairConfig, ScanEdit, apply_edit, empty_edit
 
 __all__ = ["StaleEditWarning", "StaleEditError", "PseudoLabelRepair", "repair_pseudo_labels", "load_edit_store",
@@ -196,7 +196,7 @@ def load_edit_store(ps_label_dir: Any, epoch: int, *, memory: Any = None, memory
                     pseudo_labels: Optional[Mapping[str, Mapping[str, Any]]] = None) -> EditStore:
     """Load ``simfuse_e{epoch}.npz`` from ``ps_label_dir`` (e.g. on resume).
 
-    Checks (:class:`~simfuse.edit_store.EditStoreError` naming the file): the refresh id is
+    Checks (:class:`~simfuse.repair.edit_store.EditStoreError` naming the file): the refresh id is
     ``f"e{epoch}"``; the memory (``memory`` or ``memory_id``) when given; and, given the records
     it will be applied to (``pseudo_labels``, e.g. ST3D's ``PSEUDO_LABELS`` after loading
     ``ps_label_e{epoch}.pkl``), that it was made from exactly those records.
@@ -268,7 +268,7 @@ def apply_edits(
         ``frame_id`` str; ``points`` (N, 3+C) float32 in the frame the boxes were predicted in;
         ``gt_boxes`` (M, 7) float (rows = the record's rows); ``gt_classes`` (M,) signed labels;
         ``gt_scores`` (M,) in [0, 1]; optional ``gt_names`` (M,) str
-    store: the refresh's :class:`~simfuse.edit_store.EditStore`, or ``None`` (weights only); a
+    store: the refresh's :class:`~simfuse.repair.edit_store.EditStore`, or ``None`` (weights only); a
         frame the store does not hold gets no edit
     weights_config: CMLR parameters (method.md §4)
     class_names: the dataset's class names; needed only when a voted class changes an edited

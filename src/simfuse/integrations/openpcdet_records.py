@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Mapping, Optional
 import numpy as np
 
 from .._validation import check_array, check_int
-from ..io._atomic import as_path, atomic_pickle
+from .._atomic import as_path, atomic_pickle
 
 __all__ = ["PS_KEYS", "GT_WEIGHTS_KEY", "check_pseudo_labels", "read_pseudo_labels", "write_pseudo_labels",
            "pseudo_labels_fingerprint", "store_path",

@@ -39,7 +39,7 @@ import numpy as np
 
 from .._validation import check_boxes, check_points
 from ..synthetic.scene import Scene
-from ._atomic import PathLike, _batch, as_path
+from .._atomic import PathLike, _batch, as_path
 
 __all__ = [
     "KittiLabels",

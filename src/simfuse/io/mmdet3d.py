@@ -41,7 +41,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..synthetic.scene import Scene
-from ._atomic import PathLike, _batch, as_path
+from .._atomic import PathLike, _batch, as_path
 from .kitti import _check_class_labels, _check_class_name, _check_scenes
 from .openpcdet import _in_box_masks, _object_points
 

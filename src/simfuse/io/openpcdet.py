@@ -51,7 +51,7 @@ import numpy as np
 
 from ..boxes import points_in_boxes_mask
 from ..synthetic.scene import Scene
-from ._atomic import PathLike, _batch, as_path
+from .._atomic import PathLike, _batch, as_path
 from .kitti import _check_class_labels, _check_class_name, _check_scenes, _image_boxes, kitti_calibration
 
 __all__ = ["write_openpcdet_gt_database", "OPENPCDET_LAYOUTS"]

@@ -12,7 +12,7 @@ from typing import Any, Dict, NamedTuple, Sequence, Tuple
 import numpy as np
 
 from ._ap import _KINDS, _check_ground_truths, _check_predictions, _greedy_match_kernel, _iou, _sequence
-from ._validation import check_array, check_fraction
+from .._validation import check_array, check_fraction
 
 __all__ = ["RecallBySupport", "recall_by_support"]
 

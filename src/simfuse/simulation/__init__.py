@@ -17,8 +17,8 @@ from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ._validation import check_box, check_int, check_points, check_positive, check_vector
-from .boxes import points_in_boxes_mask
+from .._validation import check_box, check_int, check_points, check_positive, check_vector
+from ..boxes import points_in_boxes_mask
 
 __all__ = [
     "SimulationConfig",

@@ -8,8 +8,8 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from ._validation import check_int
-from .descriptor import DescriptorConfig
+from .._validation import check_int
+from ..descriptor import DescriptorConfig
 
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
            "QUERY_FIELDS", "config_diff"]

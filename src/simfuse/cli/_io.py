@@ -138,7 +138,7 @@ def _from_pickle(path: Path) -> GroundTruth:
 
 
 def _from_kitti(base: Path) -> GroundTruth:
-    from .io import read_kitti_labels
+    from ..io import read_kitti_labels
 
     out: GroundTruth = {}
     for label in sorted((base / "label_2").glob("*.txt")):

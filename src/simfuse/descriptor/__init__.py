@@ -2,12 +2,12 @@
 and the crop step that feeds it (method.md §2.1).
 
 - :func:`encode` — ``(B, n_points, 3)`` centred point sets -> ``(B, D)`` float32 unit vectors.
-  numpy input runs the fused numba kernel (:mod:`simfuse._descriptor_kernels`, parallel over
+  numpy input runs the fused numba kernel (:mod:`simfuse.descriptor._kernels`, parallel over
   objects); torch input returns a tensor on its device (CUDA tensors run the chunked torch
-  implementation on the GPU, :mod:`simfuse._descriptor_torch`).
+  implementation on the GPU, :mod:`simfuse.descriptor._torch`).
 - :func:`encode_crops` / :func:`encode_crops_packed` — crop, enlarge-if-sparse, centre (and
   optionally the "ray" rotation), fixed-size resample and encode many boxes at once.
-- :func:`encode_naive` — the literal numpy reference (:mod:`simfuse._descriptor_naive`).
+- :func:`encode_naive` — the literal numpy reference (:mod:`simfuse.descriptor._naive`).
 
 All implementations make the same discrete choices (FPS centres, kNN sets with ties to the lowest
 index: both depend only on the float32 xyz) and differ only by float32 rounding; a descriptor
@@ -22,7 +22,7 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from ._validation import (check_array, check_boxes, check_int, check_points, check_positive,
+from .._validation import (check_array, check_boxes, check_int, check_points, check_positive,
                           is_torch_tensor, to_numpy)
 
 __all__ = [
@@ -157,7 +157,7 @@ def _check_object_shape(shape: tuple, config: DescriptorConfig) -> None:
 
 
 def _encode_numba(pts: np.ndarray, config: DescriptorConfig) -> np.ndarray:
-    from ._descriptor_kernels import _encode_batch, dim_table
+    from ._kernels import _encode_batch, dim_table
 
     out = np.zeros((pts.shape[0], config.dim), dtype=np.float32)
     if pts.shape[0]:
@@ -167,7 +167,7 @@ def _encode_numba(pts: np.ndarray, config: DescriptorConfig) -> np.ndarray:
 
 
 def _encode_torch_tensor(x: Any, config: DescriptorConfig, chunk: Any = None) -> Any:
-    from ._descriptor_torch import default_chunk, encode_torch
+    from ._torch import default_chunk, encode_torch
 
     chunk = default_chunk(x.device) if chunk is None else check_int(chunk, "chunk", minimum=1)
     return encode_torch(x, config.embed_dim, config.n_stages, config.k, config.alpha, config.beta, chunk)
@@ -229,7 +229,7 @@ def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backen
 
 def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, dtype: Any = np.float32) -> Any:
     """The literal reference of :func:`encode`: plain numpy, one object at a time, method.md §2.2
-    word by word (see :mod:`simfuse._descriptor_naive` for its arithmetic). Slow (~30-50 ms per
+    word by word (see :mod:`simfuse.descriptor._naive` for its arithmetic). Slow (~30-50 ms per
     object, materialising every (G, K, 2C) tensor); for tests and benchmarks.
 
     points: (B, n_points, 3) float — centred point sets (numpy or torch).
@@ -242,7 +242,7 @@ def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, 
     >>> bool(np.allclose(encode_naive(pts, cfg), encode(pts, config=cfg), atol=1e-4))
     True
     """
-    from ._descriptor_naive import encode_one_naive
+    from ._naive import encode_one_naive
 
     config = _check_config(config)
     if dtype not in (np.float32, np.float64):
@@ -274,7 +274,7 @@ def _encode_selected(pts: np.ndarray, rows: np.ndarray, counts: np.ndarray, boxe
                      origins: np.ndarray, config: DescriptorConfig, device: Any) -> EncodedCrops:
     """Crops given as ``pts[i]`` belonging to box ``rows[i]`` (grouped by box, scan order within a
     box; ``counts`` per box): centre, rotate ("ray"), resample, encode."""
-    from .sampling import fixed_size_indices
+    from ..sampling import fixed_size_indices
 
     m = boxes.shape[0]
     local = pts[:, :3].astype(np.float64) - boxes[rows, :3]
@@ -338,7 +338,7 @@ def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
     >>> r.descriptors.shape, r.valid.tolist(), r.n_points.tolist()  # the second box is empty
     ((2, 48), [True, False], [40, 0])
     """
-    from .boxes import enlarge_boxes, points_in_boxes_mask
+    from ..boxes import enlarge_boxes, points_in_boxes_mask
 
     config = _check_config(config)
     _, restore = to_numpy(points, "points")
@@ -398,7 +398,7 @@ def encode_crops_packed(points: Any, offsets: Any, boxes: Any, *, origin: Any = 
     >>> bool(np.allclose(r.descriptors, encode_crops(scan, box, config=cfg).descriptors))
     True
     """
-    from .sampling import _check_offsets
+    from ..sampling import _check_offsets
 
     config = _check_config(config)
     _, restore = to_numpy(points, "points")

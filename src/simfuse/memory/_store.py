@@ -279,7 +279,7 @@ _ARRAYS = ("descriptors", "points", "offsets", "boxes", "labels", "origins", "fr
 
 def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
     """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout)."""
-    from ._version import __version__
+    from .._version import __version__
 
     cfg = memory.config
     arrays = {name: memory._a[name] for name in _ARRAYS}
@@ -309,7 +309,7 @@ def _fail(root: Path, name: str, message: str) -> MemoryFormatError:
 
 def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -> Any:
     """Open a directory written by :func:`save_memory` as ``cls`` (an ObjectMemory)."""
-    from ._memory_config import QUERY_FIELDS, MemoryConfig, config_diff
+    from ._config import QUERY_FIELDS, MemoryConfig, config_diff
     from ._retrieval import HnswIndex
 
     root, manifest = read_manifest(path)

@@ -7,7 +7,7 @@ from typing import Any, List, Optional
 
 import numpy as np
 
-from ._validation import check_box, check_int, check_points, check_vector
+from .._validation import check_box, check_int, check_points, check_vector
 
 __all__ = ["UNIT_TOL", "check_instance", "Packer", "unit_rows"]
 

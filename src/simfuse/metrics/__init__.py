@@ -25,8 +25,8 @@ from ._ap import APResult, average_precision, average_precision_naive
 from ._consistency import box_point_consistency, box_point_consistency_naive
 from ._recall import RecallBySupport, recall_by_support
 from ._reliability import ReliabilityTable, plot_reliability, reliability_table
-from ._validation import check_array, check_boxes, check_labels, check_points, check_vector, to_numpy
-from .boxes import iou_3d, iou_bev, points_in_boxes_mask
+from .._validation import check_array, check_boxes, check_labels, check_points, check_vector, to_numpy
+from ..boxes import iou_3d, iou_bev, points_in_boxes_mask
 
 __all__ = [
     "MatchResult",

@@ -20,7 +20,7 @@ never written to memory. Three ideas make it fast:
    The final descriptor is put back in method.md's layout.
 
 Transcendentals (sin/cos, the exact GELU's erf) are the vectorisable float32 polynomials of
-:mod:`simfuse._descriptor_math`.
+:mod:`simfuse.descriptor._math`.
 
 fastmath is limited to ``contract`` (fused multiply-add) in the arithmetic that only feeds
 values; the squared distances that decide FPS / kNN are computed without it, exactly as in
@@ -32,8 +32,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ._descriptor_math import _CONTRACT, _EPS, _INV_BN, _NEG_INF, _ONE, _gelu, _sincos_table
-from .sampling import _fps_kernel
+from ._math import _CONTRACT, _EPS, _INV_BN, _NEG_INF, _ONE, _gelu, _sincos_table
+from ..sampling import _fps_kernel
 
 __all__: list = []
 

@@ -16,7 +16,7 @@ from typing import Any, Dict, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
-from ._validation import check_array, check_fraction, check_scores
+from .._validation import check_array, check_fraction, check_scores
 
 __all__ = ["ReliabilityTable", "reliability_table", "plot_reliability"]
 
@@ -159,7 +159,7 @@ def plot_reliability(table: ReliabilityTable, path: Any, *, title: str = "Pseudo
     ...     p.name, p.stat().st_size > 1000
     ('reliability.svg', True)
     """
-    from .io._atomic import as_path, atomic_write_bytes
+    from .._atomic import as_path, atomic_write_bytes
 
     if not isinstance(table, ReliabilityTable):
         raise TypeError(f"table: expected a ReliabilityTable, got {type(table).__name__}")

@@ -39,8 +39,8 @@ from typing import Any
 import numba
 import numpy as np
 
-from ._validation import check_boxes, check_points, check_positive, check_vector, to_numpy
-from .boxes import points_to_box_frame
+from .._validation import check_boxes, check_points, check_positive, check_vector, to_numpy
+from ..boxes import points_to_box_frame
 
 __all__ = ["box_point_consistency", "box_point_consistency_naive"]
 

@@ -23,10 +23,10 @@ from typing import Any, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from ._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
-from .boxes import points_in_boxes, points_in_boxes_mask
-from .simulation import SimulationConfig, simulate_target
-from .view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
+from .._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
+from ..boxes import points_in_boxes, points_in_boxes_mask
+from ..simulation import SimulationConfig, simulate_target
+from ..simulation.view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
 
 __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
 
@@ -48,10 +48,10 @@ class RepairConfig:
     intensity to KITTI's 0-1 and zero its time lag. ``None`` keeps values as stored."""
     beam_pattern: Optional[BeamPattern] = None
     """Beyond the paper, off by default: keep only inserted points near the target sensor's beam
-    elevations (:mod:`simfuse.view_filters`). Measured in benchmarks/repair_quality.py."""
+    elevations (:mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
     visibility: Optional[Visibility] = None
     """Beyond the paper, off by default: drop inserted points the target sensor could not see
-    (angular z-buffer, :mod:`simfuse.view_filters`). Measured in benchmarks/repair_quality.py."""
+    (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulation, SimulationConfig):

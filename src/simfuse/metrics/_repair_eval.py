@@ -1,5 +1,5 @@
 """Measuring a pseudo-label repair against ground truth, and its text form (private; used by
-:mod:`simfuse.demo` and ``simfuse report``, public names re-exported by :mod:`simfuse.demo`).
+:mod:`simfuse.cli.demo` and ``simfuse report``, public names re-exported by :mod:`simfuse.cli.demo`).
 
 :class:`RepairEvaluation` collects frames and returns the ``repair`` (:class:`simfuse.metrics.RepairReport`),
 ``reliability`` (paper Fig. 5, :func:`simfuse.metrics.reliability_table`, before and after),
@@ -75,8 +75,8 @@ class RepairEvaluation:
     """
 
     def __init__(self, *, iou_threshold: float = 0.5, cmlr_config: Any = None) -> None:
-        from .cmlr import CMLRConfig
-        from .metrics import RepairAccumulator
+        from ..cmlr import CMLRConfig
+        from . import RepairAccumulator
 
         self._acc = RepairAccumulator()
         self._iou_threshold = float(iou_threshold)
@@ -97,8 +97,8 @@ class RepairEvaluation:
         points_before, points_after: (N, 3+C), (N', 3+C) float32 — the raw and repaired scans
         origin: (3,) float — the sensor position
         """
-        from .boxes import iou_3d, points_in_boxes_mask
-        from .metrics import match_to_gt
+        from ..boxes import iou_3d, points_in_boxes_mask
+        from . import match_to_gt
 
         g = np.asarray(gt_boxes, np.float64).reshape(-1, 7)
         pb = np.asarray(pseudo_boxes, np.float64).reshape(-1, 7)
@@ -129,7 +129,7 @@ class RepairEvaluation:
 
     def tables(self) -> Dict[str, Any]:
         """``{"before": ReliabilityTable, "after": ReliabilityTable}`` (paper Fig. 5)."""
-        from .metrics import reliability_table
+        from . import reliability_table
 
         return {w: reliability_table(self._cat(f"iou_{w}"), self._cat(f"score_{w}"),
                                      self._cat(f"points_{w}").astype(np.int64), iou_threshold=self._iou_threshold)

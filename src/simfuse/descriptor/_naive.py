@@ -1,7 +1,7 @@
 """The literal, slow reference of the Point-NN descriptor (method.md §2.2), one object at a time.
 
 Plain numpy, written to be read next to method.md §2.2, line by line. It is the yardstick the
-fast paths (:mod:`simfuse._descriptor_kernels`, :mod:`simfuse._descriptor_torch`) are tested
+fast paths (:mod:`simfuse.descriptor._kernels`, :mod:`simfuse.descriptor._torch`) are tested
 against (cosine >= 0.99999), so it favours the obvious over the fast:
 
 - Arithmetic is float32 (method.md §2.2 "float32 throughout"), except the two standard
@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from .sampling import farthest_point_sampling_naive
+from ..sampling import farthest_point_sampling_naive
 
 __all__ = ["pose_naive", "encode_one_naive"]
 

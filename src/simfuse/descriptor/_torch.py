@@ -2,7 +2,7 @@
 
 Runs on the input tensor's device (CUDA included), a chunk of objects at a time, so that the
 ``(chunk, G, K, C)`` intermediates stay bounded. Same arithmetic choices as the numpy reference
-(:mod:`simfuse._descriptor_naive`): float32; FPS and kNN on the float32 input coordinates with
+(:mod:`simfuse.descriptor._naive`): float32; FPS and kNN on the float32 input coordinates with
 ``(dx*dx + dy*dy) + dz*dz`` (FPS: first maximum; kNN: stable sort, ties to the lowest index);
 per-object unbiased std's; exact-erf GELU. ``concat(f^, f_ctr)`` and the interleaved PosE are never
 built: features use the kernel's even/odd channel layout and the four (parity, half) blocks of
@@ -81,7 +81,7 @@ def _pool(w: torch.Tensor) -> torch.Tensor:
 
 def _encode_chunk(x: torch.Tensor, embed_dim: int, n_stages: int, k: int, alpha: float,
                   beta: float) -> torch.Tensor:
-    """Features are kept in the even/odd channel layout of :mod:`simfuse._descriptor_kernels`
+    """Features are kept in the even/odd channel layout of :mod:`simfuse.descriptor._kernels`
     (spec channels 0, 2, 4, ... then 1, 3, 5, ...), so PosE never needs interleaving; the result
     is put back in the spec's layout."""
     f = torch.cat(_pose_split(x, embed_dim // 6, alpha, beta), dim=-1)  # (B, n, C), even/odd

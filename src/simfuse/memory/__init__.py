@@ -7,13 +7,13 @@
   :meth:`~ObjectMemory.query` / :meth:`~ObjectMemory.query_descriptors` apply the §2.4 gate and
   return a :class:`QueryResult`; :meth:`~ObjectMemory.search` gives the raw re-ranked neighbours;
   :meth:`~ObjectMemory.save` / :meth:`~ObjectMemory.load` persist it (memory-mappable directory,
-  :mod:`simfuse._memory_store`).
+  :mod:`simfuse.memory._store`).
 
 Retrieval (method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
 of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
 blocked numpy brute force (``"exact"``, and ``exact=True`` on any query), then exact full-dimension
 cosine re-ranking (float32 values, float64 accumulation; ties to the smaller entry index) and the
-gate (:mod:`simfuse._retrieval`). The approximate modes answer exactly like the brute force whenever
+gate (:mod:`simfuse.memory._retrieval`). The approximate modes answer exactly like the brute force whenever
 the index's ``K'`` candidates contain the exact top ``K``; benchmarks/bench_retrieval.py measures it.
 
 "No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
@@ -31,12 +31,12 @@ from typing import Any, Dict, Iterable, Optional, Sequence
 import numpy as np
 
 from . import _retrieval as _r
-from ._memory_build import Packer, check_instance, unit_rows
-from ._memory_config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
+from ._build import Packer, check_instance, unit_rows
+from ._config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
                              SourceInstance, config_diff)
-from ._memory_store import MemoryFormatError
-from ._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
-from .descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
+from ._store import MemoryFormatError
+from .._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
+from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
 
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
            "ObjectMemory", "MemoryFormatError"]
@@ -408,8 +408,8 @@ class ObjectMemory:
 
     # ---------------------------------------------------------------------------------- storage
     def save(self, path: Any, *, overwrite: bool = True) -> None:
-        """Write the memory to directory ``path`` atomically (:mod:`simfuse._memory_store`)."""
-        from ._memory_store import save_memory
+        """Write the memory to directory ``path`` atomically (:mod:`simfuse.memory._store`)."""
+        from ._store import save_memory
 
         save_memory(self, path, overwrite=overwrite)
 
@@ -427,6 +427,6 @@ class ObjectMemory:
         Raises :class:`MemoryFormatError` (a ``ValueError``) naming the offending file for a
         missing, corrupt, truncated, foreign or newer-format directory.
         """
-        from ._memory_store import load_memory
+        from ._store import load_memory
 
         return load_memory(cls, path, mmap=mmap, verify=verify, config=config)

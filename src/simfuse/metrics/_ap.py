@@ -35,8 +35,8 @@ from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 import numba
 import numpy as np
 
-from ._validation import check_array, check_boxes, check_fraction, check_int, check_labels, check_scores
-from .boxes import iou_3d, iou_3d_naive, iou_bev, iou_bev_naive
+from .._validation import check_array, check_boxes, check_fraction, check_int, check_labels, check_scores
+from ..boxes import iou_3d, iou_3d_naive, iou_bev, iou_bev_naive
 
 __all__ = ["APResult", "average_precision", "average_precision_naive"]
 

@@ -1,4 +1,4 @@
-"""Pictures of ``simfuse demo`` (private; :mod:`simfuse.demo` calls these).
+"""Pictures of ``simfuse demo`` (private; :mod:`simfuse.cli.demo` calls these).
 
 Every figure is drawn on a bare :class:`matplotlib.figure.Figure` with an Agg canvas (pyplot and
 the global backend are never touched) and written atomically (docs/conventions.md "Files").
@@ -12,7 +12,7 @@ from typing import Any, Dict, Sequence
 
 import numpy as np
 
-from .io._atomic import atomic_write_bytes
+from .._atomic import atomic_write_bytes
 
 __all__ = ["plot_object_repairs", "plot_cmlr_weights", "box_bev_outline", "box_side_extent"]
 

@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     >>> build_parser().parse_args(["--quiet", "memory", "inspect", "m"]).quiet
     True
     """
-    from .synthetic import PRESETS
+    from ..synthetic import PRESETS
 
     parser = _Parser(
         prog="simfuse",
@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    from . import __version__
+    from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"simfuse {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -187,8 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ------------------------------------------------------------------------------------ memory
 def _cmd_memory_build(args: argparse.Namespace) -> int:
-    from .io.gt_database import iter_mmdet3d_gt_database, iter_openpcdet_gt_database
-    from .memory import MemoryConfig, ObjectMemory
+    from ..io.gt_database import iter_mmdet3d_gt_database, iter_openpcdet_gt_database
+    from ..memory import MemoryConfig, ObjectMemory
 
     reader = iter_openpcdet_gt_database if args.format == "openpcdet" else iter_mmdet3d_gt_database
     instances = reader(
@@ -216,7 +216,7 @@ def _histogram_lines(counts: np.ndarray) -> List[str]:
 
 
 def _load_memory(path: Path) -> Any:
-    from .memory import ObjectMemory
+    from ..memory import ObjectMemory
 
     if not Path(path).exists():
         raise _CliError(f"memory: no such directory: {path}")
@@ -258,7 +258,7 @@ def _cmd_memory_inspect(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------ repair
 def _read_ps(path: Path) -> Dict[str, dict]:
-    from .integrations.openpcdet import read_pseudo_labels
+    from ..integrations.openpcdet import read_pseudo_labels
 
     if not Path(path).is_file():
         raise _CliError(f"--pseudo-labels: file not found: {path}")
@@ -269,8 +269,8 @@ def _read_ps(path: Path) -> Dict[str, dict]:
 
 
 def _preset(spec: Optional[str]) -> Any:
-    from .simulation import SimulationConfig, simulation_preset
-    from .synthetic import PRESETS
+    from ..simulation import SimulationConfig, simulation_preset
+    from ..synthetic import PRESETS
 
     if spec is None:
         return SimulationConfig()
@@ -284,9 +284,9 @@ def _preset(spec: Optional[str]) -> Any:
 
 
 def _cmd_repair(args: argparse.Namespace) -> int:
-    from ._cli_io import epoch_from_name, points_loader
-    from .integrations.openpcdet import repair_pseudo_labels, store_path, write_pseudo_labels
-    from .repair import RepairConfig
+    from ._io import epoch_from_name, points_loader
+    from ..integrations.openpcdet import repair_pseudo_labels, store_path, write_pseudo_labels
+    from ..repair import RepairConfig
 
     epoch = args.epoch if args.epoch is not None else epoch_from_name(args.pseudo_labels)
     if epoch is None:
@@ -317,11 +317,11 @@ def _cmd_repair(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    from ._cli_io import kitti_points_dir, points_loader, read_ground_truth
-    from ._repair_eval import RepairEvaluation, format_summary
-    from .edit_store import EditStore
-    from .metrics import plot_reliability
-    from .repair import apply_edit
+    from ._io import kitti_points_dir, points_loader, read_ground_truth
+    from ..metrics._repair_eval import RepairEvaluation, format_summary
+    from ..repair.edit_store import EditStore
+    from ..metrics import plot_reliability
+    from ..repair import apply_edit
 
     if not 0.0 <= args.iou_threshold <= 1.0:
         raise _CliError(f"--iou-threshold: expected a value in [0, 1], got {args.iou_threshold}")

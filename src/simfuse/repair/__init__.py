@@ -1,0 +1,35 @@
+"""Repair of target scans at a pseudo-label refresh (method.md §2.4 + §3, Eq. 6).
+
+- :func:`repair_scan` / :func:`apply_edit` / :class:`ScanEdit` — one scan (``_scan``).
+- :mod:`simfuse.repair.frames` — :func:`repair_frames`, a whole refresh batched over frames.
+- :mod:`simfuse.repair.edit_store` — :class:`EditStore`, the on-disk record of a refresh's edits.
+- :mod:`simfuse.repair.distributed` — :func:`repair_frames_distributed`, the same over
+  ``torch.distributed`` ranks.
+"""
+
+from ._scan import RepairConfig, RepairedScan, ScanEdit, adapt_features, apply_edit, empty_edit, repair_scan
+from .distributed import DistributedRepairError, dist_info, repair_frames_distributed
+from .edit_store import EditStore, EditStoreError, memory_fingerprint
+from .frames import Frame, FramesRepair, RepairedLabels, repair_frames
+
+__all__ = [
+    # one scan
+    "RepairConfig",
+    "ScanEdit",
+    "RepairedScan",
+    "repair_scan",
+    "apply_edit",
+    "empty_edit",
+    "adapt_features",
+    # a whole refresh
+    "Frame",
+    "RepairedLabels",
+    "FramesRepair",
+    "repair_frames",
+    "repair_frames_distributed",
+    "dist_info",
+    "DistributedRepairError",
+    "EditStore",
+    "EditStoreError",
+    "memory_fingerprint",
+]

@@ -1,0 +1,191 @@
+"""Repair the pseudo labels of many frames at one refresh (:func:`repair_frames`).
+
+Frames are processed in chunks: every pseudo box of a chunk is cropped and encoded (the fused
+descriptor kernel runs on all cores), the memory is queried once for the whole chunk, then each
+frame's matches are simulated and its :class:`~simfuse.repair.ScanEdit` recorded. Only one chunk
+of scans is held in memory at a time, so ``frames`` may be a generator that loads scans from disk.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional
+
+import numpy as np
+
+from .._validation import check_boxes, check_int, check_points, check_vector
+from ..descriptor import encode_crops
+from .edit_store import EditStore, memory_fingerprint
+from ._scan import RepairConfig, repair_scan
+
+__all__ = ["Frame", "RepairedLabels", "FramesRepair", "repair_frames"]
+
+
+class Frame(NamedTuple):
+    """One target scan with its pseudo labels (M boxes).
+
+    >>> import numpy as np
+    >>> f = Frame("000001", np.zeros((10, 4), np.float32), np.array([[10.0, 0, 0, 4, 2, 1.5, 0]]),
+    ...           np.array([1]), np.array([0.7]))
+    >>> f.frame_id, f.points.shape, f.origin
+    ('000001', (10, 4), (0.0, 0.0, 0.0))
+    """
+
+    frame_id: str
+    """Unique frame id (the key of the edit store)."""
+    points: Any
+    """(N, 3+C) float32 — the scan, xyz in metres in its sensor frame, then C features."""
+    boxes: Any
+    """(M, 7) float — pseudo boxes (method.md §1)."""
+    labels: Any
+    """(M,) int — classes >= 1."""
+    scores: Any
+    """(M,) float — teacher scores in [0, 1]."""
+    origin: Any = (0.0, 0.0, 0.0)
+    """(3,) float — the sensor position in the frame of ``points``."""
+
+
+class RepairedLabels(NamedTuple):
+    """The repaired pseudo labels of one frame (M boxes); the points are in the edit store.
+
+    >>> import numpy as np
+    >>> r = RepairedLabels(np.zeros((1, 7)), np.array([1]), np.array([1.0]), np.array([True]), np.array([0]),
+    ...                    np.float32([0.99]))
+    >>> r.simulated.tolist(), r.memory_index.tolist()
+    ([True], [0])
+    """
+
+    boxes: np.ndarray
+    """(M, 7) float64."""
+    labels: np.ndarray
+    """(M,) int64."""
+    scores: np.ndarray
+    """(M,) float64 (1.0 where simulated)."""
+    simulated: np.ndarray
+    """(M,) bool."""
+    memory_index: np.ndarray
+    """(M,) int64 (-1 where not accepted)."""
+    similarity: np.ndarray
+    """(M,) float32."""
+
+
+class FramesRepair(NamedTuple):
+    """Result of :func:`repair_frames`.
+
+    >>> from simfuse.repair import empty_edit
+    >>> res = FramesRepair(EditStore({"000001": empty_edit(4)}, refresh_id="e4", memory_id="0123"), {})
+    >>> res.store.refresh_id, len(res.store), res.labels
+    ('e4', 1, {})
+    """
+
+    store: EditStore
+    """frame id -> ScanEdit, with the refresh and memory ids in its header."""
+    labels: Dict[str, RepairedLabels]
+    """frame id -> repaired pseudo labels."""
+
+
+def _chunks(frames: Iterable[Frame], size: int) -> Iterator[List[Frame]]:
+    buf: List[Frame] = []
+    for f in frames:
+        buf.append(f)
+        if len(buf) == size:
+            yield buf
+            buf = []
+    if buf:
+        yield buf
+
+
+def repair_frames(
+    frames: Iterable[Frame],
+    memory: Any,
+    *,
+    config: RepairConfig = RepairConfig(),
+    refresh_id: str = "refresh",
+    chunk_frames: int = 64,
+    progress: bool = True,
+    total: Optional[int] = None,
+) -> FramesRepair:
+    """:func:`~simfuse.repair.repair_scan` over many frames, one memory query per chunk.
+
+    frames: iterable of :class:`Frame` (a generator is fine; frame ids must be unique)
+    memory: the :class:`~simfuse.memory.ObjectMemory`
+    config: :class:`~simfuse.repair.RepairConfig`, shared by all frames
+    refresh_id: recorded in the store's header (e.g. ``"e4"``)
+    chunk_frames: frames encoded and queried together
+    progress: show a tqdm bar (``total`` frames, when known)
+
+    The result equals calling :func:`repair_scan` frame by frame (tested).
+
+    Example (a one-entry memory with a tiny descriptor; frame "a" shows the object, "b" shows nothing):
+
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> frames = [Frame("a", obj, box[None], np.array([2]), np.array([0.4])),
+    ...           Frame("b", obj[:5] - 20, box[None], np.array([1]), np.array([0.9]))]
+    >>> out = repair_frames(frames, memory, refresh_id="e4", progress=False)
+    >>> out.labels["a"].simulated.tolist(), out.labels["b"].simulated.tolist()
+    ([True], [False])
+    >>> out.store["a"].n_objects, out.store["b"].n_objects, out.store.memory_id == memory_fingerprint(memory)
+    (1, 0, True)
+    """
+    chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
+    if not isinstance(config, RepairConfig):
+        raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    edits: Dict[str, Any] = {}
+    labels: Dict[str, RepairedLabels] = {}
+    n_cols: Optional[int] = None
+    n_boxes = n_sim = 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, desc="simfuse repair", unit="frame")
+    try:
+        for chunk in _chunks(frames, chunk_frames):
+            prepared = []
+            for f in chunk:
+                if not isinstance(f, Frame):
+                    raise TypeError(f"frames: expected Frame records, got {type(f).__name__}")
+                fid = str(f.frame_id)
+                if fid in edits or any(fid == p[0] for p in prepared):
+                    raise ValueError(f"frames: duplicate frame id {fid!r}")
+                pts = check_points(f.points, f"frames[{fid!r}].points")
+                bx = check_boxes(f.boxes, f"frames[{fid!r}].boxes")
+                org = check_vector(f.origin, f"frames[{fid!r}].origin")
+                if n_cols is None:
+                    n_cols = pts.shape[1]
+                elif pts.shape[1] != n_cols:
+                    raise ValueError(f"frames[{fid!r}].points: {pts.shape[1]} columns, earlier frames have {n_cols}")
+                enc = encode_crops(pts, bx, origin=org, config=memory.config.descriptor)
+                prepared.append((fid, pts, bx, f.labels, f.scores, org, enc))
+            if not prepared:
+                continue
+            z = np.concatenate([np.asarray(p[6].descriptors) for p in prepared], axis=0)
+            valid = np.concatenate([np.asarray(p[6].valid, bool) for p in prepared])
+            q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
+            start = 0
+            for fid, pts, bx, lab, sc, org, _ in prepared:
+                m = bx.shape[0]
+                q = type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all))
+                start += m
+                out = repair_scan(pts, bx, lab, sc, memory, origin=org, config=config, query=q)
+                edits[fid] = out.edit
+                labels[fid] = RepairedLabels(out.boxes, out.labels, out.scores, out.simulated,
+                                             out.memory_index, out.similarity)
+                n_boxes += m
+                n_sim += int(out.simulated.sum())
+            if bar is not None:
+                bar.update(len(prepared))
+                bar.set_postfix(boxes=n_boxes, simulated=n_sim)
+    finally:
+        if bar is not None:
+            bar.close()
+    meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim}
+    store = EditStore(edits, refresh_id=refresh_id, memory_id=memory_fingerprint(memory),
+                      n_columns=n_cols, meta=meta)
+    return FramesRepair(store, labels)
