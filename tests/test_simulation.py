@@ -1,4 +1,7 @@
-"""Target Simulation (method.md §3): invariants, hand cases, a literal per-point reference."""
+"""Target Simulation (method.md §3): invariants, hand cases, a literal per-point reference.
+
+The step-7 filter tests use the paper's configuration, every parameter given explicitly (``_paper``), so
+they keep testing method.md §3 whatever the library defaults become."""
 
 from __future__ import annotations
 
@@ -6,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from simfuse.boxes import points_in_boxes_mask
@@ -216,3 +219,176 @@ def test_presets_are_valid_and_fall_back():
     assert simulation_preset("drone", "vehicle") == SimulationConfig()
     with pytest.raises(TypeError):
         simulation_preset(1, "drone")
+
+
+# --------------------------------------------------------------------------------------------
+# Step 7 (angular filter) and its fallback, at the boundaries method.md §3 names. Every expected
+# set below is worked out by hand from the spec (azimuths and elevations of grid points), never
+# from simulate_target's own output. The configs are the paper's (method.md §3), given in full.
+
+
+def _paper(tau_az, tau_el, n_min, phi_max=0.0):
+    """The paper's Target Simulation (method.md §3) with every parameter explicit."""
+    return SimulationConfig(tau_az=tau_az, tau_el=tau_el, n_min=n_min, phi_max=phi_max, heading="aligned")
+
+
+GRID = (-1.5, -0.5, 0.0, 0.5, 1.5)
+
+
+def _grid_source(offset=(0.0, 0.0, 0.0)):
+    """25 points ``(10, y, z)`` for y, z in GRID (+ ``offset``), in a 4 m cube centred on (10, 0, 0) + offset.
+
+    Seen from ``offset`` the point (10, y, z) has azimuth atan2(y, 10): 0, +-2.86 deg (|y| = 0.5),
+    +-8.53 deg (|y| = 1.5); and elevation atan2(z, hypot(10, y)): at most 2.86 deg for |z| <= 0.5,
+    at least 8.4 deg for |z| = 1.5. The coordinate-wise median is the cube centre, so the source ray
+    is exactly +x.
+    """
+    yz = np.array([(y, z) for y in GRID for z in GRID])
+    pts = np.c_[np.full(25, 10.0), yz, np.arange(25) / 25.0] + np.r_[offset, 0.0]
+    box = np.r_[np.add((10.0, 0.0, 0.0), offset), 4.0, 4.0, 4.0, 0.0]
+    return SourceInstance(points=pts.astype(np.float32), box=box, label=1, origin=np.asarray(offset, float),
+                          frame_id="grid", box_index=0)
+
+
+def _yz_set(points, offset=(0.0, 0.0)):
+    return {(round(float(p[1]) - offset[0], 6), round(float(p[2]) - offset[1], 6)) for p in points}
+
+
+def _expected(max_y, max_z):
+    return {(y, z) for y in GRID for z in GRID if abs(y) <= max_y and abs(z) <= max_z}
+
+
+FIVE = float(np.deg2rad(5.0))
+
+
+@pytest.mark.parametrize("tau_az, tau_el, max_y, max_z", [
+    (FIVE, FIVE, 0.5, 0.5),            # both filters: the 3 x 3 centre
+    (FIVE, math.pi, 0.5, 1.5),         # azimuth only: the three middle columns
+    (math.pi, FIVE, 1.5, 0.5),         # elevation only: the three middle rows
+    (math.pi, math.pi, 1.5, 1.5),      # nothing filtered
+])
+def test_angular_filter_keeps_the_cone_on_both_axes(tau_az, tau_el, max_y, max_z):
+    src = _grid_source()
+    out = simulate_target(src.box.copy(), src, (np.zeros(3), np.zeros(3)), config=_paper(tau_az, tau_el, 0))
+    assert out.d_yaw == 0.0 and out.d_pitch == 0.0  # identical rays: the points are not moved
+    assert out.filtered
+    assert _yz_set(out.points) == _expected(max_y, max_z)
+
+
+@pytest.mark.parametrize("target_origin", [(-40.0, 100.0, 3.0), (25.0, -60.0, -2.0)])
+def test_angular_filter_is_centred_on_the_ray_from_the_target_origin(target_origin):
+    # The same cube and sensor, both moved by target_origin in the target frame: the rays from the
+    # target origin are the ones of the zero-origin case, so the kept set is the same 3 x 3 centre.
+    # (Rays taken from (0, 0, 0) instead would point ~100 deg away and keep nothing.)
+    src = _grid_source()
+    o_t = np.asarray(target_origin)
+    box_t = src.box.copy()
+    box_t[:3] += o_t
+    out = simulate_target(box_t, src, (np.zeros(3), o_t), config=_paper(FIVE, FIVE, 9))
+    assert out.d_yaw == 0.0
+    assert out.filtered
+    assert _yz_set(out.points, offset=(o_t[1], o_t[2])) == _expected(0.5, 0.5)
+    np.testing.assert_array_equal(out.points[:, 0], np.float32(10.0 + o_t[0]))
+
+
+def test_angular_filter_with_a_source_origin_away_from_zero():
+    # A source sensor at (7, -3, 1) that saw the cube along +x, re-posed for a target sensor at zero.
+    src = _grid_source(offset=(7.0, -3.0, 1.0))
+    box_t = np.array([10.0, 0.0, 0.0, 4.0, 4.0, 4.0, 0.0])
+    out = simulate_target(box_t, src, (src.origin, np.zeros(3)), config=_paper(FIVE, FIVE, 0))
+    assert out.d_yaw == 0.0 and out.filtered
+    assert _yz_set(out.points) == _expected(0.5, 0.5)
+
+
+def test_fallback_boundary_is_n_min_survivors():
+    # 9 points survive the 5-degree cone (hand count above).
+    src = _grid_source()
+    at = simulate_target(src.box.copy(), src, (np.zeros(3), np.zeros(3)), config=_paper(FIVE, FIVE, 9))
+    assert at.filtered and _yz_set(at.points) == _expected(0.5, 0.5)  # exactly n_min survivors: filter applies
+    below = simulate_target(src.box.copy(), src, (np.zeros(3), np.zeros(3)), config=_paper(FIVE, FIVE, 10))
+    assert not below.filtered and _yz_set(below.points) == _expected(1.5, 1.5)  # one short: keep all
+    assert below.n_aligned == 25
+
+
+def test_angular_filter_intervals_are_closed():
+    # Points at exactly tau_az and tau_el from the centre ray are kept (closed intervals, method.md §3
+    # step 7). The angles are exact in float64: atan2(+-1, 0) = +-pi/2, which the (-pi, pi] wrap
+    # leaves exact, and atan2(+-1, 1) = +-pi/4. The two points beyond (azimuth 116.6 deg, elevation
+    # 56.3 deg) are dropped. A 4 m cube centred on (1, 0, 0) around a sensor at the origin.
+    pts = np.float32([[1, 0, 0, 0], [2, 0, 0, 0], [0, 1, 0, 0], [0, -1, 0, 0], [1, 0, 1, 0], [1, 0, -1, 0],
+                      [-0.5, 1, 0, 0], [1, 0, 1.5, 0]])
+    # coordinate-wise median (1, 0, 0) is the cube centre: the source ray is +x and nothing moves
+    src = SourceInstance(points=pts, box=np.array([1.0, 0, 0, 4, 4, 4, 0]), label=1, origin=np.zeros(3),
+                         frame_id="edge", box_index=0)
+    on_edge = {(1, 0, 0), (2, 0, 0), (0, 1, 0), (0, -1, 0), (1, 0, 1), (1, 0, -1)}
+    # n_min = 6: losing either pair of edge points would also trip the fallback
+    out = simulate_target(src.box.copy(), src, (np.zeros(3), np.zeros(3)), config=_paper(math.pi / 2, math.pi / 4, 6))
+    assert out.d_yaw == 0.0 and out.filtered
+    assert {tuple(map(float, p[:3])) for p in out.points} == on_edge
+
+
+def test_azimuth_difference_is_wrapped_behind_the_sensor():
+    # The target car is straight behind the target sensor (centre ray azimuth pi), so half of its
+    # points have azimuth near -pi: only the wrapped difference puts them inside the cone.
+    src = _grid_source()
+    box_t = np.array([-10.0, 0.0, 0.0, 4.0, 4.0, 4.0, 0.0])
+    out = simulate_target(box_t, src, (np.zeros(3), np.zeros(3)), config=_paper(FIVE, FIVE, 0))
+    assert abs(out.d_yaw) == pytest.approx(math.pi)
+    assert out.filtered
+    # the source is turned by pi: (10, y, z) -> (-10, -y, z); the kept set is the 3 x 3 centre
+    got = {(round(-float(p[1]), 4), round(float(p[2]), 4)) for p in out.points}
+    assert got == _expected(0.5, 0.5)
+
+
+def _literal_filter_and_crop(aligned, box_out, o_t, tau_az, tau_el):
+    """Steps 7-8 written out per point with math.*: (survivor mask, in-box mask, ambiguous mask).
+
+    ``aligned`` are the float32 aligned points (method.md §1: points are float32). A point within
+    1e-6 rad of a cone edge or 1e-4 m of a box face is *ambiguous*: float rounding may put it on
+    either side, so a test using this reference discards such draws.
+    """
+    c = box_out[:3]
+    caz = math.atan2(c[1] - o_t[1], c[0] - o_t[0])
+    cel = math.atan2(c[2] - o_t[2], math.hypot(c[0] - o_t[0], c[1] - o_t[1]))
+    cy, sy = math.cos(box_out[6]), math.sin(box_out[6])
+    surv, inside, amb = [], [], []
+    for p in aligned[:, :3].astype(np.float64):
+        v = p - o_t
+        az = abs(float(wrap_angle(math.atan2(v[1], v[0]) - caz)))
+        el = abs(math.atan2(v[2], math.hypot(v[0], v[1])) - cel)
+        d = p - c
+        lx, ly, lz = cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2]
+        margin = min(box_out[3] / 2 - abs(lx), box_out[4] / 2 - abs(ly), box_out[5] / 2 - abs(lz))
+        surv.append(az <= tau_az and el <= tau_el)
+        inside.append(margin >= 0)
+        amb.append(abs(az - tau_az) < 1e-6 or abs(el - tau_el) < 1e-6 or abs(margin) < 1e-4)
+    return np.array(surv), np.array(inside), np.array(amb)
+
+
+@settings(max_examples=80, deadline=None)
+@given(box_t=box_strategy, seed=st.integers(0, 10_000), phi=st.sampled_from([0.0, 0.25]),
+       tau=st.tuples(st.floats(0.01, 0.4), st.floats(0.01, 0.4)), n_rel=st.sampled_from([-1, 0, 1, 40]))
+def test_filter_and_crop_match_literal_reference_with_origins(box_t, seed, phi, tau, n_rel):
+    """Steps 1-8 against the literal reference, with both origins away from zero and narrow cones,
+    and n_min placed at, just below and just above the number of survivors."""
+    rng = np.random.default_rng(seed)
+    o_s = rng.uniform(-3, 3, 3)
+    o_t = rng.uniform(-20, 20, 3) * [1, 1, 0.1]
+    box_t = np.asarray(box_t) + np.r_[o_t[:2], 0, 0, 0, 0, 0]
+    src = _source(rng, center=o_s + rng.uniform([-30, -30, -1], [30, 30, 0]), yaw=rng.uniform(-np.pi, np.pi), n=120,
+                  origin=o_s)
+    src = src._replace(points=np.c_[src.points[:, :3], np.arange(120)].astype(np.float32))  # feature = point id
+    ref, d_yaw, _ = _literal(box_t, src, o_s, o_t, None, phi)
+    box_out = np.r_[box_t[:2], box_t[2] - box_t[5] / 2 + src.box[5] / 2, src.box[3:6], float(wrap_angle(src.box[6] + d_yaw))]
+    surv, inside, amb = _literal_filter_and_crop(ref.astype(np.float32), box_out, o_t, *tau)
+    assume(not amb.any())
+    n_min = max(0, int(surv.sum()) + n_rel)
+    cfg = _paper(tau[0], tau[1], n_min, phi)
+    out = simulate_target(box_t, src, (o_s, o_t), config=cfg)
+    filtered = int(surv.sum()) >= n_min
+    assert out.filtered == filtered
+    want = (surv if filtered else np.ones_like(surv)) & inside
+    got = out.points[:, 3].astype(np.int64)
+    assert sorted(got.tolist()) == np.flatnonzero(want).tolist()
+    np.testing.assert_allclose(out.points[:, :3], ref[got], atol=2e-5)
+    np.testing.assert_allclose(out.box, box_out, atol=1e-9)
