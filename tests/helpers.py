@@ -34,3 +34,20 @@ def hand_scene(seed: int, n_boxes: int = 3, n_clutter: int = 200) -> Scene:
                  labels=np.ones(n_boxes, np.int64), num_points=points_in_boxes_mask(points, boxes).sum(1),
                  origin=np.zeros(3), platform="hand", frame_id=f"{seed:06d}", sensor_height=1.8, roll=0.0,
                  pitch=0.0, seed=seed)
+
+
+def in_box_literal(points, box):
+    """(N,) bool — the closed in-box test of method.md §1 written out (no simfuse kernel), one box."""
+    d = np.asarray(points)[:, :3].astype(np.float64) - np.asarray(box[:3], np.float64)
+    c, s = np.cos(box[6]), np.sin(box[6])
+    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return (np.abs(lx) <= box[3] / 2) & (np.abs(ly) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
+
+
+def eq6_literal(scan, cleared_boxes, inserted):
+    """Eq. 6, ``P~ = (P \\ O_t) U O~_t``, built without simfuse's replay: the raw rows outside every
+    cleared box (literal in-box test), in scan order, then ``inserted``."""
+    keep = np.ones(scan.shape[0], bool)
+    for b in np.asarray(cleared_boxes).reshape(-1, 7):
+        keep &= ~in_box_literal(scan, b)
+    return np.concatenate([scan[keep], np.asarray(inserted, np.float32).reshape(-1, scan.shape[1])], axis=0)

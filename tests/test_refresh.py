@@ -7,8 +7,9 @@ import pytest
 
 from simfuse.repair.edit_store import EditStore, EditStoreError, memory_fingerprint
 from simfuse.repair.frames import Frame, repair_frames
-from simfuse.repair import apply_edit, repair_scan
+from simfuse.repair import ScanEdit, apply_edit, repair_scan
 
+from .helpers import eq6_literal
 from .test_repair import WIDE, _memory, _scan
 
 
@@ -32,9 +33,31 @@ def test_repair_frames_equals_per_frame(memory):
     assert res.store.meta["simulated"] > 0
     for f in frames:
         one = repair_scan(f.points, f.boxes, f.labels, f.scores, memory, config=WIDE)
-        np.testing.assert_array_equal(apply_edit(f.points, res.store[f.frame_id]), one.points)
-        np.testing.assert_array_equal(res.labels[f.frame_id].boxes, one.boxes)
-        np.testing.assert_array_equal(res.labels[f.frame_id].simulated, one.simulated)
+        got = res.store[f.frame_id]
+        # the batched path (one query per chunk) and the per-frame path agree field by field
+        for name, x, y in zip(ScanEdit._fields, got, one.edit):
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        for name in ("boxes", "labels", "scores", "simulated"):
+            np.testing.assert_array_equal(getattr(res.labels[f.frame_id], name), getattr(one, name), err_msg=name)
+        # and the stored edit replays to Eq. 6 built without apply_edit
+        np.testing.assert_array_equal(apply_edit(f.points, got), eq6_literal(f.points, f.boxes[got.rows], got.points))
+        np.testing.assert_array_equal(got.rows, np.flatnonzero(one.simulated))
+
+
+def test_repair_frames_gives_simulated_rows_the_voted_class():
+    # every entry is class 2, so every vote is 2 (method.md §2.4); the teacher said 1 or 3
+    mem = _memory(n=16, seed=3, label=2)
+    frames = [f._replace(labels=np.where(np.arange(f.labels.size) % 2, 3, 1)) for f in _frames(3)]
+    res = repair_frames(frames, mem, config=WIDE, refresh_id="e2", progress=False)
+    n = 0
+    for f in frames:
+        lab = res.labels[f.frame_id]
+        assert lab.simulated.any()
+        np.testing.assert_array_equal(lab.labels[lab.simulated], 2)
+        np.testing.assert_array_equal(lab.labels[~lab.simulated], f.labels[~lab.simulated])
+        np.testing.assert_array_equal(res.store[f.frame_id].labels, 2)
+        n += int(lab.simulated.sum())
+    assert n == res.store.meta["simulated"]
 
 
 def test_store_round_trip_and_header_checks(memory, tmp_path):

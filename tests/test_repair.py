@@ -10,20 +10,20 @@ from hypothesis import strategies as st
 from simfuse.boxes import points_in_boxes, points_in_boxes_mask
 from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.repair import RepairConfig, apply_edit, repair_scan
-from simfuse.simulation import SimulationConfig
+from simfuse.simulation import SimulationConfig, simulate_target
 
-from .helpers import box_points
+from .helpers import box_points, eq6_literal, in_box_literal
 
 WIDE = RepairConfig(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
 
 
-def _memory(n_features=1, n=12, seed=0):
+def _memory(n_features=1, n=12, seed=0, label=1):
     rng = np.random.default_rng(seed)
     inst = []
     for j in range(n):
         box = np.r_[rng.uniform(5, 30), rng.uniform(-10, 10), -0.9, rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9),
                     rng.uniform(1.4, 1.7), rng.uniform(-np.pi, np.pi)]
-        inst.append(SourceInstance(points=box_points(rng, box, 150, n_features), box=box, label=1,
+        inst.append(SourceInstance(points=box_points(rng, box, 150, n_features), box=box, label=label,
                                    origin=np.zeros(3), frame_id=f"s{j}", box_index=0))
     mem = ObjectMemory.build(inst, config=MemoryConfig(index="exact"), progress=False)
     # accept every encodable crop: these tests are about the replacement, not the gate
@@ -53,6 +53,40 @@ def _rows_as_set(a):
     return {tuple(r) for r in np.asarray(a, np.float32).tolist()}
 
 
+def _expected_insert(scan, box, memory, entry, config, origin=np.zeros(3)):
+    """The points method.md §3 inserts for one matched box, built from the public simulate_target and
+    the documented column policy (first min(C_s, C_t) source columns, missing target columns 0,
+    then feature_scale), never from repair_scan."""
+    inst = memory.instance(int(entry))
+    obj = simulate_target(box, inst, (inst.origin, origin), target_points=scan[in_box_literal(scan, box)],
+                          config=config.simulation)
+    out = np.zeros((obj.points.shape[0], scan.shape[1]), np.float32)
+    c = min(obj.points.shape[1], scan.shape[1])
+    out[:, :c] = obj.points[:, :c]
+    if config.feature_scale is not None:
+        out[:, 3:] *= np.float32(config.feature_scale)
+    return out, obj.box
+
+
+def _check_eq6(scan, boxes, out, memory, config, origin=np.zeros(3)):
+    """The repaired scan, its edit and the edit's replay against an independent Eq. 6 construction:
+    raw rows outside every matched pseudo box (literal in-box test) + each matched object's
+    simulate_target points, objects in row order."""
+    rows = np.flatnonzero(out.simulated)
+    np.testing.assert_array_equal(out.edit.rows, rows)
+    np.testing.assert_array_equal(out.edit.clear_boxes, boxes[rows])
+    segs = []
+    for e, r in enumerate(rows):
+        pts, box = _expected_insert(scan, boxes[r], memory, out.memory_index[r], config, origin)
+        assert pts.shape[0] > 0  # a match whose simulated crop is empty is not an edit
+        np.testing.assert_array_equal(out.edit.points[out.edit.offsets[e]:out.edit.offsets[e + 1]], pts)
+        np.testing.assert_allclose(out.boxes[r], box)
+        segs.append(pts)
+    want = eq6_literal(scan, boxes[rows], np.concatenate(segs) if segs else np.zeros((0, scan.shape[1])))
+    np.testing.assert_array_equal(out.points, want)
+    np.testing.assert_array_equal(apply_edit(scan, out.edit), want)  # the replay, judged by the same construction
+
+
 def test_eq6_replacement_and_edit_replay(memory):
     scan, boxes, labels, scores = _scan(0)
     before = scan.copy()
@@ -60,8 +94,8 @@ def test_eq6_replacement_and_edit_replay(memory):
     np.testing.assert_array_equal(scan, before)  # caller's array untouched
     assert out.simulated.all()
     assert np.all(out.scores[out.simulated] == 1.0)
-    # replayed on the raw scan, the edit gives exactly the same points
-    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+    # the repaired points and the edit's replay are Eq. 6 built independently
+    _check_eq6(scan, boxes, out, memory, WIDE)
     # the points outside the matched boxes are all still there, unchanged
     outside = scan[points_in_boxes(scan, boxes) < 0]
     assert _rows_as_set(outside) <= _rows_as_set(out.points)
@@ -75,6 +109,34 @@ def test_eq6_replacement_and_edit_replay(memory):
         np.testing.assert_allclose(out.boxes[r, :2], boxes[r, :2])
         np.testing.assert_allclose(out.boxes[r, 2] - out.boxes[r, 5] / 2, boxes[r, 2] - boxes[r, 5] / 2)
         assert out.memory_index[r] == out.edit.memory_index[e] >= 0
+
+
+def test_accepted_rows_take_the_voted_class_not_the_teachers(memory):
+    # method.md §2.4: "an accepted candidate gets the voted class". The gate's vote is forced here to
+    # classes the teacher never said; rejected rows keep the teacher's class.
+    scan, boxes, _, scores = _scan(7)
+    teacher = np.array([1, 1, 3, 1])
+    q = memory.query(scan, boxes)
+    forced = q._replace(accepted=np.array([True, True, True, False]), label=np.array([2, 3, 2, 0]))
+    out = repair_scan(scan, boxes, teacher, scores, memory, config=WIDE, query=forced)
+    assert out.simulated.tolist() == [True, True, True, False]
+    assert out.labels.tolist() == [2, 3, 2, 1]
+    assert out.edit.labels.tolist() == [2, 3, 2]
+    np.testing.assert_array_equal(teacher, [1, 1, 3, 1])  # the caller's labels are not modified
+
+
+def test_multiclass_memory_relabels_the_pseudo_objects():
+    # Every entry is class 2, so every vote is 2 (method.md §2.4); the teacher said 1 or 3.
+    mem = _memory(label=2)
+    scan, boxes, _, scores = _scan(8)
+    teacher = np.array([1, 3, 1, 3])
+    out = repair_scan(scan, boxes, teacher, scores, mem, config=WIDE)
+    assert out.simulated.all()
+    assert out.labels.tolist() == [2, 2, 2, 2]
+    assert out.edit.labels.tolist() == [2, 2, 2, 2]
+    part = repair_scan(scan, boxes, teacher, scores, mem, config=WIDE,
+                       query=mem.query(scan, boxes)._replace(accepted=np.array([False, True, False, True])))
+    assert part.labels.tolist() == [1, 2, 1, 2]
 
 
 def test_unmatched_objects_untouched():
@@ -107,9 +169,10 @@ def test_partial_acceptance_keeps_other_objects(memory):
 def test_overlapping_boxes(memory):
     scan, boxes, labels, scores = _scan(3, overlap=True)
     out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)
+    assert out.simulated[:2].all()
     # inserted points are never removed by a neighbouring cleared box
     np.testing.assert_array_equal(out.points[-out.edit.points.shape[0]:], out.edit.points)
-    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+    _check_eq6(scan, boxes, out, memory, WIDE)
 
 
 def test_empty_crop_and_box_outside_scan(memory):
@@ -145,7 +208,7 @@ def test_property_edit_reproduces_and_outside_untouched(memory, seed, mask):
     q = memory.query(scan, boxes)
     q = q._replace(accepted=np.asarray(q.accepted) & np.asarray(mask))
     out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE, query=q)
-    np.testing.assert_array_equal(apply_edit(scan, out.edit), out.points)
+    _check_eq6(scan, boxes, out, memory, WIDE)
     cleared = boxes[out.simulated]
     keep = points_in_boxes(scan, cleared) < 0 if cleared.shape[0] else np.ones(scan.shape[0], bool)
     np.testing.assert_array_equal(out.points[: int(keep.sum())], scan[keep])
