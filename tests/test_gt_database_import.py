@@ -13,6 +13,8 @@ from simfuse.io.gt_database import (
     iter_openpcdet_gt_database,
     read_dbinfos,
 )
+from simfuse.io import mmdet3d as mmdet3d_writers
+from simfuse.io import openpcdet as openpcdet_writers
 from simfuse.synthetic import Scene
 
 from .helpers import hand_scene
@@ -37,7 +39,7 @@ def _assert_same_instances(got, want, atol=1e-5):
 
 
 def test_openpcdet_kitti_round_trip(tmp_path):
-    writers = pytest.importorskip("simfuse.io.openpcdet")
+    writers = openpcdet_writers
     scenes = [_scene(s) for s in range(3)]
     pkl = writers.write_openpcdet_gt_database(scenes, tmp_path, dataset="kitti")
     infos = read_dbinfos(pkl)
@@ -50,7 +52,7 @@ def test_openpcdet_kitti_round_trip(tmp_path):
 
 
 def test_openpcdet_nuscenes_five_columns_and_velocity(tmp_path):
-    writers = pytest.importorskip("simfuse.io.openpcdet")
+    writers = openpcdet_writers
     scenes = [_scene(s) for s in range(2)]
     pkl = writers.write_openpcdet_gt_database(scenes, tmp_path, dataset="nuscenes")
     infos = read_dbinfos(pkl)
@@ -62,7 +64,7 @@ def test_openpcdet_nuscenes_five_columns_and_velocity(tmp_path):
 
 
 def test_mmdet3d_bottom_centre(tmp_path):
-    writers = pytest.importorskip("simfuse.io.mmdet3d")
+    writers = mmdet3d_writers
     scenes = [_scene(s) for s in range(2)]
     pkl = writers.write_mmdet3d_gt_database(scenes, tmp_path, prefix="kitti")
     got = list(iter_mmdet3d_gt_database(pkl, tmp_path))

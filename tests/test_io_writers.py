@@ -24,7 +24,7 @@ from simfuse.io import (
     write_openpcdet_gt_database,
 )
 from simfuse._atomic import atomic_pickle, atomic_write_bytes, staged_directory
-from simfuse.synthetic import Scene
+from simfuse.synthetic import Scene, world
 
 
 # --- hand-made scenes ---------------------------------------------------------------------------
@@ -259,7 +259,6 @@ def test_mmdet3d_layout(tmp_path, scenes, prefix, cols, name, box_cols, scale):
 # --- generated scenes ---------------------------------------------------------------------------
 
 def test_writers_on_generated_scenes(tmp_path):
-    world = pytest.importorskip("simfuse.synthetic.world", reason="simfuse.synthetic.world not written yet")
     gen = [world.generate_scene("vehicle", 0), world.generate_scene("nuscenes_hdl32", 1)]
     infos = _load(write_openpcdet_gt_database(gen, tmp_path / "opcd"))
     recs = infos["Car"]

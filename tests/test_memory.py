@@ -93,6 +93,18 @@ def test_gate_delta_n_filters_voters_inclusively():
     np.testing.assert_array_equal(r.neighbours[0], [0, 1, -1, -1, -1])
 
 
+def test_gate_delta_1_is_inclusive():
+    # method.md §2.4: accept iff a_top1 >= delta_1. 0.75 and 0.625 are exact in float32, so the top-1
+    # cosine equals delta_1 exactly: accepted; a hair above it: rejected.
+    mem, q = _memory([0.75, 0.625], [2, 2], delta_1=0.75, delta_n=0.5)
+    r = mem.query_descriptors(q)
+    assert r.similarity[0] == np.float32(0.75)
+    assert r.accepted[0] and r.label[0] == 2 and r.index[0] == 0
+    above = mem.with_config(delta_1=float(np.nextafter(0.75, 1.0)))
+    r = above.query_descriptors(q)
+    assert not r.accepted[0] and r.index[0] == -1 and r.label[0] == 0
+
+
 def test_gate_delta_1_rejects_but_reports():
     mem, q = _memory([0.9, 0.85], [1, 1], delta_1=0.95, delta_n=0.5)
     r = mem.query_descriptors(q)
@@ -103,9 +115,8 @@ def test_gate_delta_1_rejects_but_reports():
 
 @pytest.mark.parametrize("index", ["exact", "hnsw", "hnsw_pca"])
 def test_k_larger_than_memory_pads(index):
-    cfg_index = index if index != "hnsw_pca" else "hnsw_pca"
     z, q = _controlled([0.9, 0.8, 0.7])
-    cfg = MemoryConfig(k=10, delta_1=0.5, delta_n=0.5, index=cfg_index, pca_dim=2)
+    cfg = MemoryConfig(k=10, delta_1=0.5, delta_n=0.5, index=index, pca_dim=2)
     mem = ObjectMemory.from_descriptors(z, _instances(3, labels=[2, 1, 2]), cfg, progress=False)
     r = mem.query_descriptors(q)
     assert r.neighbours.shape == (1, 10)

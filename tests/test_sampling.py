@@ -443,7 +443,7 @@ def test_property_fixed_size(sizes, size, seed):
 
 
 def test_agrees_with_fpsample_without_ties():
-    fpsample = pytest.importorskip("fpsample", reason="fpsample (the `bench` extra) is not installed")
+    import fpsample  # the test extra (pyproject.toml): a missing install fails here, it is not skipped
     # Random float data has no exact ties, so fpsample's last-max tie rule cannot differ here.
     for seed in range(5):
         rng = np.random.default_rng(100 + seed)

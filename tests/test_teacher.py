@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import spearmanr
 
-from simfuse.synthetic import PseudoLabels, Scene, TeacherConfig, emulate_teacher
+from simfuse.synthetic import PseudoLabels, Scene, TeacherConfig, emulate_teacher, world
 
 
 # --- independent helpers ------------------------------------------------------------------------
@@ -277,7 +277,6 @@ def test_bad_input(handmade_scenes):
 # --- on the synthetic world ---------------------------------------------------------------------
 
 def test_on_generated_scenes():
-    world = pytest.importorskip("simfuse.synthetic.world", reason="simfuse.synthetic.world not written yet")
     scenes = [world.generate_scene(p, s) for p in ("vehicle", "drone") for s in range(4)]
     rows, det, fps = _collect(scenes)
     assert rows.shape[0] > 60
