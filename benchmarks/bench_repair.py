@@ -1,7 +1,9 @@
 """End-to-end repair speed against a 100k-entry memory (issue 4, "Performance").
 
 1. One synthetic 64-beam vehicle-sensor frame with 30 pseudo boxes: median ms per frame and the
-   split between crop, encode, retrieve, simulate and replace.
+   split between crop + encode, retrieve, simulate and replace. The stages are disjoint pieces of
+   the pipeline (nothing is run twice), so they add up to the whole; one plain ``repair_scan`` call
+   is timed beside them.
 2. A refresh: ``repair_frames`` over F frames with 5 pseudo boxes each, frames/s, and the time
    projected for 7,000 frames (the paper's Pi3DET Vehicle->Drone refresh; goal < 2 min here).
    Baseline in the same run: the same frames through ``repair_scan`` one at a time (one memory
@@ -18,6 +20,7 @@ their source points.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -28,7 +31,7 @@ from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
 from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.repair.frames import Frame, repair_frames
-from simfuse.repair import RepairConfig, apply_edit, repair_scan
+from simfuse.repair import RepairConfig, ScanEdit, adapt_features, apply_edit, empty_edit, repair_scan
 from simfuse.simulation import simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes
 
@@ -57,40 +60,73 @@ def build_memory(n_entries: int, n_real: int, seed: int) -> ObjectMemory:
     return mem
 
 
+def _paper_repair_config(sim_cfg) -> RepairConfig:
+    """The paper's gate (method.md §2.4) whatever RepairConfig's default gate is: the split below
+    rebuilds that pipeline stage by stage."""
+    extra = {"gate": "paper"} if "gate" in {f.name for f in dataclasses.fields(RepairConfig)} else {}
+    return RepairConfig(simulation=sim_cfg, **extra)
+
+
 def one_frame_split(mem: ObjectMemory, repeats: int) -> None:
+    """Per-stage split of one repair_scan call. The stages are the pipeline's own pieces, each run
+    once per repeat and never overlapping, so they add up to the whole: (1) crop + encode
+    (``encode_crops``, the first half of ``ObjectMemory.query``), (2) retrieve + gate
+    (``query_descriptors``), (3) simulate (the crops of the accepted boxes, ``simulate_target`` and
+    the feature-column policy), (4) replace (Eq. 6: the ScanEdit and its one replay). The whole is a
+    plain ``repair_scan`` call, timed on its own; the sum of the stages is printed beside it."""
     scene = generate_scenes("vehicle", [900_000], progress=False)[0]
     boxes = scene.boxes[:30] + np.random.default_rng(0).normal(0, 0.1, (min(30, scene.boxes.shape[0]), 7)) * [1, 1, 0.2, 0, 0, 0, 0.5]
     scores = np.full(boxes.shape[0], 0.6)
     labels = np.ones(boxes.shape[0], np.int64)
     sim_cfg = simulation_preset("vehicle", "drone")
-    t = {k: [] for k in ("crop", "encode", "retrieve", "simulate", "replace", "total")}
+    cfg = _paper_repair_config(sim_cfg)
+    pts, origin = scene.points, scene.origin
+    stages = ("crop + encode", "retrieve", "simulate", "replace")
+    t = {k: [] for k in stages + ("whole", "crop alone")}
     for _ in range(repeats):
         t0 = time.perf_counter()
-        crops = points_in_boxes_mask(scene.points, boxes)
+        enc = encode_crops(pts, boxes, origin=origin, config=mem.config.descriptor)
         t1 = time.perf_counter()
-        enc = encode_crops(scene.points, boxes, origin=scene.origin, config=mem.config.descriptor)
-        t2 = time.perf_counter()
         q = mem.query_descriptors(enc.descriptors, valid=enc.valid)
+        t2 = time.perf_counter()
+        rows = np.nonzero(np.asarray(q.accepted))[0]
+        crops = points_in_boxes_mask(pts, boxes[rows]) if rows.size else None
+        kept, new_boxes, inserted = [], [], []
+        for r, row in enumerate(rows):
+            inst = mem.instance(int(q.index[row]))
+            obj = simulate_target(boxes[row], inst, (inst.origin, origin), target_points=pts[crops[r]], config=sim_cfg)
+            if obj.points.shape[0]:
+                kept.append(row)
+                new_boxes.append(obj.box)
+                inserted.append(adapt_features(obj.points, pts.shape[1]))
         t3 = time.perf_counter()
-        for r in np.nonzero(np.asarray(q.accepted))[0]:
-            inst = mem.instance(int(q.index[r]))
-            simulate_target(boxes[r], inst, (inst.origin, scene.origin), target_points=scene.points[crops[r]],
-                            config=sim_cfg)
+        k = np.asarray(kept, np.int64)
+        if k.size:
+            counts = np.array([p.shape[0] for p in inserted], np.int64)
+            edit = ScanEdit(k, boxes[k].copy(), np.asarray(new_boxes), np.asarray(q.label)[k], np.asarray(q.index)[k],
+                            np.concatenate(inserted), np.r_[0, np.cumsum(counts)].astype(np.int64))
+        else:
+            edit = empty_edit(pts.shape[1])
+        repaired = apply_edit(pts, edit)
         t4 = time.perf_counter()
-        out = repair_scan(scene.points, boxes, labels, scores, mem, origin=scene.origin,
-                          config=RepairConfig(simulation=sim_cfg), query=q)
-        apply_edit(scene.points, out.edit)
+        out = repair_scan(pts, boxes, labels, scores, mem, origin=origin, config=cfg)
         t5 = time.perf_counter()
-        # encode_crops does its own crop: report encode without it
-        for k, v in (("crop", t1 - t0), ("encode", max(0.0, (t2 - t1) - (t1 - t0))), ("retrieve", t3 - t2),
-                     ("simulate", t4 - t3), ("replace", t5 - t4), ("total", (t1 - t0) + (t2 - t1) + (t3 - t2) + (t5 - t4))):
-            t[k].append(v * 1000)
-    print(f"\none frame: {scene.points.shape[0]} points, {boxes.shape[0]} pseudo boxes, "
-          f"{int(np.sum(q.accepted))} accepted (median of {repeats})")
-    tot = np.median(t["total"])
-    for k in ("crop", "encode", "retrieve", "simulate", "replace"):
-        print(f"  {k:<9} {np.median(t[k]):8.2f} ms  ({100 * np.median(t[k]) / tot:4.1f} %)")
-    print(f"  {'total':<9} {tot:8.2f} ms   (replace = repair_scan's simulate + Eq. 6 + edit replay)")
+        points_in_boxes_mask(pts, boxes)
+        t6 = time.perf_counter()
+        for name, v in zip(stages + ("whole", "crop alone"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
+            t[name].append(v * 1000)
+    # the rebuilt pipeline is the real one: same edit, same points
+    assert np.array_equal(repaired, out.points) and np.array_equal(edit.rows, out.edit.rows), "split != repair_scan"
+    print(f"\none frame: {pts.shape[0]} points, {boxes.shape[0]} pseudo boxes, "
+          f"{int(np.sum(q.accepted))} accepted, {edit.n_objects} replaced (median of {repeats})")
+    med = {k: float(np.median(v)) for k, v in t.items()}
+    total = sum(med[k] for k in stages)
+    for k in stages:
+        print(f"  {k:<14} {med[k]:8.2f} ms  ({100 * med[k] / total:4.1f} % of the stage sum)")
+    print(f"  {'stage sum':<14} {total:8.2f} ms")
+    print(f"  {'repair_scan':<14} {med['whole']:8.2f} ms  (one call, timed alone; stage sum / whole = "
+          f"{total / med['whole']:.2f})")
+    print(f"  (inside crop + encode: the in-box crop of the {boxes.shape[0]} boxes alone takes {med['crop alone']:.2f} ms)")
 
 
 def refresh(mem: ObjectMemory, n_frames: int) -> None:
@@ -100,7 +136,7 @@ def refresh(mem: ObjectMemory, n_frames: int) -> None:
         pl = emulate_teacher(s, seed=i)
         k = min(5, pl.boxes.shape[0])
         frames.append(Frame(s.frame_id, s.points, pl.boxes[:k], pl.labels[:k], pl.scores[:k], s.origin))
-    cfg = RepairConfig(simulation=simulation_preset("vehicle", "drone"))
+    cfg = _paper_repair_config(simulation_preset("vehicle", "drone"))
     t0 = time.perf_counter()
     res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
     t_batch = time.perf_counter() - t0
