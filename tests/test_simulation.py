@@ -5,6 +5,7 @@ they keep testing method.md §3 whatever the library defaults become."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -227,9 +228,16 @@ def test_presets_are_valid_and_fall_back():
 # from simulate_target's own output. The configs are the paper's (method.md §3), given in full.
 
 
+# Options beyond the paper that a SimulationConfig may carry, at their paper value (issue 11's
+# close-range cone: "fixed" is method.md §3's tau_az / tau_el as given).
+_PAPER_OPTIONS = {name: value for name, value in (("cone", "fixed"),)
+                  if name in {f.name for f in dataclasses.fields(SimulationConfig)}}
+
+
 def _paper(tau_az, tau_el, n_min, phi_max=0.0):
     """The paper's Target Simulation (method.md §3) with every parameter explicit."""
-    return SimulationConfig(tau_az=tau_az, tau_el=tau_el, n_min=n_min, phi_max=phi_max, heading="aligned")
+    return SimulationConfig(tau_az=tau_az, tau_el=tau_el, n_min=n_min, phi_max=phi_max, heading="aligned",
+                            **_PAPER_OPTIONS)
 
 
 GRID = (-1.5, -0.5, 0.0, 0.5, 1.5)
