@@ -1,7 +1,10 @@
-"""KITTI-style R40 AP and recall by GT point support (simfuse.metrics, protocol in simfuse.metrics._ap)."""
+"""AP with ``protocol="exact"`` (exact R40 interpolation) and recall by GT point support
+(simfuse.metrics, protocols in simfuse.metrics._ap). The official KITTI protocol, the default, is
+tested in tests/test_average_precision_kitti.py."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 
@@ -10,9 +13,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simfuse.metrics import (APResult, average_precision, average_precision_naive, match_to_gt,
-                             recall_by_support)
+from simfuse.metrics import APResult, match_to_gt, recall_by_support
+from simfuse.metrics import average_precision as _average_precision
+from simfuse.metrics import average_precision_naive as _average_precision_naive
 from simfuse.synthetic import emulate_teacher, generate_scene
+
+# Every case in this file is about the exact protocol (the default is "kitti", whose hand cases
+# and reference comparisons live in test_average_precision_kitti.py).
+average_precision = functools.partial(_average_precision, protocol="exact")
+average_precision_naive = functools.partial(_average_precision_naive, protocol="exact")
 
 CAR = np.array([4.0, 2.0, 1.5])
 
