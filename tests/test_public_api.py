@@ -40,6 +40,7 @@ MODULES = {
     "simfuse.metrics": {"MatchResult", "match_to_gt", "yaw_error", "box_point_consistency",
                         "box_point_consistency_naive", "Summary", "GroupStats", "RepairReport", "RepairAccumulator",
                         "repair_report", "ReliabilityTable", "reliability_table", "plot_reliability", "APResult",
+                        "APGroundTruth", "APPredictions",
                         "average_precision", "average_precision_naive", "RecallBySupport", "recall_by_support"},
     "simfuse.simulation.view_filters": {"BeamPattern", "Visibility", "beam_pattern_mask", "beam_pattern_mask_naive",
                              "visibility_mask", "visibility_mask_naive"},

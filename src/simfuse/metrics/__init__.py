@@ -21,7 +21,7 @@ from typing import Any, Dict, List, NamedTuple
 
 import numpy as np
 
-from ._ap import APResult, average_precision, average_precision_naive
+from ._ap import APGroundTruth, APPredictions, APResult, average_precision, average_precision_naive
 from ._consistency import box_point_consistency, box_point_consistency_naive
 from ._recall import RecallBySupport, recall_by_support
 from ._reliability import ReliabilityTable, plot_reliability, reliability_table
@@ -43,6 +43,8 @@ __all__ = [
     "reliability_table",
     "plot_reliability",
     "APResult",
+    "APGroundTruth",
+    "APPredictions",
     "average_precision",
     "average_precision_naive",
     "RecallBySupport",

@@ -11,7 +11,8 @@ from typing import Any, Dict, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
-from ._ap import _KINDS, _check_ground_truths, _check_predictions, _iou, _sequence
+from ._ap import _iou
+from ._ap_inputs import _KINDS, _check_ground_truths, _check_predictions, _sequence
 from ._ap_exact import _greedy_match_kernel
 from .._validation import check_array, check_fraction
 
