@@ -205,11 +205,14 @@ def predict(model: BEVDetector, point_sets: Sequence[np.ndarray], *, score_thres
 
 
 def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float) -> Dict:
-    """AP_BEV / AP_3D at 0.7 and 0.5 (R40, percent) and recall by GT point support (3D IoU 0.5 and
-    0.7) of detections against the scenes' ground truth."""
+    """AP_BEV / AP_3D at 0.7 and 0.5 (exact R40, percent) and recall by GT point support (3D IoU 0.5
+    and 0.7) of detections against the scenes' ground truth."""
     preds = [(d.boxes, d.scores, d.labels) for d in dets]
     gts = [(s.boxes, s.labels) for s in scenes]
-    ap = average_precision(preds, gts, iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1])
+    # protocol="exact": the arms are compared with each other, not with published KITTI tables, and
+    # docs/selftrain_results.md was measured with it (the official sampling differs by up to ~1 AP)
+    ap = average_precision(preds, gts, iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1],
+                           protocol="exact")
     out: Dict = {"ap": {f"{k}@{t:g}": ap.get(1, k, t) for k in ("bev", "3d") for t in (0.7, 0.5)},
                  "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1])}
     for t in (0.5, 0.7):
