@@ -32,7 +32,7 @@ FULLY_DOCUMENTED = (
     "simfuse.repair.distributed",
     "simfuse.synthetic", "simfuse.synthetic.world", "simfuse.synthetic.sensors", "simfuse.synthetic.scene",
     "simfuse.synthetic.teacher", "simfuse.synthetic.raycast",
-    "simfuse.io", "simfuse.io.kitti", "simfuse.io.openpcdet", "simfuse.io.mmdet3d", "simfuse.io.gt_database",
+    "simfuse.io", "simfuse.io.kitti", "simfuse.io.kitti_eval", "simfuse.io.openpcdet", "simfuse.io.mmdet3d", "simfuse.io.gt_database",
     "simfuse.integrations.openpcdet", "simfuse.integrations.openpcdet_records",
     "simfuse.integrations.openpcdet_labels", "simfuse.integrations.openpcdet_losses",
     "simfuse.integrations.mmdet3d", "simfuse.integrations.mmdet3d_labels", "simfuse.integrations.mmdet3d_files", "simfuse.integrations.mmdet3d_hook",

@@ -1,14 +1,18 @@
 """File inputs of ``simfuse repair`` / ``simfuse report`` (private; :mod:`simfuse.cli` calls these).
 
-- scans: a directory of KITTI-style ``{frame_id}.bin`` files, float32 ``(N, F)`` rows
+- scans: a directory of KITTI-style ``{frame_id}.bin`` files, float32 ``(N, F)`` rows, or of
+  OpenPCDet's Waymo layout ``{sequence}/{sample_idx:04d}.npy`` (``(N, 6)`` x y z intensity
+  elongation NLZ-flag; read as OpenPCDet's ``get_lidar`` does: NLZ points dropped, tanh intensity)
   (:func:`points_loader`);
 - ground truth (:func:`read_ground_truth`): a KITTI-style object dataset (``label_2/`` + ``calib/``,
   directly under the directory or under its ``training/``, as :func:`simfuse.io.write_kitti_dataset`
   writes it; frame id = file stem), or a pickle: an OpenPCDet infos list (KITTI
   ``info['point_cloud']['lidar_idx']`` + ``info['annos']['gt_boxes_lidar']`` / ``['name']``, Pi3DET-style
-  ``info['frame_id']`` + ``info['annos']['gt_boxes_lidar']`` / ``['gt_names']``, or
-  nuScenes-style ``info['token']`` + ``info['gt_boxes']`` / ``info['gt_names']``), or a dict
-  ``frame_id -> (G, >=7) boxes``.
+  ``info['frame_id']`` + ``info['annos']['gt_boxes_lidar']`` / ``['gt_names']``, Waymo
+  ``info['frame_id']`` + ``info['annos']['gt_boxes_lidar']`` (9 columns, velocity dropped) /
+  ``['name']``, or nuScenes-style ``info['token']`` + ``info['gt_boxes']`` / ``info['gt_names']``), or
+  a dict ``frame_id -> (G, >=7) boxes``. A gt-database index (``*_dbinfos_*.pkl``) given instead
+  of infos is recognised and refused with a message saying so.
 
 Every problem raises ``ValueError`` with one readable message naming the file.
 """
@@ -45,6 +49,9 @@ def points_loader(directory: Path, num_point_features: int) -> Callable[[str], n
     def load(frame_id: str) -> np.ndarray:
         path = directory / f"{frame_id}.bin"
         if not path.is_file():
+            waymo = _waymo_scan(directory, frame_id)
+            if waymo is not None:
+                return _read_waymo_npy(waymo, num_point_features)
             raise ValueError(f"--points: no scan {path} for frame {frame_id!r}")
         raw = np.fromfile(path, dtype=np.float32)
         if raw.size % num_point_features:
@@ -53,6 +60,31 @@ def points_loader(directory: Path, num_point_features: int) -> Callable[[str], n
         return raw.reshape(-1, num_point_features)
 
     return load
+
+
+def _waymo_scan(directory: Path, frame_id: str) -> Optional[Path]:
+    """OpenPCDet names a Waymo frame ``{sequence}_{sample_idx:03d}`` and stores its scan as
+    ``{sequence}/{sample_idx:04d}.npy``."""
+    m = re.fullmatch(r"(.+)_(\d{3,})", frame_id)
+    if m is None:
+        return None
+    path = directory / m.group(1) / f"{int(m.group(2)):04d}.npy"
+    return path if path.is_file() else None
+
+
+def _read_waymo_npy(path: Path, num_point_features: int) -> np.ndarray:
+    try:
+        a = np.load(path)
+    except Exception as exc:
+        raise ValueError(f"--points: cannot read {path}: {type(exc).__name__}: {exc}") from None
+    if a.ndim != 2 or a.shape[1] < 6:
+        raise ValueError(f"--points: {path}: expected OpenPCDet's Waymo (N, 6) x y z intensity elongation "
+                         f"NLZ-flag, got shape {a.shape}")
+    if num_point_features > 5:
+        raise ValueError(f"--num-point-features: a Waymo scan has 5 point features, got {num_point_features}")
+    pts = np.array(a[a[:, 5] == -1, :5], dtype=np.float32)  # outside no-label zones, as OpenPCDet's get_lidar
+    pts[:, 3] = np.tanh(pts[:, 3])
+    return np.ascontiguousarray(pts[:, :num_point_features])
 
 
 def epoch_from_name(path: Path) -> Optional[int]:
@@ -87,7 +119,10 @@ def kitti_points_dir(gt: Path) -> Optional[Path]:
 
 
 def _boxes7(a: object, where: str) -> np.ndarray:
-    arr = np.asarray(a, dtype=np.float64)
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--gt: {where}: expected (G, >=7) boxes, got {type(a).__name__} ({exc})") from None
     if arr.size == 0:
         return np.zeros((0, 7))
     if arr.ndim != 2 or arr.shape[1] < 7:
@@ -105,6 +140,10 @@ def _from_pickle(path: Path) -> GroundTruth:
         raise ValueError(f"--gt: cannot unpickle {path}: {type(exc).__name__}: {exc}") from None
     out: GroundTruth = {}
     if isinstance(data, dict):
+        if data and all(isinstance(v, list) and v and isinstance(v[0], dict) for v in data.values()):
+            raise ValueError(f"--gt: {path} is a gt-database index (dbinfos: class name -> object records, as "
+                             f"create_groundtruth_database writes), not ground truth per frame; pass the infos "
+                             f"pkl (e.g. kitti_infos_val.pkl) or the KITTI dataset directory")
         for fid, boxes in data.items():
             out[str(fid)] = (_boxes7(boxes, f"{path}[{fid!r}]"), None)
         return out
@@ -114,10 +153,12 @@ def _from_pickle(path: Path) -> GroundTruth:
     for n, info in enumerate(data):
         if not isinstance(info, dict):
             raise ValueError(f"--gt: {path}[{n}]: expected an info dict, got {type(info).__name__}")
-        if "annos" in info and ("point_cloud" in info or "frame_id" in info):
+        if "annos" in info and ("lidar_idx" in info.get("point_cloud", {}) or "frame_id" in info):
             # KITTI-style infos name the frame by point_cloud.lidar_idx; Pi3DET's by frame_id, with
-            # annos.gt_names instead of annos.name (integration notes §1.8)
-            fid = str(info["point_cloud"]["lidar_idx"]) if "point_cloud" in info else str(info["frame_id"])
+            # annos.gt_names instead of annos.name (integration notes §1.8); Waymo's by frame_id
+            # (point_cloud holds lidar_sequence + sample_idx), with 9-column boxes
+            pc = info.get("point_cloud", {})
+            fid = str(pc["lidar_idx"]) if "lidar_idx" in pc else str(info["frame_id"])
             boxes = _boxes7(info["annos"].get("gt_boxes_lidar", np.zeros((0, 7))), f"{path}[{n}]")
             names = np.asarray(info["annos"].get("name", info["annos"].get("gt_names", [])))[: boxes.shape[0]]
         elif "gt_boxes" in info:
@@ -131,8 +172,9 @@ def _from_pickle(path: Path) -> GroundTruth:
             boxes = _boxes7(info["gt_boxes"], f"{path}[{n}]")
             names = np.asarray(info.get("gt_names", []))[: boxes.shape[0]]
         else:
-            raise ValueError(f"--gt: {path}[{n}]: an info needs 'annos'+'point_cloud' (KITTI) or 'gt_boxes' "
-                             f"(nuScenes), got keys {sorted(info)[:8]}")
+            raise ValueError(f"--gt: {path}[{n}]: an info needs 'annos' + 'point_cloud.lidar_idx' (KITTI), "
+                             f"'annos' + 'frame_id' (Waymo, Pi3DET) or 'gt_boxes' (nuScenes), got keys "
+                             f"{sorted(info)[:8]}")
         out[fid] = (boxes, names.astype(str) if names.size == boxes.shape[0] else None)
     return out
 

@@ -32,8 +32,9 @@ uses it). Values are written with 8 decimals so a label round trip is exact to ~
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Any, Iterable, List, NamedTuple, Sequence
+from typing import Any, Iterable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -59,19 +60,26 @@ _SPLITS = {"training": "train.txt", "testing": "test.txt"}
 
 
 class KittiLabels(NamedTuple):
-    """Boxes read back from a KITTI label file.
+    """Boxes read back from a KITTI label file (or OpenPCDet KITTI infos).
 
     boxes: (M, 7) float64 — method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
     names: list of M str — the label lines' ``type`` ("Car", ...); DontCare lines are skipped
+    bbox: optional (M, 4) float64 — 2D box ``x1 y1 x2 y2`` in image pixels
+    truncated: optional (M,) float64 in [0, 1]; occluded: optional (M,) int64 — levels 0..3
+    score: optional (M,) float64 — the 16th field of detection files (None in GT files)
 
     >>> import numpy as np
     >>> lab = KittiLabels(np.zeros((1, 7)), ["Car"])
-    >>> lab.boxes.shape, lab.names
-    ((1, 7), ['Car'])
+    >>> lab.boxes.shape, lab.names, lab.bbox is None
+    ((1, 7), ['Car'], True)
     """
 
     boxes: np.ndarray
     names: List[str]
+    bbox: Optional[np.ndarray] = None
+    truncated: Optional[np.ndarray] = None
+    occluded: Optional[np.ndarray] = None
+    score: Optional[np.ndarray] = None
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -328,13 +336,18 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
         if f[0] == "DontCare":
             continue
         names.append(f[0])
-        rows.append([float(v) for v in f[8:15]])  # h w l x y z ry
+        try:
+            # truncated occluded alpha x1 y1 x2 y2 h w l x y z ry [score]
+            rows.append([float(v) for v in f[1:]] + ([math.nan] if len(f) == 15 else []))
+        except ValueError:
+            raise ValueError(f"label_path: {lpath}: line {n + 1}: non-numeric field in {line!r}") from None
     if not rows:
-        return KittiLabels(np.zeros((0, 7)), names)
+        return KittiLabels(np.zeros((0, 7)), names, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), None)
     a = np.array(rows, dtype=np.float64)
-    h, w, l = a[:, 0], a[:, 1], a[:, 2]
-    xyz = _rect_to_velo(calib, a[:, 3:6])
+    h, w, l = a[:, 7], a[:, 8], a[:, 9]
+    xyz = _rect_to_velo(calib, a[:, 10:13])
     xyz[:, 2] += h / 2.0
-    yaw = _wrap(-a[:, 6] - np.pi / 2.0)
+    yaw = _wrap(-a[:, 13] - np.pi / 2.0)
     boxes = np.column_stack([xyz, l, w, h, yaw])
-    return KittiLabels(boxes, names)
+    score = None if np.isnan(a[:, 14]).all() else a[:, 14].copy()
+    return KittiLabels(boxes, names, a[:, 3:7].copy(), a[:, 0].copy(), a[:, 1].astype(np.int64), score)
