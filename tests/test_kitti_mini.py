@@ -217,3 +217,57 @@ def test_report_reads_waymo_infos_and_scans(tmp_path, capsys):
     assert rep["repair"]["n_gt"] == 2 and rep["repair"]["all"]["points_before"]["mean"] == 1.5
     with pytest.raises(ValueError, match="num-point-features"):
         points_loader(tmp_path / "proc", 6)(fid)
+
+
+# --------------------------------------------------------------------------------------------
+# KITTI eval readers on hand-made files
+
+
+def test_kitti_label_reader_returns_image_fields(tmp_path):
+    from simfuse.io import write_kitti_dataset
+    from simfuse.synthetic import generate_scene
+
+    base = write_kitti_dataset([generate_scene("vehicle", 3)], tmp_path)
+    lab = read_kitti_labels(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
+    m = lab.boxes.shape[0]
+    assert lab.bbox.shape == (m, 4) and lab.truncated.shape == (m,) and lab.occluded.dtype == np.int64
+    assert lab.score is None and np.all(lab.bbox[:, 3] >= lab.bbox[:, 1])
+    # a detection file: 16 fields, the last one the score
+    lines = (base / "label_2" / "000000.txt").read_text().splitlines()
+    (tmp_path / "det.txt").write_text("\n".join(f"{ln} 0.{i + 1}" for i, ln in enumerate(lines[:2])) + "\n")
+    det = read_kitti_labels(tmp_path / "det.txt", base / "calib" / "000000.txt")
+    assert det.score.tolist() == [0.1, 0.2]
+    (tmp_path / "bad.txt").write_text(lines[0].replace(lines[0].split()[3], "x", 1) + "\n")
+    with pytest.raises(ValueError, match="non-numeric"):
+        read_kitti_labels(tmp_path / "bad.txt", base / "calib" / "000000.txt")
+
+
+def test_kitti_ap_inputs_labels_and_errors(tmp_path):
+    from simfuse.io import KittiLabels
+
+    box = np.array([[10.0, 0, -1, 4, 2, 1.5, 0]])
+    gt = {"a": KittiLabels(np.r_[box, box + [10, 0, 0, 0, 0, 0, 0], box + [20, 0, 0, 0, 0, 0, 0]],
+                           ["Van", "Tram", "Zeppelin"], np.zeros((3, 4)) + [0, 0, 9, 30], np.zeros(3),
+                           np.zeros(3, int))}
+    inp = kitti_ap_inputs(gt, classes=["Car", "Van"])
+    assert inp.class_labels["Car"] == 1 and inp.class_labels["Van"] == 2
+    assert inp.ground_truths[0][1].tolist() == [2, inp.class_labels["Tram"], len(inp.class_labels) + 1]
+    assert inp.neighbours == {1: (2,)} and inp.predictions is None
+    with pytest.raises(ValueError, match="distinct"):
+        kitti_ap_inputs(gt, classes=["Car", "Car"])
+    with pytest.raises(ValueError, match="no scores"):
+        kitti_ap_inputs(gt, {"a": gt["a"]})
+    with pytest.raises(ValueError, match="no ground truth"):
+        kitti_ap_inputs(gt, {"b": gt["a"]._replace(score=np.ones(3))})
+    d = kitti_ap_inputs(gt, {})  # frames without detections get empty ones
+    assert d.predictions[0][0].shape == (0, 7)
+    (tmp_path / "x.pkl").write_bytes(pickle.dumps({"not": "a list"}))
+    with pytest.raises(ValueError, match="list"):
+        read_openpcdet_kitti_results(tmp_path / "x.pkl")
+    with pytest.raises(ValueError, match="list of per-frame info"):
+        read_openpcdet_kitti_infos(tmp_path / "x.pkl")
+    (tmp_path / "y.pkl").write_bytes(pickle.dumps([{"frame_id": "a", "annos": {}}]))
+    with pytest.raises(ValueError, match="lidar_idx"):
+        read_openpcdet_kitti_infos(tmp_path / "y.pkl")
+    with pytest.raises(ValueError, match="not found"):
+        read_openpcdet_kitti_infos(tmp_path / "missing.pkl")
