@@ -3,8 +3,8 @@
 Repair quality (this module): :func:`match_to_gt`, :func:`yaw_error`, :func:`box_point_consistency`
 and the per-frame / many-frame aggregate :func:`repair_report` / :class:`RepairAccumulator`.
 Pseudo-label reliability (paper Fig. 5): :func:`reliability_table`, :func:`plot_reliability`.
-Detection evaluation (paper §IV, KITTI R40): :func:`average_precision`,
-:func:`recall_by_support`. Definitions and the reasons for them: docs/decisions.md
+Detection evaluation (paper §IV): :func:`average_precision` (the official KITTI R40 / R11 protocol
+by default, or exact interpolation; easy / moderate / hard), :func:`recall_by_support`. Definitions and the reasons for them: docs/decisions.md
 ("Repair-quality metrics", "Evaluation").
 
 Conventions: IoU is in [0, 1], rates and the reliability ``Q`` are fractions; AP and recall are in

@@ -1,7 +1,8 @@
 """Recall by ground-truth point support (the paper's Table "recall by target point support").
 
 Re-exported by :mod:`simfuse.metrics`; import from there. Matching is that of
-:func:`simfuse.metrics.average_precision` (class-aware, descending score, each GT taken once).
+:func:`simfuse.metrics.average_precision` with ``protocol="exact"`` (class-aware, descending score,
+each GT taken once, ``IoU >= threshold``).
 """
 
 from __future__ import annotations
