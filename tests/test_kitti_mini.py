@@ -99,6 +99,22 @@ def test_infos_and_label_files_agree(infos):
 
 
 @needs_mini
+def test_projected_image_boxes_match_the_real_2d_labels():
+    # KITTI's 2D boxes are (nearly) projections of the 3D ones: heights agree to < 1 px, so detections
+    # without 2D boxes get difficulty-ready heights from kitti_image_boxes
+    from simfuse.io import kitti_image_boxes, read_kitti_calibration
+
+    for fid, lab in read_openpcdet_kitti_infos(MINI / "kitti_infos_train.pkl").items():
+        p = kitti_image_boxes(lab.boxes, read_kitti_calibration(MINI / "training" / "calib" / f"{fid}.txt"))
+        a = lab.bbox
+        np.testing.assert_allclose(p[:, 3] - p[:, 1], a[:, 3] - a[:, 1], atol=1.0)
+        iw = np.clip(np.minimum(p[:, 2], a[:, 2]) - np.maximum(p[:, 0], a[:, 0]), 0, None)
+        ih = np.clip(np.minimum(p[:, 3], a[:, 3]) - np.maximum(p[:, 1], a[:, 1]), 0, None)
+        union = np.prod(p[:, 2:] - p[:, :2], 1) + np.prod(a[:, 2:] - a[:, :2], 1) - iw * ih
+        assert np.all(iw * ih / union > 0.75), fid
+
+
+@needs_mini
 @pytest.mark.parametrize("cls", ["Car", "Pedestrian", "Cyclist"])
 def test_difficulty_levels_equal_openpcdets_own(infos, cls):
     # OpenPCDet's add_difficulty_to_annos wrote annos.difficulty (0 easy, 1 moderate, 2 hard, -1

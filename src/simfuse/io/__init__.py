@@ -4,7 +4,7 @@ MMDetection3D gt databases, ST3D pseudo-label pickles)."""
 from .kitti import KittiLabels, kitti_calibration, read_kitti_calibration, read_kitti_labels, write_kitti_dataset
 from .mmdet3d import write_mmdet3d_gt_database
 from .openpcdet import write_openpcdet_gt_database
-from .kitti_eval import (KITTI_EVAL_CLASSES, KITTI_NEIGHBOURS, KittiAPInputs, kitti_ap_inputs,
+from .kitti_eval import (KITTI_EVAL_CLASSES, KITTI_NEIGHBOURS, KittiAPInputs, kitti_ap_inputs, kitti_image_boxes,
                          read_openpcdet_kitti_infos, read_openpcdet_kitti_results)
 from .gt_database import instances_from_scenes, iter_mmdet3d_gt_database, iter_openpcdet_gt_database, read_dbinfos
 
@@ -24,6 +24,7 @@ __all__: list = [
     "KITTI_NEIGHBOURS",
     "KittiAPInputs",
     "kitti_ap_inputs",
+    "kitti_image_boxes",
     "read_openpcdet_kitti_infos",
     "read_openpcdet_kitti_results",
 ]

@@ -24,9 +24,10 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tup
 import numpy as np
 
 from .._atomic import PathLike
-from .kitti import KittiLabels
+from .._validation import check_boxes
+from .kitti import KittiLabels, _corners, _velo_to_rect
 
-__all__ = ["KITTI_EVAL_CLASSES", "KITTI_NEIGHBOURS", "KittiAPInputs", "kitti_ap_inputs",
+__all__ = ["KITTI_EVAL_CLASSES", "KITTI_NEIGHBOURS", "KittiAPInputs", "kitti_ap_inputs", "kitti_image_boxes",
            "read_openpcdet_kitti_infos", "read_openpcdet_kitti_results"]
 
 #: The classes OpenPCDet's KITTI evaluation reports by default.
@@ -54,6 +55,33 @@ def _rows(a: Any, n: int, width: Optional[int], where: str, dtype: Any = np.floa
     if arr.shape[0] < n or (width is not None and (arr.ndim != 2 or arr.shape[1] < width)):
         raise ValueError(f"{where}: expected at least shape {shape}, got {arr.shape}")
     return arr[:n, :width].copy() if width is not None else arr[:n].copy()
+
+
+def kitti_image_boxes(boxes: Any, calib: Mapping[str, np.ndarray], image_shape: Sequence[int] = (375, 1242)) -> np.ndarray:
+    """2D boxes of LiDAR boxes as OpenPCDet computes them for its KITTI predictions (the ``bbox``
+    the difficulty levels read): the 8 corners through ``R0_rect @ Tr_velo_to_cam`` and ``P2``,
+    divided by the rectified depth, min / max, clipped to ``[0, w - 1] x [0, h - 1]``.
+
+    boxes: (M, 7) float — method.md §1; calib: ``P2`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam``
+    (3, 4) (e.g. :func:`simfuse.io.read_kitti_calibration`); image_shape: ``(height, width)``.
+    Returns (M, 4) float64 ``x1 y1 x2 y2``.
+
+    >>> from simfuse.io import kitti_calibration
+    >>> b = kitti_image_boxes(np.array([[10.0, 0, 0, 4, 2, 1.5, 0]]), kitti_calibration())
+    >>> round(float(b[0, 3] - b[0, 1]), 2)  # 1.5 m tall, nearest face 8 m away: f * 1.5 / 8 px
+    135.29
+    """
+    b = check_boxes(boxes, "boxes")
+    h, w = (int(v) for v in image_shape)
+    if b.shape[0] == 0:
+        return np.zeros((0, 4))
+    rect = _velo_to_rect(calib, _corners(b).reshape(-1, 3))
+    img = np.hstack([rect, np.ones((rect.shape[0], 1))]) @ np.asarray(calib["P2"], np.float64).T
+    uv = (img[:, :2] / rect[:, 2:3]).reshape(-1, 8, 2)
+    out = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0, w - 1)
+    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0, h - 1)
+    return out
 
 
 def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiLabels]:
