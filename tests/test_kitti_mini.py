@@ -18,7 +18,7 @@ from simfuse.boxes import points_in_boxes_mask
 from simfuse.cli import main
 from simfuse.cli._io import points_loader, read_ground_truth
 from simfuse.integrations.openpcdet import write_pseudo_labels
-from simfuse.io import (iter_openpcdet_gt_database, kitti_ap_inputs, read_kitti_labels, read_openpcdet_kitti_infos,
+from simfuse.io import (iter_openpcdet_gt_database, kitti_ap_inputs, read_kitti_objects, read_openpcdet_kitti_infos,
                         read_openpcdet_kitti_results)
 from simfuse.metrics import average_precision
 
@@ -86,7 +86,7 @@ def test_infos_and_label_files_agree(infos):
     from_infos = read_openpcdet_kitti_infos(MINI / "kitti_infos_train.pkl")
     assert sorted(from_infos) == sorted(infos) == [f"{i:06d}" for i in range(6)]
     for fid, lab in from_infos.items():
-        files = read_kitti_labels(MINI / "training" / "label_2" / f"{fid}.txt", MINI / "training" / "calib" / f"{fid}.txt")
+        files = read_kitti_objects(MINI / "training" / "label_2" / f"{fid}.txt", MINI / "training" / "calib" / f"{fid}.txt")
         assert lab.names == files.names and "DontCare" not in lab.names
         np.testing.assert_allclose(files.boxes[:, :6], lab.boxes[:, :6], atol=2e-3)  # label text has 2 decimals
         # OpenPCDet leaves yaw = -ry - pi/2 unwrapped (-3.19 in frame 000003); ours is in (-pi, pi]
@@ -244,25 +244,25 @@ def test_kitti_label_reader_returns_image_fields(tmp_path):
     from simfuse.synthetic import generate_scene
 
     base = write_kitti_dataset([generate_scene("vehicle", 3)], tmp_path)
-    lab = read_kitti_labels(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
+    lab = read_kitti_objects(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
     m = lab.boxes.shape[0]
     assert lab.bbox.shape == (m, 4) and lab.truncated.shape == (m,) and lab.occluded.dtype == np.int64
     assert lab.score is None and np.all(lab.bbox[:, 3] >= lab.bbox[:, 1])
     # a detection file: 16 fields, the last one the score
     lines = (base / "label_2" / "000000.txt").read_text().splitlines()
     (tmp_path / "det.txt").write_text("\n".join(f"{ln} 0.{i + 1}" for i, ln in enumerate(lines[:2])) + "\n")
-    det = read_kitti_labels(tmp_path / "det.txt", base / "calib" / "000000.txt")
+    det = read_kitti_objects(tmp_path / "det.txt", base / "calib" / "000000.txt")
     assert det.score.tolist() == [0.1, 0.2]
     (tmp_path / "bad.txt").write_text(lines[0].replace(lines[0].split()[3], "x", 1) + "\n")
     with pytest.raises(ValueError, match="non-numeric"):
-        read_kitti_labels(tmp_path / "bad.txt", base / "calib" / "000000.txt")
+        read_kitti_objects(tmp_path / "bad.txt", base / "calib" / "000000.txt")
 
 
 def test_kitti_ap_inputs_labels_and_errors(tmp_path):
-    from simfuse.io import KittiLabels
+    from simfuse.io import KittiObjects
 
     box = np.array([[10.0, 0, -1, 4, 2, 1.5, 0]])
-    gt = {"a": KittiLabels(np.r_[box, box + [10, 0, 0, 0, 0, 0, 0], box + [20, 0, 0, 0, 0, 0, 0]],
+    gt = {"a": KittiObjects(np.r_[box, box + [10, 0, 0, 0, 0, 0, 0], box + [20, 0, 0, 0, 0, 0, 0]],
                            ["Van", "Tram", "Zeppelin"], np.zeros((3, 4)) + [0, 0, 9, 30], np.zeros(3),
                            np.zeros(3, int))}
     inp = kitti_ap_inputs(gt, classes=["Car", "Van"])

@@ -44,6 +44,8 @@ from .._atomic import PathLike, _batch, as_path
 
 __all__ = [
     "KittiLabels",
+    "KittiObjects",
+    "read_kitti_objects",
     "KITTI_IMAGE_SIZE",
     "kitti_calibration",
     "write_kitti_dataset",
@@ -60,18 +62,34 @@ _SPLITS = {"training": "train.txt", "testing": "test.txt"}
 
 
 class KittiLabels(NamedTuple):
-    """Boxes read back from a KITTI label file (or OpenPCDet KITTI infos).
+    """Boxes read back from a KITTI label file.
 
     boxes: (M, 7) float64 — method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
     names: list of M str — the label lines' ``type`` ("Car", ...); DontCare lines are skipped
+
+    >>> import numpy as np
+    >>> lab = KittiLabels(np.zeros((1, 7)), ["Car"])
+    >>> lab.boxes.shape, lab.names
+    ((1, 7), ['Car'])
+    """
+
+    boxes: np.ndarray
+    names: List[str]
+
+
+class KittiObjects(NamedTuple):
+    """KITTI objects with the image fields the evaluation needs (:func:`read_kitti_objects`,
+    :mod:`simfuse.io.kitti_eval`).
+
+    boxes: (M, 7) float64 — method.md §1 LiDAR boxes; names: list of M str (DontCare skipped)
     bbox: optional (M, 4) float64 — 2D box ``x1 y1 x2 y2`` in image pixels
     truncated: optional (M,) float64 in [0, 1]; occluded: optional (M,) int64 — levels 0..3
     score: optional (M,) float64 — the 16th field of detection files (None in GT files)
 
     >>> import numpy as np
-    >>> lab = KittiLabels(np.zeros((1, 7)), ["Car"])
-    >>> lab.boxes.shape, lab.names, lab.bbox is None
-    ((1, 7), ['Car'], True)
+    >>> obj = KittiObjects(np.zeros((1, 7)), ["Car"])
+    >>> obj.names, obj.bbox is None
+    (['Car'], True)
     """
 
     boxes: np.ndarray
@@ -323,6 +341,25 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
     >>> lab.names, bool(np.allclose(lab.boxes, [box], atol=1e-6))  # round trip
     (['Car'], True)
     """
+    obj = read_kitti_objects(label_path, calib_path)
+    return KittiLabels(obj.boxes, obj.names)
+
+
+def read_kitti_objects(label_path: PathLike, calib_path: PathLike) -> KittiObjects:
+    """:func:`read_kitti_labels` plus the 2D box, truncation, occlusion and (16-field detection
+    files) score of every object, for the KITTI difficulty levels (:mod:`simfuse.io.kitti_eval`).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5]]), [[10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]], [1], [1], np.zeros(3),
+    ...               "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     base = write_kitti_dataset([scene], d)
+    ...     obj = read_kitti_objects(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
+    >>> obj.names, obj.bbox.shape, obj.occluded.tolist(), obj.score is None
+    (['Car'], (1, 4), [0], True)
+    """
     lpath = as_path(label_path, "label_path")
     calib = read_kitti_calibration(calib_path)
     names: List[str] = []
@@ -342,7 +379,7 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
         except ValueError:
             raise ValueError(f"label_path: {lpath}: line {n + 1}: non-numeric field in {line!r}") from None
     if not rows:
-        return KittiLabels(np.zeros((0, 7)), names, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), None)
+        return KittiObjects(np.zeros((0, 7)), names, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), None)
     a = np.array(rows, dtype=np.float64)
     h, w, l = a[:, 7], a[:, 8], a[:, 9]
     xyz = _rect_to_velo(calib, a[:, 10:13])
@@ -350,4 +387,4 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
     yaw = _wrap(-a[:, 13] - np.pi / 2.0)
     boxes = np.column_stack([xyz, l, w, h, yaw])
     score = None if np.isnan(a[:, 14]).all() else a[:, 14].copy()
-    return KittiLabels(boxes, names, a[:, 3:7].copy(), a[:, 0].copy(), a[:, 1].astype(np.int64), score)
+    return KittiObjects(boxes, names, a[:, 3:7].copy(), a[:, 0].copy(), a[:, 1].astype(np.int64), score)

@@ -1,13 +1,13 @@
 """KITTI ground truth and detections as inputs of :func:`simfuse.metrics.average_precision`.
 
-Readers return ``frame id -> KittiLabels`` (boxes in method.md §1, names, 2D boxes, truncation,
+Readers return ``frame id -> KittiObjects`` (boxes in method.md §1, names, 2D boxes, truncation,
 occlusion, scores), from
 
 - OpenPCDet's KITTI infos (``kitti_infos_{train,val}.pkl``, written by ``create_kitti_infos``):
   :func:`read_openpcdet_kitti_infos`;
 - OpenPCDet's evaluation output (``result.pkl``: a list of per-frame dicts ``name``, ``score``,
   ``boxes_lidar``, ``bbox``, ``frame_id``): :func:`read_openpcdet_kitti_results`;
-- KITTI label files: :func:`simfuse.io.read_kitti_labels`.
+- KITTI label files: :func:`simfuse.io.read_kitti_objects`.
 
 :func:`kitti_ap_inputs` turns them into per-frame tuples for ``average_precision`` with integer
 labels (the evaluated classes first, 1, 2, ...), the 2D box heights the difficulty levels need, and
@@ -25,7 +25,7 @@ import numpy as np
 
 from .._atomic import PathLike
 from .._validation import check_boxes
-from .kitti import KittiLabels, _corners, _velo_to_rect
+from .kitti import KittiObjects, _corners, _velo_to_rect
 
 __all__ = ["KITTI_EVAL_CLASSES", "KITTI_NEIGHBOURS", "KittiAPInputs", "kitti_ap_inputs", "kitti_image_boxes",
            "read_openpcdet_kitti_infos", "read_openpcdet_kitti_results"]
@@ -84,8 +84,8 @@ def kitti_image_boxes(boxes: Any, calib: Mapping[str, np.ndarray], image_shape: 
     return out
 
 
-def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiLabels]:
-    """``frame id -> KittiLabels`` from an OpenPCDet KITTI infos pkl (frame id =
+def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiObjects]:
+    """``frame id -> KittiObjects`` from an OpenPCDet KITTI infos pkl (frame id =
     ``point_cloud.lidar_idx``; boxes = ``annos.gt_boxes_lidar``, which OpenPCDet's own
     ``boxes3d_kitti_camera_to_lidar`` put in the centre-z convention of method.md §1; DontCare
     rows, which OpenPCDet stores last, dropped).
@@ -106,7 +106,7 @@ def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiLabels]:
                          f"kitti_infos_train.pkl / kitti_infos_val.pkl")
     if not isinstance(data, list):
         raise ValueError(f"infos: {path}: expected a list of per-frame info dicts, got {type(data).__name__}")
-    out: Dict[str, KittiLabels] = {}
+    out: Dict[str, KittiObjects] = {}
     for n, info in enumerate(data):
         where = f"infos: {path}[{n}]"
         if not isinstance(info, dict) or "annos" not in info or "lidar_idx" not in info.get("point_cloud", {}):
@@ -119,15 +119,15 @@ def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiLabels]:
         if "DontCare" in names:
             raise ValueError(f"{where}: DontCare among the first {m} names (gt_boxes_lidar rows); not an OpenPCDet "
                              f"KITTI info")
-        out[str(info["point_cloud"]["lidar_idx"])] = KittiLabels(
+        out[str(info["point_cloud"]["lidar_idx"])] = KittiObjects(
             boxes, names, _rows(a["bbox"], m, 4, f"{where}.annos.bbox"),
             _rows(a["truncated"], m, None, f"{where}.annos.truncated"),
             _rows(a["occluded"], m, None, f"{where}.annos.occluded").astype(np.int64), None)
     return out
 
 
-def read_openpcdet_kitti_results(path: PathLike) -> Dict[str, KittiLabels]:
-    """``frame id -> KittiLabels`` (with ``score``) from OpenPCDet's KITTI ``result.pkl`` (the
+def read_openpcdet_kitti_results(path: PathLike) -> Dict[str, KittiObjects]:
+    """``frame id -> KittiObjects`` (with ``score``) from OpenPCDet's KITTI ``result.pkl`` (the
     ``det_annos`` its ``generate_prediction_dicts`` writes: ``frame_id``, ``name``, ``score``,
     ``boxes_lidar``, ``bbox``). Truncation and occlusion are unknown for detections (zeros).
 
@@ -143,7 +143,7 @@ def read_openpcdet_kitti_results(path: PathLike) -> Dict[str, KittiLabels]:
     data = _load(path, "results")
     if not isinstance(data, list):
         raise ValueError(f"results: {path}: expected a list of per-frame detection dicts, got {type(data).__name__}")
-    out: Dict[str, KittiLabels] = {}
+    out: Dict[str, KittiObjects] = {}
     for n, d in enumerate(data):
         where = f"results: {path}[{n}]"
         need = ("frame_id", "name", "score", "boxes_lidar", "bbox")
@@ -152,7 +152,7 @@ def read_openpcdet_kitti_results(path: PathLike) -> Dict[str, KittiLabels]:
             raise ValueError(f"{where}: expected keys {list(need)}, got {got}")
         boxes = np.asarray(d["boxes_lidar"], np.float64).reshape(-1, 7)
         m = boxes.shape[0]
-        out[str(d["frame_id"])] = KittiLabels(boxes, [str(x) for x in np.asarray(d["name"])[:m]],
+        out[str(d["frame_id"])] = KittiObjects(boxes, [str(x) for x in np.asarray(d["name"])[:m]],
                                               _rows(d["bbox"], m, 4, f"{where}.bbox"), np.zeros(m),
                                               np.zeros(m, np.int64), _rows(d["score"], m, None, f"{where}.score"))
     return out
@@ -176,20 +176,20 @@ class KittiAPInputs(NamedTuple):
     neighbours: Dict[int, Tuple[int, ...]]
 
 
-def kitti_ap_inputs(ground_truth: Mapping[str, KittiLabels], detections: Optional[Mapping[str, KittiLabels]] = None,
+def kitti_ap_inputs(ground_truth: Mapping[str, KittiObjects], detections: Optional[Mapping[str, KittiObjects]] = None,
                     *, classes: Sequence[str] = KITTI_EVAL_CLASSES) -> KittiAPInputs:
     """Per-frame ``average_precision`` inputs from KITTI-style records.
 
-    ground_truth: ``frame id -> KittiLabels`` with ``bbox``/``truncated``/``occluded`` (from
-        :func:`read_openpcdet_kitti_infos` or :func:`~simfuse.io.read_kitti_labels`).
-    detections: optional ``frame id -> KittiLabels`` with ``score`` (and ``bbox`` for a difficulty);
+    ground_truth: ``frame id -> KittiObjects`` with ``bbox``/``truncated``/``occluded`` (from
+        :func:`read_openpcdet_kitti_infos` or :func:`~simfuse.io.read_kitti_objects`).
+    detections: optional ``frame id -> KittiObjects`` with ``score`` (and ``bbox`` for a difficulty);
         a frame without detections has none.
     classes: the classes to evaluate; they get labels 1..C, the other KITTI types (and any unknown
         name, as one "other" label) the next ones. Evaluate with ``classes=range(1, C + 1)`` and
         ``neighbours=result.neighbours``.
 
     >>> boxes = np.array([[10.0, 0, -1, 4, 2, 1.5, 0], [20.0, 0, -1, 4, 2, 1.5, 0]])
-    >>> gt = {"0": KittiLabels(boxes, ["Car", "Van"], np.array([[0, 0, 9, 50], [0, 0, 9, 50.0]]),
+    >>> gt = {"0": KittiObjects(boxes, ["Car", "Van"], np.array([[0, 0, 9, 50], [0, 0, 9, 50.0]]),
     ...                        np.zeros(2), np.zeros(2, int))}
     >>> inp = kitti_ap_inputs(gt)
     >>> inp.ground_truths[0][1].tolist(), inp.ground_truths[0][3].tolist(), inp.neighbours
@@ -206,7 +206,7 @@ def kitti_ap_inputs(ground_truth: Mapping[str, KittiLabels], detections: Optiona
     def label_of(ns: Sequence[str]) -> np.ndarray:
         return np.array([labels.get(n, other) for n in ns], dtype=np.int64)
 
-    def height(lab: KittiLabels) -> Optional[np.ndarray]:
+    def height(lab: KittiObjects) -> Optional[np.ndarray]:
         return None if lab.bbox is None else np.asarray(lab.bbox, np.float64)[:, 3] - np.asarray(lab.bbox)[:, 1]
 
     ids = list(ground_truth)
