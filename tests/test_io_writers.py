@@ -385,7 +385,7 @@ def test_bad_input(tmp_path, scenes, writer):
         writer([scenes[0], scenes[0].points], tmp_path)
     with pytest.raises(TypeError, match="root"):
         writer(scenes, 42)
-    bad = Scene(scenes[0].points, scenes[0].boxes, np.full(scenes[0].boxes.shape[0], 2), scenes[0].num_points,
+    bad = Scene(scenes[0].points, scenes[0].boxes, np.full(scenes[0].boxes.shape[0], 3), scenes[0].num_points,
                 np.zeros(3), "x", "x", 1.8, 0, 0)
     with pytest.raises(ValueError, match="labels"):
         writer([bad], tmp_path)

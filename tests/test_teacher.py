@@ -269,7 +269,7 @@ def test_bad_input(handmade_scenes):
         TeacherConfig(size_bias_scale=1.0)
     with pytest.raises(TypeError, match="fp_label"):
         TeacherConfig(fp_label=1.0)
-    nan_scene = dataclasses.replace(sc, clutter_boxes=np.full((1, 7), np.nan))
+    nan_scene = dataclasses.replace(sc, clutter_boxes=np.full((1, 7), np.nan), clutter_kinds=None)
     with pytest.raises(ValueError, match="clutter_boxes"):
         emulate_teacher(nan_scene, 0)
 

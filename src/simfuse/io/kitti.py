@@ -206,24 +206,38 @@ def _check_scenes(scenes: Any, name: str = "scenes") -> List[Scene]:
     return out
 
 
+#: the synthetic world's class ids (simfuse.synthetic: 1 car, 2 truck / bus) -> default names per
+#: dataset convention (KITTI "Car" / "Truck"; nuScenes "car" / "truck", its buses folded into truck)
+CLASS_NAMES = {"kitti": {1: "Car", 2: "Truck"}, "nuscenes": {1: "car", 2: "truck"}}
+
+
 def _check_class_labels(scenes: Sequence[Scene], name: str = "scenes") -> None:
     for i, s in enumerate(scenes):
-        bad = s.labels[s.labels != 1]
+        bad = s.labels[(s.labels != 1) & (s.labels != 2)]
         if bad.size:
             raise ValueError(
-                f"{name}[{i}].labels: the writers only know class 1 (car), got label {int(bad[0])}"
+                f"{name}[{i}].labels: the writers know class 1 (car) and 2 (truck / bus), got label {int(bad[0])}"
             )
 
 
-def _check_class_name(class_name: Any, default: str) -> str:
+def _check_class_name(class_name: Any, default: str, name: str = "class_name") -> str:
     if class_name is None:
         return default
     if not isinstance(class_name, str) or not class_name or any(c in class_name for c in " \t\n/\\"):
-        raise ValueError(f"class_name: expected a non-empty str without whitespace or slashes, got {class_name!r}")
+        raise ValueError(f"{name}: expected a non-empty str without whitespace or slashes, got {class_name!r}")
     return class_name
 
 
-def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
+def _class_names(class_name: Any, truck_name: Any, dataset: str) -> dict:
+    """label -> name: class 1 ``class_name``, class 2 ``truck_name`` (defaults: CLASS_NAMES)."""
+    names = {1: _check_class_name(class_name, CLASS_NAMES[dataset][1]),
+             2: _check_class_name(truck_name, CLASS_NAMES[dataset][2], "truck_name")}
+    if names[1] == names[2]:
+        raise ValueError(f"class_name and truck_name: expected two different names, got {names[1]!r} for both")
+    return names
+
+
+def _label_lines(calib: dict, boxes: np.ndarray, names: Sequence[str]) -> str:
     if boxes.shape[0] == 0:
         return ""
     bottom = boxes[:, :3].copy()
@@ -235,20 +249,23 @@ def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
     lines = []
     for j in range(boxes.shape[0]):
         vals = [alpha[j], *bbox[j], boxes[j, 5], boxes[j, 4], boxes[j, 3], *loc[j], ry[j]]
-        lines.append(f"{class_name} 0.00 0 " + " ".join(f"{v:.8f}" for v in vals))
+        lines.append(f"{names[j]} 0.00 0 " + " ".join(f"{v:.8f}" for v in vals))
     return "\n".join(lines) + "\n"
 
 
 def write_kitti_dataset(
-    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car"
+    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car",
+    truck_name: str = "Truck",
 ) -> Path:
     """Write scenes as a KITTI-style object dataset under ``root`` (layout in the module docstring).
 
-    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels 1 = car or 2 =
+        truck / bus, the classes of :mod:`simfuse.synthetic`)
     root: output directory (created if missing); returns ``root / split``.
     split: ``"training"`` (ImageSets/train.txt) or ``"testing"`` (ImageSets/test.txt); labels are
         written for both.
     class_name: the label ``type`` of class 1 (default KITTI's ``"Car"``).
+    truck_name: the label ``type`` of class 2 (default KITTI's ``"Truck"``).
 
     Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
     swapped in one after another (each replaced atomically, never half-written), then the
@@ -274,7 +291,7 @@ def write_kitti_dataset(
     """
     scenes = _check_scenes(scenes)
     _check_class_labels(scenes)
-    class_name = _check_class_name(class_name, "Car")
+    names = _class_names(class_name, truck_name, "kitti")
     if split not in _SPLITS:
         raise ValueError(f"split: expected one of {sorted(_SPLITS)}, got {split!r}")
     root = as_path(root, "root")
@@ -288,7 +305,7 @@ def write_kitti_dataset(
         cal = batch.directory(base / "calib")
         for sid, scene in zip(ids, scenes):
             np.ascontiguousarray(scene.points[:, :4], dtype=np.float32).tofile(velo / f"{sid}.bin")
-            (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, class_name))
+            (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, [names[int(c)] for c in scene.labels]))
             (cal / f"{sid}.txt").write_text(calib_txt)
         batch.file(root / "ImageSets" / _SPLITS[split], ("\n".join(ids) + "\n").encode())
     return base

@@ -15,7 +15,7 @@ numbered by their position in ``scenes``.
 The pickle is a dict ``class name -> list of records``; keys and types:
 
 ==================  ==============================================================================
-name                str (``"Car"`` for kitti, ``"car"`` for nuscenes by default)
+name                str (``"Car"`` / ``"Truck"`` for kitti, ``"car"`` / ``"truck"`` for nuscenes by default)
 path                str ``"{prefix}_gt_database/{file}"``, relative to root
 image_idx           int (MMDetection3D's ``sample_idx``), the frame's position in ``scenes``
 gt_idx              int, the box's row in ``scene.boxes``
@@ -42,7 +42,7 @@ import numpy as np
 
 from ..synthetic.scene import Scene
 from .._atomic import PathLike, _batch, as_path
-from .kitti import _check_class_labels, _check_class_name, _check_scenes
+from .kitti import _check_class_labels, _check_scenes, _class_names
 from .openpcdet import _in_box_masks, _object_points
 
 __all__ = ["write_mmdet3d_gt_database", "MMDET3D_PREFIXES"]
@@ -52,14 +52,17 @@ MMDET3D_PREFIXES = {"kitti": (4, "Car", 7), "nuscenes": (5, "car", 9)}
 
 
 def write_mmdet3d_gt_database(
-    scenes: Sequence[Scene], root: PathLike, *, prefix: str = "kitti", class_name: Optional[str] = None
+    scenes: Sequence[Scene], root: PathLike, *, prefix: str = "kitti", class_name: Optional[str] = None,
+    truck_name: Optional[str] = None,
 ) -> Path:
     """Write an MMDetection3D gt database of the scenes' GT boxes; returns the dbinfos pkl path.
 
-    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels 1 = car or 2 =
+        truck / bus)
     root: the data root (created if missing); layout and record keys in the module docstring
     prefix: ``"kitti"`` or ``"nuscenes"`` (the converter's ``info_prefix``)
     class_name: the name of class 1 (default ``"Car"`` for kitti, ``"car"`` for nuscenes)
+    truck_name: the name of class 2 (default ``"Truck"`` for kitti, ``"truck"`` for nuscenes)
 
     Atomic like :func:`simfuse.io.write_openpcdet_gt_database`: the database directory is staged
     and swapped in, the pkl renamed into place last.
@@ -77,10 +80,10 @@ def write_mmdet3d_gt_database(
     """
     if prefix not in MMDET3D_PREFIXES:
         raise ValueError(f"prefix: expected one of {sorted(MMDET3D_PREFIXES)}, got {prefix!r}")
-    columns, default_name, box_cols = MMDET3D_PREFIXES[prefix]
+    columns, _, box_cols = MMDET3D_PREFIXES[prefix]
     scenes = _check_scenes(scenes)
     _check_class_labels(scenes)
-    name = _check_class_name(class_name, default_name)
+    names = _class_names(class_name, truck_name, prefix)
     root = as_path(root, "root")
     db_dir = f"{prefix}_gt_database"
     pkl_name = f"{prefix}_dbinfos_train.pkl"
@@ -92,6 +95,7 @@ def write_mmdet3d_gt_database(
             boxes = scene.boxes
             masks = _in_box_masks(scene.points, boxes)
             for i in range(boxes.shape[0]):
+                name = names[int(scene.labels[i])]
                 stored = np.zeros(box_cols, dtype=np.float32)
                 stored[:7] = boxes[i]
                 stored[2] = np.float32(boxes[i, 2] - boxes[i, 5] / 2.0)

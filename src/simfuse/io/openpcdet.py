@@ -23,7 +23,7 @@ position in ``scenes``. Record keys and types:
 ===================  =========================================  ==========================
 key                  kitti                                      nuscenes
 ===================  =========================================  ==========================
-name                 str ``"Car"``                              str ``"car"``
+name                 str ``"Car"`` / ``"Truck"``                str ``"car"`` / ``"truck"``
 path                 str, relative to root                      str, relative to root
 image_idx            str ``"000123"``                           int ``123``
 gt_idx               int, the box's row in ``scene.boxes``      int
@@ -52,7 +52,7 @@ import numpy as np
 from ..boxes import points_in_boxes_mask
 from ..synthetic.scene import Scene
 from .._atomic import PathLike, _batch, as_path
-from .kitti import _check_class_labels, _check_class_name, _check_scenes, _image_boxes, kitti_calibration
+from .kitti import _check_class_labels, _check_scenes, _class_names, _image_boxes, kitti_calibration
 
 __all__ = ["write_openpcdet_gt_database", "OPENPCDET_LAYOUTS"]
 
@@ -79,14 +79,17 @@ def _object_points(scene: Scene, mask: np.ndarray, ref: np.ndarray, columns: int
 
 
 def write_openpcdet_gt_database(
-    scenes: Sequence[Scene], root: PathLike, *, dataset: str = "kitti", class_name: Optional[str] = None
+    scenes: Sequence[Scene], root: PathLike, *, dataset: str = "kitti", class_name: Optional[str] = None,
+    truck_name: Optional[str] = None,
 ) -> Path:
     """Write an OpenPCDet gt database of the scenes' GT boxes; returns the dbinfos pkl path.
 
-    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels 1 = car or 2 =
+        truck / bus)
     root: the data root (created if missing); layout and record keys in the module docstring
     dataset: ``"kitti"`` or ``"nuscenes"``
     class_name: the name of class 1 (default ``"Car"`` for kitti, ``"car"`` for nuscenes)
+    truck_name: the name of class 2 (default ``"Truck"`` for kitti, ``"truck"`` for nuscenes)
 
     Atomic: the database directory is written into a temp directory and swapped in (replacing an
     earlier one), then the pkl, written to a temp file beforehand, is renamed into place last.
@@ -105,10 +108,10 @@ def write_openpcdet_gt_database(
     """
     if dataset not in OPENPCDET_LAYOUTS:
         raise ValueError(f"dataset: expected one of {sorted(OPENPCDET_LAYOUTS)}, got {dataset!r}")
-    pkl_name, db_dir, columns, default_name = OPENPCDET_LAYOUTS[dataset]
+    pkl_name, db_dir, columns, _ = OPENPCDET_LAYOUTS[dataset]
     scenes = _check_scenes(scenes)
     _check_class_labels(scenes)
-    name = _check_class_name(class_name, default_name)
+    names = _class_names(class_name, truck_name, dataset)
     root = as_path(root, "root")
     calib = kitti_calibration()
     infos: dict = {}
@@ -120,6 +123,7 @@ def write_openpcdet_gt_database(
             bbox = _image_boxes(calib, boxes) if dataset == "kitti" else None
             image_idx: Any = f"{idx:06d}" if dataset == "kitti" else idx
             for i in range(boxes.shape[0]):
+                name = names[int(scene.labels[i])]
                 pts = _object_points(scene, masks[i], boxes[i], columns)
                 file_name = f"{image_idx}_{name}_{i}.bin"
                 pts.tofile(tmp_dir / file_name)

@@ -4,10 +4,12 @@ KITTI-like, nuScenes-like), and a teacher emulator that turns its ground truth i
 Every later test and benchmark of simfuse runs on this world; see docs/synthetic_world.md.
 """
 
+from ._layout import CLUTTER_KINDS
 from .scene import Scene
 from .sensors import PRESETS, SensorConfig, sensor_preset
 from .world import (
     VISIBLE_MIN_POINTS,
+    WORLD_PRESETS,
     ElevationStats,
     WorldConfig,
     beam_directions,
@@ -15,10 +17,12 @@ from .world import (
     generate_scene,
     generate_scene_from_boxes,
     generate_scenes,
+    world_preset,
 )
 from .teacher import PseudoLabels, TeacherConfig, emulate_teacher
 
-__all__ = ["Scene", "SensorConfig", "PRESETS", "sensor_preset", "WorldConfig", "generate_scene",
+__all__ = ["Scene", "SensorConfig", "PRESETS", "sensor_preset", "WorldConfig", "WORLD_PRESETS", "world_preset",
+           "CLUTTER_KINDS", "generate_scene",
            "generate_scenes", "generate_scene_from_boxes", "beam_directions", "elevation_stats",
            "ElevationStats", "VISIBLE_MIN_POINTS",
            "TeacherConfig", "PseudoLabels", "emulate_teacher"]

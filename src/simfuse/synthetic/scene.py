@@ -9,6 +9,7 @@ of this frame, so every car stays an upright 7-DoF box (method.md §1). See docs
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -27,7 +28,7 @@ class Scene:
 
     points: (N, 4) float32 — x, y, z in metres (sensor frame), intensity in [0, 1]
     boxes: (M, 7) float64 — GT car boxes, method.md §1 convention (centre, dx along heading, yaw)
-    labels: (M,) int64 — class ids (1 = car)
+    labels: (M,) int64 — class ids (1 = car, 2 = truck / bus; only the ``"hard"`` world has 2)
     num_points: (M,) int64 — points inside each GT box (closed in-box test of method.md §1)
     origin: (3,) float64 — sensor position in the frame of ``points`` (zeros)
     platform: preset name (``"vehicle"``, ``"drone"``, ...)
@@ -36,6 +37,9 @@ class Scene:
     roll, pitch: radians, the sensor attitude used for this sweep (pitch > 0 tilts the beams down)
     clutter_boxes: (K, 7) float64 — tight boxes of the clutter (poles, walls, bushes), for
         false-positive emulation and analysis; not ground truth
+    clutter_kinds: (K,) int64 — what each clutter box is, an index into
+        :data:`~simfuse.synthetic.CLUTTER_KINDS` (0 pole, 1 wall, 2 bush, 3 pedestrian group,
+        4 barrier, 5 hedge, 6 trailer); -1 (unknown) for every box when not given
     seed: the seed the scene was generated from (scenes are deterministic for a seed)
 
     >>> import numpy as np
@@ -58,6 +62,7 @@ class Scene:
     pitch: float
     clutter_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     seed: int = 0
+    clutter_kinds: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "points", _frozen(self.points, np.float32).reshape(-1, 4))
@@ -66,6 +71,12 @@ class Scene:
         object.__setattr__(self, "num_points", _frozen(self.num_points, np.int64).reshape(-1))
         object.__setattr__(self, "origin", _frozen(self.origin, np.float64).reshape(3))
         object.__setattr__(self, "clutter_boxes", _frozen(self.clutter_boxes, np.float64).reshape(-1, 7))
+        k = self.clutter_boxes.shape[0]
+        kinds = np.full(k, -1) if self.clutter_kinds is None else self.clutter_kinds
+        object.__setattr__(self, "clutter_kinds", _frozen(kinds, np.int64).reshape(-1))
+        if self.clutter_kinds.shape[0] != k:
+            raise ValueError(f"Scene: clutter_kinds must have one entry per row of clutter_boxes ({k}), got "
+                             f"{self.clutter_kinds.shape[0]} (pass clutter_kinds=None when replacing clutter_boxes)")
         m = self.boxes.shape[0]
         if self.labels.shape[0] != m or self.num_points.shape[0] != m:
             raise ValueError(

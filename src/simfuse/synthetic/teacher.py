@@ -23,6 +23,9 @@ ground truth the emulator started from. Per GT box i with ``n_i`` points inside 
    BEV centre uniform in the clutter box's footprint, bottom on the clutter's bottom face, yaw the
    clutter's +/- ``fp_yaw_sigma``, score ``sigmoid(N(fp_score_logit_mean, fp_score_logit_sigma))``.
    A candidate with 3D IoU > ``fp_max_gt_iou`` to any GT box is dropped (it would not be false).
+   Car-sized clutter (``Scene.clutter_kinds`` 3-6 of the ``"hard"`` world: pedestrian groups,
+   barriers, hedges, trailers) fools a detector far more often: probability
+   ``fp_prob_car_sized``, score logit mean ``fp_car_sized_score_logit_mean``.
 
 The output is sorted by descending score (as a detector's NMS output); ``gt_index`` links each
 pseudo box to its GT row (-1: false positive). Defaults were chosen so that on the synthetic
@@ -42,6 +45,7 @@ import numpy as np
 
 from ..boxes import iou_3d
 from .._validation import check_fraction, check_int, check_positive, make_rng
+from ._layout import CAR_SIZED_CLUTTER as _CAR_SIZED
 from .scene import Scene
 
 __all__ = ["TeacherConfig", "PseudoLabels", "emulate_teacher"]
@@ -108,13 +112,21 @@ class TeacherConfig:
     """Mean score logit of a false positive (sigmoid(-1.2) = 0.23)."""
     fp_score_logit_sigma: float = 0.8
     """Std of the false positives' score logits."""
+    fp_prob_car_sized: float = 0.5
+    """Probability that a car-sized clutter object (clutter kinds 3-6, the ``"hard"`` world) yields
+    a false positive: our choice, so that such confident false positives reach the repair gate
+    (issue 11: real teachers fire on pedestrian groups, barriers and trailers)."""
+    fp_car_sized_score_logit_mean: float = 0.0
+    """Mean score logit of a false positive on car-sized clutter (sigmoid(0) = 0.5, half of them
+    above a typical 0.5 pseudo-label threshold)."""
     fp_max_gt_iou: float = 0.1
     """False-positive candidates overlapping a GT box more than this (3D IoU) are dropped."""
     fp_label: int = 1
     """Class label of false positives (1 = car)."""
 
     def __post_init__(self) -> None:
-        for name in ("recall_max", "empty_detect_prob", "size_bias_prob", "yaw_flip_prob", "fp_prob", "fp_max_gt_iou"):
+        for name in ("recall_max", "empty_detect_prob", "size_bias_prob", "yaw_flip_prob", "fp_prob", "fp_max_gt_iou",
+                     "fp_prob_car_sized"):
             check_fraction(getattr(self, name), name)
         for name in ("miss_half_points", "noise_range_scale", "noise_sparse_points", "score_slope"):
             check_positive(getattr(self, name), name)
@@ -126,9 +138,10 @@ class TeacherConfig:
         if not (0.0 <= check_positive(self.size_bias_scale, "size_bias_scale", allow_zero=True) < 1.0):
             raise ValueError(f"size_bias_scale: expected a value in [0, 1), got {self.size_bias_scale!r}")
         check_fraction(self.score_iou_mid, "score_iou_mid")
-        if isinstance(self.fp_score_logit_mean, bool) or not isinstance(self.fp_score_logit_mean, (int, float)) \
-                or not np.isfinite(self.fp_score_logit_mean):
-            raise ValueError(f"fp_score_logit_mean: expected a finite number, got {self.fp_score_logit_mean!r}")
+        for name in ("fp_score_logit_mean", "fp_car_sized_score_logit_mean"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
         for name, allow_zero in (("fp_size_mean", False), ("fp_size_sigma", True)):
             v = getattr(self, name)
             if not isinstance(v, (tuple, list)) or len(v) != 3:
@@ -247,9 +260,11 @@ def _false_positives(scene: Scene, rng: np.random.Generator, cfg: TeacherConfig)
     boxes[:, 2] = clutter[:, 2] - clutter[:, 5] / 2.0 + size[:, 2] / 2.0
     boxes[:, 3:6] = size
     boxes[:, 6] = _wrap(clutter[:, 6] + cfg.fp_yaw_sigma * e_yaw)
-    scores = _sigmoid(cfg.fp_score_logit_mean + cfg.fp_score_logit_sigma * e_score)
+    car_sized = np.isin(scene.clutter_kinds, _CAR_SIZED)
+    mean = np.where(car_sized, cfg.fp_car_sized_score_logit_mean, cfg.fp_score_logit_mean)
+    scores = _sigmoid(mean + cfg.fp_score_logit_sigma * e_score)
 
-    keep = u_fp < cfg.fp_prob
+    keep = u_fp < np.where(car_sized, cfg.fp_prob_car_sized, cfg.fp_prob)
     if scene.boxes.shape[0] and keep.any():
         overlap = _iou_3d(boxes[keep], scene.boxes).max(axis=1)
         keep[np.nonzero(keep)[0][overlap > cfg.fp_max_gt_iou]] = False

@@ -13,11 +13,13 @@ depend on the sensor, so the same seed shows the same cars to every platform; th
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from functools import lru_cache
+from types import MappingProxyType
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -29,6 +31,8 @@ from .sensors import PRESETS, SensorConfig, sensor_preset
 
 __all__ = [
     "WorldConfig",
+    "WORLD_PRESETS",
+    "world_preset",
     "generate_scene",
     "generate_scenes",
     "generate_scene_from_boxes",
@@ -113,22 +117,90 @@ class WorldConfig:
     """Share of cars built from three boxes (bumper line + upper body + cabin) instead of two."""
     max_tries: int = 100
     """Rejection-sampling attempts per object before it is dropped."""
+    # --- the harder world (WORLD_PRESETS["hard"]); all off by default -------------------------
+    compact_fraction: float = 0.0
+    """Share of the cars that are compacts, 3.5-3.95 x 1.6-1.75 x 1.42-1.58 m (class 1)."""
+    van_fraction: float = 0.0
+    """Share of the cars that are vans / minibuses, 4.9-5.5 x 1.9-2.05 x 1.9-2.25 m (class 1)."""
+    num_trucks: Tuple[int, int] = (0, 0)
+    """Trucks and buses per scene, 7-12 x 2.3-2.55 x 2.6-3.6 m, their own class (label 2)."""
+    truck_range: Tuple[float, float] = (6.0, 35.0)
+    """Truck / bus centres' distance from the sensor (m)."""
+    num_pedestrian_groups: Tuple[int, int] = (0, 0)
+    """Groups of 2-5 people standing together (car-sized clutter, ``Scene.clutter_kinds`` 3)."""
+    num_barriers: Tuple[int, int] = (0, 0)
+    """Jersey barriers / fence runs, 2-6 x 0.45-0.6 x 0.8-1.1 m (clutter kind 4)."""
+    num_hedges: Tuple[int, int] = (0, 0)
+    """Hedges, 2.5-6 x 0.8-1.4 x 1.0-1.8 m, 2-4 ellipsoids in a row (clutter kind 5)."""
+    num_trailers: Tuple[int, int] = (0, 0)
+    """Small cargo trailers, box 2.2-3.8 x 1.4-2.0 m raised 0.45-0.6 m, with a drawbar (kind 6)."""
+    car_sized_clutter_range: Tuple[float, float] = (5.0, 35.0)
+    """Centres' distance of the car-sized clutter (m): where the cars are, so that the teacher's
+    false positives on it are as well observed as real cars."""
 
     def __post_init__(self) -> None:
-        for f in ("num_cars", "num_poles", "num_walls", "num_bushes"):
+        for f in ("num_cars", "num_poles", "num_walls", "num_bushes", "num_trucks", "num_pedestrian_groups",
+                  "num_barriers", "num_hedges", "num_trailers"):
             object.__setattr__(self, f, _count_range(getattr(self, f), f))
-        for f in ("car_range", "clutter_range"):
+        for f in ("car_range", "clutter_range", "truck_range", "car_sized_clutter_range"):
             object.__setattr__(self, f, _dist_range(getattr(self, f), f))
         for f in ("car_length", "car_width", "car_height"):
             object.__setattr__(self, f, _size_dist(getattr(self, f), f))
         object.__setattr__(self, "clear_radius", check_positive(self.clear_radius, "clear_radius", allow_zero=True))
         object.__setattr__(self, "gap", check_positive(self.gap, "gap", allow_zero=True))
-        for f in ("suv_fraction", "three_part_fraction"):
+        for f in ("suv_fraction", "three_part_fraction", "compact_fraction", "van_fraction"):
             v = check_positive(getattr(self, f), f, allow_zero=True)
             if v > 1:
                 raise ValueError(f"{f}: expected a value in [0, 1], got {v!r}")
-            object.__setattr__(self, f, v)
+            object.__setattr__(self, f, float(v))
+        if self.compact_fraction + self.van_fraction > 1.0:
+            raise ValueError(f"compact_fraction + van_fraction: expected at most 1, got "
+                             f"{self.compact_fraction} + {self.van_fraction}")
         object.__setattr__(self, "max_tries", check_int(self.max_tries, "max_tries", minimum=1))
+
+    def replace(self, **changes: Any) -> "WorldConfig":
+        """A copy with some fields changed (validated), e.g. ``world_preset("hard").replace(num_trucks=(0, 0))``."""
+        return dataclasses.replace(self, **changes)
+
+
+WORLD_PRESETS: Mapping[str, WorldConfig] = MappingProxyType({
+    "default": WorldConfig(),
+    # The harder world of issue 11: the default world's cars, clutter and calibration (car range,
+    # counts), plus the size spread of real traffic and car-sized clutter a teacher fires on.
+    "hard": WorldConfig(compact_fraction=0.25, van_fraction=0.2, num_trucks=(1, 4), num_pedestrian_groups=(1, 4),
+                        num_barriers=(1, 4), num_hedges=(1, 3), num_trailers=(1, 3)),
+})
+"""Named worlds (read-only): ``"default"`` (cars of KITTI / nuScenes size, thin clutter; every
+calibration in docs/synthetic_world.md) and ``"hard"`` (compacts to vans, trucks / buses as class
+2, pedestrian groups, barriers, hedges and trailers)."""
+
+
+def world_preset(name: str, **overrides: Any) -> WorldConfig:
+    """The named :data:`WORLD_PRESETS` world, with fields optionally overridden.
+
+    >>> w = world_preset("hard", num_trucks=(2, 2))
+    >>> w.num_trucks, w.van_fraction, world_preset("default") == WorldConfig()
+    ((2, 2), 0.2, True)
+    """
+    if not isinstance(name, str) or name not in WORLD_PRESETS:
+        raise ValueError(f"world: unknown world {name!r}; valid worlds: {list(WORLD_PRESETS)}")
+    cfg = WORLD_PRESETS[name]
+    if overrides:
+        valid = [f.name for f in dataclasses.fields(WorldConfig)]
+        bad = sorted(set(overrides) - set(valid))
+        if bad:
+            raise TypeError(f"world_preset: unknown field(s) {bad}; valid fields: {valid}")
+        cfg = dataclasses.replace(cfg, **overrides)
+    return cfg
+
+
+def _resolve_world(world: Any) -> WorldConfig:
+    if isinstance(world, WorldConfig):
+        return world
+    if isinstance(world, str):
+        return world_preset(world)
+    raise TypeError(f"world: expected a WorldConfig or a world name ({list(WORLD_PRESETS)}), "
+                    f"got {type(world).__name__}")
 
 
 def _resolve_sensor(sensor: Union[str, SensorConfig]) -> SensorConfig:
@@ -245,13 +317,14 @@ def _scene_fields(cfg: SensorConfig, seed: int, world: WorldConfig, frame_id: Op
     idx = _in_box_index(points, boxes) if boxes.shape[0] else np.full(points.shape[0], -1)
     num_points = np.bincount(idx[idx >= 0], minlength=boxes.shape[0]).astype(np.int64)
     return dict(
-        points=points, boxes=boxes, labels=np.ones(boxes.shape[0], np.int64), num_points=num_points,
+        points=points, boxes=boxes, labels=layout.labels.copy(), num_points=num_points,
         origin=np.zeros(3), platform=cfg.name, frame_id=frame_id or f"{cfg.name}_{seed:06d}",
         sensor_height=height, roll=roll, pitch=pitch, clutter_boxes=clutter, seed=seed,
+        clutter_kinds=layout.clutter_kind.copy(),
     )
 
 
-def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldConfig = WorldConfig(),
+def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: Union[str, WorldConfig] = WorldConfig(),
                    frame_id: Optional[str] = None) -> Scene:
     """One synthetic sweep (deterministic: the same arguments give a bitwise-identical Scene).
 
@@ -273,15 +346,14 @@ def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldC
     """
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
-    if not isinstance(world, WorldConfig):
-        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    world = _resolve_world(world)
     if frame_id is not None and not isinstance(frame_id, str):
         raise TypeError(f"frame_id: expected a str or None, got {type(frame_id).__name__}")
     return Scene(**_scene_fields(cfg, seed, world, frame_id))
 
 
 def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed: int, *,
-                              world: WorldConfig = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
+                              world: Union[str, WorldConfig] = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
     """A scene of exactly the given cars (no clutter), e.g. to re-create a real frame's cars.
 
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1); only x, y, sizes and yaw
@@ -298,11 +370,12 @@ def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
     boxes = check_boxes(boxes, "boxes")
+    world = _resolve_world(world)
     layout = layout_from_boxes(np.random.default_rng(np.random.SeedSequence([seed, 2])), boxes, world)
     return Scene(**_scene_fields(cfg, seed, world, frame_id, layout))
 
 
-def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, world: WorldConfig = WorldConfig(),
+def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, world: Union[str, WorldConfig] = WorldConfig(),
                     workers: int = 2, progress: bool = True) -> List[Scene]:
     """``[generate_scene(sensor, s, world=world) for s in seeds]``, computed on ``workers`` threads.
 
@@ -319,8 +392,7 @@ def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, w
     cfg = _resolve_sensor(sensor)
     seeds = [_check_seed(s) for s in seeds]
     workers = check_int(workers, "workers", minimum=1)
-    if not isinstance(world, WorldConfig):
-        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    world = _resolve_world(world)
     from tqdm.auto import tqdm
 
     out: List[Scene] = []
