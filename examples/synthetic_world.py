@@ -1,7 +1,7 @@
 """One synthetic scene per sensor preset: a statistics table, a BEV picture per platform and a
 close-up of one car seen from vehicle / quadruped / drone / drone_high.
 
-    python examples/synthetic_world.py --out out/demo [--seed 0]
+    python examples/synthetic_world.py --out out/demo [--seed 0] [--world hard]
 
 Every platform sees the same world for the same seed (docs/synthetic_world.md).
 """
@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from simfuse.boxes import points_in_boxes  # noqa: E402
-from simfuse.synthetic import PRESETS, VISIBLE_MIN_POINTS, generate_scene  # noqa: E402
+from simfuse.synthetic import CLUTTER_KINDS, PRESETS, VISIBLE_MIN_POINTS, WORLD_PRESETS, generate_scene  # noqa: E402
 
 CLOSE_UP = ("vehicle", "quadruped", "drone", "drone_high")
 
@@ -46,10 +46,16 @@ def bev_figure(scene, path: Path, extent: float = 40.0) -> None:
     p = scene.points
     keep = (np.abs(p[:, 0]) < extent) & (np.abs(p[:, 1]) < extent)
     sc = ax.scatter(p[keep, 0], p[keep, 1], c=p[keep, 2] - scene.ground_z, s=0.3, cmap="viridis", vmin=0, vmax=3)
-    for b, n in zip(scene.boxes, scene.num_points):
-        ax.plot(*_box_outline(b), color="red" if n >= VISIBLE_MIN_POINTS else "0.6", lw=0.8)
-    for b in scene.clutter_boxes:
-        ax.plot(*_box_outline(b), color="orange", lw=0.5)
+    for b, n, lab in zip(scene.boxes, scene.num_points, scene.labels):
+        colour = ("red" if lab == 1 else "blue") if n >= VISIBLE_MIN_POINTS else "0.6"
+        ax.plot(*_box_outline(b), color=colour, lw=0.8)
+    car_sized = CLUTTER_KINDS.index("pedestrian_group")
+    for b, kind in zip(scene.clutter_boxes, scene.clutter_kinds):
+        ax.plot(*_box_outline(b), color="magenta" if kind >= car_sized else "orange", lw=0.5)
+    for colour, what in (("red", "car"), ("blue", "truck / bus"), ("0.6", f"< {VISIBLE_MIN_POINTS} points"),
+                         ("orange", "thin clutter"), ("magenta", "car-sized clutter")):
+        ax.plot([], [], color=colour, label=what)
+    ax.legend(loc="upper right", fontsize=7)
     ax.plot(0, 0, "k^", ms=8)
     ax.set_xlim(-extent, extent)
     ax.set_ylim(-extent, extent)
@@ -63,7 +69,7 @@ def bev_figure(scene, path: Path, extent: float = 40.0) -> None:
 def close_up_figure(scenes, path: Path) -> None:
     """The same car (the best-seen car of the vehicle scene) from several platforms."""
     ref = scenes["vehicle"]
-    near = np.hypot(ref.boxes[:, 0], ref.boxes[:, 1]) < 15
+    near = (np.hypot(ref.boxes[:, 0], ref.boxes[:, 1]) < 15) & (ref.labels == 1)
     j = int(np.argmax(np.where(near, ref.num_points, -1)))
     fig, axes = plt.subplots(2, len(CLOSE_UP), figsize=(4 * len(CLOSE_UP), 7))
     for k, name in enumerate(CLOSE_UP):
@@ -97,10 +103,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="output folder for the PNGs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--world", choices=list(WORLD_PRESETS), default="default",
+                    help="world preset (hard: compacts to vans, trucks / buses, car-sized clutter)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    scenes = {name: generate_scene(name, args.seed) for name in PRESETS}
-    hdr = (f"{'platform':15s} {'points':>7s} {'cars':>5s} {'mean/car':>9s} {'med/car':>8s} {'elev(deg)':>9s} "
+    scenes = {name: generate_scene(name, args.seed, world=args.world) for name in PRESETS}
+    hdr = (f"{'platform':15s} {'points':>7s} {'boxes':>5s} {'mean/car':>9s} {'med/car':>8s} {'elev(deg)':>9s} "
            f"{'>=5 pts':>8s} {'height':>7s} {'roll':>6s} {'pitch':>6s}")
     print(hdr)
     print("-" * len(hdr))

@@ -6,12 +6,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_synthetic_world_example(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "synthetic_world.py"), "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300)
+@pytest.mark.parametrize("world", ["default", "hard"])
+def test_synthetic_world_example(tmp_path, world):
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "synthetic_world.py"), "--out", str(tmp_path),
+                           "--world", world], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     for preset in ("vehicle", "quadruped", "drone", "drone_high", "kitti_hdl64", "nuscenes_hdl32"):
         assert preset in proc.stdout
