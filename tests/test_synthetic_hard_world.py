@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
 from simfuse.boxes import points_in_boxes_mask
-from simfuse.io import (iter_mmdet3d_gt_database, iter_openpcdet_gt_database, read_dbinfos, read_kitti_labels,
+from simfuse.io import (instances_from_scenes, iter_mmdet3d_gt_database, iter_openpcdet_gt_database, read_dbinfos, read_kitti_labels,
                         write_kitti_dataset, write_mmdet3d_gt_database, write_openpcdet_gt_database)
 from simfuse.synthetic import (CLUTTER_KINDS, WORLD_PRESETS, Scene, TeacherConfig, WorldConfig, emulate_teacher,
                                generate_scene, generate_scenes, sensor_preset, world_preset)
@@ -119,6 +119,10 @@ def test_hard_world_size_spread_and_clutter():
         inside = np.asarray(points_in_boxes_mask(sc.points, sc.clutter_boxes)).sum(axis=1)
         np.add.at(seen, sc.clutter_kinds, inside > 20)
     assert np.all(seen[CAR_SIZED] >= 3), dict(zip(CLUTTER_KINDS, seen))
+    # trucks reach an Object Memory as class 2 (what class-aware retrieval needs)
+    inst = list(instances_from_scenes(scenes[:3]))
+    assert {i.label for i in inst} == {1, 2}
+    assert all(i.box[3] >= 7.0 for i in inst if i.label == 2) and all(i.box[3] <= 5.6 for i in inst if i.label == 1)
     n_truck_pts = np.concatenate([s.num_points[s.labels == 2] for s in scenes])
     assert np.median(n_truck_pts) > 100  # measured 175 on seeds 0-11 (cars occlude many)
 
