@@ -20,12 +20,15 @@ from .openpcdet_labels import (PseudoLabelRepair, StaleEditError, StaleEditWarni
 from .openpcdet_records import (GT_WEIGHTS_KEY, PS_KEYS, append_gt_weights, check_gt_weights_aligned,
                                 check_pseudo_labels, collate_gt_weights, mask_gt_weights, pseudo_labels_fingerprint,
                                 read_pseudo_labels, store_path, write_pseudo_labels)
-from .openpcdet_losses import (anchor_gt_index, anchor_reg_weights, centerhead_slot_weights, centerhead_reg_loss,
-                               centerhead_weight_mask, remap_gt_index, roi_reg_weights)
+from .openpcdet_losses import (anchor_gt_index, anchor_reg_weights, centerhead_slot_weights,
+                               centerhead_slot_weights_per_head, centerhead_reg_loss, centerhead_weight_mask,
+                               remap_gt_index, roi_reg_weights)
+from .openpcdet_st3d import ST3DSettings, refresh_edit_store, resume_edit_store, settings_from_cfg
 
 __all__ = ["PS_KEYS", "GT_WEIGHTS_KEY", "StaleEditWarning", "StaleEditError", "PseudoLabelRepair",
            "check_pseudo_labels", "read_pseudo_labels", "write_pseudo_labels", "pseudo_labels_fingerprint",
            "store_path", "repair_pseudo_labels", "load_edit_store", "apply_edits",
            "mask_gt_weights", "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned",
            "remap_gt_index", "anchor_gt_index", "anchor_reg_weights", "roi_reg_weights",
-           "centerhead_slot_weights", "centerhead_weight_mask", "centerhead_reg_loss"]
+           "centerhead_slot_weights", "centerhead_slot_weights_per_head", "centerhead_weight_mask",
+           "centerhead_reg_loss", "ST3DSettings", "settings_from_cfg", "refresh_edit_store", "resume_edit_store"]

@@ -43,6 +43,7 @@ from .._validation import check_array, check_int, check_points
 from ..cmlr import CMLRConfig
 from ..repair.edit_store import EditStore, EditStoreError
 from .openpcdet_records import GT_WEIGHTS_KEY, check_pseudo_labels, pseudo_labels_fingerprint, store_path
+from ..repair.distributed import collective_call, dist_info, repair_frames_distributed
 from ..repair.frames import Frame, repair_frames
 from ..repair import RepairConfig, ScanEdit, apply_edit, empty_edit
 
@@ -104,6 +105,7 @@ def repair_pseudo_labels(
     origin: Union[Sequence[float], Callable[[str], Any]] = (0.0, 0.0, 0.0),
     chunk_frames: int = 64,
     progress: bool = True,
+    group: Any = None,
 ) -> PseudoLabelRepair:
     """Repair ST3D pseudo labels after a refresh (method.md §2.4, §3; integration notes §1.7).
 
@@ -120,6 +122,13 @@ def repair_pseudo_labels(
     origin: (3,) sensor position in the points' frame (``SHIFT_COOR`` in ST3D, not zeros when a
         shift is configured), or a callable ``frame_id -> (3,)``
     chunk_frames, progress: as :func:`simfuse.repair_frames`
+    group: ``torch.distributed`` process group (default: the default group, when initialised).
+        With more than one rank, call it on **every** rank with the same ``ps_dict`` (ST3D: right
+        after ``gather_and_dump_pseudo_label_result``, where every rank holds all records): the
+        frames are shared out (:func:`simfuse.repair_frames_distributed`), every rank returns the
+        whole result, rank 0 saves the store, and a failure on any rank — repair or save — is
+        raised on every rank as the same
+        :class:`~simfuse.repair.distributed.DistributedRepairError` (nobody is left waiting).
 
     Only rows with label > 0 are eligible; ignored (negative) rows are never repaired.
 
@@ -160,8 +169,21 @@ def repair_pseudo_labels(
             yield Frame(fid, load_points(fid), gb[:, :7], np.round(gb[:, 7]).astype(np.int64), gb[:, 8], org)
 
     n_active = sum(1 for r in eligible.values() if r.size)
-    res = repair_frames(frames(), memory, config=config, refresh_id=f"e{epoch}", chunk_frames=chunk_frames,
-                        progress=progress, total=n_active)
+    rank, world = dist_info(group)
+    if world == 1:
+        res = repair_frames(frames(), memory, config=config, refresh_id=f"e{epoch}", chunk_frames=chunk_frames,
+                            progress=progress, total=n_active)
+    else:  # sorted: ST3D's all_gather leaves the records in a different dict order on each rank
+        active = sorted(fid for fid, rows in eligible.items() if rows.size)
+
+        def load_frame(fid):
+            rec = ps_dict[fid]
+            gb = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)[eligible[fid]]
+            org = origin(fid) if callable(origin) else origin
+            return Frame(fid, load_points(fid), gb[:, :7], np.round(gb[:, 7]).astype(np.int64), gb[:, 8], org)
+
+        res = repair_frames_distributed(active, load_frame, memory, config=config, refresh_id=f"e{epoch}",
+                                        chunk_frames=chunk_frames, progress=progress, group=group)
     n_cols = res.store.n_columns
     edits: Dict[str, ScanEdit] = {}
     out: Dict[str, dict] = {}
@@ -188,7 +210,8 @@ def repair_pseudo_labels(
                  "pseudo_labels_fingerprint": pseudo_labels_fingerprint(ps_dict)})
     store = EditStore(edits, refresh_id=f"e{epoch}", memory_id=res.store.memory_id, n_columns=n_cols, meta=meta)
     if out_dir is not None:
-        store.save(store_path(out_dir, epoch))
+        path = store_path(out_dir, epoch)
+        collective_call(lambda: store.save(path), ranks=0, group=group, what=f"repair_pseudo_labels: saving {path}")
     return PseudoLabelRepair(out, store)
 
 

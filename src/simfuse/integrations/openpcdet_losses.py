@@ -31,7 +31,8 @@ from .._validation import check_int, is_torch_tensor
 from ..cmlr import unit_weights
 
 __all__ = ["remap_gt_index", "anchor_gt_index", "anchor_reg_weights", "roi_reg_weights",
-           "centerhead_slot_weights", "centerhead_weight_mask", "centerhead_reg_loss"]
+           "centerhead_slot_weights", "centerhead_slot_weights_per_head", "centerhead_weight_mask",
+           "centerhead_reg_loss"]
 
 
 def _tensor(x: Any, name: str, ndim: int):
@@ -130,6 +131,9 @@ def anchor_reg_weights(box_cls_labels: Any, anchor_gt_index: Any, gt_weights: An
     """
     import torch
 
+    if anchor_gt_index is None:
+        raise ValueError("anchor_gt_index: None — the target assigner did not export it (st3d.patch patches "
+                         "AxisAlignedTargetAssigner; ATSSTargetAssigner is not patched)")
     lab = _tensor(box_cls_labels, "box_cls_labels", 2)
     idx = _tensor(anchor_gt_index, "anchor_gt_index", 2)
     if idx.shape != lab.shape:
@@ -215,6 +219,42 @@ def centerhead_slot_weights(gt_weights: Any, head_gt_mask: Any, num_max_objs: in
     return out
 
 
+def centerhead_slot_weights_per_head(gt_weights: Any, gt_labels: Any, class_names: Any, class_names_each_head: Any,
+                                     num_max_objs: int) -> list:
+    """The slot weights of every CenterHead head, from the *original* class column.
+
+    Call it at the top of ``CenterHead.assign_targets``, before its loop overwrites the class
+    column of ``gt_boxes`` in place with head-local ids (read at OpenPCDet 8cacccec).
+
+    gt_weights: (B, G) float — collated ``gt_weights``
+    gt_labels: (B, G) — ``gt_boxes[..., -1]``: 1-based class ids into ``class_names``, 0 padding,
+        negative = ignored (ST3D); padding and ignored rows are in no head
+    class_names: the model's class names; class_names_each_head: the head's names per head
+    num_max_objs: ``NUM_MAX_OBJS``
+    returns a list with one (B, K) float tensor per head (:func:`centerhead_slot_weights`).
+
+    >>> import torch
+    >>> t = torch.tensor
+    >>> w = centerhead_slot_weights_per_head(t([[0.5, 1.0, 0.25]]), t([[1.0, 2.0, 1.0]]), ["Car", "Ped"],
+    ...                                      [["Car"], ["Ped"]], 3)
+    >>> [x.tolist() for x in w]
+    [[[0.5, 0.25, 0.0]], [[1.0, 0.0, 0.0]]]
+    """
+    import torch
+
+    lab = _tensor(gt_labels, "gt_labels", 2)
+    names = [str(n) for n in class_names]
+    masks = []
+    for h, head in enumerate(class_names_each_head):
+        unknown = [n for n in head if n not in names]
+        if unknown:
+            raise ValueError(f"class_names_each_head[{h}]: {unknown} not in class_names {names}")
+        ids = torch.tensor([names.index(n) + 1 for n in head], device=lab.device)
+        lab_long = torch.round(lab.detach()).long()
+        masks.append((lab_long > 0) & torch.isin(lab_long, ids))
+    return [centerhead_slot_weights(gt_weights, m, num_max_objs) for m in masks]
+
+
 def centerhead_weight_mask(mask: Any, slot_weights: Any):
     """(B, K) float ``mask * slot_weights`` to pass as the ``mask`` of ``RegLossCenterNet`` —
     its ``_reg_loss`` then computes ``sum(w * L) / max(1, sum(w))``; with all weights 1 the
@@ -268,5 +308,7 @@ def centerhead_reg_loss(pred: Any, target: Any, weight_mask: Any):
     num = w.sum()
     valid = ~torch.isnan(target)
     w3 = torch.where(valid, w[..., None].expand_as(p), torch.zeros_like(p))
-    diff = torch.where(valid, (p - torch.nan_to_num(target)).abs(), torch.zeros_like(p))
-    return (w3 * diff).sum(dim=(0, 1)) / torch.clamp_min(num, 1.0)
+    # upstream's order of operations (|p*m - t*m|, summed over B then K), so that a 0/1 mask gives
+    # its result bit for bit; NaN targets are zeroed first (upstream: NaN * 0 stays NaN)
+    loss = (p * w3 - torch.nan_to_num(target) * w3).abs().transpose(2, 0)
+    return loss.sum(dim=2).sum(dim=1) / torch.clamp_min(num, 1.0)

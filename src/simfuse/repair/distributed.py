@@ -30,13 +30,13 @@ import hashlib
 import os
 import sys
 import traceback
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 from .edit_store import EditStore
 from .frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from ._scan import RepairConfig
 
-__all__ = ["repair_frames_distributed", "dist_info", "DistributedRepairError"]
+__all__ = ["repair_frames_distributed", "dist_info", "DistributedRepairError", "collective_call", "CollectiveResult"]
 
 
 class DistributedRepairError(RuntimeError):
@@ -64,6 +64,70 @@ def dist_info(group: Any = None) -> Tuple[int, int]:
     if not (dist.is_available() and dist.is_initialized()):
         return 0, 1
     return dist.get_rank(group), dist.get_world_size(group)
+
+
+class CollectiveResult(NamedTuple):
+    """Result of :func:`collective_call` on one rank.
+
+    >>> CollectiveResult(3, [True, True]).shared
+    [True, True]
+    """
+
+    result: Any
+    """What ``fn`` returned on this rank (``None`` on a rank that did not run it)."""
+    shared: Optional[List[Any]]
+    """``share(result)`` of every rank, in rank order (``None`` without ``share``)."""
+
+
+def collective_call(fn: Callable[[], Any], *, ranks: Any = "all", group: Any = None, what: str = "collective_call",
+                    share: Optional[Callable[[Any], Any]] = None) -> CollectiveResult:
+    """Run ``fn()`` on every rank (``ranks="all"``) or on rank 0 only (``ranks=0``), then exchange
+    each rank's outcome once (``all_gather_object``): when ``fn`` raised on **any** rank, every
+    rank raises the same :class:`DistributedRepairError` naming the failing rank and its error
+    (chained to the original on the rank where it happened). This replaces "rank 0 works, the
+    others wait at a barrier", which leaves them waiting forever when rank 0 fails.
+
+    fn: a callable without arguments; ranks: ``"all"`` or ``0``; group: the process group
+    (default group); what: the operation's name for the message; share: ``result -> small
+    picklable value`` exchanged with the outcome (e.g. "did it load?"), returned as ``shared``.
+    Without a process group (or ``world_size == 1``) ``fn`` runs in-process and its exceptions
+    propagate unchanged.
+
+    >>> collective_call(lambda: 41 + 1, share=lambda r: r > 0)  # no process group
+    CollectiveResult(result=42, shared=[True])
+    """
+    if not callable(fn):
+        raise TypeError(f"fn: expected a callable, got {type(fn).__name__}")
+    if ranks not in ("all", 0):
+        raise ValueError(f"ranks: expected 'all' or 0, got {ranks!r}")
+    rank, world = dist_info(group)
+    if world == 1:
+        res = fn()
+        return CollectiveResult(res, None if share is None else [share(res)])
+
+    import torch.distributed as dist
+
+    result, error, exc_obj = None, None, None
+    payload: Dict[str, Any] = {"rank": rank, "error": None, "shared": None}
+    if ranks == "all" or rank == 0:
+        try:
+            result = fn()
+            if share is not None:
+                payload["shared"] = share(result)
+        except Exception as exc:  # reported to every rank through the gather below
+            exc_obj = exc
+            payload["error"] = f"{type(exc).__name__}: {exc}"
+            payload["traceback"] = traceback.format_exc()
+    gathered: List[Any] = [None] * world
+    dist.all_gather_object(gathered, payload, group=group)
+    failed = [g for g in gathered if g["error"] is not None]
+    if failed:
+        first = failed[0]
+        error = DistributedRepairError(f"{what}: rank {first['rank']} failed: {first['error']}"
+                                       + (f" (and ranks {[g['rank'] for g in failed[1:]]})" if len(failed) > 1 else "")
+                                       + f"\n--- traceback of rank {first['rank']} ---\n{first.get('traceback', '')}")
+        raise error from exc_obj
+    return CollectiveResult(result, None if share is None else [g["shared"] for g in gathered])
 
 
 def _open_memory(memory: Any, memory_config: Any) -> Any:
