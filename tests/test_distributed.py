@@ -155,3 +155,132 @@ def test_bad_input(memory_dir):
         repair_frames_distributed(["f001"], lambda fid: (1, 2), memory_dir)
     with pytest.raises(TypeError, match="memory_config"):
         repair_frames_distributed(["f001"], _load_frame, memory_dir, memory_config=3)
+
+
+# ------------------------------------------------------------------------------ collective_call
+def _spawn_with_deadline(fn, args, seconds: float) -> None:
+    """mp.spawn two ranks; a rank left waiting (the bug this guards against) fails the test."""
+    ctx = mp.spawn(fn, args=args, nprocs=2, join=False)
+    deadline = time.monotonic() + seconds
+    while not ctx.join(timeout=1):
+        if time.monotonic() > deadline:
+            for p in ctx.processes:
+                p.kill()
+            pytest.fail(f"ranks still running after {seconds} s: one is waiting for the other")
+
+
+def _fail_on(rank_to_fail: int):
+    def fn():
+        if dist.get_rank() == rank_to_fail:
+            raise OSError(f"disk full on rank {rank_to_fail}")
+        return dist.get_rank() * 10
+    return fn
+
+
+def _collective_worker(rank: int, world: int, init: str, out: str) -> None:
+    from simfuse.repair.distributed import collective_call
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        got = {}
+        ok = collective_call(lambda: dist.get_rank() + 1, share=lambda r: r * 2)
+        got["ok"] = (ok.result, ok.shared)
+        only0 = collective_call(lambda: "saved", ranks=0)
+        got["only0"] = only0.result
+        for name, ranks, fail in (("all_rank1_fails", "all", 1), ("zero_fails", 0, 0)):
+            try:
+                collective_call(_fail_on(fail), ranks=ranks, what=f"test {name}")
+                got[name] = None
+            except DistributedRepairError as exc:
+                got[name] = (str(exc).split("\n")[0], type(exc.__cause__).__name__ if exc.__cause__ else None)
+        with open(os.path.join(out, f"collective_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(got, f)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_collective_call_every_rank_raises_when_one_fails(tmp_path):
+    init = f"file://{tmp_path / 'rendezvous'}"
+    _spawn_with_deadline(_collective_worker, (2, init, str(tmp_path)), 120)
+    got = [pickle.load(open(tmp_path / f"collective_rank{r}.pkl", "rb")) for r in (0, 1)]
+    assert got[0]["ok"] == (1, [2, 4]) and got[1]["ok"] == (2, [2, 4])
+    assert got[0]["only0"] == "saved" and got[1]["only0"] is None
+    # rank 1 fails: both ranks raise the same error (the cause is chained on the failing rank only)
+    assert got[0]["all_rank1_fails"][0] == got[1]["all_rank1_fails"][0] == \
+        "test all_rank1_fails: rank 1 failed: OSError: disk full on rank 1"
+    assert got[0]["all_rank1_fails"][1] is None and got[1]["all_rank1_fails"][1] == "OSError"
+    # rank 0 works alone and fails: rank 1 does not wait forever, it raises the same error
+    assert got[0]["zero_fails"][0] == got[1]["zero_fails"][0] == "test zero_fails: rank 0 failed: OSError: disk full on rank 0"
+
+
+def test_collective_call_without_process_group():
+    from simfuse.repair.distributed import collective_call
+
+    assert collective_call(lambda: 3).result == 3
+    with pytest.raises(OSError, match="disk"):                        # in-process: the error itself
+        collective_call(lambda: (_ for _ in ()).throw(OSError("disk")))
+    with pytest.raises(ValueError, match="ranks: expected 'all' or 0"):
+        collective_call(lambda: 3, ranks=1)
+    with pytest.raises(TypeError, match="fn: expected a callable"):
+        collective_call(3)
+
+
+# ------------------------------------------------------------------------------ ST3D refresh, two ranks
+def _st3d_records():
+    ps = {}
+    for i in range(N_FRAMES):
+        f = _pseudo_frame(i)
+        lab = np.where(f.scores > 0.3, 1, -1)
+        gb = np.concatenate([f.boxes, lab[:, None], f.scores[:, None]], 1).astype(np.float32)
+        ps[f.frame_id] = {"gt_boxes": gb, "cls_scores": None, "iou_scores": None, "memory_counter": np.zeros(len(gb))}
+    return ps
+
+
+def _st3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None:
+    import simfuse.integrations.openpcdet as sp
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        ps = _st3d_records()
+        if rank == 1:  # the merged dict has another key order on each rank after ST3D's all_gather
+            ps = dict(reversed(list(ps.items())))
+        mem = ObjectMemory.load(memory_dir)
+        res = sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=4,
+                                      out_dir=os.path.join(out, "ps_label"), progress=False)
+        with open(os.path.join(out, f"st3d_rank{rank}.pkl"), "wb") as f:
+            pickle.dump({fid: tuple(res.store[fid]) for fid in res.store}, f)
+        try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
+            sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=8,
+                                    out_dir=os.path.join(out, "not_a_dir"), progress=False)
+            err = None
+        except DistributedRepairError as exc:
+            err = str(exc).split("\n")[0]
+        with open(os.path.join(out, f"st3d_err_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(err, f)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_st3d_repair_sharded_over_two_ranks(tmp_path, memory_dir):
+    import simfuse.integrations.openpcdet as sp
+
+    (tmp_path / "ps_label").mkdir()
+    (tmp_path / "not_a_dir").write_text("a file where a directory should be")
+    init = f"file://{tmp_path / 'rendezvous'}"
+    _spawn_with_deadline(_st3d_worker, (2, init, str(memory_dir), str(tmp_path)), 300)
+    single = sp.repair_pseudo_labels(_st3d_records(), lambda fid: _load_frame(fid).points,
+                                     ObjectMemory.load(memory_dir), epoch=4, progress=False)
+    assert sum(e.n_objects for e in single.store.values()) > 0
+    saved = EditStore.load(tmp_path / "ps_label" / "simfuse_e4.npz", refresh_id="e4")
+    assert saved.meta == single.store.meta
+    for rank in (0, 1):
+        got = pickle.load(open(tmp_path / f"st3d_rank{rank}.pkl", "rb"))
+        assert sorted(got) == sorted(single.store)
+        for fid in single.store:
+            for a, b, c in zip(single.store[fid], got[fid], saved[fid]):
+                np.testing.assert_array_equal(a, b)
+                np.testing.assert_array_equal(a, c)
+    errs = [pickle.load(open(tmp_path / f"st3d_err_rank{r}.pkl", "rb")) for r in (0, 1)]
+    assert errs[0] == errs[1] and errs[0].startswith("repair_pseudo_labels: saving ") and "rank 0 failed" in errs[0]

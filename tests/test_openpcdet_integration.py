@@ -453,11 +453,9 @@ def test_centerhead_hook():
     # upstream _reg_loss cannot take a float mask (in-place multiply of an expanded view) ...
     with pytest.raises(RuntimeError, match="single memory location"):
         _upstream_reg_loss(pred, target, ones)
-    # ... so the weighted loss is centerhead_reg_loss, equal to upstream with the long mask
-    assert torch.allclose(sp.centerhead_reg_loss(pred, target, mask), _upstream_reg_loss(pred, target, mask),
-                          rtol=1e-6, atol=0)
-    assert torch.allclose(sp.centerhead_reg_loss(pred, target, ones), _upstream_reg_loss(pred, target, mask),
-                          rtol=1e-6, atol=0)
+    # ... so the weighted loss is centerhead_reg_loss, equal to upstream with the long mask, bit for bit
+    assert torch.equal(sp.centerhead_reg_loss(pred, target, mask), _upstream_reg_loss(pred, target, mask))
+    assert torch.equal(sp.centerhead_reg_loss(pred, target, ones), _upstream_reg_loss(pred, target, mask))
     wm = sp.centerhead_weight_mask(mask, slots)
     got = sp.centerhead_reg_loss(pred, target, wm)
     ref = (wm[..., None] * (pred - target).abs()).sum(dim=(0, 1)) / max(1.0, float(wm.sum()))

@@ -51,8 +51,10 @@ MODULES = {
         "store_path", "repair_pseudo_labels", "load_edit_store", "apply_edits", "mask_gt_weights",
         "append_gt_weights", "collate_gt_weights", "check_gt_weights_aligned", "remap_gt_index", "anchor_gt_index",
         "anchor_reg_weights", "roi_reg_weights", "centerhead_slot_weights", "centerhead_weight_mask",
-        "centerhead_reg_loss"},
-    "simfuse.repair.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError"},
+        "centerhead_reg_loss", "centerhead_slot_weights_per_head", "ST3DSettings", "settings_from_cfg",
+        "refresh_edit_store", "resume_edit_store"},
+    "simfuse.repair.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError",
+                                   "collective_call", "CollectiveResult"},
     "simfuse.integrations.mmdet3d": {
         "iter_gt_database", "as_array", "frame_from_predictions", "labels_to_mmdet3d", "PseudoLabels",
         "Mmdet3dRefresh", "RefreshState", "repair_predictions", "store_path", "labels_path", "POINTER_NAME",

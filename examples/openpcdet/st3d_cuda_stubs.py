@@ -2,7 +2,8 @@
 
 Used only by ``verify_st3d.py``: it registers these in ``sys.modules`` under the names the
 checkout imports (``pcdet.ops.iou3d_nms.iou3d_nms_cuda``, ``...roiaware_pool3d_cuda``,
-``...pointnet2_{batch,stack}_cuda``, ``...roipoint_pool3d_cuda``, ``spconv``) so that the
+``...pointnet2_{batch,stack}_cuda``, ``...roipoint_pool3d_cuda``, OpenPCDet's ``bev_pool_ext`` and
+``ingroup_inds_cuda``, ``spconv``) so that the
 checkout's *own* Python code — ``iou3d_nms_utils``, ``roiaware_pool3d_utils``, the datasets,
 heads, assigners and ST3D's self-training utilities — runs unchanged on a CPU-only machine.
 
@@ -201,6 +202,9 @@ def install() -> list:
         "pcdet.ops.pointnet2.pointnet2_batch.pointnet2_batch_cuda": _module("pointnet2_batch_cuda"),
         "pcdet.ops.pointnet2.pointnet2_stack.pointnet2_stack_cuda": _module("pointnet2_stack_cuda"),
         "pcdet.ops.roipoint_pool3d.roipoint_pool3d_cuda": _module("roipoint_pool3d_cuda"),
+        # OpenPCDet >= 0.6 only (BEVFusion, DSVT)
+        "pcdet.ops.bev_pool.bev_pool_ext": _module("bev_pool_ext"),
+        "pcdet.ops.ingroup_inds.ingroup_inds_cuda": _module("ingroup_inds_cuda"),
         **_spconv_modules(),
     }
     sys.modules.update(mods)

@@ -55,7 +55,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 PATCHES = {"st3d": HERE / "st3d.patch", "openpcdet": HERE / "openpcdet_centerhead.patch"}
-DEFAULT_DATA = HERE.parents[1].parent / "shared" / "data" / "openpcdet_kitti_mini"
+DEFAULT_DATA = Path(os.environ.get("SIMFUSE_SHARED", HERE.parents[1].parent / "shared")) / "data" / "openpcdet_kitti_mini"
 CMLR = {"GAMMA": 1.0, "OMEGA_MIN": 0.1, "BETA": 0.5}
 
 RESULTS = []
@@ -545,6 +545,15 @@ def centerhead_worker(checkout: Path, work: Path, data: Path, tag: str) -> None:
     import torch
 
     import_checkout(checkout)
+    # OpenPCDet's pcdet/models/__init__.py (and dense_heads/__init__.py) import every detector and
+    # head — MPPNet pulls in pcdet.datasets with Argoverse 2 (av2), focal sparse conv torchvision.
+    # Those two aggregating __init__ files are skipped; center_head.py and all it imports are real.
+    import types
+
+    for pkg in ("pcdet.models", "pcdet.models.dense_heads"):
+        m = types.ModuleType(pkg)
+        m.__path__ = [str(checkout / pkg.replace(".", "/"))]
+        sys.modules[pkg] = m
     from easydict import EasyDict
     from pcdet.models.dense_heads.center_head import CenterHead
     from pcdet.models.model_utils import centernet_utils  # noqa: F401  (the head's own helpers)
@@ -582,8 +591,9 @@ def centerhead_worker(checkout: Path, work: Path, data: Path, tag: str) -> None:
     rows = []
     for info in infos:
         a = info["annos"]
-        keep = np.array([n in class_names for n in a["name"]])
-        cls = np.array([class_names.index(n) + 1 for n in a["name"][keep]], np.float32)
+        names = a["name"][:len(a["gt_boxes_lidar"])]           # DontCare rows come last, without boxes
+        keep = np.array([n in class_names for n in names], bool)
+        cls = np.array([class_names.index(n) + 1 for n in names[keep]], np.float32)
         rows.append(np.concatenate([a["gt_boxes_lidar"][keep], cls[:, None]], 1).astype(np.float32))
     bsz, g = len(rows), max(len(r) for r in rows)
     gt = np.zeros((bsz, g, 8), np.float32)
@@ -601,7 +611,7 @@ def centerhead_worker(checkout: Path, work: Path, data: Path, tag: str) -> None:
             batch["gt_weights"] = torch.from_numpy(weights)
         head.forward(batch)
         loss, tb = head.get_loss()
-        res = {"loss": float(loss), "tb": tb, "heads": []}
+        res = {"loss": float(loss.detach()), "tb": tb, "heads": []}
         from pcdet.utils import loss_utils
         td = head.forward_ret_dict["target_dicts"]
         for h, pred in enumerate(head.forward_ret_dict["pred_dicts"]):

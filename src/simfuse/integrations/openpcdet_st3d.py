@@ -139,6 +139,24 @@ def refresh_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], load_points: Ca
     the whole store (:func:`~simfuse.integrations.openpcdet.repair_pseudo_labels`); when any rank
     fails, every rank raises the same :class:`~simfuse.repair.distributed.DistributedRepairError`.
     Returns ``None`` when ``settings.repair`` is False (weights only).
+
+    Example (a one-entry memory with a tiny descriptor; the frame shows the same object again):
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.descriptor import DescriptorConfig
+    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
+    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
+    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)],
+    ...                             MemoryConfig(descriptor=tiny, index="exact"), progress=False)
+    >>> ps = {"000001": {"gt_boxes": np.float32([[*box, 1, 0.4]]), "cls_scores": None, "iou_scores": None,
+    ...                  "memory_counter": np.zeros(1)}}
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     store = refresh_edit_store(ps, lambda fid: obj, ST3DSettings(memory, progress=False), epoch=4, out_dir=d)
+    >>> store.refresh_id, store["000001"].rows.tolist()
+    ('e4', [0])
     """
     if not isinstance(settings, ST3DSettings):
         raise TypeError(f"settings: expected ST3DSettings (settings_from_cfg), got {type(settings).__name__}")
