@@ -3,8 +3,8 @@ per-head weights) and, when a real checkout is given, examples/openpcdet/verify_
 
 ``SIMFUSE_ST3D=/path/to/ST3D`` (CVMI-Lab/ST3D 8100ff44) runs verify_st3d.py on it; add
 ``SIMFUSE_OPENPCDET=/path/to/OpenPCDet`` (8cacccec) for the CenterHead part. The real-checkout
-test needs ST3D's own imports (easydict, pyyaml, scikit-image; SharedArray, pyquaternion, pandas,
-opencv, kornia for OpenPCDet) in this interpreter.
+test needs ST3D's own imports (easydict, pyyaml, scikit-image, numba; SharedArray for OpenPCDet)
+in this interpreter.
 """
 
 from __future__ import annotations

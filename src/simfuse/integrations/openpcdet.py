@@ -1,7 +1,7 @@
 """OpenPCDet / ST3D adapter (integration notes §1, §2): one import for the whole integration.
 
 ``import simfuse.integrations.openpcdet as sf_pcdet`` — never imports ``pcdet``; torch is imported
-only when a loss hook is called. The patch to an ST3D codebase is examples/openpcdet/README.md.
+only when a loss hook is called. The patches to ST3D / OpenPCDet are in examples/openpcdet/ (README.md explains them).
 
 - records (:mod:`~simfuse.integrations.openpcdet_records`) and refresh / load time
   (:mod:`~simfuse.integrations.openpcdet_labels`): :func:`check_pseudo_labels`,
@@ -9,9 +9,12 @@ only when a loss hook is called. The patch to an ST3D codebase is examples/openp
   :func:`store_path`, :func:`load_edit_store`, :func:`apply_edits`, and the ``gt_weights``
   side-key helpers :func:`mask_gt_weights`, :func:`append_gt_weights`,
   :func:`collate_gt_weights`, :func:`check_gt_weights_aligned`;
+- ST3D glue (:mod:`~simfuse.integrations.openpcdet_st3d`, what ``examples/openpcdet/st3d.patch``
+  calls): :class:`ST3DSettings` / :func:`settings_from_cfg` (the ``SELF_TRAIN.SIMFUSE`` yaml
+  block), :func:`refresh_edit_store`, :func:`resume_edit_store`;
 - loss hooks (:mod:`~simfuse.integrations.openpcdet_losses`): :func:`anchor_gt_index`,
   :func:`remap_gt_index`, :func:`anchor_reg_weights`, :func:`roi_reg_weights`,
-  :func:`centerhead_slot_weights`, :func:`centerhead_weight_mask`,
+  :func:`centerhead_slot_weights`, :func:`centerhead_slot_weights_per_head`, :func:`centerhead_weight_mask`,
   :func:`centerhead_reg_loss`.
 """
 
