@@ -195,10 +195,11 @@ def test_verify_st3d_on_a_real_checkout(tmp_path):
     print(r.stdout[-6000:])
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     assert ", 0 failed" in r.stdout and "[FAIL]" not in r.stdout
+    passed = [line for line in r.stdout.splitlines() if line.startswith("[PASS]")]
     for must in ("anchor head, target unit: equals upstream exactly",
                  "anchor head, CMLR weights: rpn_loss_loc / rpn_loss_dir equal the formula",
                  "anchor head, source after target: equals upstream exactly",
                  "RoI head, CMLR weights", "2-worker DataLoader", "refresh e4"):
-        assert f"[PASS] {must}" in r.stdout, must
+        assert any(line.startswith("[PASS]") and must in line for line in passed), must
     if os.environ.get("SIMFUSE_OPENPCDET"):
-        assert "[PASS] CenterHead, CMLR weights" in r.stdout
+        assert any("CenterHead, CMLR weights" in line for line in passed)
