@@ -10,7 +10,6 @@ in this interpreter.
 from __future__ import annotations
 
 import os
-import pickle
 import subprocess
 import sys
 from pathlib import Path

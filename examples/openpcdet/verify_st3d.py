@@ -556,7 +556,6 @@ def centerhead_worker(checkout: Path, work: Path, data: Path, tag: str) -> None:
         sys.modules[pkg] = m
     from easydict import EasyDict
     from pcdet.models.dense_heads.center_head import CenterHead
-    from pcdet.models.model_utils import centernet_utils  # noqa: F401  (the head's own helpers)
 
     class_names = ["Car", "Pedestrian", "Cyclist"]
     model_cfg = EasyDict({
@@ -581,7 +580,7 @@ def centerhead_worker(checkout: Path, work: Path, data: Path, tag: str) -> None:
     torch.manual_seed(0)
     head = CenterHead(model_cfg, input_channels=16, num_class=3, class_names=class_names, grid_size=grid,
                       point_cloud_range=pc_range, voxel_size=voxel, predict_boxes_when_training=False)
-    state = work / f"centerhead_state.pt"
+    state = work / "centerhead_state.pt"
     if not state.exists():
         torch.save(head.state_dict(), state)
     head.load_state_dict(torch.load(state))

@@ -169,7 +169,7 @@ def repair_pseudo_labels(
             yield Frame(fid, load_points(fid), gb[:, :7], np.round(gb[:, 7]).astype(np.int64), gb[:, 8], org)
 
     n_active = sum(1 for r in eligible.values() if r.size)
-    rank, world = dist_info(group)
+    _, world = dist_info(group)
     if world == 1:
         res = repair_frames(frames(), memory, config=config, refresh_id=f"e{epoch}", chunk_frames=chunk_frames,
                             progress=progress, total=n_active)
