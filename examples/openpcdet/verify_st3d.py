@@ -338,10 +338,13 @@ def run_data_side(checkout: Path, work: Path, cfg_path: Path, data: Path) -> dic
     plain_cfg = copy.deepcopy(cfg.DATA_CONFIG_TAR)
     plain_cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST = []
     plain_set, _, _ = build_dataloader(plain_cfg, plain_cfg.CLASS_NAMES, 1, False, workers=0, logger=None, training=True)
-    worst, n_rows, n_sim = 0.0, 0, 0
+    worst, n_rows, n_sim, seen = 0.0, 0, 0, set()
     for i in range(len(plain_set)):
         d = plain_set[i]
         fid = d["frame_id"]
+        if fid in seen:       # prepare_data resamples a random frame when no gt box is left
+            continue
+        seen.add(fid)
         rec = stu.PSEUDO_LABELS[fid]["gt_boxes"]
         edit = resumed[fid]
         for box, w in zip(d["gt_boxes"], d["gt_weights"]):
@@ -356,7 +359,8 @@ def run_data_side(checkout: Path, work: Path, cfg_path: Path, data: Path) -> dic
             worst = max(worst, abs(float(w) - want))
             n_rows += 1
     check("gt_weights equal 1 - beta + beta * max(s**gamma, omega_min) (1 for repaired rows)",
-          worst < 1e-6 and n_rows > 0, f"{n_rows} rows ({n_sim} repaired), max |error| {worst:.2e}")
+          worst < 1e-6 and n_rows > 0, f"{n_rows} rows of {len(seen)} frames ({n_sim} repaired), "
+                                       f"max |error| {worst:.2e}")
 
     # -- the training loader: 2 workers, every augmentor on
     batches, n = [], 0
