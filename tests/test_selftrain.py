@@ -4,6 +4,7 @@ metrics are well formed — not that any arm wins."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import subprocess
@@ -19,13 +20,16 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import simfuse  # noqa: E402
-from simfuse.synthetic import generate_scenes  # noqa: E402
+from simfuse.synthetic import generate_scenes, sensor_preset  # noqa: E402
 
-from benchmarks.selftrain import ablation  # noqa: E402
+from benchmarks.selftrain import ablation, refresh, report  # noqa: E402
 from benchmarks.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
 from benchmarks.selftrain.data import (augment, heatmap_targets, load_points, pillar_features,  # noqa: E402
                                        pillar_features_naive)
-from benchmarks.selftrain.model import BEVDetector, Detections, decode_residual, encode_residual, nms_bev  # noqa: E402
+from benchmarks.selftrain.st3d import (PseudoLabelSet, ST3DConfig, band_split, consistency_ensemble,  # noqa: E402
+                                       ensemble_or_replace, refresh_schedule)
+from benchmarks.selftrain.model import (BEVDetector, Detections, decode_residual, encode_residual,  # noqa: E402
+                                        focal_loss, nms_bev)
 from benchmarks.selftrain.train import train_epochs  # noqa: E402
 
 
@@ -75,47 +79,101 @@ def test_nms_drops_duplicates():
 
 
 def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
-    """Every arm's refresh with a stub teacher (GT boxes, varied scores): TS arms store edits that
-    are applied at load time and reset simulated scores to 1; CMLR arms weight by score."""
+    """Every arm's refresh with a stub teacher (GT boxes, scores 0.3 ... 0.95): ST3D arms ignore the
+    band [0.25, 0.6) and keep a memory across refreshes, TS arms store edits applied at load time
+    and reset simulated scores to 1, CMLR arms weight by score."""
     memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(scenes[:2])), progress=False)
     target = generate_scenes("drone", [21, 22], progress=False)
 
-    def stub_predict(model, point_sets, *, score_threshold, batch_size=8):
-        out = []
-        for s in target:
-            sc = np.linspace(0.5, 0.95, s.boxes.shape[0])
-            out.append(Detections(s.boxes.copy(), sc, np.ones(s.boxes.shape[0], np.int64)))
-        return out
+    def scores_of(s):
+        return np.linspace(0.3, 0.95, s.boxes.shape[0])
 
-    monkeypatch.setattr(ablation, "predict", stub_predict)
+    def stub_predict(model, point_sets, *, score_threshold, batch_size=8):
+        return [Detections(s.boxes.copy(), scores_of(s), np.ones(s.boxes.shape[0], np.int64)) for s in target]
+
+    monkeypatch.setattr(refresh, "predict", stub_predict)
     run = tiny_config()
-    samples = {}
-    for arm in ablation.ARMS:
-        r = ablation._Refresher(arm, target, memory, run, simfuse.RepairConfig(), log=lambda m: None)
-        samples[arm] = r(None, 0)
+    samples, refreshers = {}, {}
+    for key, arm in refresh.ARMS.items():
+        r = refresh.Refresher(arm, target, memory, run, simfuse.RepairConfig(), log=lambda m: None)
+        samples[key] = r(None, 0)
+        refreshers[key] = r
         h = r.history[0]
-        assert h["n_pseudo"] == sum(s.boxes.shape[0] for s in target) and h["precision@0.5"] == 1.0
-        assert (h["match_rate"] is not None) == (arm in ("ts", "ts_cmlr"))
+        n_all = sum(s.boxes.shape[0] for s in target)
+        n_ign = sum(int((scores_of(s) < run.st3d.pos_thresh).sum()) for s in target)
+        assert h["n_pseudo"] + h["n_ignored"] == n_all
+        assert h["n_ignored"] == (n_ign if arm.st3d else 0) and 0 < n_ign < n_all
+        assert h["precision@0.5"] == 100.0  # teacher boxes = GT; recall is of the (repaired) training boxes
+        if not arm.ts:
+            assert h["recall_with_ignored@0.5"] == 100.0 and h["precision_after@0.5"] == 100.0
+            assert h["recall@0.5"] == pytest.approx(100.0 * h["n_pseudo"] / n_all)
+        else:
+            assert h["recall@0.5"] <= 100.0 * h["n_pseudo"] / n_all
+        assert h["ignored_true@0.5"] == (100.0 if arm.st3d else None)
+        assert (h["match_rate"] is not None) == arm.ts
         assert set(r.reliability) >= {"counts", "q"} or r.reliability
-    n_sim = sum(s.edit.n_objects for s in samples["ts"])
-    assert n_sim > 0, "the stub's GT boxes should match the memory"
-    for s_plain, s_ts, s_cm, s_both, scn in zip(samples["plain"], samples["ts"], samples["cmlr"], samples["ts_cmlr"], target):
-        assert s_plain.edit is None and s_cm.edit is None
+        assert r.epochs == (refresh.refresh_epochs_of(arm, run))
+    assert refreshers["st3d"].epochs == (0, 1) and refreshers["plain"].epochs == run.refresh_epochs
+    for s_plain, s_st3d, s_ts, s_cm, s_both, scn in zip(*(samples[k] for k in refresh.ARMS), target):
+        sc = scores_of(scn)
+        pos = sc >= run.st3d.pos_thresh
+        assert s_plain.ignored is None and s_plain.edit is None and s_st3d.edit is None and s_cm.edit is None
+        np.testing.assert_array_equal(s_plain.boxes, scn.boxes)
         np.testing.assert_array_equal(load_points(s_plain), scn.points)
         np.testing.assert_array_equal(s_plain.weights, 1.0)
+        # ST3D: positives first, then the ignored boxes of the band
+        np.testing.assert_array_equal(s_st3d.ignored, np.r_[np.zeros(pos.sum(), bool), np.ones((~pos).sum(), bool)])
+        np.testing.assert_array_equal(s_st3d.boxes, np.concatenate([scn.boxes[pos], scn.boxes[~pos]]))
+        np.testing.assert_array_equal(s_st3d.weights, 1.0)
         np.testing.assert_array_equal(s_ts.weights, 1.0)
-        assert s_cm.weights.min() < 1.0 and s_cm.weights.max() <= 1.0
-        np.testing.assert_allclose(s_cm.weights, simfuse.cmlr_weights(np.linspace(0.5, 0.95, scn.boxes.shape[0])))
-        rep = simfuse.repair_scan(scn.points, scn.boxes, scn.labels, np.linspace(0.5, 0.95, scn.boxes.shape[0]), memory,
+        np.testing.assert_allclose(s_cm.weights, simfuse.cmlr_weights(np.r_[sc[pos], sc[~pos]]))
+        assert s_cm.weights.min() < 1.0
+        rep = simfuse.repair_scan(scn.points, scn.boxes[pos], np.ones(pos.sum(), np.int64), sc[pos], memory,
                                   origin=scn.origin)
         np.testing.assert_array_equal(load_points(s_ts), rep.points)
-        np.testing.assert_array_equal(s_both.weights[rep.simulated], 1.0)
-        np.testing.assert_allclose(s_both.weights[~rep.simulated], s_cm.weights[~rep.simulated])
-    # the repaired samples train (edits replayed by the loader)
+        np.testing.assert_array_equal(s_ts.boxes[:pos.sum()], rep.boxes)
+        np.testing.assert_array_equal(s_ts.boxes[pos.sum():], scn.boxes[~pos])  # ignored boxes are not repaired
+        w_pos = s_both.weights[:pos.sum()]
+        np.testing.assert_array_equal(w_pos[rep.simulated], 1.0)
+        np.testing.assert_allclose(w_pos[~rep.simulated], simfuse.cmlr_weights(sc[pos])[~rep.simulated])
+    assert sum(s.edit.n_objects for s in samples["st3d_ts"]) > 0, "the stub's GT boxes should match the memory"
+    # a second refresh with the same detections: every memory box is matched, nothing added or lost
+    again = refreshers["st3d"](None, 1)
+    for a, b in zip(again, samples["st3d"]):
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+    assert all((st.counter == 0).all() for st in refreshers["st3d"].sets)
+    # the repaired samples with ignored boxes train (edits replayed by the loader)
     torch.manual_seed(0)
     model = BEVDetector(run.detector)
-    st = train_epochs(model, lambda e: samples["ts_cmlr"], [0], lr=1e-3, run=run, rng=np.random.default_rng(0))
+    st = train_epochs(model, lambda e: samples["st3d_ts_cmlr"], [0], lr=1e-3, run=run, rng=np.random.default_rng(0))
     assert math.isfinite(st[0].loss) and st[0].rpn > 0 and st[0].rcnn >= 0
+
+
+def test_heatmap_ignore_band_and_focal_care():
+    """Ignored boxes get no Gaussian and no regression slot, their window gets care 0 (except a
+    real object's peak), and the focal loss does not see cells with care 0."""
+    cfg = DetectorConfig()
+    boxes = np.array([[0.3, -5.1, -1, 4.4, 1.8, 1.5, 0.2], [10.0, 10.0, -1, 4.4, 1.8, 1.5, 0.0],
+                      [11.0, 10.0, -1, 4.4, 1.8, 1.5, 0.0]])
+    t = heatmap_targets(boxes, cfg, ignored=np.array([False, True, False]))
+    ref = heatmap_targets(boxes[[0, 2]], cfg)
+    np.testing.assert_array_equal(t.heat, ref.heat)
+    assert t.valid.tolist() == [True, False, True]
+    flat = t.care.reshape(-1)
+    ix, iy = int((10.0 + cfg.grid_range) // cfg.head_cell), int((10.0 + cfg.grid_range) // cfg.head_cell)
+    assert t.care[iy, ix] == 0.0 and flat[t.index[0]] == 1.0 and flat[t.index[2]] == 1.0
+    assert 9 <= (t.care == 0).sum() <= 49
+    np.testing.assert_array_equal(heatmap_targets(boxes, cfg).care, 1.0)
+    with pytest.raises(ValueError, match="ignored"):
+        heatmap_targets(boxes, cfg, ignored=np.array([True]))
+    logits = torch.zeros((1,) + t.heat.shape, requires_grad=True)
+    loss = focal_loss(logits, torch.from_numpy(t.heat)[None], torch.from_numpy(t.care)[None])
+    loss.backward()
+    assert float(loss) > 0
+    g = logits.grad[0].numpy()
+    assert (g[t.care == 0] == 0).all() and (g[t.care == 1] != 0).any()
+    np.testing.assert_allclose(float(focal_loss(logits, torch.from_numpy(ref.heat)[None])),
+                               float(focal_loss(logits, torch.from_numpy(ref.heat)[None], torch.ones_like(logits))))
 
 
 @pytest.mark.slow
@@ -139,13 +197,72 @@ def test_small_ablation_end_to_end(tmp_path):
                 assert all(v["recall"] is None or 0 <= v["recall"] <= 100 for v in r[t].values())
         for k in ablation.AP_KEYS:
             assert res["summary"][row]["ap"][k]["n"] == len(seeds)
-    for arm in ablation.ARMS:
-        assert len(res["refresh"][arm]) == len(seeds)
-        assert [h["epoch"] for h in res["refresh"][arm][0]] == list(small_config().refresh_epochs)
-    assert res["memory"]["delta_1"] == simfuse.MemoryConfig().delta_1
+    for key, arm in refresh.ARMS.items():
+        assert len(res["refresh"][key]) == len(seeds)
+        hist = res["refresh"][key][0]
+        assert [h["epoch"] for h in hist] == list(refresh.refresh_epochs_of(arm, small_config()))
+        for h in hist:
+            assert h["n_ignored"] == 0 or arm.st3d
+            for k in ("precision@0.5", "recall@0.5", "recall@0.7"):
+                assert h[k] is None or 0.0 <= h[k] <= 100.0
+        assert len(res["timings_s"][key]) == len(seeds) and min(res["timings_s"][key]) > 0
+    assert res["config"]["st3d"]["pos_thresh"] == small_config().st3d.pos_thresh
+    assert set(res["gap"]) == set(ablation.AP_KEYS) | {"real_gap"}
+    assert res["ap_protocol"] is None
     md = (tmp_path / "vehicle_drone_small.md").read_text()
-    assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4
+    assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4 + 1 + 4 + 1
+    for name in ("Wall (s per seed)", "pseudo labels per refresh", "gap check", "ST3D + TS + CMLR"):
+        assert name in md
     assert (tmp_path / "ckpt" / "vehicle_drone_seed0_source_only.pt").exists()
+
+
+def test_cmlr_sweep_configs_and_cli_errors(capsys):
+    d = simfuse.CMLRConfig()
+    oat = ablation.cmlr_sweep_configs([0.5, d.gamma], [0.3], [0.0, 1.0])
+    assert oat[0] == d and len(oat) == 5 and len(set(oat)) == 5
+    assert sum(c.gamma != d.gamma for c in oat) == 1 and sum(c.beta != d.beta for c in oat) == 2
+    grid = ablation.cmlr_sweep_configs([0.5, 1.0], [0.1, 0.3], [0.5], full_grid=True)
+    assert len(grid) == 4 and {(c.gamma, c.omega_min) for c in grid} == {(0.5, 0.1), (0.5, 0.3), (1.0, 0.1), (1.0, 0.3)}
+    with pytest.raises(ValueError, match="beta"):
+        ablation.cmlr_sweep_configs([1.0], [0.1], [1.5])
+    for argv, msg in ((["--target", "quadruped", "--drone-height", "3", "5"], "--drone-height: needs"),
+                      (["--drone-height", "5", "3"], "LO <= HI")):
+        with pytest.raises(SystemExit):
+            ablation.main(argv)
+        assert msg in capsys.readouterr().err
+    if "protocol" not in inspect.signature(simfuse.metrics.average_precision).parameters:
+        with pytest.raises(SystemExit):
+            ablation.main(["--ap-protocol", "kitti"])
+        assert "no protocol= argument" in capsys.readouterr().err
+
+
+def test_gap_check():
+    def row(means, std=1.0):
+        return {"ap": {k: {"mean": m, "std": std, "n": 3} for k, m in zip(ablation.AP_KEYS, means)}}
+
+    g = report.gap_check({"source_only": row([40, 30, 80, 70]), "target_sup": row([50, 45, 81, 74])})
+    assert g["3d@0.7"]["gap"] == 15 and g["3d@0.7"]["clear"] and g["3d@0.5"]["clear"]
+    assert not g["bev@0.5"]["clear"] and g["real_gap"]
+    g = report.gap_check({"source_only": row([40, 30, 80, 70]), "target_sup": row([50, 45, 81, 74], std=6.0)})
+    assert g["3d@0.5"]["se"] == pytest.approx(np.sqrt((1 + 36) / 3)) and not g["3d@0.5"]["clear"] and not g["real_gap"]
+    with pytest.raises(ValueError, match="target_sup"):
+        report.gap_check({"source_only": row([1, 2, 3, 4])})
+
+
+def test_sweep_and_gap_modes_in_process(tmp_path):
+    """The two other modes at the smallest size: the sweep's rows are keyed by their CMLR
+    parameters, the gap mode runs only the two reference rows, a 3-5 m drone changes the scans."""
+    run = tiny_config().replace(seeds=(0,), n_source_test=0)
+    cfgs = [simfuse.CMLRConfig(), simfuse.CMLRConfig(beta=1.0)]
+    runs = [(ablation._cmlr_key("st3d_cmlr", c), refresh.ARMS["st3d_cmlr"], c) for c in cfgs]
+    res = ablation.run_ablation("vehicle", "drone", run, out_dir=tmp_path, runs=runs, log=lambda m: None)
+    assert res["rows"] == ["source_only", "st3d_cmlr[g=1,o=0.1,b=0.5]", "st3d_cmlr[g=1,o=0.1,b=1]", "target_sup"]
+    assert res["arms"]["st3d_cmlr[g=1,o=0.1,b=1]"]["cmlr"]["beta"] == 1.0
+    assert "β 1" in ablation.format_tables(res)
+    high = sensor_preset("drone", height_range=(3.0, 5.0))
+    res = ablation.run_ablation("vehicle", high, run, out_dir=tmp_path, runs=[], log=lambda m: None)
+    assert res["rows"] == ["source_only", "target_sup"] and res["refresh"] == {} and "gap" in res
+    assert res["sensors"]["target"]["height_range"] == [3.0, 5.0]
 
 
 def test_config_validation():
@@ -155,3 +272,121 @@ def test_config_validation():
         DetectorConfig(grid_range=10.0, cell=0.3)
     with pytest.raises(ValueError, match="pseudo_threshold"):
         RunConfig(pseudo_threshold=1.5)
+
+
+# --------------------------------------------------------------------------------------------- ST3D
+def _box(x, y=0.0):
+    return [x, y, 0.0, 4.0, 2.0, 1.5, 0.0]
+
+
+def _set(xs, scores, ignored=None, counter=None):
+    n = len(xs)
+    return PseudoLabelSet(np.array([_box(x) for x in xs], float).reshape(-1, 7), np.array(scores, float),
+                          np.zeros(n, bool) if ignored is None else np.array(ignored, bool),
+                          np.zeros(n, np.int64) if counter is None else np.array(counter, np.int64))
+
+
+def _ensemble_loop(old, new, cfg):
+    """Box-by-box reference of ST3D's consistency_ensemble (pairwise IoU one pair at a time)."""
+    if len(new.scores) == 0:
+        return old._replace(counter=old.counter + 1)
+    if len(old.scores) == 0:
+        return new
+    rows = []
+    for i in range(len(old.scores)):
+        ious = [float(simfuse.iou_3d(old.boxes[i:i + 1], new.boxes[j:j + 1])[0, 0]) for j in range(len(new.scores))]
+        j = int(np.argmax(ious))
+        b, s, ig, c = old.boxes[i], old.scores[i], bool(old.ignored[i]), int(old.counter[i])
+        if ious[j] >= cfg.ensemble_iou:
+            if new.scores[j] > s:
+                b, s, ig = new.boxes[j], new.scores[j], bool(new.ignored[j])
+            c = 0
+        elif cfg.voting:
+            c += 1
+        if cfg.voting and c >= cfg.ignore_after:
+            ig = True
+        if not (cfg.voting and c >= cfg.remove_after):
+            rows.append((b, s, ig, c))
+    for j in range(len(new.scores)):
+        if all(float(simfuse.iou_3d(old.boxes[i:i + 1], new.boxes[j:j + 1])[0, 0]) < cfg.ensemble_iou
+               for i in range(len(old.scores))):
+            rows.append((new.boxes[j], new.scores[j], bool(new.ignored[j]), int(new.counter[j])))
+    if not rows:
+        return PseudoLabelSet.empty()
+    return PseudoLabelSet(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                          np.array([r[2] for r in rows]), np.array([r[3] for r in rows], np.int64))
+
+
+def test_band_split_and_schedule():
+    cfg = ST3DConfig()
+    boxes = np.array([_box(x) for x in range(0, 50, 10)], float)
+    sc = np.array([0.1, 0.25, 0.59, 0.6, 0.99])
+    keep = boxes.copy()
+    s = band_split(boxes, sc, cfg)
+    np.testing.assert_array_equal(boxes, keep)
+    assert s.scores.tolist() == [0.25, 0.59, 0.6, 0.99] and s.ignored.tolist() == [True, True, False, False]
+    assert s.positive.tolist() == [False, False, True, True] and (s.counter == 0).all()
+    with pytest.raises(ValueError, match="scores"):
+        band_split(boxes, sc[:2], cfg)
+    assert refresh_schedule(ST3DConfig(), 6) == (0, 2, 4)
+    assert refresh_schedule(ST3DConfig(interval=4), 30) == (0, 4, 8, 12, 16, 20, 24, 28)
+    assert refresh_schedule(ST3DConfig(interval=1), 2) == (0, 1)
+    for bad, msg in ((dict(neg_thresh=0.7), "neg_thresh"), (dict(interval=0), "interval"),
+                     (dict(pos_thresh=1.5), "pos_thresh"), (dict(first_epochs=(1,)), "first_epochs")):
+        with pytest.raises(ValueError, match=msg):
+            ST3DConfig(**bad)
+    with pytest.raises(TypeError, match="st3d"):
+        RunConfig(st3d={"pos_thresh": 0.6})
+
+
+def test_consistency_ensemble_hand_made():
+    cfg = ST3DConfig()
+    old = _set([0, 10, 20, 30], [0.7, 0.9, 0.8, 0.65], ignored=[False, False, False, False], counter=[0, 0, 1, 0])
+    new = _set([0.2, 10.3, 50], [0.95, 0.5, 0.61], ignored=[False, True, False])
+    before = [a.copy() for a in old]
+    out = consistency_ensemble(old, new, cfg)
+    for a, b in zip(old, before):
+        np.testing.assert_array_equal(a, b)  # inputs untouched
+    # box 0: replaced by the higher-scored new box; box 1: kept (new score lower), counter reset;
+    # box 2: unmatched twice in a row -> ignored; box 3: unmatched once; new box at x=50 appended
+    np.testing.assert_allclose(out.boxes[:, 0], [0.2, 10, 20, 30, 50])
+    assert out.scores.tolist() == [0.95, 0.9, 0.8, 0.65, 0.61]
+    assert out.ignored.tolist() == [False, False, True, False, False]
+    assert out.counter.tolist() == [0, 0, 2, 1, 0]
+    # the voting-ignored flag sticks after a match with a lower score (ST3D never clears it)
+    out2 = consistency_ensemble(out, _set([10.0, 20.1, 30.1], [0.3, 0.3, 0.3], ignored=[True] * 3), cfg)
+    np.testing.assert_allclose(out2.boxes[:, 0], [0.2, 10, 20, 30, 50])
+    assert out2.counter.tolist() == [1, 0, 0, 0, 1] and out2.ignored.tolist() == [False, False, True, False, False]
+    # a third miss in a row removes the row; a second one ignores it
+    out3 = consistency_ensemble(out, _set([50.2], [0.9]), cfg)
+    np.testing.assert_allclose(out3.boxes[:, 0], [0.2, 10, 30, 50.2])
+    assert out3.counter.tolist() == [1, 1, 2, 0] and out3.ignored.tolist() == [False, False, True, False]
+    assert out3.scores.tolist() == [0.95, 0.9, 0.65, 0.9]
+    # empty refresh: counters + 1, no voting applied (as ST3D); empty memory: the new labels
+    e = consistency_ensemble(out, PseudoLabelSet.empty(), cfg)
+    assert e.counter.tolist() == [1, 1, 3, 2, 1] and e.ignored.tolist() == out.ignored.tolist()
+    assert consistency_ensemble(PseudoLabelSet.empty(), new, cfg) is new
+    # ensemble off / first refresh: the new labels replace the memory
+    assert ensemble_or_replace(None, new, cfg) is new and ensemble_or_replace(old, new, cfg.replace(ensemble=False)) is new
+    # voting off: unmatched boxes stay positive forever
+    nv = consistency_ensemble(old, new, cfg.replace(voting=False))
+    assert nv.counter.tolist() == [0, 0, 1, 0, 0] and not nv.ignored.any()
+
+
+def test_consistency_ensemble_matches_loop_reference():
+    rng = np.random.default_rng(7)
+    for case in range(60):
+        cfg = ST3DConfig(voting=bool(case % 3), ensemble_iou=float(rng.choice([0.1, 0.3, 0.5])))
+
+        def rand_set(n):
+            xs = rng.uniform(-15, 15, n)
+            s = PseudoLabelSet(np.c_[xs, rng.uniform(-3, 3, n), rng.normal(0, 0.2, n), rng.uniform(3.5, 4.5, n),
+                                     rng.uniform(1.6, 2.0, n), rng.uniform(1.4, 1.6, n), rng.uniform(-0.5, 0.5, n)],
+                               rng.uniform(0.25, 1.0, n), rng.random(n) < 0.3, rng.integers(0, 3, n))
+            return s
+
+        old, new = rand_set(int(rng.integers(0, 8))), rand_set(int(rng.integers(0, 8)))
+        new = new._replace(counter=np.zeros_like(new.counter))
+        got, ref = consistency_ensemble(old, new, cfg), _ensemble_loop(old, new, cfg)
+        for a, b in zip(got, ref):
+            np.testing.assert_allclose(np.asarray(a, float).reshape(-1), np.asarray(b, float).reshape(-1))

@@ -3,7 +3,8 @@
 Two frozen, validated dataclasses:
 
 - :class:`DetectorConfig` — the BEV grid, the network widths and the second stage.
-- :class:`RunConfig` — scene counts, epochs, the ST3D-style refresh schedule, seeds, evaluation.
+- :class:`RunConfig` — scene counts, epochs, the plain loop's refresh schedule, the ST3D arms'
+  settings (:class:`~benchmarks.selftrain.st3d.ST3DConfig`), seeds, evaluation.
 
 Three sizes: :func:`default_config` (the measured run, sized to fit ~30 min per transfer on two
 cores), :func:`small_config` (``--small``, < 3 min) and :func:`tiny_config` (the test, < 60 s).
@@ -16,6 +17,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Tuple
+
+from .st3d import ST3DConfig
 
 __all__ = ["DetectorConfig", "RunConfig", "default_config", "small_config", "tiny_config", "SIZES"]
 
@@ -131,8 +134,12 @@ class RunConfig:
     """Epochs (0-based) at whose start the pseudo labels are refreshed by the current model —
     two refreshes, as the paper's Vehicle->Drone run (method.md §5)."""
     pseudo_threshold: float = 0.5
-    """Teacher predictions with score >= this become pseudo labels (ST3D's ``SCORE_THRESH`` is
-    0.6 for its IoU-scored PV-RCNN; ours is a heat-map x quality score, see model.py)."""
+    """The ``plain`` arm (issue 7's loop): teacher predictions with score >= this become pseudo
+    labels, everything else is background (ST3D's ``SCORE_THRESH`` is 0.6 for its IoU-scored
+    PV-RCNN; ours is a heat-map x quality score, see model.py)."""
+    st3d: ST3DConfig = field(default_factory=ST3DConfig)
+    """The ST3D arms' ignore band, memory ensemble and refresh schedule (benchmarks/selftrain/st3d.py;
+    defaults from ST3D's Waymo -> KITTI configs)."""
     batch_size: int = 4
     lr: float = 2e-3
     """AdamW learning rate of source training (cosine decay to 10 % per run). Ours."""
@@ -155,6 +162,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.detector, DetectorConfig):
             raise TypeError(f"detector: expected a DetectorConfig, got {type(self.detector).__name__}")
+        if not isinstance(self.st3d, ST3DConfig):
+            raise TypeError(f"st3d: expected an ST3DConfig, got {type(self.st3d).__name__}")
         for n in ("n_source_train", "n_target_train", "n_target_test", "source_epochs", "st_epochs", "batch_size"):
             v = getattr(self, n)
             if not isinstance(v, int) or v < 1:
@@ -190,13 +199,13 @@ def default_config() -> RunConfig:
 def small_config() -> RunConfig:
     """``--small``: the whole loop in < 3 minutes on two cores; numbers are not meaningful."""
     return RunConfig(n_source_train=24, n_source_test=6, n_target_train=16, n_target_test=12, source_epochs=4,
-                     st_epochs=2, refresh_epochs=(0, 1), seeds=(0, 1, 2))
+                     st_epochs=2, refresh_epochs=(0, 1), seeds=(0, 1, 2), st3d=ST3DConfig(interval=1))
 
 
 def tiny_config() -> RunConfig:
     """The test's size (< 60 s): one seed, the smallest loop that still exercises every step."""
     return RunConfig(n_source_train=6, n_source_test=1, n_target_train=4, n_target_test=3, source_epochs=1,
-                     st_epochs=2, refresh_epochs=(0, 1), seeds=(0, 1), batch_size=2)
+                     st_epochs=2, refresh_epochs=(0, 1), seeds=(0, 1), batch_size=2, st3d=ST3DConfig(interval=1))
 
 
 SIZES = {"default": default_config, "small": small_config, "tiny": tiny_config}

@@ -40,6 +40,9 @@ class Sample(NamedTuple):
     weights: (M,) float64 — per-object localisation weights (1 = plain; CMLR weights otherwise)
     edit: optional ScanEdit replayed on ``points`` at load time (Target Simulation)
     frame_id: the scene's id
+    ignored: optional (M,) bool — ST3D ignore boxes (score inside the ignore band): the dense head
+        learns them neither as objects nor as background; the second stage uses them like the
+        others (benchmarks/selftrain/st3d.py). None = no box ignored.
     """
 
     points: np.ndarray
@@ -47,6 +50,7 @@ class Sample(NamedTuple):
     weights: np.ndarray
     edit: Optional[simfuse.ScanEdit]
     frame_id: str
+    ignored: Optional[np.ndarray] = None
 
 
 def load_points(sample: Sample) -> np.ndarray:
@@ -166,13 +170,15 @@ class Targets(NamedTuple):
     heat: (H, W) float32 — Gaussian heat map (1 at each object's centre cell)
     index: (M,) int64 — flat heat-map index of each object's centre cell
     reg: (M, 8) float32 — regression code (``REG_DIM``)
-    valid: (M,) bool — centre inside the grid
+    valid: (M,) bool — centre inside the grid and not an ignored box (regressed by the dense head)
+    care: (H, W) float32 — 1 where the heat-map loss counts, 0 inside ignored boxes' windows
     """
 
     heat: np.ndarray
     index: np.ndarray
     reg: np.ndarray
     valid: np.ndarray
+    care: np.ndarray
 
 
 def _gaussian_radius(h: float, w: float, min_overlap: float = 0.1) -> float:
@@ -200,20 +206,34 @@ def encode_slots(boxes: np.ndarray, cfg: DetectorConfig) -> Tuple[np.ndarray, np
     return ix, iy, reg.reshape(-1, REG_DIM), valid
 
 
-def heatmap_targets(boxes: np.ndarray, cfg: DetectorConfig) -> Targets:
+def heatmap_targets(boxes: np.ndarray, cfg: DetectorConfig, ignored: Optional[np.ndarray] = None) -> Targets:
     """CenterPoint targets: a Gaussian per box (radius from its BEV size in heat-map cells,
-    ``sigma = (2r + 1) / 6``), peak 1 at the centre cell; regression code at that cell."""
+    ``sigma = (2r + 1) / 6``), peak 1 at the centre cell; regression code at that cell.
+
+    ignored: optional (M,) bool — ignore boxes (ST3D's ignore band): no Gaussian and no regression
+    slot; the ``(2r + 1)^2`` window a Gaussian would have covered gets ``care = 0`` (no heat-map
+    loss, as ST3D's anchor assigner gives an ignore box's anchors label -1), except the centre
+    cells of real objects, which stay positives."""
     s = cfg.head_size
     heat = np.zeros((s, s), np.float32)
+    care = np.ones((s, s), np.float32)
     ix, iy, reg, valid = encode_slots(boxes, cfg)
+    ign = np.zeros(boxes.shape[0], bool) if ignored is None else np.asarray(ignored, bool).reshape(-1)
+    if ign.shape[0] != boxes.shape[0]:
+        raise ValueError(f"ignored: expected ({boxes.shape[0]},) bool, got {ign.shape}")
     for j in np.nonzero(valid)[0]:
         r = max(cfg.min_radius, int(_gaussian_radius(boxes[j, 3] / cfg.head_cell, boxes[j, 4] / cfg.head_cell)))
-        sigma = (2 * r + 1) / 6.0
         x0, y0 = int(ix[j]), int(iy[j])
         xs = np.arange(max(0, x0 - r), min(s, x0 + r + 1))
         ys = np.arange(max(0, y0 - r), min(s, y0 + r + 1))
+        if ign[j]:
+            care[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1] = 0.0
+            continue
+        sigma = (2 * r + 1) / 6.0
         g = np.exp(-((xs[None, :] - x0) ** 2 + (ys[:, None] - y0) ** 2) / (2 * sigma ** 2)).astype(np.float32)
         sub = heat[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1]
         np.maximum(sub, g, out=sub)
+    care[heat == 1.0] = 1.0
+    valid = valid & ~ign
     index = np.where(valid, iy * s + ix, 0).astype(np.int64)
-    return Targets(heat, index, reg, valid)
+    return Targets(heat, index, reg, valid, care)

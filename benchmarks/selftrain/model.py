@@ -110,11 +110,16 @@ class BEVDetector(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), normalised by the number of peaks."""
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, care: torch.Tensor = None) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), normalised by the number of peaks.
+
+    care: optional tensor of ``target``'s shape, 1 where the loss counts and 0 in ignored regions
+    (ST3D's ignore band, data.heatmap_targets)."""
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).float()
     neg = 1.0 - pos
+    if care is not None:
+        pos, neg = pos * care, neg * care
     pos_loss = torch.log(p) * (1 - p) ** 2 * pos
     neg_loss = torch.log(1 - p) * p ** 2 * (1 - target) ** 4 * neg
     n = pos.sum()

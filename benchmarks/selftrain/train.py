@@ -12,6 +12,10 @@ Losses (per batch):
 
 With every object weight 1 (plain self-training, source training) both weighted losses are the
 usual means over positives (method.md §4), so the arms differ only in the weights they pass.
+
+Ignored pseudo boxes (ST3D's ignore band, ``Sample.ignored``) carve their window out of
+``L_heat`` and get no ``L_rpn`` slot; ``L_rcnn`` and ``L_quality`` treat them like the other
+pseudo boxes, as ST3D's second stage does (benchmarks/selftrain/st3d.py).
 """
 
 from __future__ import annotations
@@ -97,14 +101,16 @@ def _roi_targets(rois: np.ndarray, gt: np.ndarray, cfg: DetectorConfig):
 def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rotation: float) -> Dict[str, torch.Tensor]:
     cfg = model.cfg
     pts_l, box_l, w_l, grids = [], [], [], []
+    ign_l = []
     for s in batch:
         p, b = _to_ground(load_points(s), s.boxes, cfg)
         p, b = augment(p, b, rng, rotation)
         pts_l.append(p)
         box_l.append(b)
         w_l.append(np.asarray(s.weights, np.float64))
+        ign_l.append(None if s.ignored is None else np.asarray(s.ignored, bool))
         grids.append(_grid(p, cfg))
-    tg = [heatmap_targets(b, cfg) for b in box_l]
+    tg = [heatmap_targets(b, cfg, ig) for b, ig in zip(box_l, ign_l)]
     bsz = len(batch)
     g_max = max(1, max(b.shape[0] for b in box_l))
     index = np.zeros((bsz, g_max), np.int64)
@@ -115,7 +121,8 @@ def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rot
         m = t.index.shape[0]
         index[i, :m], reg[i, :m], valid[i, :m], obj_w[i, :m] = t.index, t.reg, t.valid, w_l[i]
     heat_l, code, feat = model(torch.stack(grids))
-    l_heat = focal_loss(heat_l.squeeze(1), torch.from_numpy(np.stack([t.heat for t in tg])))
+    l_heat = focal_loss(heat_l.squeeze(1), torch.from_numpy(np.stack([t.heat for t in tg])),
+                        torch.from_numpy(np.stack([t.care for t in tg])))
     flat = code.view(bsz, REG_DIM, -1)
     pred = torch.gather(flat, 2, torch.from_numpy(index)[:, None, :].expand(bsz, REG_DIM, g_max)).permute(0, 2, 1)
     l1 = (pred - torch.from_numpy(reg)).abs()
@@ -204,16 +211,20 @@ def predict(model: BEVDetector, point_sets: Sequence[np.ndarray], *, score_thres
     return out
 
 
-def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float) -> Dict:
-    """AP_BEV / AP_3D at 0.7 and 0.5 (R40, percent) and recall by GT point support (3D IoU 0.5 and
-    0.7) of detections against the scenes' ground truth."""
+def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float,
+             ap_options: Optional[Dict] = None) -> Dict:
+    """AP_BEV / AP_3D at 0.7 and 0.5 (percent, ``simfuse.metrics.average_precision`` with its
+    default protocol or ``ap_options`` passed through, e.g. ``{"protocol": ...}`` once issue 13
+    lands) and recall by GT point support (3D IoU 0.5 and 0.7) of detections against the scenes'
+    ground truth. The scenes themselves are passed as ground truth, so any attribute a protocol
+    reads from a Scene reaches it."""
     preds = [(d.boxes, d.scores, d.labels) for d in dets]
-    gts = [(s.boxes, s.labels) for s in scenes]
-    ap = average_precision(preds, gts, iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1])
+    ap = average_precision(preds, list(scenes), iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1],
+                           **(ap_options or {}))
     out: Dict = {"ap": {f"{k}@{t:g}": ap.get(1, k, t) for k in ("bev", "3d") for t in (0.7, 0.5)},
                  "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1])}
     for t in (0.5, 0.7):
-        r = recall_by_support(preds, gts, [s.num_points for s in scenes], iou_threshold=t, kind="3d",
+        r = recall_by_support(preds, [(s.boxes, s.labels) for s in scenes], [s.num_points for s in scenes], iou_threshold=t, kind="3d",
                               score_threshold=recall_score_threshold)
         out[f"recall@{t:g}"] = r.as_dict()
     return out

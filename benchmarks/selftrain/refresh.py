@@ -1,0 +1,179 @@
+"""The arms of the self-training benchmark and their pseudo-label refresh (issues 7 and 14).
+
+- :class:`Arm` — what one self-training arm does at a refresh: today's plain loop (one score
+  threshold, no memory) or ST3D's (ignore band, consistency memory ensemble, ST3D's schedule,
+  :mod:`benchmarks.selftrain.st3d`), with or without Target Simulation (``simfuse.repair_scan``)
+  and CMLR (``simfuse.cmlr_weights``).
+- :data:`ARMS` — the arms of the ablation, by key.
+- :class:`Refresher` — one arm's refresh: teacher = the current model; keeps the per-frame
+  memory between refreshes and records pseudo-label precision / recall per refresh.
+
+With TS, the memory holds the teacher's (ensembled) boxes and the repair runs on its positive
+boxes at every refresh, on the raw scan; ignored boxes are never repaired (docs/decisions.md
+D-14.2). With CMLR every pseudo box, positive or ignored, is weighted by its score; simulated
+replacements get weight 1 (method.md §4).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+import simfuse
+from simfuse.metrics import match_to_gt, reliability_table
+
+from .config import RunConfig
+from .data import Sample
+from .model import BEVDetector
+from .st3d import PseudoLabelSet, band_split, ensemble_or_replace, refresh_schedule
+from .train import predict
+
+__all__ = ["Arm", "ARMS", "Refresher", "refresh_epochs_of"]
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One self-training arm (ablation row)."""
+
+    key: str
+    label: str
+    st3d: bool
+    """ST3D's ignore band, memory ensemble and refresh schedule (else: today's loop — score >=
+    ``RunConfig.pseudo_threshold`` are labels, everything else background, refresh at
+    ``RunConfig.refresh_epochs``, no memory)."""
+    ts: bool = False
+    cmlr: bool = False
+
+
+ARMS: Dict[str, Arm] = {a.key: a for a in (
+    Arm("plain", "ST (plain, issue-7 loop)", st3d=False),
+    Arm("st3d", "ST3D", st3d=True),
+    Arm("st3d_ts", "ST3D + TS", st3d=True, ts=True),
+    Arm("st3d_cmlr", "ST3D + CMLR", st3d=True, cmlr=True),
+    Arm("st3d_ts_cmlr", "ST3D + TS + CMLR", st3d=True, ts=True, cmlr=True),
+)}
+"""The self-training arms, in table order."""
+
+
+def refresh_epochs_of(arm: Arm, run: RunConfig) -> Tuple[int, ...]:
+    """The epochs at whose start ``arm`` refreshes its pseudo labels."""
+    return refresh_schedule(run.st3d, run.st_epochs) if arm.st3d else run.refresh_epochs
+
+
+def _recall(gt: np.ndarray, boxes: np.ndarray, t: float) -> np.ndarray:
+    """(G,) bool — GT boxes with a box of ``boxes`` at 3D IoU >= t."""
+    if gt.shape[0] == 0 or boxes.shape[0] == 0:
+        return np.zeros(gt.shape[0], bool)
+    return simfuse.iou_3d(gt, boxes).max(axis=1) >= t
+
+
+def _frac(x: List[np.ndarray]) -> Optional[float]:
+    a = np.concatenate(x) if x else np.zeros(0)
+    return float(a.mean()) if a.size else None
+
+
+class Refresher:
+    """The pseudo-label refresh of one arm; ``refresher(model, epoch) -> list[Sample]``.
+
+    scenes: the target-train scenes (their GT is read only for the statistics)
+    memory: the Object Memory (TS arms); repair_cfg: its RepairConfig
+    cmlr: the CMLR parameters (CMLR arms)
+    """
+
+    def __init__(self, arm: Arm, scenes, memory, run: RunConfig, repair_cfg: simfuse.RepairConfig,
+                 cmlr: simfuse.CMLRConfig = simfuse.CMLRConfig(), log: Callable[[str], None] = print) -> None:
+        if not isinstance(arm, Arm):
+            raise TypeError(f"arm: expected an Arm, got {type(arm).__name__}")
+        self.arm, self.scenes, self.memory, self.run, self.repair_cfg, self.cmlr, self.log = (
+            arm, scenes, memory, run, repair_cfg, cmlr, log)
+        self.epochs = refresh_epochs_of(arm, run)
+        self.history: List[Dict[str, Any]] = []
+        self.reliability: Dict[str, Any] = {}
+        self.sets: List[Optional[PseudoLabelSet]] = [None] * len(scenes)
+
+    def _labels(self, i: int, boxes: np.ndarray, scores: np.ndarray) -> PseudoLabelSet:
+        if not self.arm.st3d:
+            return PseudoLabelSet(boxes, scores, np.zeros(boxes.shape[0], bool), np.zeros(boxes.shape[0], np.int64))
+        cfg = self.run.st3d
+        self.sets[i] = ensemble_or_replace(self.sets[i], band_split(boxes, scores, cfg), cfg)
+        return self.sets[i]
+
+    def __call__(self, model: BEVDetector, epoch: int) -> List[Sample]:
+        t0 = time.perf_counter()
+        thr = self.run.st3d.neg_thresh if self.arm.st3d else self.run.pseudo_threshold
+        dets = predict(model, [s.points for s in self.scenes], score_threshold=thr)
+        t_pred = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        samples: List[Sample] = []
+        acc: Dict[str, List[np.ndarray]] = {k: [] for k in (
+            "iou_before", "iou_after", "iou_sim_before", "iou_sim_after", "scores", "npts", "ign_true",
+            "rec5", "rec7", "rec5_any")}
+        n_pos = n_ign = n_sim = 0
+        for i, (s, d) in enumerate(zip(self.scenes, dets)):
+            ps = self._labels(i, d.boxes, d.scores)
+            pos = ps.positive
+            boxes, scores = ps.boxes[pos], ps.scores[pos]
+            ign_boxes, ign_scores = ps.boxes[~pos], ps.scores[~pos]
+            edit, simulated = None, np.zeros(boxes.shape[0], bool)
+            before = match_to_gt(boxes, s.boxes).iou
+            acc["iou_before"].append(before)
+            acc["scores"].append(scores)
+            acc["npts"].append(simfuse.points_in_boxes_mask(s.points, boxes).sum(1) if boxes.shape[0]
+                               else np.zeros(0, int))
+            if self.arm.ts and boxes.shape[0]:
+                rep = simfuse.repair_scan(s.points, boxes, np.ones(boxes.shape[0], np.int64), scores, self.memory,
+                                          origin=s.origin, config=self.repair_cfg)
+                boxes, scores, edit, simulated = rep.boxes, rep.scores, rep.edit, rep.simulated
+                acc["iou_sim_before"].append(before[simulated])
+            after = match_to_gt(boxes, s.boxes).iou if boxes.shape[0] else np.zeros(0)
+            acc["iou_after"].append(after)
+            if self.arm.ts:
+                acc["iou_sim_after"].append(after[simulated])
+            if ign_boxes.shape[0]:
+                acc["ign_true"].append(match_to_gt(ign_boxes, s.boxes).iou >= 0.5)
+            acc["rec5"].append(_recall(s.boxes, boxes, 0.5))
+            acc["rec7"].append(_recall(s.boxes, boxes, 0.7))
+            acc["rec5_any"].append(_recall(s.boxes, np.concatenate([boxes, ign_boxes]), 0.5))
+            if self.arm.cmlr:
+                w = self.cmlr.weights(scores, simulated=simulated)
+                w_ign = self.cmlr.weights(ign_scores)
+            else:
+                w, w_ign = np.ones(boxes.shape[0]), np.ones(ign_boxes.shape[0])
+            all_boxes = np.concatenate([boxes, ign_boxes]).reshape(-1, 7)
+            ignored = np.r_[np.zeros(boxes.shape[0], bool), np.ones(ign_boxes.shape[0], bool)]
+            samples.append(Sample(s.points, all_boxes, np.r_[w, w_ign], edit, s.frame_id,
+                                  ignored if ignored.any() else None))
+            n_pos += boxes.shape[0]
+            n_ign += ign_boxes.shape[0]
+            n_sim += int(simulated.sum())
+        t_rep = time.perf_counter() - t1
+        ib, ia = np.concatenate(acc["iou_before"]), np.concatenate(acc["iou_after"])
+        pct = lambda x: None if x is None else 100.0 * x  # noqa: E731
+        rec = {"epoch": epoch, "n_pseudo": n_pos, "n_ignored": n_ign, "n_gt": int(sum(s.boxes.shape[0] for s in self.scenes)),
+               "precision@0.5": pct(_frac([ib >= 0.5])), "precision@0.7": pct(_frac([ib >= 0.7])),
+               "precision_after@0.5": pct(_frac([ia >= 0.5])), "precision_after@0.7": pct(_frac([ia >= 0.7])),
+               "recall@0.5": pct(_frac(acc["rec5"])), "recall@0.7": pct(_frac(acc["rec7"])),
+               "recall_with_ignored@0.5": pct(_frac(acc["rec5_any"])),
+               "ignored_true@0.5": pct(_frac(acc["ign_true"])),
+               "mean_iou_before": float(ib.mean()) if ib.size else None,
+               "mean_iou_after": float(ia.mean()) if ia.size else None,
+               "n_simulated": n_sim, "match_rate": (n_sim / n_pos) if (self.arm.ts and n_pos) else None,
+               "seconds_predict": t_pred, "seconds_repair": t_rep}
+        if self.arm.ts and n_sim:
+            rec.update(sim_iou_before=float(np.concatenate(acc["iou_sim_before"]).mean()),
+                       sim_iou_after=float(np.concatenate(acc["iou_sim_after"]).mean()))
+        self.history.append(rec)
+        if ib.size:
+            t = reliability_table(np.clip(ib, 0, 1), np.clip(np.concatenate(acc["scores"]), 0, 1),
+                                  np.concatenate(acc["npts"]).astype(np.int64))
+            self.reliability = t.as_dict()
+        f = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
+        self.log(f"    refresh@{epoch} [{self.arm.key}]: {n_pos} pseudo + {n_ign} ignored ({rec['n_gt']} GT), "
+                 f"P@0.5 {f(rec['precision@0.5'])} R@0.5 {f(rec['recall@0.5'])} %, "
+                 f"mean IoU {rec['mean_iou_before'] or 0:.3f} -> {rec['mean_iou_after'] or 0:.3f}"
+                 + (f", matched {n_sim} ({100 * rec['match_rate']:.1f} %)" if rec["match_rate"] is not None else "")
+                 + f" [{t_pred:.1f}s + {t_rep:.1f}s]")
+        return samples
