@@ -178,10 +178,12 @@ def test_heatmap_ignore_band_and_focal_care():
 
 @pytest.mark.slow
 def test_small_ablation_end_to_end(tmp_path):
-    """The whole command at the ``--small`` setting (issue 7: < 3 min; ~25 s on two free cores)."""
+    """The whole command at the ``--small`` setting (issue 7: < 3 min; ~25 s on two free cores before
+    issue 14, which added one row and costs ~10 % more CPU time: 56 vs 51 s, measured side by side)."""
     cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
            "--out", str(tmp_path)]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    # the timeout only guards against a hang: on the shared two cores (load ~15) the run took 400 s
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads((tmp_path / "vehicle_drone_small.json").read_text())
     seeds = small_config().seeds
@@ -209,6 +211,7 @@ def test_small_ablation_end_to_end(tmp_path):
     assert res["config"]["st3d"]["pos_thresh"] == small_config().st3d.pos_thresh
     assert set(res["gap"]) == set(ablation.AP_KEYS) | {"real_gap"}
     assert res["ap_protocol"] is None
+    assert len(res["source_score_calibration"]) == len(seeds)
     md = (tmp_path / "vehicle_drone_small.md").read_text()
     assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4 + 1 + 4 + 1
     for name in ("Wall (s per seed)", "pseudo labels per refresh", "gap check", "ST3D + TS + CMLR"):
@@ -226,7 +229,8 @@ def test_cmlr_sweep_configs_and_cli_errors(capsys):
     with pytest.raises(ValueError, match="beta"):
         ablation.cmlr_sweep_configs([1.0], [0.1], [1.5])
     for argv, msg in ((["--target", "quadruped", "--drone-height", "3", "5"], "--drone-height: needs"),
-                      (["--drone-height", "5", "3"], "LO <= HI")):
+                      (["--drone-height", "5", "3"], "LO <= HI"), (["--st3d-band", "0.7", "0.6"], "neg_thresh"),
+                      (["--st3d-interval", "0"], "interval")):
         with pytest.raises(SystemExit):
             ablation.main(argv)
         assert msg in capsys.readouterr().err
@@ -234,6 +238,20 @@ def test_cmlr_sweep_configs_and_cli_errors(capsys):
         with pytest.raises(SystemExit):
             ablation.main(["--ap-protocol", "kitti"])
         assert "no protocol= argument" in capsys.readouterr().err
+
+
+def test_score_calibration(scenes):
+    """Detections = GT (IoU 1) at score 0.9 and GT moved 200 m away (IoU 0) at 0.3."""
+    s = scenes[0]
+    far = s.boxes.copy()
+    far[:, 0] += 200.0
+    dets = [Detections(np.concatenate([s.boxes, far]), np.r_[np.full(len(s.boxes), 0.9), np.full(len(far), 0.3)],
+                       np.ones(2 * len(s.boxes), np.int64))]
+    cal = ablation.score_calibration(dets, [s])["bins"]
+    by_lo = {b["lo"]: b for b in cal}
+    assert by_lo[0.9]["n"] == len(s.boxes) and by_lo[0.9]["mean_iou"] == pytest.approx(1.0)
+    assert by_lo[0.3]["n"] == len(s.boxes) and by_lo[0.3]["mean_iou"] == 0.0
+    assert sum(b["n"] for b in cal) == 2 * len(s.boxes) and by_lo[0.5]["mean_iou"] is None
 
 
 def test_gap_check():
@@ -252,11 +270,13 @@ def test_gap_check():
 def test_sweep_and_gap_modes_in_process(tmp_path):
     """The two other modes at the smallest size: the sweep's rows are keyed by their CMLR
     parameters, the gap mode runs only the two reference rows, a 3-5 m drone changes the scans."""
-    run = tiny_config().replace(seeds=(0,), n_source_test=0)
+    run = tiny_config().replace(seeds=(0,), n_source_train=2, n_source_test=0, n_target_train=2, n_target_test=2,
+                                st_epochs=1, refresh_epochs=(0,))
     cfgs = [simfuse.CMLRConfig(), simfuse.CMLRConfig(beta=1.0)]
     runs = [(ablation._cmlr_key("st3d_cmlr", c), refresh.ARMS["st3d_cmlr"], c) for c in cfgs]
     res = ablation.run_ablation("vehicle", "drone", run, out_dir=tmp_path, runs=runs, log=lambda m: None)
     assert res["rows"] == ["source_only", "st3d_cmlr[g=1,o=0.1,b=0.5]", "st3d_cmlr[g=1,o=0.1,b=1]", "target_sup"]
+    assert res["source_score_calibration"] == []  # no source test scans here
     assert res["arms"]["st3d_cmlr[g=1,o=0.1,b=1]"]["cmlr"]["beta"] == 1.0
     assert "β 1" in ablation.format_tables(res)
     high = sensor_preset("drone", height_range=(3.0, 5.0))

@@ -60,7 +60,7 @@ from .refresh import ARMS, Arm, Refresher
 from .report import AP_KEYS, format_tables, gap_check, summarize
 from .train import evaluate, predict, train_epochs
 
-__all__ = ["ARMS", "ROWS", "MODES", "run_ablation", "cmlr_sweep_configs", "format_tables", "main"]
+__all__ = ["ARMS", "ROWS", "MODES", "run_ablation", "cmlr_sweep_configs", "score_calibration", "format_tables", "main"]
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
 ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised"}
@@ -144,6 +144,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     reliability: Dict[str, Any] = {}
     timings: Dict[str, List[float]] = {r: [] for r in rows}
     source_on_source: List[Dict[str, float]] = []
+    calibration: List[Dict[str, Any]] = []
     ckpt_dir = out_dir / "ckpt"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
 
@@ -167,7 +168,10 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         r = ev(model, tgt_test_pts, tgt_test)
         per_seed["source_only"].append(r)
         if src_test:
-            source_on_source.append(ev(model, [s.points for s in src_test], src_test)["ap"])
+            src_dets = predict(model, [s.points for s in src_test], score_threshold=run.eval_score_threshold)
+            source_on_source.append(evaluate(src_dets, src_test, recall_score_threshold=run.recall_score_threshold,
+                                             ap_options=ap_options)["ap"])
+            calibration.append(score_calibration(src_dets, src_test))
             log(f"  source-only on source test: {_fmt_ap(source_on_source[-1])}")
         log(f"  source-only on target test: {_fmt_ap(r['ap'])}")
         todo: List[Tuple[str, Optional[Arm], Optional[simfuse.CMLRConfig]]] = list(runs)
@@ -215,11 +219,31 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         "simulation": dict(repair_cfg.simulation.__dict__),
         "per_seed": per_seed, "summary": summary, "refresh": refresh_log,
         "reliability_last_refresh": reliability, "source_only_on_source": source_on_source,
+        "source_score_calibration": calibration,
         "timings_s": {"scenes": t_scenes, "memory": t_memory, **timings, "total": time.perf_counter() - t_start},
     }
     if "target_sup" in summary:
         result["gap"] = gap_check(summary)
     return result
+
+
+def score_calibration(dets, scenes, edges: Sequence[float] = tuple(np.round(np.arange(0.05, 1.0001, 0.05), 2))
+                      ) -> Dict[str, Any]:
+    """Mean 3D IoU to the best GT box of detections per score bin, on *labelled source* scans:
+    what a score means in IoU, the input for choosing ST3D-equivalent thresholds (ST3D's 0.6 /
+    0.25 are IoU-predicted scores) without touching target labels (docs/decisions.md D-14.1)."""
+    from simfuse.metrics import match_to_gt
+
+    sc = np.concatenate([d.scores for d in dets]) if dets else np.zeros(0)
+    iou = np.concatenate([match_to_gt(d.boxes, s.boxes).iou if d.boxes.shape[0] else np.zeros(0)
+                          for d, s in zip(dets, scenes)]) if dets else np.zeros(0)
+    e = np.asarray(edges, float)
+    rows = []
+    for lo, hi in zip(e[:-1], e[1:]):
+        m = (sc >= lo) & ((sc < hi) if hi < e[-1] else (sc <= hi))
+        rows.append({"lo": float(lo), "hi": float(hi), "n": int(m.sum()),
+                     "mean_iou": float(iou[m].mean()) if m.any() else None})
+    return {"bins": rows}
 
 
 def _sensor_dict(s: Any) -> Dict[str, Any]:
@@ -267,6 +291,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--drone-height", type=float, nargs=2, metavar=("LO", "HI"),
                    help="override the drone preset's height_range (m), e.g. 3 5 (issue 14 item 3)")
     p.add_argument("--ap-protocol", help="passed as average_precision(protocol=...) (needs issue 13's metrics)")
+    p.add_argument("--st3d-band", type=float, nargs=2, metavar=("NEG", "POS"),
+                   help="override ST3D's NEG_THRESH / SCORE_THRESH (default 0.25 0.6), e.g. measured equivalents")
+    p.add_argument("--st3d-interval", type=int, help="override ST3D's refresh interval (default: the size's)")
     p.add_argument("--seeds", type=int, nargs="+", help="override the training seeds")
     p.add_argument("--out", default="out/selftrain")
     p.add_argument("--threads", type=int, default=2)
@@ -293,6 +320,13 @@ def main(argv: Sequence[str] = None) -> int:
     run = SIZES[size_name]()
     if a.seeds:
         run = run.replace(seeds=tuple(a.seeds))
+    try:
+        if a.st3d_band:
+            run = run.replace(st3d=run.st3d.replace(neg_thresh=a.st3d_band[0], pos_thresh=a.st3d_band[1]))
+        if a.st3d_interval is not None:
+            run = run.replace(st3d=run.st3d.replace(interval=a.st3d_interval))
+    except ValueError as e:
+        p.error(f"--st3d-band / --st3d-interval: {e}")
     out = Path(a.out)
     if a.mode == "gap":
         runs: List[Tuple[str, Arm, simfuse.CMLRConfig]] = []
