@@ -169,7 +169,7 @@ def test_heatmap_ignore_band_and_focal_care():
     logits = torch.zeros((1,) + t.heat.shape, requires_grad=True)
     loss = focal_loss(logits, torch.from_numpy(t.heat)[None], torch.from_numpy(t.care)[None])
     loss.backward()
-    assert float(loss) > 0
+    assert float(loss.detach()) > 0
     g = logits.grad[0].numpy()
     assert (g[t.care == 0] == 0).all() and (g[t.care == 1] != 0).any()
     np.testing.assert_allclose(float(focal_loss(logits, torch.from_numpy(ref.heat)[None])),
