@@ -24,8 +24,8 @@ from simfuse.synthetic import generate_scenes, sensor_preset  # noqa: E402
 
 from benchmarks.selftrain import ablation, refresh, report  # noqa: E402
 from benchmarks.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
-from benchmarks.selftrain.data import (augment, heatmap_targets, load_points, pillar_features,  # noqa: E402
-                                       pillar_features_naive)
+from benchmarks.selftrain.data import (Sample, augment, heatmap_targets, load_points,  # noqa: E402
+                                       pillar_features, pillar_features_naive)
 from benchmarks.selftrain.st3d import (PseudoLabelSet, ST3DConfig, band_split, consistency_ensemble,  # noqa: E402
                                        ensemble_or_replace, refresh_schedule)
 from benchmarks.selftrain.model import (BEVDetector, Detections, decode_residual, encode_residual,  # noqa: E402
@@ -335,6 +335,40 @@ def _ensemble_loop(old, new, cfg):
         return PseudoLabelSet.empty()
     return PseudoLabelSet(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
                           np.array([r[2] for r in rows]), np.array([r[3] for r in rows], np.int64))
+
+
+def test_second_stage_ignores_ignored_boxes(scenes, monkeypatch):
+    """RoIs are matched only to positive boxes (ST3D's class-wise RoI sampler), and the RoI
+    weights come from the positive box each RoI is assigned to."""
+    from benchmarks.selftrain import train as train_mod
+
+    s = scenes[0]
+    ign = np.zeros(s.boxes.shape[0], bool)
+    ign[::2] = True
+    w = np.linspace(0.2, 1.0, s.boxes.shape[0])
+    seen, weights = [], []
+    real_targets, real_unit = train_mod._roi_targets, simfuse.unit_weights
+
+    def spy_targets(rois, gt, cfg):
+        seen.append(gt.shape[0])
+        return real_targets(rois, gt, cfg)
+
+    def spy_unit(obj_w, assigned, positive):
+        weights.append((obj_w.numpy().copy(), assigned.numpy().copy(), positive.numpy().copy()))
+        return real_unit(obj_w, assigned, positive)
+
+    monkeypatch.setattr(train_mod, "_roi_targets", spy_targets)
+    monkeypatch.setattr(train_mod.simfuse, "unit_weights", spy_unit)
+    sample = Sample(s.points, s.boxes, w, None, s.frame_id, ign)
+    run = tiny_config()
+    torch.manual_seed(0)
+    train_epochs(BEVDetector(run.detector), lambda e: [sample], [0], lr=1e-3, run=run, rng=np.random.default_rng(0))
+    assert seen == [int((~ign).sum())]
+    obj_w, assigned, fg = weights[-1]  # the R-CNN call
+    assert fg.any() and not ign[assigned[fg]].any()
+    np.testing.assert_allclose(obj_w[0, assigned[fg]], w[assigned[fg]])
+    obj_w, slots, valid = weights[0]  # the RPN call: no slot for an ignored box
+    assert not valid[0, :len(ign)][ign].any() and valid[0, :len(ign)][~ign].any()
 
 
 def test_band_split_and_schedule():

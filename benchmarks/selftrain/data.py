@@ -41,8 +41,8 @@ class Sample(NamedTuple):
     edit: optional ScanEdit replayed on ``points`` at load time (Target Simulation)
     frame_id: the scene's id
     ignored: optional (M,) bool — ST3D ignore boxes (score inside the ignore band): the dense head
-        learns them neither as objects nor as background; the second stage uses them like the
-        others (benchmarks/selftrain/st3d.py). None = no box ignored.
+        learns them neither as objects nor as background; the second stage does not match RoIs to
+        them (benchmarks/selftrain/st3d.py). None = no box ignored.
     """
 
     points: np.ndarray

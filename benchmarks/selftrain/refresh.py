@@ -10,8 +10,9 @@
 
 With TS, the memory holds the teacher's (ensembled) boxes and the repair runs on its positive
 boxes at every refresh, on the raw scan; ignored boxes are never repaired (docs/decisions.md
-D-14.2). With CMLR every pseudo box, positive or ignored, is weighted by its score; simulated
-replacements get weight 1 (method.md §4).
+D-14.2). With CMLR every positive pseudo box is weighted by its score (ignored boxes carry a
+weight too, but no regression loss reaches them); simulated replacements get weight 1
+(method.md §4).
 """
 
 from __future__ import annotations

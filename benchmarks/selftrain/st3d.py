@@ -15,10 +15,13 @@ Read from github.com/CVMI-Lab/ST3D (``pcdet/utils/self_training_utils.py``,
 - :func:`refresh_schedule` — ST3D's refresh epochs: every ``UPDATE_PSEUDO_LABEL`` epoch (``[0]``)
   plus every ``UPDATE_PSEUDO_LABEL_INTERVAL``-th epoch (``train_st_utils.train_model_st``).
 
-How the detector treats ignored boxes follows ST3D's trainer: the dense head (ST3D: the anchor
-head) neither learns them as objects nor as background and regresses no box to them; the second
-stage treats them like any other pseudo box (ST3D's ``ProposalTargetLayer`` matches RoIs to all
-pseudo boxes whatever their sign). See :mod:`benchmarks.selftrain.train`.
+How the detector treats ignored boxes follows ST3D's trainer and configs: the dense head (ST3D:
+the anchor head, whose assigner gives an ignore box's anchors label -1) neither learns them as
+objects nor as background and regresses no box to them; the second stage matches RoIs to positive
+boxes only (ST3D's ``ProposalTargetLayer`` with ``SAMPLE_ROI_BY_EACH_CLASS: True``, set in both its
+Waymo -> KITTI configs, matches a RoI only to boxes of its own class, and an ignored box's class is
+negative), so a RoI on an ignored box is background for the quality / IoU target there. See
+:mod:`benchmarks.selftrain.train`.
 """
 
 from __future__ import annotations

@@ -14,8 +14,9 @@ With every object weight 1 (plain self-training, source training) both weighted 
 usual means over positives (method.md §4), so the arms differ only in the weights they pass.
 
 Ignored pseudo boxes (ST3D's ignore band, ``Sample.ignored``) carve their window out of
-``L_heat`` and get no ``L_rpn`` slot; ``L_rcnn`` and ``L_quality`` treat them like the other
-pseudo boxes, as ST3D's second stage does (benchmarks/selftrain/st3d.py).
+``L_heat`` and get no ``L_rpn`` slot; the second stage matches RoIs to positive boxes only, so a
+RoI on an ignored box is background for ``L_quality`` — as in ST3D's configs, whose RoI sampler
+matches by class and an ignored box's class is negative (benchmarks/selftrain/st3d.py).
 """
 
 from __future__ import annotations
@@ -135,10 +136,15 @@ def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rot
         rois_l, bidx, rp_l, rm_l, assign_l, fg_l, res_l, q_l = [], [], [], [], [], [], [], []
         n_tot = cfg.rois_train + cfg.gt_rois
         for i in range(bsz):
-            gt = box_l[i]
+            # the second stage sees positive boxes only: ST3D samples RoIs by class
+            # (SAMPLE_ROI_BY_EACH_CLASS) and an ignored box's class is negative, so RoIs on it are
+            # background there (docs/decisions.md D-14.1)
+            pos_idx = np.arange(box_l[i].shape[0]) if ign_l[i] is None else np.nonzero(~ign_l[i])[0]
+            gt = box_l[i][pos_idx]
             extra = _jitter_gt(gt, cfg.gt_rois, rng) if gt.shape[0] else props[i, :cfg.gt_rois]
             rois = sanitize(np.concatenate([props[i], extra])[:n_tot])
             a, fg, res, q = _roi_targets(rois, gt, cfg)
+            a = np.where(a >= 0, pos_idx[np.maximum(a, 0)] if pos_idx.size else -1, -1)  # rows of box_l[i]
             rp, rm = crop_roi_points(pts_l[i], rois, cfg, rng)
             rois_l.append(rois), bidx.append(np.full(rois.shape[0], i)), rp_l.append(rp), rm_l.append(rm)
             assign_l.append(a), fg_l.append(fg), res_l.append(res), q_l.append(q)
