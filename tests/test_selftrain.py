@@ -172,8 +172,9 @@ def test_heatmap_ignore_band_and_focal_care():
     assert float(loss.detach()) > 0
     g = logits.grad[0].numpy()
     assert (g[t.care == 0] == 0).all() and (g[t.care == 1] != 0).any()
-    np.testing.assert_allclose(float(focal_loss(logits, torch.from_numpy(ref.heat)[None])),
-                               float(focal_loss(logits, torch.from_numpy(ref.heat)[None], torch.ones_like(logits))))
+    with torch.no_grad():
+        np.testing.assert_allclose(float(focal_loss(logits, torch.from_numpy(ref.heat)[None])),
+                                   float(focal_loss(logits, torch.from_numpy(ref.heat)[None], torch.ones_like(logits))))
 
 
 @pytest.mark.slow
