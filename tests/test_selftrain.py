@@ -181,9 +181,11 @@ def test_heatmap_ignore_band_and_focal_care():
 def test_small_ablation_end_to_end(tmp_path):
     """The whole command at the ``--small`` setting (issue 7: < 3 min; ~25 s on two free cores before
     issue 14, which added one row and costs ~10 % more CPU time: 56 vs 51 s, measured side by side)."""
+    # one torch thread: on shared cores two threads spin against each other (measured under load ~15:
+    # 56 s CPU / 401 s wall with one thread, ~6 min CPU / ~19 min wall with two)
     cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
-           "--out", str(tmp_path)]
-    # the timeout only guards against a hang: on the shared two cores (load ~15) the run took 400 s
+           "--threads", "1", "--out", str(tmp_path)]
+    # the timeout only guards against a hang
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads((tmp_path / "vehicle_drone_small.json").read_text())
