@@ -223,6 +223,7 @@ def test_small_ablation_end_to_end(tmp_path):
 
 
 def test_cmlr_sweep_configs_and_cli_errors(capsys):
+    threads = torch.get_num_threads()
     d = simfuse.CMLRConfig()
     oat = ablation.cmlr_sweep_configs([0.5, d.gamma], [0.3], [0.0, 1.0])
     assert oat[0] == d and len(oat) == 5 and len(set(oat)) == 5
@@ -233,7 +234,8 @@ def test_cmlr_sweep_configs_and_cli_errors(capsys):
         ablation.cmlr_sweep_configs([1.0], [0.1], [1.5])
     for argv, msg in ((["--target", "quadruped", "--drone-height", "3", "5"], "--drone-height: needs"),
                       (["--drone-height", "5", "3"], "LO <= HI"), (["--st3d-band", "0.7", "0.6"], "neg_thresh"),
-                      (["--st3d-interval", "0"], "interval")):
+                      (["--st3d-interval", "0"], "interval"),
+                      (["--mode", "sweep-cmlr", "--beta", "1.5"], "--gamma / --omega-min / --beta")):
         with pytest.raises(SystemExit):
             ablation.main(argv)
         assert msg in capsys.readouterr().err
@@ -241,6 +243,9 @@ def test_cmlr_sweep_configs_and_cli_errors(capsys):
         with pytest.raises(SystemExit):
             ablation.main(["--ap-protocol", "kitti"])
         assert "no protocol= argument" in capsys.readouterr().err
+    # a rejected command line leaves the process's torch state alone (denormals still representable)
+    assert torch.get_num_threads() == threads and np.finfo(np.float64).smallest_subnormal * 2 > 0
+    assert torch.tensor([1e-320], dtype=torch.float64).item() != 0.0
 
 
 def test_score_calibration(scenes):

@@ -314,8 +314,6 @@ def main(argv: Sequence[str] = None) -> int:
         source = drone if a.source == "drone" else a.source
         target = drone if a.target == "drone" else a.target
         tag = f"-h{lo:g}-{hi:g}"
-    torch.set_num_threads(a.threads)
-    torch.set_flush_denormal(True)  # denormal weights/gradients made CPU training ~10x slower (measured)
     size_name = "small" if a.small else "tiny" if a.tiny else "default"
     run = SIZES[size_name]()
     if a.seeds:
@@ -332,10 +330,16 @@ def main(argv: Sequence[str] = None) -> int:
         runs: List[Tuple[str, Arm, simfuse.CMLRConfig]] = []
     elif a.mode == "sweep-cmlr":
         arm = ARMS[a.sweep_arm]
-        runs = [(_cmlr_key(a.sweep_arm, c), arm, c)
-                for c in cmlr_sweep_configs(a.gamma, a.omega_min, a.beta, full_grid=a.full_grid)]
+        try:
+            configs = cmlr_sweep_configs(a.gamma, a.omega_min, a.beta, full_grid=a.full_grid)
+        except ValueError as e:
+            p.error(f"--gamma / --omega-min / --beta: {e}")
+        runs = [(_cmlr_key(a.sweep_arm, c), arm, c) for c in configs]
     else:
         runs = [(k, ARMS[k], simfuse.CMLRConfig()) for k in (a.arms or tuple(ARMS))]
+    # process-wide torch state only after every argument is checked (main() is also called in-process)
+    torch.set_num_threads(a.threads)
+    torch.set_flush_denormal(True)  # denormal weights/gradients made CPU training ~10x slower (measured)
 
     def log(msg: str) -> None:
         print(msg, flush=True)
