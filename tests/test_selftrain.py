@@ -213,7 +213,7 @@ def test_small_ablation_end_to_end(tmp_path):
         assert len(res["timings_s"][key]) == len(seeds) and min(res["timings_s"][key]) > 0
     assert res["config"]["st3d"]["pos_thresh"] == small_config().st3d.pos_thresh
     assert set(res["gap"]) == set(ablation.AP_KEYS) | {"real_gap"}
-    assert res["ap_protocol"] is None
+    assert res["ap_protocol"] == "kitti" and all(r["ap_protocol"] == "kitti" for r in res["per_seed"]["st3d"])
     assert len(res["source_score_calibration"]) == len(seeds)
     md = (tmp_path / "vehicle_drone_small.md").read_text()
     assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4 + 1 + 4 + 1
@@ -239,10 +239,10 @@ def test_cmlr_sweep_configs_and_cli_errors(capsys):
         with pytest.raises(SystemExit):
             ablation.main(argv)
         assert msg in capsys.readouterr().err
-    if "protocol" not in inspect.signature(simfuse.metrics.average_precision).parameters:
-        with pytest.raises(SystemExit):
-            ablation.main(["--ap-protocol", "kitti"])
-        assert "no protocol= argument" in capsys.readouterr().err
+    assert "protocol" in inspect.signature(simfuse.metrics.average_precision).parameters  # issue 13
+    with pytest.raises(SystemExit):
+        ablation.main(["--ap-protocol", "r11"])
+    assert "--ap-protocol" in capsys.readouterr().err
     # a rejected command line leaves the process's torch state alone (denormals still representable)
     assert torch.get_num_threads() == threads and np.finfo(np.float64).smallest_subnormal * 2 > 0
     assert torch.tensor([1e-320], dtype=torch.float64).item() != 0.0

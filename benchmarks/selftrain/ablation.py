@@ -1,7 +1,7 @@
 """The SimFuse3D component ablation on the synthetic world, one command (issues 7 and 14):
 
     python -m benchmarks.selftrain.ablation --source vehicle --target drone [--small] [--out DIR]
-        [--mode ablation|gap|sweep-cmlr] [--arms ...] [--drone-height LO HI] [--ap-protocol NAME]
+        [--mode ablation|gap|sweep-cmlr] [--arms ...] [--drone-height LO HI] [--ap-protocol kitti|exact]
 
 1. Generate the scenes once (source train / source test / target train / target test, disjoint
    seeds) and build the Object Memory once from the source-train GT (``MemoryConfig()`` defaults,
@@ -111,8 +111,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     by their ``name``)
     runs: the self-training rows as (row key, arm, CMLR parameters); default: every arm of
     :data:`ARMS` with ``CMLRConfig()``
-    ap_options: extra keyword arguments of ``simfuse.metrics.average_precision`` (e.g. the
-    protocol, once it has one)
+    ap_options: extra keyword arguments of ``simfuse.metrics.average_precision`` (e.g.
+    ``{"protocol": "exact"}``; default: its own default, the official KITTI protocol)
     """
     if runs is None:
         runs = [(k, a, simfuse.CMLRConfig()) for k, a in ARMS.items()]
@@ -213,7 +213,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         "sensors": {"source": _sensor_dict(source), "target": _sensor_dict(target)},
         "config": _config_dict(run), "rows": rows, "row_labels": labels,
         "arms": {k: {**a.__dict__, "cmlr": dict(c.__dict__)} for k, a, c in runs},
-        "ap_options": dict(ap_options or {}), "ap_protocol": (ap_options or {}).get("protocol"),
+        "ap_options": dict(ap_options or {}), "ap_protocol": per_seed["source_only"][0].get("ap_protocol"),
         "memory": {"entries": len(memory) if memory is not None else None, "delta_1": mem_cfg.delta_1,
                    "delta_n": mem_cfg.delta_n, "k": mem_cfg.k},
         "simulation": dict(repair_cfg.simulation.__dict__),
@@ -290,7 +290,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--full-grid", action="store_true", help="sweep the full grid, not one parameter at a time")
     p.add_argument("--drone-height", type=float, nargs=2, metavar=("LO", "HI"),
                    help="override the drone preset's height_range (m), e.g. 3 5 (issue 14 item 3)")
-    p.add_argument("--ap-protocol", help="passed as average_precision(protocol=...) (needs issue 13's metrics)")
+    p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
+                   help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
+                        "(issue 14's tables), exact = the protocol of issue 7's tables")
     p.add_argument("--st3d-band", type=float, nargs=2, metavar=("NEG", "POS"),
                    help="override ST3D's NEG_THRESH / SCORE_THRESH (default 0.25 0.6), e.g. measured equivalents")
     p.add_argument("--st3d-interval", type=int, help="override ST3D's refresh interval (default: the size's)")

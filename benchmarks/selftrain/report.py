@@ -92,7 +92,7 @@ def format_tables(result: Dict[str, Any]) -> str:
     names = result["row_labels"]
     n_seeds = len(result["config"]["seeds"])
     tr = f"{result['source_label']}→{result['target_label']}"
-    proto = result.get("ap_protocol") or "simfuse default (R40)"
+    proto = result.get("ap_protocol") or "simfuse default"
     lines = [f"### {tr}: AP_BEV / AP_3D (%), AP protocol {proto}, mean±std over {n_seeds} seeds", "",
              "| Row | AP@0.7 (BEV / 3D) | AP@0.5 (BEV / 3D) | Wall (s per seed) |", "|---|---|---|--:|"]
     for row in rows:

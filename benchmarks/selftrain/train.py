@@ -220,15 +220,16 @@ def predict(model: BEVDetector, point_sets: Sequence[np.ndarray], *, score_thres
 def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float,
              ap_options: Optional[Dict] = None) -> Dict:
     """AP_BEV / AP_3D at 0.7 and 0.5 (percent, ``simfuse.metrics.average_precision`` with its
-    default protocol or ``ap_options`` passed through, e.g. ``{"protocol": ...}`` once issue 13
-    lands) and recall by GT point support (3D IoU 0.5 and 0.7) of detections against the scenes'
-    ground truth. The scenes themselves are passed as ground truth, so any attribute a protocol
-    reads from a Scene reaches it."""
+    default protocol — the official KITTI one since issue 13 — or ``ap_options`` passed through,
+    e.g. ``{"protocol": "exact"}``, the protocol of issue 7's tables) and recall by GT point
+    support (3D IoU 0.5 and 0.7) of detections against the scenes' ground truth. The scenes
+    themselves are passed as ground truth, so any attribute a protocol reads from a Scene reaches
+    it."""
     preds = [(d.boxes, d.scores, d.labels) for d in dets]
     ap = average_precision(preds, list(scenes), iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1],
                            **(ap_options or {}))
     out: Dict = {"ap": {f"{k}@{t:g}": ap.get(1, k, t) for k in ("bev", "3d") for t in (0.7, 0.5)},
-                 "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1])}
+                 "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1]), "ap_protocol": ap.protocol}
     for t in (0.5, 0.7):
         r = recall_by_support(preds, [(s.boxes, s.labels) for s in scenes], [s.num_points for s in scenes], iou_threshold=t, kind="3d",
                               score_threshold=recall_score_threshold)

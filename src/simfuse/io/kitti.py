@@ -32,8 +32,9 @@ uses it). Values are written with 8 decimals so a label round trip is exact to ~
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Any, Iterable, List, NamedTuple, Sequence
+from typing import Any, Iterable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -43,6 +44,8 @@ from .._atomic import PathLike, _batch, as_path
 
 __all__ = [
     "KittiLabels",
+    "KittiObjects",
+    "read_kitti_objects",
     "KITTI_IMAGE_SIZE",
     "kitti_calibration",
     "write_kitti_dataset",
@@ -72,6 +75,29 @@ class KittiLabels(NamedTuple):
 
     boxes: np.ndarray
     names: List[str]
+
+
+class KittiObjects(NamedTuple):
+    """KITTI objects with the image fields the evaluation needs (:func:`read_kitti_objects`,
+    :mod:`simfuse.io.kitti_eval`).
+
+    boxes: (M, 7) float64 — method.md §1 LiDAR boxes; names: list of M str (DontCare skipped)
+    bbox: optional (M, 4) float64 — 2D box ``x1 y1 x2 y2`` in image pixels
+    truncated: optional (M,) float64 in [0, 1]; occluded: optional (M,) int64 — levels 0..3
+    score: optional (M,) float64 — the 16th field of detection files (None in GT files)
+
+    >>> import numpy as np
+    >>> obj = KittiObjects(np.zeros((1, 7)), ["Car"])
+    >>> obj.names, obj.bbox is None
+    (['Car'], True)
+    """
+
+    boxes: np.ndarray
+    names: List[str]
+    bbox: Optional[np.ndarray] = None
+    truncated: Optional[np.ndarray] = None
+    occluded: Optional[np.ndarray] = None
+    score: Optional[np.ndarray] = None
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -206,24 +232,38 @@ def _check_scenes(scenes: Any, name: str = "scenes") -> List[Scene]:
     return out
 
 
+#: the synthetic world's class ids (simfuse.synthetic: 1 car, 2 truck / bus) -> default names per
+#: dataset convention (KITTI "Car" / "Truck"; nuScenes "car" / "truck", its buses folded into truck)
+CLASS_NAMES = {"kitti": {1: "Car", 2: "Truck"}, "nuscenes": {1: "car", 2: "truck"}}
+
+
 def _check_class_labels(scenes: Sequence[Scene], name: str = "scenes") -> None:
     for i, s in enumerate(scenes):
-        bad = s.labels[s.labels != 1]
+        bad = s.labels[(s.labels != 1) & (s.labels != 2)]
         if bad.size:
             raise ValueError(
-                f"{name}[{i}].labels: the writers only know class 1 (car), got label {int(bad[0])}"
+                f"{name}[{i}].labels: the writers know class 1 (car) and 2 (truck / bus), got label {int(bad[0])}"
             )
 
 
-def _check_class_name(class_name: Any, default: str) -> str:
+def _check_class_name(class_name: Any, default: str, name: str = "class_name") -> str:
     if class_name is None:
         return default
     if not isinstance(class_name, str) or not class_name or any(c in class_name for c in " \t\n/\\"):
-        raise ValueError(f"class_name: expected a non-empty str without whitespace or slashes, got {class_name!r}")
+        raise ValueError(f"{name}: expected a non-empty str without whitespace or slashes, got {class_name!r}")
     return class_name
 
 
-def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
+def _class_names(class_name: Any, truck_name: Any, dataset: str) -> dict:
+    """label -> name: class 1 ``class_name``, class 2 ``truck_name`` (defaults: CLASS_NAMES)."""
+    names = {1: _check_class_name(class_name, CLASS_NAMES[dataset][1]),
+             2: _check_class_name(truck_name, CLASS_NAMES[dataset][2], "truck_name")}
+    if names[1] == names[2]:
+        raise ValueError(f"class_name and truck_name: expected two different names, got {names[1]!r} for both")
+    return names
+
+
+def _label_lines(calib: dict, boxes: np.ndarray, names: Sequence[str]) -> str:
     if boxes.shape[0] == 0:
         return ""
     bottom = boxes[:, :3].copy()
@@ -235,20 +275,23 @@ def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
     lines = []
     for j in range(boxes.shape[0]):
         vals = [alpha[j], *bbox[j], boxes[j, 5], boxes[j, 4], boxes[j, 3], *loc[j], ry[j]]
-        lines.append(f"{class_name} 0.00 0 " + " ".join(f"{v:.8f}" for v in vals))
+        lines.append(f"{names[j]} 0.00 0 " + " ".join(f"{v:.8f}" for v in vals))
     return "\n".join(lines) + "\n"
 
 
 def write_kitti_dataset(
-    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car"
+    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car",
+    truck_name: str = "Truck",
 ) -> Path:
     """Write scenes as a KITTI-style object dataset under ``root`` (layout in the module docstring).
 
-    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels 1 = car or 2 =
+        truck / bus, the classes of :mod:`simfuse.synthetic`)
     root: output directory (created if missing); returns ``root / split``.
     split: ``"training"`` (ImageSets/train.txt) or ``"testing"`` (ImageSets/test.txt); labels are
         written for both.
     class_name: the label ``type`` of class 1 (default KITTI's ``"Car"``).
+    truck_name: the label ``type`` of class 2 (default KITTI's ``"Truck"``).
 
     Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
     swapped in one after another (each replaced atomically, never half-written), then the
@@ -274,7 +317,7 @@ def write_kitti_dataset(
     """
     scenes = _check_scenes(scenes)
     _check_class_labels(scenes)
-    class_name = _check_class_name(class_name, "Car")
+    names = _class_names(class_name, truck_name, "kitti")
     if split not in _SPLITS:
         raise ValueError(f"split: expected one of {sorted(_SPLITS)}, got {split!r}")
     root = as_path(root, "root")
@@ -288,7 +331,7 @@ def write_kitti_dataset(
         cal = batch.directory(base / "calib")
         for sid, scene in zip(ids, scenes):
             np.ascontiguousarray(scene.points[:, :4], dtype=np.float32).tofile(velo / f"{sid}.bin")
-            (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, class_name))
+            (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, [names[int(c)] for c in scene.labels]))
             (cal / f"{sid}.txt").write_text(calib_txt)
         batch.file(root / "ImageSets" / _SPLITS[split], ("\n".join(ids) + "\n").encode())
     return base
@@ -315,6 +358,25 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
     >>> lab.names, bool(np.allclose(lab.boxes, [box], atol=1e-6))  # round trip
     (['Car'], True)
     """
+    obj = read_kitti_objects(label_path, calib_path)
+    return KittiLabels(obj.boxes, obj.names)
+
+
+def read_kitti_objects(label_path: PathLike, calib_path: PathLike) -> KittiObjects:
+    """:func:`read_kitti_labels` plus the 2D box, truncation, occlusion and (16-field detection
+    files) score of every object, for the KITTI difficulty levels (:mod:`simfuse.io.kitti_eval`).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5]]), [[10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]], [1], [1], np.zeros(3),
+    ...               "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     base = write_kitti_dataset([scene], d)
+    ...     obj = read_kitti_objects(base / "label_2" / "000000.txt", base / "calib" / "000000.txt")
+    >>> obj.names, obj.bbox.shape, obj.occluded.tolist(), obj.score is None
+    (['Car'], (1, 4), [0], True)
+    """
     lpath = as_path(label_path, "label_path")
     calib = read_kitti_calibration(calib_path)
     names: List[str] = []
@@ -328,13 +390,18 @@ def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels
         if f[0] == "DontCare":
             continue
         names.append(f[0])
-        rows.append([float(v) for v in f[8:15]])  # h w l x y z ry
+        try:
+            # truncated occluded alpha x1 y1 x2 y2 h w l x y z ry [score]
+            rows.append([float(v) for v in f[1:]] + ([math.nan] if len(f) == 15 else []))
+        except ValueError:
+            raise ValueError(f"label_path: {lpath}: line {n + 1}: non-numeric field in {line!r}") from None
     if not rows:
-        return KittiLabels(np.zeros((0, 7)), names)
+        return KittiObjects(np.zeros((0, 7)), names, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), None)
     a = np.array(rows, dtype=np.float64)
-    h, w, l = a[:, 0], a[:, 1], a[:, 2]
-    xyz = _rect_to_velo(calib, a[:, 3:6])
+    h, w, l = a[:, 7], a[:, 8], a[:, 9]
+    xyz = _rect_to_velo(calib, a[:, 10:13])
     xyz[:, 2] += h / 2.0
-    yaw = _wrap(-a[:, 6] - np.pi / 2.0)
+    yaw = _wrap(-a[:, 13] - np.pi / 2.0)
     boxes = np.column_stack([xyz, l, w, h, yaw])
-    return KittiLabels(boxes, names)
+    score = None if np.isnan(a[:, 14]).all() else a[:, 14].copy()
+    return KittiObjects(boxes, names, a[:, 3:7].copy(), a[:, 0].copy(), a[:, 1].astype(np.int64), score)

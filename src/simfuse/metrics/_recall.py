@@ -1,7 +1,8 @@
 """Recall by ground-truth point support (the paper's Table "recall by target point support").
 
 Re-exported by :mod:`simfuse.metrics`; import from there. Matching is that of
-:func:`simfuse.metrics.average_precision` (class-aware, descending score, each GT taken once).
+:func:`simfuse.metrics.average_precision` with ``protocol="exact"`` (class-aware, descending score,
+each GT taken once, ``IoU >= threshold``).
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ from typing import Any, Dict, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
-from ._ap import _KINDS, _check_ground_truths, _check_predictions, _greedy_match_kernel, _iou, _sequence
+from ._ap import _iou
+from ._ap_inputs import _KINDS, _check_ground_truths, _check_predictions, _sequence
+from ._ap_exact import _greedy_match_kernel
 from .._validation import check_array, check_fraction
 
 __all__ = ["RecallBySupport", "recall_by_support"]
