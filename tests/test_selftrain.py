@@ -275,6 +275,7 @@ def test_gap_check():
         report.gap_check({"source_only": row([1, 2, 3, 4])})
 
 
+@pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # 2 test scans: < 40 GTs
 def test_sweep_and_gap_modes_in_process(tmp_path):
     """The two other modes at the smallest size: the sweep's rows are keyed by their CMLR
     parameters, the gap mode runs only the two reference rows, a 3-5 m drone changes the scans."""
