@@ -12,6 +12,11 @@ Losses (per batch):
 
 With every object weight 1 (plain self-training, source training) both weighted losses are the
 usual means over positives (method.md §4), so the arms differ only in the weights they pass.
+
+Ignored pseudo boxes (ST3D's ignore band, ``Sample.ignored``) carve their window out of
+``L_heat`` and get no ``L_rpn`` slot; the second stage matches RoIs to positive boxes only, so a
+RoI on an ignored box is background for ``L_quality`` — as in ST3D's configs, whose RoI sampler
+matches by class and an ignored box's class is negative (benchmarks/selftrain/st3d.py).
 """
 
 from __future__ import annotations
@@ -97,14 +102,16 @@ def _roi_targets(rois: np.ndarray, gt: np.ndarray, cfg: DetectorConfig):
 def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rotation: float) -> Dict[str, torch.Tensor]:
     cfg = model.cfg
     pts_l, box_l, w_l, grids = [], [], [], []
+    ign_l = []
     for s in batch:
         p, b = _to_ground(load_points(s), s.boxes, cfg)
         p, b = augment(p, b, rng, rotation)
         pts_l.append(p)
         box_l.append(b)
         w_l.append(np.asarray(s.weights, np.float64))
+        ign_l.append(None if s.ignored is None else np.asarray(s.ignored, bool))
         grids.append(_grid(p, cfg))
-    tg = [heatmap_targets(b, cfg) for b in box_l]
+    tg = [heatmap_targets(b, cfg, ig) for b, ig in zip(box_l, ign_l)]
     bsz = len(batch)
     g_max = max(1, max(b.shape[0] for b in box_l))
     index = np.zeros((bsz, g_max), np.int64)
@@ -115,7 +122,8 @@ def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rot
         m = t.index.shape[0]
         index[i, :m], reg[i, :m], valid[i, :m], obj_w[i, :m] = t.index, t.reg, t.valid, w_l[i]
     heat_l, code, feat = model(torch.stack(grids))
-    l_heat = focal_loss(heat_l.squeeze(1), torch.from_numpy(np.stack([t.heat for t in tg])))
+    l_heat = focal_loss(heat_l.squeeze(1), torch.from_numpy(np.stack([t.heat for t in tg])),
+                        torch.from_numpy(np.stack([t.care for t in tg])))
     flat = code.view(bsz, REG_DIM, -1)
     pred = torch.gather(flat, 2, torch.from_numpy(index)[:, None, :].expand(bsz, REG_DIM, g_max)).permute(0, 2, 1)
     l1 = (pred - torch.from_numpy(reg)).abs()
@@ -128,10 +136,15 @@ def _step(model: BEVDetector, batch: List[Sample], rng: np.random.Generator, rot
         rois_l, bidx, rp_l, rm_l, assign_l, fg_l, res_l, q_l = [], [], [], [], [], [], [], []
         n_tot = cfg.rois_train + cfg.gt_rois
         for i in range(bsz):
-            gt = box_l[i]
+            # the second stage sees positive boxes only: ST3D samples RoIs by class
+            # (SAMPLE_ROI_BY_EACH_CLASS) and an ignored box's class is negative, so RoIs on it are
+            # background there (docs/decisions.md D-14.1)
+            pos_idx = np.arange(box_l[i].shape[0]) if ign_l[i] is None else np.nonzero(~ign_l[i])[0]
+            gt = box_l[i][pos_idx]
             extra = _jitter_gt(gt, cfg.gt_rois, rng) if gt.shape[0] else props[i, :cfg.gt_rois]
             rois = sanitize(np.concatenate([props[i], extra])[:n_tot])
             a, fg, res, q = _roi_targets(rois, gt, cfg)
+            a = np.where(a >= 0, pos_idx[np.maximum(a, 0)] if pos_idx.size else -1, -1)  # rows of box_l[i]
             rp, rm = crop_roi_points(pts_l[i], rois, cfg, rng)
             rois_l.append(rois), bidx.append(np.full(rois.shape[0], i)), rp_l.append(rp), rm_l.append(rm)
             assign_l.append(a), fg_l.append(fg), res_l.append(res), q_l.append(q)
@@ -204,19 +217,21 @@ def predict(model: BEVDetector, point_sets: Sequence[np.ndarray], *, score_thres
     return out
 
 
-def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float) -> Dict:
-    """AP_BEV / AP_3D at 0.7 and 0.5 (exact R40, percent) and recall by GT point support (3D IoU 0.5
-    and 0.7) of detections against the scenes' ground truth."""
+def evaluate(dets: Sequence[Detections], scenes: Sequence, *, recall_score_threshold: float,
+             ap_options: Optional[Dict] = None) -> Dict:
+    """AP_BEV / AP_3D at 0.7 and 0.5 (percent, ``simfuse.metrics.average_precision`` with its
+    default protocol — the official KITTI one since issue 13 — or ``ap_options`` passed through,
+    e.g. ``{"protocol": "exact"}``, the protocol of issue 7's tables) and recall by GT point
+    support (3D IoU 0.5 and 0.7) of detections against the scenes' ground truth. The scenes
+    themselves are passed as ground truth, so any attribute a protocol reads from a Scene reaches
+    it."""
     preds = [(d.boxes, d.scores, d.labels) for d in dets]
-    gts = [(s.boxes, s.labels) for s in scenes]
-    # protocol="exact": the arms are compared with each other, not with published KITTI tables, and
-    # docs/selftrain_results.md was measured with it (the official sampling differs by up to ~1 AP)
-    ap = average_precision(preds, gts, iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1],
-                           protocol="exact")
+    ap = average_precision(preds, list(scenes), iou_thresholds=(0.7, 0.5), kinds=("bev", "3d"), classes=[1],
+                           **(ap_options or {}))
     out: Dict = {"ap": {f"{k}@{t:g}": ap.get(1, k, t) for k in ("bev", "3d") for t in (0.7, 0.5)},
-                 "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1])}
+                 "n_gt": int(ap.n_gt[1]), "n_pred": int(ap.n_pred[1]), "ap_protocol": ap.protocol}
     for t in (0.5, 0.7):
-        r = recall_by_support(preds, gts, [s.num_points for s in scenes], iou_threshold=t, kind="3d",
+        r = recall_by_support(preds, [(s.boxes, s.labels) for s in scenes], [s.num_points for s in scenes], iou_threshold=t, kind="3d",
                               score_threshold=recall_score_threshold)
         out[f"recall@{t:g}"] = r.as_dict()
     return out
