@@ -38,8 +38,12 @@ from ._store import MemoryFormatError
 from .._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
 from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
 
+from ._calibrate import GateCalibration
+from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
+
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "ObjectMemory", "MemoryFormatError"]
+           "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
+           "BUILTIN_THRESHOLDS"]
 
 _log = logging.getLogger("simfuse.memory")
 
@@ -405,6 +409,62 @@ class ObjectMemory:
         labels = np.asarray(self._a["labels"])
         same = (out_i >= 0) & (labels[np.maximum(out_i, 0)] == labels[rows][:, None])
         return SimilarityStudy(rows.astype(np.int64), out_s, out_i, same, tuple(float(x) for x in quantiles))
+
+    # ------------------------------------------------------------------ verified gate (issue 11)
+    @property
+    def calibration(self) -> Optional[GateCalibration]:
+        """The verified gate's :class:`GateCalibration` (from :meth:`calibrate`, saved in the
+        manifest), or None."""
+        return getattr(self, "_calibration", None)
+
+    def with_calibration(self, calibration: Optional[GateCalibration]) -> "ObjectMemory":
+        """The same memory (arrays shared) with ``calibration`` attached (None removes it).
+        Raises ``ValueError`` for a calibration fitted with another descriptor config."""
+        if calibration is not None:
+            if not isinstance(calibration, GateCalibration):
+                raise TypeError(f"calibration: expected a GateCalibration or None, got {type(calibration).__name__}")
+            calibration.check_compatible(self, VerifyConfig(**{k: (tuple(v) if k == "bins" else v)
+                                                                 for k, v in calibration.verify.items()}))
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new._calibration = calibration
+        return new
+
+    def calibrate(self, frames: Iterable[Any], *, config: Optional[VerifyConfig] = None, seed: Any = 0,
+                  negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
+                  progress: bool = True) -> "ObjectMemory":
+        """Fit the verified gate's thresholds from labelled **source** frames (no target labels)
+        and return this memory with the :class:`GateCalibration` attached (:meth:`save` stores it
+        in the manifest). Method: :mod:`simfuse.memory._calibrate`.
+
+        frames: iterable of source frames with ``points (N, 3+C)``, GT ``boxes (M, 7)``, ``origin
+          (3,)`` and ``frame_id`` (synthetic ``Scene`` or :class:`simfuse.repair.Frame`); a frame's
+          own entries never answer its queries.
+        """
+        from ._calibrate import calibrate
+
+        cal = calibrate(self, frames, config=VerifyConfig() if config is None else config, seed=seed,
+                        negative_weight=negative_weight, min_positives=min_positives, max_frames=max_frames,
+                        progress=progress)
+        return self.with_calibration(cal)
+
+    def query_verified(self, points: Any, boxes: Any, *, origin: Any = None,
+                       config: Optional[VerifyConfig] = None) -> VerifiedMatch:
+        """The verified gate (:mod:`simfuse.memory._verify`) for Q boxes of one scan: size-consistent
+        candidates posed at each box and scored by coverage, per-support-bin thresholds.
+
+        points: (N, 3+C) float32 — the target scan; boxes: (Q, 7) float (method.md §1);
+        origin: (3,) float — the sensor position (default zeros).
+        """
+        from ._gate_verified import verified_query
+
+        cfg = VerifyConfig() if config is None else config
+        if not isinstance(cfg, VerifyConfig):
+            raise TypeError(f"config: expected a VerifyConfig, got {type(cfg).__name__}")
+        pts = check_points(points, "points")
+        bx = check_boxes(boxes, "boxes")
+        org = np.zeros(3) if origin is None else check_vector(origin, "origin", 3)
+        return verified_query(self, pts, bx, org, cfg)
 
     # ---------------------------------------------------------------------------------- storage
     def save(self, path: Any, *, overwrite: bool = True) -> None:

@@ -299,6 +299,8 @@ def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
                                              "M": cfg.hnsw_m, "ef_construction": cfg.ef_construction,
                                              "seed": cfg.seed, "file": INDEX_FILE},
     }
+    if getattr(memory, "calibration", None) is not None:  # the verified gate's thresholds (issue 11)
+        manifest["calibration"] = memory.calibration.to_dict()
     return write_store(path, arrays, manifest, index_writer=None if index is None else index.save,
                        overwrite=overwrite)
 
@@ -361,5 +363,14 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
             raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
     build_info = dict(manifest.get("build_info") or {})
     build_info["loaded_from"] = os.fspath(root)
-    return cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
-                           index=index, info=build_info)
+    memory = cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
+                             index=index, info=build_info)
+    if manifest.get("calibration") is not None:  # the verified gate's thresholds (issue 11)
+        from ._calibrate import GateCalibration
+
+        try:
+            cal = GateCalibration.from_dict(manifest["calibration"])
+        except Exception as exc:
+            raise _fail(root, MANIFEST, f"corrupt: bad calibration ({type(exc).__name__}: {exc})") from None
+        memory = memory.with_calibration(cal)
+    return memory

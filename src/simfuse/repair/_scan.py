@@ -25,7 +25,8 @@ import numpy as np
 
 from .._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
 from ..boxes import points_in_boxes, points_in_boxes_mask
-from ..simulation import SimulationConfig, simulate_target
+from ..memory import SearchResult, VerifiedMatch, VerifyConfig
+from ..simulation import Resample, SimulationConfig, scan_rays, resample_to_scan, simulate_target
 from ..simulation.view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
 
 __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
@@ -52,8 +53,26 @@ class RepairConfig:
     visibility: Optional[Visibility] = None
     """Beyond the paper, off by default: drop inserted points the target sensor could not see
     (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
+    gate: str = "paper"
+    """Which gate accepts a pseudo object. ``"paper"``: method.md §2.4 (top-1 cosine >= ``delta_1``
+    and the vote, :meth:`ObjectMemory.query`). ``"verified"`` (beyond the paper, issue 11):
+    size-consistent candidates posed at the pseudo box, scored by how much of the observed object
+    they explain, per-support-bin thresholds from :meth:`ObjectMemory.calibrate`, and a BEV
+    registration of the accepted box (:mod:`simfuse.memory._verify`; docs/decisions.md D-11.1)."""
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """Settings of the verified gate (used when ``gate="verified"``)."""
+    resample: Optional[Resample] = None
+    """Beyond the paper: put inserted points on the target scan's own rays
+    (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
+    sensor would have recorded (docs/decisions.md D-11.3). None keeps the source's sampling."""
 
     def __post_init__(self) -> None:
+        if self.gate not in ("paper", "verified"):
+            raise ValueError(f"config.gate: expected 'paper' or 'verified', got {self.gate!r}")
+        if not isinstance(self.verify, VerifyConfig):
+            raise TypeError(f"config.verify: expected a VerifyConfig, got {type(self.verify).__name__}")
+        if self.resample is not None and not isinstance(self.resample, Resample):
+            raise TypeError(f"config.resample: expected a Resample or None, got {type(self.resample).__name__}")
         if not isinstance(self.simulation, SimulationConfig):
             raise TypeError(f"config.simulation: expected a SimulationConfig, got {type(self.simulation).__name__}")
         if self.beam_pattern is not None and not isinstance(self.beam_pattern, BeamPattern):
@@ -250,8 +269,18 @@ def repair_scan(
     o_t = check_vector(origin, "origin")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
-    if query is None:
+    if config.gate == "verified":
+        if isinstance(query, SearchResult) or query is None:
+            from ..memory._gate_verified import verified_query
+
+            query = verified_query(memory, pts, bx, o_t, config.verify, search=query)
+        elif not isinstance(query, VerifiedMatch):
+            raise TypeError(f"query: with gate='verified' expected a SearchResult or VerifiedMatch, got "
+                            f"{type(query).__name__} (a paper-gate QueryResult cannot be verified)")
+    elif query is None:
         query = memory.query(pts, bx, origin=o_t)
+    elif isinstance(query, (SearchResult, VerifiedMatch)):
+        raise TypeError(f"query: with gate='paper' expected a QueryResult, got {type(query).__name__}")
     accepted = np.asarray(query.accepted, bool)
     top = np.asarray(query.index, np.int64)
     voted = np.asarray(query.label, np.int64)
@@ -265,11 +294,22 @@ def repair_scan(
     inserted, new_boxes, kept_rows = [], [], []
     if rows.size:
         crops = points_in_boxes_mask(pts, bx[rows])
+        shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
+        rays = (scan_rays(pts, o_t, occluder=~crops.any(axis=0)) if config.resample is not None else None)
         for r, row in enumerate(rows):
             inst = memory.instance(int(top[row]))
-            obj = simulate_target(bx[row], inst, (inst.origin, o_t), target_points=pts[crops[r]],
+            b_sim = bx[row]
+            if shift is not None and np.any(shift[row] != 0):
+                # the registration's translation, from the pseudo box frame to the scan frame
+                c, s_ = np.cos(b_sim[6]), np.sin(b_sim[6])
+                b_sim = b_sim.copy()
+                b_sim[0] += c * shift[row, 0] - s_ * shift[row, 1]
+                b_sim[1] += s_ * shift[row, 0] + c * shift[row, 1]
+            obj = simulate_target(b_sim, inst, (inst.origin, o_t), target_points=pts[crops[r]],
                                   config=config.simulation)
             new_pts = obj.points
+            if rays is not None and new_pts.shape[0]:
+                new_pts = resample_to_scan(new_pts, obj.box, rays, config.resample)
             if config.beam_pattern is not None and new_pts.shape[0]:
                 new_pts = new_pts[beam_pattern_mask(new_pts, o_t, config.beam_pattern)]
             if config.visibility is not None and new_pts.shape[0]:

@@ -167,7 +167,10 @@ def repair_frames(
                 continue
             z = np.concatenate([np.asarray(p[6].descriptors) for p in prepared], axis=0)
             valid = np.concatenate([np.asarray(p[6].valid, bool) for p in prepared])
-            q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
+            if config.gate == "verified":  # the verified gate poses candidates per scan (repair_scan)
+                q_all = memory.search(z, k=config.verify.pool, valid=valid, descriptor_config=memory.config.descriptor)
+            else:
+                q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
             start = 0
             for fid, pts, bx, lab, sc, org, _ in prepared:
                 m = bx.shape[0]

@@ -19,6 +19,7 @@ import numpy as np
 
 from .._validation import check_box, check_int, check_points, check_positive, check_vector
 from ..boxes import points_in_boxes_mask
+from ._resample import Resample, ScanRays, resample_to_scan, scan_rays
 
 __all__ = [
     "SimulationConfig",
@@ -30,6 +31,10 @@ __all__ = [
     "wrap_angle",
     "azimuth",
     "elevation",
+    "Resample",
+    "ScanRays",
+    "scan_rays",
+    "resample_to_scan",
 ]
 
 
@@ -100,6 +105,12 @@ class SimulationConfig:
     phi_max: float = 0.0
     """Bound of the pitch correction ``d_pitch`` (step 3); 0 disables it, the cross-dataset default
     of method.md §3. Cross-platform presets set it."""
+    cone: str = "fixed"
+    """How wide the angular filter of step 7 is. ``"fixed"`` (method.md §3, the paper): half-widths
+    ``tau_az`` / ``tau_el``. ``"box"`` (beyond the paper, issue 11 item 5): each half-width grows
+    to at least the replacement box's own angular half-extent seen from the target origin, plus
+    1 deg, so a near object is not cut to its middle (a fixed 15 deg kept 34 of 303 points of a
+    real car 4 m away)."""
     heading: str = "aligned"
     """Where the replacement heading comes from. ``"aligned"`` (method.md §3 steps 2, 5, 6, the
     paper): the source heading rotated by the ray azimuth difference, ``yaw_s + d_yaw``.
@@ -120,6 +131,8 @@ class SimulationConfig:
         if v > np.pi / 2:
             raise ValueError(f"config.phi_max: expected an angle in [0, pi/2] radians, got {v!r}")
         object.__setattr__(self, "phi_max", v)
+        if self.cone not in ("fixed", "box"):
+            raise ValueError(f"config.cone: expected 'fixed' or 'box', got {self.cone!r}")
         if self.heading not in ("aligned", "pseudo"):
             raise ValueError(f"config.heading: expected 'aligned' or 'pseudo', got {self.heading!r}")
 
@@ -186,6 +199,28 @@ def _rz(t: float) -> np.ndarray:
 def _rx(t: float) -> np.ndarray:
     c, s = np.cos(t), np.sin(t)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def box_angular_extent(box: np.ndarray, centre: np.ndarray, origin: np.ndarray) -> Tuple[float, float]:
+    """Largest ``|azimuth|`` and ``|elevation|`` offset (radians) of a box's 8 corners from the ray
+    to ``centre``, seen from ``origin`` (method.md §1 angle conventions); ``(pi, pi/2)`` when the
+    origin lies inside the box's footprint.
+
+    >>> ext = box_angular_extent(np.array([10.0, 0, 0, 2, 2, 2, 0]), np.array([10.0, 0, 0]), np.zeros(3))
+    >>> [round(float(np.rad2deg(e)), 2) for e in ext]
+    [6.34, 6.34]
+    """
+    from ..boxes import box_corners
+
+    corners = np.asarray(box_corners(np.asarray(box, np.float64)[None]))[0]
+    rel = corners - origin
+    c_ray = np.asarray(centre, np.float64) - origin
+    loc = np.abs(np.asarray(origin[:2]) - box[:2])
+    if np.hypot(*loc) <= 0.5 * np.hypot(box[3], box[4]):
+        return float(np.pi), float(np.pi / 2)
+    az = np.abs(wrap_angle(azimuth(rel) - azimuth(c_ray)))
+    el = np.abs(elevation(rel) - elevation(c_ray))
+    return float(az.max()), float(min(el.max(), np.pi / 2))
 
 
 def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, target_points: Optional[np.ndarray],
@@ -288,7 +323,11 @@ def simulate_target(
     c_ray = c - o_t
     az = np.abs(wrap_angle(azimuth(rays) - azimuth(c_ray)))
     el = np.abs(elevation(rays) - elevation(c_ray))
-    keep = (az <= config.tau_az) & (el <= config.tau_el)
+    tau_az, tau_el = config.tau_az, config.tau_el
+    if config.cone == "box":
+        ext_az, ext_el = box_angular_extent(new_box, c, o_t)
+        tau_az, tau_el = max(tau_az, ext_az + _D), max(tau_el, ext_el + _D)
+    keep = (az <= tau_az) & (el <= tau_el)
     filtered = int(keep.sum()) >= config.n_min
     kept = aligned[keep] if filtered else aligned
     # Step 8: crop to the replacement box, on the float32 points we return, so that every returned

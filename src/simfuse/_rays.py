@@ -1,0 +1,137 @@
+"""Rays of a LiDAR scan and where they meet a posed point surface (private foundation; used by
+:mod:`simfuse.simulation._resample` (faithful resampling) and :mod:`simfuse.memory._verify`
+(free-space verification)). Angles follow method.md §1."""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Tuple
+
+import numpy as np
+
+__all__ = ["ScanRays", "scan_rays", "slab", "rays_in_box", "surface_tolerance", "surface_depth"]
+
+
+class ScanRays(NamedTuple):
+    """The rays of one scan (:func:`scan_rays`), sorted by azimuth. R rays."""
+
+    dirs: np.ndarray
+    """(R, 3) float64 — unit directions from the origin."""
+    ranges: np.ndarray
+    """(R,) float64 — distance of each return."""
+    azimuth: np.ndarray
+    """(R,) float64 — ``atan2(y, x)`` of each direction, ascending."""
+    occluder: np.ndarray
+    """(R,) bool — the return stays in the scan after the edit (it can hide inserted points)."""
+    origin: np.ndarray
+    """(3,) float64 — the sensor position."""
+
+
+def scan_rays(points: np.ndarray, origin: np.ndarray, occluder: Optional[np.ndarray] = None) -> ScanRays:
+    """The rays of a scan. points: (N, 3+C) float; origin: (3,) float; occluder: optional (N,) bool
+    (default all True). Returns with zero-range points dropped.
+
+    >>> r = scan_rays(np.float32([[0, 2, 0], [3, 0, 0]]), np.zeros(3))
+    >>> r.ranges.tolist(), r.azimuth.round(4).tolist()
+    [[3.0, 2.0], [0.0, 1.5708]]
+    """
+    o = np.asarray(origin, np.float64)
+    v = np.asarray(points, np.float64)[:, :3] - o
+    rng = np.linalg.norm(v, axis=1)
+    occ = np.ones(v.shape[0], bool) if occluder is None else np.asarray(occluder, bool)
+    ok = rng > 1e-9
+    v, rng, occ = v[ok], rng[ok], occ[ok]
+    az = np.arctan2(v[:, 1], v[:, 0])
+    order = np.argsort(az, kind="stable")
+    return ScanRays(v[order] / rng[order, None], rng[order], az[order], occ[order], o)
+
+
+def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
+    """Entry/exit distances of rays through an oriented box; (hit (R,) bool, t_in (R,))."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    o = origin - box[:3]
+    ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1], o[2]])
+    dl = np.stack([c * dirs[:, 0] + s * dirs[:, 1], -s * dirs[:, 0] + c * dirs[:, 1], dirs[:, 2]], axis=1)
+    half = np.asarray(box[3:6], np.float64) / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - ol) / dl
+        t2 = (half - ol) / dl
+    lo = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
+    hi = np.where(np.isnan(t2), np.inf, np.maximum(t1, t2))
+    # a zero direction component: inside the slab for all t, or never
+    par = dl == 0
+    inside = np.abs(ol) <= half
+    lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
+    hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
+    t_in, t_out = lo.max(axis=1), hi.min(axis=1)
+    return (t_out >= np.maximum(t_in, 0.0)), np.maximum(t_in, 0.0)
+
+
+def window(rays: ScanRays, box: np.ndarray) -> np.ndarray:
+    """Indices of the rays whose azimuth lies within the box's azimuth extent (seen from the origin)."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    hx, hy = box[3] / 2.0, box[4] / 2.0
+    corners = np.array([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]])
+    xy = box[:2] + corners @ np.array([[c, s], [-s, c]]) - rays.origin[:2]
+    if np.all(np.abs(box[:2] - rays.origin[:2]) <= np.hypot(hx, hy)):
+        return np.arange(rays.azimuth.size)  # the origin is (nearly) inside the footprint
+    centre = np.arctan2(box[1] - rays.origin[1], box[0] - rays.origin[0])
+    rel = np.mod(np.arctan2(xy[:, 1], xy[:, 0]) - centre + np.pi, 2 * np.pi) - np.pi
+    lo, hi = centre + rel.min() - 1e-6, centre + rel.max() + 1e-6
+    out = []
+    for a, b in ((lo, hi), (lo - 2 * np.pi, hi - 2 * np.pi), (lo + 2 * np.pi, hi + 2 * np.pi)):
+        i0, i1 = np.searchsorted(rays.azimuth, [a, b])
+        if i1 > i0:
+            out.append(np.arange(i0, i1))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def surface_tolerance(xyz: np.ndarray, neighbours: int, lo: float, hi: float) -> float:
+    """Median distance from a point to its ``neighbours``-th nearest neighbour, clipped to
+    ``[lo, hi]`` (``lo`` for fewer than two points). xyz: (P, 3) float."""
+    if xyz.shape[0] < 2:
+        return float(lo)
+    from scipy.spatial import cKDTree
+
+    k = min(int(neighbours) + 1, xyz.shape[0])
+    d = cKDTree(xyz).query(xyz, k=k)[0][:, -1]
+    return float(np.clip(np.median(d), lo, hi))
+
+
+def rays_in_box(rays: ScanRays, box: np.ndarray) -> np.ndarray:
+    """Indices of the rays that cross the oriented ``box`` (any depth > 0)."""
+    w = window(rays, box)
+    hit, _ = slab(rays.dirs[w], rays.origin, box)
+    return w[hit]
+
+
+def surface_depth(points: np.ndarray, dirs: np.ndarray, origin: np.ndarray, tol: float,
+                  k: int = 16) -> Tuple[np.ndarray, np.ndarray]:
+    """For each ray, the depth of the nearest (along the ray) point within perpendicular distance
+    ``tol`` of it, and that point's index; ``inf`` / ``-1`` where none. Candidates per ray are the
+    ``k`` points closest to it in direction (a cap for speed).
+
+    points: (P, 3) float; dirs: (R, 3) float unit; origin: (3,) float.
+    """
+    r = dirs.shape[0]
+    if r == 0 or points.shape[0] == 0:
+        return np.full(r, np.inf), np.full(r, -1, np.int64)
+    from scipy.spatial import cKDTree
+
+    pv = np.asarray(points, np.float64)[:, :3] - origin
+    pr = np.linalg.norm(pv, axis=1)
+    pd = pv / np.maximum(pr, 1e-9)[:, None]
+    kq = min(int(k), points.shape[0])
+    ang = np.arcsin(min(1.0, tol / max(float(pr.min()), tol)))
+    bound = 2.0 * np.sin(min(np.pi / 2, ang) / 2.0) * 1.0001 + 1e-12
+    dd, jj = cKDTree(pd).query(dirs, k=kq, distance_upper_bound=bound)
+    dd, jj = dd.reshape(r, kq), jj.reshape(r, kq)
+    valid = np.isfinite(dd)
+    jc = np.where(valid, jj, 0)
+    proj = np.einsum("rkc,rc->rk", pv[jc], dirs)
+    perp2 = np.einsum("rkc,rkc->rk", pv[jc], pv[jc]) - proj ** 2
+    valid &= (perp2 <= tol * tol) & (proj > 0)
+    depth = np.where(valid, proj, np.inf)
+    best = np.argmin(depth, axis=1)
+    t = depth[np.arange(r), best]
+    j = np.where(np.isfinite(t), jc[np.arange(r), best], -1)
+    return t, j.astype(np.int64)

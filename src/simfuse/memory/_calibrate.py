@@ -1,0 +1,299 @@
+"""Self-calibrated thresholds of the verified gate, from source data alone (private; public names
+re-exported by :mod:`simfuse.memory`; the paper's stated future work, adaptive thresholds).
+
+:func:`calibrate` turns labelled source frames into three kinds of queries against the memory,
+each with the frame's own entries excluded (the object is seen "from another viewpoint": only
+other frames' entries can match it):
+
+- **positives**: every GT box, jittered like a good teacher box (centre N(0, 0.25 m) per axis, yaw
+  N(0, 0.05 rad), sizes log-normal 0.05), kept when its 3D IoU to the GT box is >= 0.5;
+- **mis-localised negatives**: every GT box shifted by 0.15-0.6 of its length in a random
+  direction, kept when its 3D IoU to every GT box is < 0.5;
+- **background negatives**: boxes of the memory's median size on clutter — seeded at a point
+  outside every GT box (enlarged by 1 m) that lies at least ``ground_margin + 0.1`` m above the
+  lowest 5 % of the points under the box, resting on those points, holding at least 5 points above
+  the ground margin, 3D IoU <= 0.05 to every GT box.
+
+Every query goes through the verified gate (:func:`~simfuse.memory._gate_verified.verified_query`,
+thresholds off); per support bin the ``(coverage, free_space, cosine)`` triple maximising
+``TPR - negative_weight * FPR`` over a grid is kept (ties to the first in grid order: lowest
+coverage, strictest free space, lowest cosine). A bin with fewer
+than ``min_positives`` positives takes the thresholds of the nearest bin that has enough (ties
+to the denser side). The result, a :class:`GateCalibration`, is stored in the memory's manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Iterable, Optional, Tuple
+
+import numpy as np
+
+from . import _retrieval as _r
+from ._config import SearchResult
+from ._verify import VerifyConfig, check_thresholds
+from .._validation import check_boxes, check_int, check_points, check_positive, check_vector, make_rng
+from ..boxes import iou_3d, points_in_boxes_mask
+
+__all__ = ["GateCalibration", "calibrate", "COVERAGE_GRID", "FREE_SPACE_GRID", "COSINE_GRID"]
+
+# Query perturbations (module docstring). Measured on vehicle -> drone (docs/decisions.md D-11.2):
+# positives jittered by 0.15 m and mis-localisations of 0.3-0.8 lengths were easier than the target's
+# teacher boxes (well-localised acceptance 75 %); 0.25 m and 0.15-0.6 lengths match them better (82 %).
+_POS_SIGMA = 0.25
+_MIS_LO, _MIS_HI = 0.15, 0.6
+#: Coverage thresholds tried per bin (-1 = no coverage requirement beyond > 0).
+COVERAGE_GRID = tuple([-1.0] + [round(0.05 * i, 2) for i in range(13)])
+#: Free-space thresholds tried per bin (1 = none).
+FREE_SPACE_GRID = tuple([round(0.1 * i, 1) for i in range(1, 11)])
+#: Cosine thresholds tried per bin (-1 = none).
+COSINE_GRID = (-1.0, 0.95, 0.96, 0.97, 0.975, 0.98, 0.985, 0.99)
+
+
+@dataclass(frozen=True)
+class GateCalibration:
+    """Thresholds of the verified gate fitted on source data (:func:`calibrate`).
+
+    >>> cal = GateCalibration(thresholds=((0.1, 1.0, -1.0), (0.2, 0.5, 0.97), (0.3, 0.5, 0.98), (0.3, 0.4, 0.98)),
+    ...                       verify=VerifyConfig().signature(), descriptor={"n_points": 256})
+    >>> GateCalibration.from_dict(cal.to_dict()) == cal
+    True
+    """
+
+    thresholds: Tuple[Tuple[float, float, float], ...]
+    """``(coverage, free_space, cosine)`` per support bin of ``verify["bins"]``."""
+    verify: dict
+    """:meth:`VerifyConfig.signature` of the config it was fitted with (checked at query time)."""
+    descriptor: dict
+    """``DescriptorConfig.to_dict()`` of the memory it was fitted on (checked at query time)."""
+    counts: Tuple[Tuple[int, int], ...] = ()
+    """``(positives, negatives)`` per bin."""
+    rates: Tuple[Tuple[float, float], ...] = ()
+    """``(accepted positives, accepted negatives)`` fraction per bin at the chosen thresholds."""
+    inherited: Tuple[bool, ...] = ()
+    """Bins whose thresholds came from a neighbouring bin (too few positives)."""
+    n_frames: int = 0
+    negative_weight: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "thresholds",
+                           check_thresholds(self.thresholds, len(self.verify.get("bins", ())) + 1, "thresholds")
+                           if "bins" in self.verify else tuple(tuple(map(float, t)) for t in self.thresholds))
+        object.__setattr__(self, "counts", tuple(tuple(int(v) for v in c) for c in self.counts))
+        object.__setattr__(self, "rates", tuple(tuple(float(v) for v in c) for c in self.rates))
+        object.__setattr__(self, "inherited", tuple(bool(v) for v in self.inherited))
+
+    def to_dict(self) -> dict:
+        """JSON-able form (the memory manifest's ``"calibration"`` entry)."""
+        return {"thresholds": [list(t) for t in self.thresholds], "verify": dict(self.verify),
+                "descriptor": dict(self.descriptor), "counts": [list(c) for c in self.counts],
+                "rates": [list(r) for r in self.rates], "inherited": list(self.inherited),
+                "n_frames": self.n_frames, "negative_weight": self.negative_weight, "seed": self.seed}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GateCalibration":
+        """Inverse of :meth:`to_dict`."""
+        return cls(thresholds=tuple(tuple(t) for t in d["thresholds"]), verify=dict(d["verify"]),
+                   descriptor=dict(d["descriptor"]), counts=tuple(tuple(c) for c in d.get("counts", ())),
+                   rates=tuple(tuple(r) for r in d.get("rates", ())), inherited=tuple(d.get("inherited", ())),
+                   n_frames=int(d.get("n_frames", 0)), negative_weight=float(d.get("negative_weight", 0.5)),
+                   seed=int(d.get("seed", 0)))
+
+    def check_compatible(self, memory: Any, config: VerifyConfig) -> None:
+        """Raise ``ValueError`` when this calibration does not fit ``memory`` / ``config``."""
+        mine = memory.config.descriptor.to_dict()
+        if dict(self.descriptor) != mine:
+            diff = sorted(k for k in set(mine) | set(self.descriptor) if mine.get(k) != self.descriptor.get(k))
+            raise ValueError(f"calibration: fitted with another descriptor config than the memory's (differs in "
+                             f"{diff}); recalibrate this memory")
+        sig = config.signature()
+        if {k: self.verify.get(k) for k in sig} != sig:
+            diff = sorted(k for k in sig if self.verify.get(k) != sig[k])
+            raise ValueError(f"calibration: fitted with VerifyConfig {', '.join(f'{k}={self.verify.get(k)!r}' for k in diff)}"
+                             f", the query uses {', '.join(f'{k}={sig[k]!r}' for k in diff)}; recalibrate or "
+                             f"query with the calibration's settings")
+
+
+def _frame_fields(f: Any, i: int):
+    for name in ("points", "boxes", "origin"):
+        if not hasattr(f, name):
+            raise TypeError(f"frames[{i}]: expected an object with points, boxes, origin and frame_id (a "
+                            f"synthetic Scene or a simfuse.repair.Frame), got {type(f).__name__} without {name!r}")
+    pts = check_points(f.points, f"frames[{i}].points")
+    bx = check_boxes(f.boxes, f"frames[{i}].boxes")
+    org = check_vector(f.origin, f"frames[{i}].origin")
+    return pts, bx, org, str(getattr(f, "frame_id", f"frame{i}"))
+
+
+def _iou_max(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if a.shape[0] == 0:
+        return np.zeros(0)
+    if b.shape[0] == 0:
+        return np.zeros(a.shape[0])
+    return np.asarray(iou_3d(a, b), np.float64).max(axis=1)
+
+
+def _queries(pts: np.ndarray, gt: np.ndarray, dims: np.ndarray, rng: np.random.Generator, ground_margin: float):
+    m = gt.shape[0]
+    pos = gt.copy()
+    pos[:, :2] += rng.normal(0.0, _POS_SIGMA, (m, 2))
+    pos[:, 3:6] *= np.exp(rng.normal(0.0, 0.05, (m, 3)))
+    pos[:, 6] += rng.normal(0.0, 0.05, m)
+    pos = pos[_iou_max(pos, gt) >= 0.5] if m else pos
+    mis = gt.copy()
+    ang = rng.uniform(0.0, 2.0 * np.pi, m)
+    r = rng.uniform(_MIS_LO, _MIS_HI, m) * gt[:, 3]
+    mis[:, 0] += r * np.cos(ang)
+    mis[:, 1] += r * np.sin(ang)
+    mis = mis[_iou_max(mis, gt) < 0.5] if m else mis
+    # background: clutter seeds outside every GT box
+    n_bg = max(m, 1)
+    outside = ~points_in_boxes_mask(pts, np.c_[gt[:, :3], gt[:, 3:6] + 2.0, gt[:, 6:7]]).any(axis=0) if m \
+        else np.ones(pts.shape[0], bool)
+    cand = np.nonzero(outside)[0]
+    bg = np.zeros((0, 7))
+    if cand.size:
+        seeds = rng.choice(cand, size=min(cand.size, 20 * n_bg), replace=False)
+        yaw = rng.uniform(-np.pi, np.pi, seeds.size)
+        tall = np.c_[pts[seeds, :2], pts[seeds, 2], np.tile([dims[0], dims[1], 40.0], (seeds.size, 1)), yaw]
+        foot = points_in_boxes_mask(pts, tall)
+        out = []
+        for s in range(seeds.size):
+            z = pts[foot[s], 2]
+            if z.size < 5:
+                continue
+            ground = float(np.quantile(z, 0.05))
+            if pts[seeds[s], 2] < ground + ground_margin + 0.1 or np.count_nonzero(z > ground + ground_margin) < 5:
+                continue
+            out.append([pts[seeds[s], 0], pts[seeds[s], 1], ground + dims[2] / 2, dims[0], dims[1], dims[2], yaw[s]])
+            if len(out) >= n_bg:
+                break
+        bg = np.asarray(out, np.float64).reshape(-1, 7)
+        if m and bg.shape[0]:
+            bg = bg[_iou_max(bg, gt) <= 0.05]
+    return pos, mis, bg
+
+
+def _excluded_search(memory: Any, z: np.ndarray, valid: np.ndarray, group: int, groups: np.ndarray,
+                     pool: int) -> SearchResult:
+    q = np.asarray(z, np.float32)
+    n = len(memory)
+    out_i = np.full((q.shape[0], pool), -1, np.int64)
+    out_s = np.full((q.shape[0], pool), -np.inf, np.float32)
+    rows = np.nonzero(valid)[0]
+    if rows.size and n:
+        qg = np.full(rows.size, group, np.int64)
+        cand = _r.exact_candidates(memory.descriptors, q[rows], pool, exclude=(qg, groups))
+        idx, sim = _r.rerank(memory.descriptors, q[rows], cand)
+        w = min(pool, idx.shape[1])
+        out_i[rows, :w], out_s[rows, :w] = idx[:, :w], sim[:, :w]
+    return SearchResult(out_i, out_s)
+
+
+def _accept(cov: np.ndarray, fs: np.ndarray, cos: np.ndarray, t) -> np.ndarray:
+    return (cov > 0) & (cov >= t[0]) & (fs <= t[1]) & (cos >= t[2])
+
+
+def _fit_bin(cov: np.ndarray, fs: np.ndarray, cos: np.ndarray, pos: np.ndarray, w: float):
+    """The grid triple maximising ``TPR - w FPR``; ties to the first in grid order."""
+    best = (-np.inf, (-1.0, 1.0, -1.0))
+    n_p, n_n = int(pos.sum()), int((~pos).sum())
+    for tc in COVERAGE_GRID:
+        a_c = (cov > 0) & (cov >= tc)
+        for tf in FREE_SPACE_GRID[::-1]:
+            a_f = a_c & (fs <= tf)
+            for ts in COSINE_GRID:
+                a = a_f & (cos >= ts)
+                tpr = a[pos].mean() if n_p else 0.0
+                fpr = a[~pos].mean() if n_n else 0.0
+                j = tpr - w * fpr
+                if j > best[0] + 1e-12:
+                    best = (j, (tc, tf, ts))
+    return best[1]
+
+
+def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = VerifyConfig(), seed: Any = 0,
+              negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
+              progress: bool = True) -> GateCalibration:
+    """Fit the verified gate's thresholds per support bin from labelled **source** frames (module
+    docstring). No target labels are used.
+
+    memory: the :class:`~simfuse.memory.ObjectMemory` to calibrate (not empty)
+    frames: iterable of source frames with ``points (N, 3+C)``, ``boxes (M, 7)`` (GT), ``origin (3,)``
+      and ``frame_id`` (e.g. synthetic ``Scene`` objects or :class:`simfuse.repair.Frame`); entries
+      of a frame with the same ``frame_id`` are excluded from its queries
+    negative_weight: w in ``TPR - w * FPR`` (0.5: measured on the synthetic transfers, D-11.2)
+    min_positives: positives a bin needs to fit its own thresholds
+    """
+    from tqdm.auto import tqdm
+
+    from ..descriptor import encode_crops
+    from ._gate_verified import verified_query
+
+    if not isinstance(config, VerifyConfig):
+        raise TypeError(f"config: expected a VerifyConfig, got {type(config).__name__}")
+    if len(memory) == 0:
+        raise ValueError("memory: cannot calibrate an empty memory (it rejects every query)")
+    w = check_positive(negative_weight, "negative_weight", allow_zero=True)
+    min_positives = check_int(min_positives, "min_positives", minimum=1)
+    rng = make_rng(seed)
+    open_cfg = dataclasses.replace(config, register=False,
+                                   thresholds=tuple((-1.0, 1.0, -1.0) for _ in range(config.n_bins)))
+    dims = np.median(np.asarray(memory.boxes)[:, 3:6], axis=0)
+    fid_to_group = {}
+    mem_fids = np.asarray(memory.frame_ids)
+    uniq, groups = np.unique(mem_fids, return_inverse=True)
+    fid_to_group = {str(u): g for g, u in enumerate(uniq)}
+    cov, fsp, cos, sup, is_pos = [], [], [], [], []
+    n_frames = 0
+    for i, f in enumerate(tqdm(frames, desc="ObjectMemory.calibrate", unit="frame", disable=not progress)):
+        if max_frames is not None and n_frames >= max_frames:
+            break
+        pts, gt, org, fid = _frame_fields(f, i)
+        n_frames += 1
+        pos, mis, bg = _queries(pts, gt, dims, rng, config.ground_margin)
+        q = np.concatenate([pos, mis, bg], axis=0)
+        if q.shape[0] == 0:
+            continue
+        enc = encode_crops(pts, q, origin=org, config=memory.config.descriptor)
+        sr = _excluded_search(memory, np.asarray(enc.descriptors), np.asarray(enc.valid, bool),
+                              fid_to_group.get(fid, -1), groups, config.pool)
+        res = verified_query(memory, pts, q, org, open_cfg, search=sr)
+        cov.append(res.coverage)
+        fsp.append(res.free_space)
+        cos.append(np.where(res.index >= 0, res.similarity, -1.0))
+        sup.append(res.support)
+        is_pos.append(np.r_[np.ones(pos.shape[0], bool), np.zeros(mis.shape[0] + bg.shape[0], bool)])
+    if not cov:
+        raise ValueError("frames: no usable source frame (none had GT boxes or clutter to query)")
+    cov_a, cos_a = np.concatenate(cov).astype(np.float64), np.concatenate(cos).astype(np.float64)
+    fs_a = np.concatenate(fsp).astype(np.float64)
+    pos_a, bins = np.concatenate(is_pos), config.bin_of(np.concatenate(sup))
+    nb = config.n_bins
+    counts = [(int((pos_a & (bins == b)).sum()), int((~pos_a & (bins == b)).sum())) for b in range(nb)]
+    fitted = {b: _fit_bin(cov_a[bins == b], fs_a[bins == b], cos_a[bins == b], pos_a[bins == b], w)
+              for b in range(nb) if counts[b][0] >= min_positives}
+    if not fitted:
+        raise ValueError(f"frames: no support bin got {min_positives} positive queries "
+                         f"(counts per bin {counts}); pass more source frames")
+    thr, inherited = [], []
+    for b in range(nb):
+        if b in fitted:
+            thr.append(fitted[b])
+            inherited.append(False)
+        else:
+            near = min(fitted, key=lambda c: (abs(c - b), -c))
+            thr.append(fitted[near])
+            inherited.append(True)
+    rates = []
+    for b in range(nb):
+        m = bins == b
+        a = _accept(cov_a, fs_a, cos_a, thr[b])
+        rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
+                      float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
+    return GateCalibration(thresholds=tuple(thr), verify=config.signature(),
+                           descriptor=memory.config.descriptor.to_dict(), counts=tuple(counts), rates=tuple(rates),
+                           inherited=tuple(inherited), n_frames=n_frames, negative_weight=w,
+                           seed=int(seed) if isinstance(seed, (int, np.integer)) else 0)

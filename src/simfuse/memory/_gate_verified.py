@@ -1,0 +1,140 @@
+"""The verified gate over a whole scan (private; :mod:`simfuse.memory._verify` has the model and the
+geometry, :meth:`simfuse.memory.ObjectMemory.query_verified` is the public entry)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, Optional
+
+import numpy as np
+
+from . import _retrieval as _r
+from ._config import SearchResult
+from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, coverage, free_space, from_box_frame,
+                      pose_in_box_frame, register_bev, to_box_frame, view_flip)
+from ..boxes import points_in_boxes_mask
+
+__all__ = ["resolve_thresholds", "verified_query"]
+
+
+def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
+    """``(n_bins, 3)`` float64 ``(coverage, free_space, cosine)`` thresholds for ``config`` on ``memory``
+    (rules in :attr:`VerifyConfig.thresholds`)."""
+    t = config.thresholds
+    if not isinstance(t, str):
+        return np.asarray(t, np.float64)
+    cal = getattr(memory, "calibration", None)
+    if cal is not None:
+        cal.check_compatible(memory, config)
+        return np.asarray(cal.thresholds, np.float64)
+    if t == "calibration":
+        raise ValueError("memory: has no gate calibration, but config.thresholds='calibration' requires one; "
+                         "call memory = memory.calibrate(source_frames) (and save it), pass explicit thresholds, "
+                         "or use the paper's gate (gate='paper')")
+    if config.bins != VerifyConfig().bins:
+        raise ValueError(f"memory: has no gate calibration and config.bins={config.bins} differ from the bins of "
+                         f"the built-in thresholds {VerifyConfig().bins}; calibrate the memory or pass thresholds")
+    warnings.warn("ObjectMemory has no gate calibration: the verified gate uses the built-in thresholds measured on "
+                  "the synthetic world (simfuse.memory.BUILTIN_THRESHOLDS); call memory.calibrate(source_frames) "
+                  "to fit them to your source data", UserWarning, stacklevel=4)
+    return np.asarray(BUILTIN_THRESHOLDS, np.float64)
+
+
+def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int, delta_n: float):
+    g = _r.gate(cons_idx, cons_sim, labels, k, -np.inf, delta_n)
+    return np.asarray(g.label, np.int64), np.asarray(g.neighbours, np.int64)
+
+
+def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+                   search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
+                   rays: Any = None) -> VerifiedMatch:
+    """The verified gate (module docstring of :mod:`simfuse.memory._verify`) for Q boxes of one scan.
+
+    points: (N, 3+C) float32 — the scan (validated); boxes: (Q, 7) float64 (validated);
+    origin: (3,) float64; search: optional precomputed :meth:`ObjectMemory.search` result with at
+    least ``config.pool`` columns (else the boxes are encoded and searched here);
+    thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`);
+    rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed).
+    """
+    nq = boxes.shape[0]
+    thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
+    if search is None:
+        from ..descriptor import encode_crops
+
+        enc = encode_crops(points, boxes, origin=origin, config=memory.config.descriptor)
+        search = memory.search(enc.descriptors, k=config.pool, valid=enc.valid)
+    idx = np.asarray(search.index, np.int64)
+    sim = np.asarray(search.similarity, np.float64)
+    if idx.shape[0] != nq:
+        raise ValueError(f"search: expected results for {nq} boxes, got {idx.shape[0]}")
+    k = memory.config.k
+    labels = np.asarray(memory.labels)
+    mboxes = np.asarray(memory.boxes)
+    accepted = np.zeros(nq, bool)
+    index = np.full(nq, -1, np.int64)
+    if idx.shape[1]:
+        chosen_sim = np.where(idx[:, 0] >= 0, sim[:, 0], -1.0).astype(np.float32)
+    else:
+        chosen_sim = np.full(nq, -1.0, np.float32)
+    top1 = chosen_sim.copy()
+    cov = np.zeros(nq, np.float32)
+    fs = np.ones(nq, np.float32)
+    support = np.zeros(nq, np.int64)
+    shift = np.zeros((nq, 2), np.float64)
+    cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
+    cons_sim = np.full(cons_idx.shape, -np.inf)
+    if nq == 0:
+        return VerifiedMatch(accepted, index, chosen_sim, np.zeros(0, np.int64), np.full((0, k), -1, np.int64),
+                             cov, fs, support, shift, top1)
+    margin = config.search + 0.5
+    grown = boxes.copy()
+    grown[:, 3:5] += 2.0 * margin
+    region_mask = points_in_boxes_mask(points, grown)
+    posed_best = [None] * nq
+    for i in range(nq):
+        b = boxes[i]
+        area = points[region_mask[i]]
+        loc = to_box_frame(area, b)
+        inb = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2) & (np.abs(loc[:, 2]) <= b[5] / 2)
+        support[i] = int(inb.sum())
+        above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
+        obs = loc[inb & above]
+        tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
+        ratio = np.abs(np.log(mboxes[np.maximum(idx[i], 0), 3:6] / b[3:6])).max(axis=1)
+        ok = (idx[i] >= 0) & (ratio <= config.size_tol)
+        cons = np.nonzero(ok)[0]
+        cons_idx[i, :cons.size] = idx[i, cons]
+        cons_sim[i, :cons.size] = sim[i, cons]
+        best = None
+        for c in cons[:config.candidates]:
+            inst = memory.instance(int(idx[i, c]))
+            flip = view_flip(inst.points, inst.box, inst.origin, tmed, b, origin)
+            posed = pose_in_box_frame(inst.points, inst.box, flip, b)
+            score = coverage(obs, posed, config.radius)
+            if best is None or score > best[0]:
+                best = (score, c, posed)
+        if best is None:
+            continue
+        cov[i] = best[0]
+        chosen_sim[i] = np.float32(sim[i, best[1]])
+        index[i] = idx[i, best[1]]
+        posed_best[i] = (loc[above], best[2])
+        if best[0] > 0:
+            if rays is None:
+                from .._rays import scan_rays
+
+                rays = scan_rays(points, origin)
+            src_box = mboxes[index[i]]
+            rep = np.array([b[0], b[1], b[2] - b[5] / 2 + src_box[5] / 2, src_box[3], src_box[4], src_box[5], b[6]])
+            fs[i] = free_space(from_box_frame(best[2], b), rep, rays)[0]
+    voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
+    bins = config.bin_of(support)
+    accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
+                & (voted > 0))
+    if config.register:
+        for i in np.nonzero(accepted)[0]:
+            region, posed = posed_best[i]
+            shift[i] = register_bev(region, posed, mboxes[index[i], 3:6], config.search)
+    index = np.where(accepted, index, -1)
+    return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
+                         neighbours, cov, fs, support, shift, top1.astype(np.float32))

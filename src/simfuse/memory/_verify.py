@@ -1,0 +1,421 @@
+"""The verified gate: size-consistent candidates, posed at the pseudo box and scored by how much
+of the observed object they explain (private; public names re-exported by :mod:`simfuse.memory`).
+
+Beyond the paper (issue 11; docs/decisions.md D-11.1). The paper's gate (method.md §2.4) accepts on
+descriptor cosine alone; on our transfers cosines crowd at 0.98-0.99 for good, poorly localised and
+false pseudo objects alike. This gate, in the spirit of spatial verification in image retrieval:
+
+1. **Candidates**: the ``pool`` best entries by exact cosine (the §2.4 re-rank, ``K' = 32``).
+2. **Size consistency**: an entry whose box differs from the pseudo box by more than ``size_tol``
+   in ``|log(dim_source / dim_pseudo)|`` on any of (dx, dy, dz) is dropped (its size would be
+   imposed on the replacement box, method.md §3 step 6).
+3. **Geometric verification**: the first ``candidates`` size-consistent entries are posed at the
+   pseudo box exactly as Target Simulation with ``heading="pseudo"`` poses them (bottom faces
+   aligned, turned onto the pseudo heading by the flip closer to the ray alignment), and scored by
+   their **coverage**: the fraction of the observed non-ground points inside the pseudo box that
+   lie within ``radius`` of a posed source point. The best-covering candidate wins (ties: cosine).
+4. **Free space**: of the target rays that cross the replacement box and meet the winner's posed
+   surface, the fraction whose real return lies beyond it (:func:`free_space`): the target sensor
+   saw through the posed object.
+5. **Thresholds per point-support bin** (support = points inside the pseudo box, the crop of
+   method.md §2.1): accept iff ``coverage >= t_cov``, ``free_space <= t_fs`` and
+   ``cosine >= t_cos`` of its bin, with the
+   thresholds from :meth:`ObjectMemory.calibrate` (source data only), given explicitly, or the
+   documented built-in fallback :data:`BUILTIN_THRESHOLDS`.
+6. **Class**: the §2.4 vote over the size-consistent candidates among the top ``K`` (``delta_n``).
+7. **Registration** (accepted rows): the BEV translation, within ``+-search`` metres, that best
+   fits the posed source footprint to the observed non-ground points around the box
+   (:func:`register_bev`); Target Simulation then poses the source at the shifted box.
+
+Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.1 lists the signals measured
+and what did not work).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Optional, Tuple, Union
+
+import numpy as np
+
+from .._validation import check_int, check_positive
+
+__all__ = ["VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
+           "free_space", "free_space_naive", "register_bev", "register_bev_naive", "pose_in_box_frame",
+           "to_box_frame", "from_box_frame"]
+
+#: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifyConfig().bins``, the
+#: fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them). They
+#: are the source-only calibration of a synthetic ``vehicle`` memory (60 scenes, 1,464 entries;
+#: ``ObjectMemory.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.2).
+BUILTIN_THRESHOLDS: Tuple[Tuple[float, float, float], ...] = ((0.0, 1.0, -1.0), (0.15, 1.0, -1.0), (0.15, 1.0, -1.0),
+                                                              (0.3, 1.0, -1.0))
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Settings of the verified gate (module docstring). Frozen; validated on construction.
+
+    >>> cfg = VerifyConfig()
+    >>> cfg.candidates, cfg.pool, round(cfg.radius, 2), cfg.bins
+    (5, 32, 0.2, (10, 30, 100))
+    >>> cfg.bin_of([0, 9, 10, 99, 100, 5000]).tolist()
+    [0, 0, 1, 2, 3, 3]
+    """
+
+    candidates: int = 5
+    """Size-consistent candidates posed and scored per query. 5 = the paper's K; the issue's probe
+    posed the top 5 (coverage of the best of 8 was no better in our probe: AUC 0.819 vs 0.822)."""
+    pool: int = 32
+    """Re-ranked candidates searched for size-consistent ones: the §2.4 ``K' = max(4K, 32)``."""
+    size_tol: float = 0.25
+    """Largest ``|log(dim_source / dim_pseudo)|`` on any axis (0.25 = 28 %). Measured on the
+    vehicle -> drone probe: 0.15 / 0.2 / 0.25 / none kept 61 / 72 / 80 / 90 % of well-localised
+    objects at the same rule, with 2.5 / 3.8 / 6.0 / 13.5 % wrong-size matches (> 25 % off GT)."""
+    radius: float = 0.2
+    """Metres: an observed point is explained when a posed source point lies this close (the
+    issue's probe; about one OS1-64 ring spacing at 16 m)."""
+    ground_margin: float = 0.2
+    """Metres: observed points less than this above the pseudo box's bottom face are ground, not
+    evidence of the object (the teacher's boxes sit on the road)."""
+    bins: Tuple[int, ...] = (10, 30, 100)
+    """Support bin edges (points inside the pseudo box): ``[0,10), [10,30), [30,100), [100,inf)``,
+    the point bins of the paper's Fig. 5 reliability analysis, merged where they held few objects."""
+    register: bool = True
+    """Refine the BEV centre of accepted objects (:func:`register_bev`)."""
+    search: float = 0.6
+    """Metres: registration searches translations within ``+-search`` on both box axes (the
+    emulated teacher's centre noise at difficulty 2 is ~0.5 m)."""
+    thresholds: Union[str, Tuple[Tuple[float, float], ...]] = "auto"
+    """``"auto"``: the memory's calibration (:meth:`ObjectMemory.calibrate`) when it has one,
+    else:data:`BUILTIN_THRESHOLDS` with a warning; ``"calibration"``: the memory's calibration
+    or a ``ValueError``; or explicit ``((coverage, cosine), ...)`` one pair per bin."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
+        object.__setattr__(self, "pool", check_int(self.pool, "config.pool", minimum=1))
+        if self.pool < self.candidates:
+            raise ValueError(f"config.pool: expected >= config.candidates ({self.candidates}), got {self.pool}")
+        for name in ("size_tol", "radius", "search"):
+            object.__setattr__(self, name, check_positive(getattr(self, name), f"config.{name}"))
+        object.__setattr__(self, "ground_margin",
+                           check_positive(self.ground_margin, "config.ground_margin", allow_zero=True))
+        try:
+            bins = tuple(int(b) for b in self.bins)
+        except (TypeError, ValueError):
+            raise TypeError(f"config.bins: expected increasing point counts, got {self.bins!r}") from None
+        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
+            raise ValueError(f"config.bins: expected strictly increasing positive point counts, got {self.bins!r}")
+        object.__setattr__(self, "bins", bins)
+        if not isinstance(self.register, bool):
+            raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
+        t = self.thresholds
+        if isinstance(t, str):
+            if t not in ("auto", "calibration"):
+                raise ValueError(f"config.thresholds: expected 'auto', 'calibration' or (coverage, cosine) pairs, "
+                                 f"got {t!r}")
+        else:
+            object.__setattr__(self, "thresholds", check_thresholds(t, len(bins) + 1, "config.thresholds"))
+
+    @property
+    def n_bins(self) -> int:
+        """Number of support bins (``len(bins) + 1``)."""
+        return len(self.bins) + 1
+
+    def bin_of(self, n_points: Any) -> np.ndarray:
+        """Support bin of each point count. n_points: (Q,) int. Returns (Q,) int64."""
+        return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side="right").astype(np.int64)
+
+    def signature(self) -> dict:
+        """The fields a calibration depends on (stored with it, checked at query time)."""
+        return {"candidates": self.candidates, "pool": self.pool, "size_tol": self.size_tol, "radius": self.radius,
+                "ground_margin": self.ground_margin, "bins": list(self.bins)}
+
+
+def check_thresholds(t: Any, n_bins: int, name: str) -> Tuple[Tuple[float, float, float], ...]:
+    """Validate ``((coverage, free_space, cosine), ...)``, one triple per support bin."""
+    try:
+        pairs = tuple((float(a), float(b), float(c)) for a, b, c in t)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected {n_bins} (coverage, free_space, cosine) triples, got {t!r}") from None
+    if len(pairs) != n_bins:
+        raise ValueError(f"{name}: expected {n_bins} (coverage, free_space, cosine) triples (one per support bin), "
+                         f"got {len(pairs)}")
+    if not all(math.isfinite(v) for p in pairs for v in p):
+        raise ValueError(f"{name}: expected finite thresholds, got {pairs!r}")
+    return pairs
+
+
+class VerifiedMatch(NamedTuple):
+    """Outcome of the verified gate for Q queries (the fields :func:`~simfuse.repair.repair_scan`
+    reads from a :class:`~simfuse.memory.QueryResult`, plus the verification's own).
+
+    >>> import numpy as np
+    >>> m = VerifiedMatch(np.array([True]), np.array([3]), np.float32([0.99]), np.array([1]), np.array([[3, -1]]),
+    ...                   np.float32([0.6]), np.float32([0.1]), np.array([120]), np.zeros((1, 2)), np.float32([0.991]))
+    >>> m.accepted.tolist(), m.coverage.tolist(), m.shift.shape
+    ([True], [0.6000000238418579], (1, 2))
+    """
+
+    accepted: np.ndarray
+    """(Q,) bool — verified and above the thresholds of its support bin."""
+    index: np.ndarray
+    """(Q,) int64 — the chosen (best-covering size-consistent) entry when accepted, else -1."""
+    similarity: np.ndarray
+    """(Q,) float32 — cosine of the chosen entry (of the top-1 when none was size-consistent);
+    -1.0 for a query without candidates."""
+    label: np.ndarray
+    """(Q,) int64 — the voted class when accepted, else 0."""
+    neighbours: np.ndarray
+    """(Q, K) int64 — the size-consistent voters, padded with -1."""
+    coverage: np.ndarray
+    """(Q,) float32 — coverage of the chosen entry (0 when nothing was posed)."""
+    free_space: np.ndarray
+    """(Q,) float32 — free-space violation fraction of the chosen entry (1 when nothing was posed
+    or no ray met it)."""
+    support: np.ndarray
+    """(Q,) int64 — points inside the pseudo box."""
+    shift: np.ndarray
+    """(Q, 2) float64 — registration translation in the pseudo box frame (x along the heading),
+    metres; zeros where not accepted or ``register=False``."""
+    top1_similarity: np.ndarray
+    """(Q,) float32 — the plain top-1 cosine (what the paper's gate thresholds)."""
+
+
+# ------------------------------------------------------------------------------------ geometry
+def to_box_frame(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(P, 3) float64 — points in the frame of ``box`` (centre origin, x along the heading).
+
+    xyz: (P, 3+C) float — points; box: (7,) float (method.md §1).
+
+    >>> to_box_frame(np.array([[11.0, 2.0, 0.5]]), np.array([10.0, 2, 0, 4, 2, 1.5, np.pi / 2])).round(6).tolist()
+    [[0.0, -1.0, 0.5]]
+    """
+    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
+    d = np.asarray(xyz, np.float64)[:, :3] - np.asarray(box[:3], np.float64)
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+
+
+def from_box_frame(local: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_box_frame`. local: (P, 3) float. Returns (P, 3) float64."""
+    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
+    loc = np.asarray(local, np.float64)
+    return np.stack([c * loc[:, 0] - s * loc[:, 1], s * loc[:, 0] + c * loc[:, 1], loc[:, 2]], axis=1) + \
+        np.asarray(box[:3], np.float64)
+
+
+def _wrap(a: float) -> float:
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
+def view_flip(source_points: np.ndarray, source_box: np.ndarray, source_origin: np.ndarray,
+              target_median: np.ndarray, box: np.ndarray, origin: np.ndarray) -> bool:
+    """True when ``heading="pseudo"`` Target Simulation turns the source by ``yaw_t - yaw_s + pi``
+    (the flip closer to the ray alignment ``d_yaw``, method.md §3 steps 1-2) rather than by
+    ``yaw_t - yaw_s``. Same rule as :func:`simfuse.simulation.simulate_target`."""
+    mu_s = np.median(np.asarray(source_points, np.float64)[:, :3], axis=0)
+    v_s, v_t = mu_s - source_origin, np.asarray(target_median, np.float64) - origin
+    d_yaw = _wrap(math.atan2(v_t[1], v_t[0]) - math.atan2(v_s[1], v_s[0]))
+    turn = _wrap(float(box[6]) - float(source_box[6]))
+    flip = _wrap(turn + math.pi)
+    return abs(_wrap(turn - d_yaw)) > abs(_wrap(flip - d_yaw))
+
+
+def pose_in_box_frame(source_points: np.ndarray, source_box: np.ndarray, flip: bool, box: np.ndarray) -> np.ndarray:
+    """(P, 3) float64 — source points posed at ``box`` as ``heading="pseudo"`` Target Simulation
+    poses them (pitch 0), expressed in ``box``'s frame: the source box frame, turned by pi when
+    ``flip``, lifted so that the bottom faces meet (method.md §3 step 4).
+
+    >>> pts = np.array([[5.0, 1.0, -1.0]])
+    >>> pose_in_box_frame(pts, np.array([5.0, 0, -1, 4, 2, 1.6, 0]), True, np.array([0, 0, 0, 4, 2, 1.4, 0])).tolist()
+    [[-0.0, -1.0, 0.10000000000000009]]
+    """
+    loc = to_box_frame(source_points, source_box)
+    if flip:
+        loc[:, :2] *= -1.0
+    loc[:, 2] += (float(source_box[5]) - float(box[5])) / 2.0
+    return loc
+
+
+def coverage(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
+    """Fraction of ``observed`` points within ``radius`` (Euclidean) of a ``posed`` point; 0 when
+    either set is empty. observed: (O, 3) float; posed: (P, 3) float. :func:`coverage_naive` is
+    the reference.
+
+    >>> coverage(np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.array([[0.1, 0, 0]]), 0.2)
+    0.5
+    """
+    if observed.shape[0] == 0 or posed.shape[0] == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(posed).query(observed, distance_upper_bound=radius * (1 + 1e-12) + 1e-12)
+    # cKDTree's bound is exclusive; compare the returned distances to the inclusive radius.
+    return float(np.mean(d <= radius))
+
+
+def coverage_naive(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
+    """Reference for :func:`coverage`: all pairwise distances."""
+    if observed.shape[0] == 0 or posed.shape[0] == 0:
+        return 0.0
+    d = np.sqrt(((np.asarray(observed, np.float64)[:, None, :] - np.asarray(posed, np.float64)[None]) ** 2).sum(-1))
+    return float(np.mean(d.min(axis=1) <= radius))
+
+
+_FS_MARGIN = 0.3  # metres: a return this far beyond the posed surface passed through it
+
+
+def free_space(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighbours: int = 4) -> Tuple[float, int]:
+    """``(violation fraction, rays)``: of the target rays that cross ``box`` and meet the posed
+    surface (within the source's sampling spacing, :func:`simfuse._rays.surface_depth`), the
+    fraction whose real return lies more than 0.3 m *beyond* it (the target sensor saw through
+    the posed object), among those that either passed through or returned within 0.3 m of it (a
+    return in front is an occluder, no evidence). ``(1.0, 0)`` when no ray meets the surface.
+    :func:`free_space_naive` is the reference.
+
+    posed_world: (P, 3) float — posed source points in the scan frame; box: (7,) float — the
+    replacement box; rays: :class:`simfuse._rays.ScanRays` of the whole target scan.
+    """
+    from .._rays import rays_in_box, surface_depth, surface_tolerance
+
+    if posed_world.shape[0] == 0:
+        return 1.0, 0
+    w = rays_in_box(rays, np.asarray(box, np.float64))
+    if w.size == 0:
+        return 1.0, 0
+    tol = surface_tolerance(np.asarray(posed_world, np.float64), neighbours, 0.05, 0.3)
+    t, _ = surface_depth(posed_world, rays.dirs[w], rays.origin, tol)
+    rr = rays.ranges[w]
+    met = np.isfinite(t)
+    through = int(np.count_nonzero(met & (rr > t + _FS_MARGIN)))
+    near = int(np.count_nonzero(met & (np.abs(rr - t) <= _FS_MARGIN)))
+    n = through + near
+    return (through / n if n else 1.0), n
+
+
+def free_space_naive(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighbours: int = 4) -> Tuple[float, int]:
+    """Reference for :func:`free_space`: every ray of the scan against every posed point."""
+    from .._rays import slab, surface_tolerance
+
+    p = np.asarray(posed_world, np.float64)
+    if p.shape[0] == 0:
+        return 1.0, 0
+    tol = surface_tolerance(p, neighbours, 0.05, 0.3)
+    pv = p - rays.origin
+    through = near = 0
+    for r in range(rays.dirs.shape[0]):
+        d = rays.dirs[r]
+        if not slab(d[None], rays.origin, np.asarray(box, np.float64))[0][0]:
+            continue
+        ts = [float(v @ d) for v in pv if float(v @ d) > 0 and float(v @ v) - float(v @ d) ** 2 <= tol * tol]
+        if not ts:
+            continue
+        t = min(ts)
+        if rays.ranges[r] > t + _FS_MARGIN:
+            through += 1
+        elif abs(rays.ranges[r] - t) <= _FS_MARGIN:
+            near += 1
+    n = through + near
+    return (through / n if n else 1.0), n
+
+
+# -------------------------------------------------------------------------------- registration
+_STEP, _CAP, _LAMBDA, _COARSE, _FINE = 0.1, 0.5, 0.3, 0.2, 0.05
+
+
+def _grid(posed: np.ndarray, dims: np.ndarray, search: float):
+    half = np.array([dims[0] / 2 + search + _CAP, dims[1] / 2 + search + _CAP])
+    n = (np.ceil(2 * half / _STEP).astype(np.int64) + 1)
+    ix = np.clip(np.round((posed[:, 0] + half[0]) / _STEP).astype(np.int64), 0, n[0] - 1)
+    iy = np.clip(np.round((posed[:, 1] + half[1]) / _STEP).astype(np.int64), 0, n[1] - 1)
+    return half, n, ix, iy
+
+
+def _shifts(search: float) -> Tuple[np.ndarray, np.ndarray]:
+    g = np.arange(-search, search + 1e-9, _COARSE)
+    coarse = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    f = np.arange(-2, 3) * _FINE
+    fine = np.stack(np.meshgrid(f, f, indexing="ij"), -1).reshape(-1, 2)
+    return coarse, fine
+
+
+def _scores(region: np.ndarray, dist: np.ndarray, half: np.ndarray, n: np.ndarray, dims: np.ndarray,
+            shifts: np.ndarray) -> np.ndarray:
+    qx = region[None, :, 0] - shifts[:, :1]
+    qy = region[None, :, 1] - shifts[:, 1:]
+    inside = (np.abs(qx) <= dims[0] / 2) & (np.abs(qy) <= dims[1] / 2)
+    jx = np.clip(np.round((qx + half[0]) / _STEP).astype(np.int64), 0, n[0] - 1)
+    jy = np.clip(np.round((qy + half[1]) / _STEP).astype(np.int64), 0, n[1] - 1)
+    dv = np.minimum(dist[jx, jy], _CAP)
+    cnt = inside.sum(axis=1)
+    mean = np.where(cnt > 0, (dv * inside).sum(axis=1) / np.maximum(cnt, 1), np.inf)
+    return mean - _LAMBDA * cnt / max(region.shape[0], 1)
+
+
+def register_bev(region: np.ndarray, posed: np.ndarray, dims: np.ndarray, search: float) -> Tuple[float, float]:
+    """BEV translation ``(tx, ty)`` (metres, in the box frame) of the posed source that best fits
+    the observed non-ground points around the box.
+
+    region: (R, 3) float — observed non-ground points around the pseudo box, in its frame
+    posed: (P, 3) float — the posed source points in the same frame (:func:`pose_in_box_frame`)
+    dims: (3,) float — the source box size (the replacement box's footprint)
+    search: translations within ``+-search`` on both axes are tried
+
+    The score of a shift t, minimised: the mean BEV distance (on a 0.1 m grid, capped at 0.5 m)
+    from the region points inside the shifted footprint to the nearest posed point, minus 0.3 x
+    the fraction of region points the shifted footprint holds (so that the box does not slide off
+    the object). A coarse grid (0.2 m) then a fine one (0.05 m) around its best; ties to the
+    first shift in grid order; (0, 0) when there is nothing to register.
+    :func:`register_bev_naive` is the reference.
+    """
+    if region.shape[0] == 0 or posed.shape[0] == 0:
+        return 0.0, 0.0
+    from scipy import ndimage
+
+    dims = np.asarray(dims, np.float64)
+    half, n, ix, iy = _grid(posed, dims, search)
+    free = np.ones((int(n[0]), int(n[1])), bool)
+    free[ix, iy] = False
+    dist = ndimage.distance_transform_edt(free) * _STEP
+    coarse, fine = _shifts(search)
+    sc = _scores(region, dist, half, n, dims, coarse)
+    if not np.isfinite(sc).any():
+        return 0.0, 0.0
+    best = coarse[int(np.argmin(sc))]
+    cand = best + fine
+    sc2 = _scores(region, dist, half, n, dims, cand)
+    k = int(np.argmin(sc2))
+    return float(cand[k, 0]), float(cand[k, 1])
+
+
+def register_bev_naive(region: np.ndarray, posed: np.ndarray, dims: np.ndarray, search: float) -> Tuple[float, float]:
+    """Reference for :func:`register_bev`: the same score, one shift at a time, with the grid
+    distances computed by brute force over the occupied cells."""
+    if region.shape[0] == 0 or posed.shape[0] == 0:
+        return 0.0, 0.0
+    dims = np.asarray(dims, np.float64)
+    half, n, ix, iy = _grid(posed, dims, search)
+    occ = np.unique(np.stack([ix, iy], 1), axis=0).astype(np.float64)
+
+    def score(t):
+        vals, cnt = [], 0
+        for p in region:
+            qx, qy = p[0] - t[0], p[1] - t[1]
+            if abs(qx) <= dims[0] / 2 and abs(qy) <= dims[1] / 2:
+                cnt += 1
+                jx = min(max(int(np.round((qx + half[0]) / _STEP)), 0), int(n[0]) - 1)
+                jy = min(max(int(np.round((qy + half[1]) / _STEP)), 0), int(n[1]) - 1)
+                d = math.sqrt(float(((occ - [jx, jy]) ** 2).sum(1).min())) * _STEP
+                vals.append(min(d, _CAP))
+        return (sum(vals) / cnt if cnt else math.inf) - _LAMBDA * cnt / region.shape[0]
+
+    coarse, fine = _shifts(search)
+    sc = [score(t) for t in coarse]
+    if not any(math.isfinite(s) for s in sc):
+        return 0.0, 0.0
+    best = coarse[int(np.argmin(sc))]
+    cand = best + fine
+    k = int(np.argmin([score(t) for t in cand]))
+    return float(cand[k, 0]), float(cand[k, 1])

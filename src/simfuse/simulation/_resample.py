@@ -1,0 +1,118 @@
+"""Target-faithful resampling of inserted points onto the target scan's own rays (beyond the paper,
+issue 11 item 3; docs/decisions.md D-11.3). Public names re-exported by :mod:`simfuse.simulation`.
+
+A posed source object keeps the *source* sensor's sampling: ~1,000 points on a car 25 m away where
+the target sensor records 1-300. The target scan itself tells where the target sensor sampled:
+every return is a ray (azimuth and elevation from the origin, whatever the beam layout, mount
+attitude or dropout). :func:`resample_to_scan` keeps, for every ray of the scan that crosses the
+replacement box, one point where that ray would first meet the posed source surface:
+
+1. rays: the scan points' directions from the origin whose ray enters the replacement box;
+2. surface tolerance ``tol``: the median distance from a posed point to its ``neighbours``-th
+   nearest posed point, clipped to ``[tol_min, tol_max]`` (the source's own sampling spacing, so a
+   ray passing between two source rings still meets the surface);
+3. a ray meets the surface at the nearest (along the ray) posed point within ``tol`` of it
+   (perpendicular distance); the inserted point lies on the ray at that depth and takes that
+   source point's features;
+4. occlusion: a ray whose real return (a raw point that stays in the scan, i.e. outside the
+   cleared boxes) lies more than ``depth_margin`` in front of that depth inserts nothing.
+
+Rays that returned nothing (sky, dropout, beyond max range) are unknown to the scan, so no point is
+inserted there; a real sensor would have hit the object there, so the result can be slightly
+sparser than the truth (measured: benchmarks/repair_quality.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._rays import ScanRays, rays_in_box, scan_rays, slab, surface_depth, surface_tolerance
+from .._validation import check_int, check_positive
+
+__all__ = ["Resample", "ScanRays", "scan_rays", "resample_to_scan", "resample_to_scan_naive"]
+
+
+@dataclass(frozen=True)
+class Resample:
+    """Settings of :func:`resample_to_scan`. Frozen; validated.
+
+    >>> Resample().neighbours, Resample().tol_max
+    (4, 0.3)
+    """
+
+    neighbours: int = 4
+    """The surface tolerance is the median distance to the ``neighbours``-th nearest posed point.
+    Measured (inserted / recorded points, median; vehicle -> drone, vehicle -> quadruped,
+    nuscenes_hdl32 -> kitti_hdl64): k = 2 gave 0.85 / 0.89 / 0.60 (rays between the source's
+    rings missed it), k = 4 1.08 / 1.13 / 1.12, k = 8 1.20 on the last."""
+    tol_min: float = 0.05
+    """Metres, smallest surface tolerance (range noise of the sensors modelled here, ~2 cm, x2.5)."""
+    tol_max: float = 0.3
+    """Metres, largest surface tolerance (one car-window's worth of gap is not a surface)."""
+    depth_margin: float = 0.1
+    """Metres: a real return this far in front of the surface occludes it."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "neighbours", check_int(self.neighbours, "resample.neighbours", minimum=1))
+        for name in ("tol_min", "tol_max"):
+            object.__setattr__(self, name, check_positive(getattr(self, name), f"resample.{name}"))
+        if self.tol_max < self.tol_min:
+            raise ValueError(f"resample.tol_max: expected >= tol_min ({self.tol_min}), got {self.tol_max}")
+        object.__setattr__(self, "depth_margin",
+                           check_positive(self.depth_margin, "resample.depth_margin", allow_zero=True))
+
+
+def resample_to_scan(points: np.ndarray, box: np.ndarray, rays: ScanRays, config: Resample = Resample()) -> np.ndarray:
+    """Posed source points -> the points the target sensor's rays would have returned from them
+    (module docstring). :func:`resample_to_scan_naive` is the reference.
+
+    points: (P, 3+C) float32 — posed source points (features kept)
+    box: (7,) float — the replacement box; rays: :func:`scan_rays` of the target scan
+    Returns (P', 3+C) float32, P' <= number of rays crossing the box.
+    """
+    if points.shape[0] == 0:
+        return points[:0].copy()
+    box = np.asarray(box, np.float64)
+    w = rays_in_box(rays, box)
+    if w.size == 0:
+        return points[:0].copy()
+    d, rr, occ = rays.dirs[w], rays.ranges[w], rays.occluder[w]
+    tol = surface_tolerance(points[:, :3].astype(np.float64), config.neighbours, config.tol_min, config.tol_max)
+    t, src = surface_depth(points[:, :3], d, rays.origin, tol)
+    keep = np.isfinite(t) & ~(occ & (rr < t - config.depth_margin))
+    out = np.array(points[src[keep]], dtype=np.float32, copy=True)
+    out[:, :3] = (t[keep, None] * d[keep] + rays.origin).astype(np.float32)
+    return out
+
+
+def resample_to_scan_naive(points: np.ndarray, box: np.ndarray, rays: ScanRays,
+                           config: Resample = Resample()) -> np.ndarray:
+    """Reference for :func:`resample_to_scan`: every ray against every posed point, one ray at a
+    time. (Agrees except where a ray has more than 16 posed points within the direction bound, a
+    cap the fast path takes for speed; tested on cases below the cap.)"""
+    if points.shape[0] == 0:
+        return points[:0].copy()
+    box = np.asarray(box, np.float64)
+    tol = surface_tolerance(points[:, :3].astype(np.float64), config.neighbours, config.tol_min, config.tol_max)
+    pv = points[:, :3].astype(np.float64) - rays.origin
+    out = []
+    for r in range(rays.dirs.shape[0]):
+        d = rays.dirs[r]
+        hit, _ = slab(d[None], rays.origin, box)
+        if not hit[0]:
+            continue
+        best_t, best_j = np.inf, -1
+        for j in range(points.shape[0]):
+            t = float(pv[j] @ d)
+            if t <= 0:
+                continue
+            if float(pv[j] @ pv[j]) - t * t <= tol * tol and t < best_t:
+                best_t, best_j = t, j
+        if best_j < 0 or (rays.occluder[r] and rays.ranges[r] < best_t - config.depth_margin):
+            continue
+        p = np.array(points[best_j], dtype=np.float32, copy=True)
+        p[:3] = (best_t * d + rays.origin).astype(np.float32)
+        out.append(p)
+    return np.asarray(out, np.float32).reshape(-1, points.shape[1])
