@@ -83,9 +83,9 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     shift = np.zeros((nq, 2), np.float64)
     cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
     cons_sim = np.full(cons_idx.shape, -np.inf)
-    if nq == 0:
-        return VerifiedMatch(accepted, index, chosen_sim, np.zeros(0, np.int64), np.full((0, k), -1, np.int64),
-                             cov, fs, support, shift, top1)
+    if nq == 0 or len(memory) == 0:  # nothing to match: every query is "no match"
+        return VerifiedMatch(accepted, index, np.full(nq, -1.0, np.float32), np.zeros(nq, np.int64),
+                             np.full((nq, k), -1, np.int64), cov, fs, support, shift, np.full(nq, -1.0, np.float32))
     margin = config.search + 0.5
     grown = boxes.copy()
     grown[:, 3:5] += 2.0 * margin

@@ -35,6 +35,7 @@ __all__ = [
     "ScanRays",
     "scan_rays",
     "resample_to_scan",
+    "box_angular_extent",
 ]
 
 

@@ -1,0 +1,308 @@
+"""The verified gate (issue 11): geometry against references, hand cases, the gate end to end,
+calibration from source data, its storage and its bad-input rules."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from simfuse._rays import scan_rays, slab
+from simfuse.descriptor import DescriptorConfig
+from simfuse.memory import (BUILTIN_THRESHOLDS, GateCalibration, MemoryConfig, ObjectMemory, SourceInstance,
+                            VerifiedMatch, VerifyConfig)
+from simfuse.memory._verify import (coverage, coverage_naive, free_space, free_space_naive, from_box_frame,
+                                    pose_in_box_frame, register_bev, register_bev_naive, to_box_frame, view_flip)
+from simfuse.repair import RepairConfig, repair_scan
+from simfuse.simulation import SimulationConfig, simulate_target
+
+TINY = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+OPEN = ((-1.0, 1.0, -1.0),) * 4  # thresholds that accept anything with coverage > 0
+
+
+def _car(rng, centre, yaw, size=(4.2, 1.8, 1.5), n=300):
+    """Points on the four sides and the roof of a box (a crude car surface)."""
+    size = np.asarray(size, float)
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    face = rng.integers(0, 5, n)
+    u[face == 0, 0] = size[0] / 2
+    u[face == 1, 0] = -size[0] / 2
+    u[face == 2, 1] = size[1] / 2
+    u[face == 3, 1] = -size[1] / 2
+    u[face == 4, 2] = size[2] / 2
+    return from_box_frame(u, np.r_[centre, size, yaw]).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------- references
+@pytest.mark.parametrize("seed", range(6))
+def test_coverage_matches_naive(seed):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(0, 1, (rng.integers(0, 60), 3))
+    posed = rng.normal(0, 1, (rng.integers(0, 80), 3))
+    r = float(rng.uniform(0.05, 0.6))
+    assert coverage(obs, posed, r) == pytest.approx(coverage_naive(obs, posed, r), abs=1e-12)
+
+
+def test_coverage_radius_is_inclusive():
+    obs = np.array([[0.0, 0, 0], [0.25, 0, 0], [0.5, 0, 0]])
+    posed = np.array([[0.0, 0, 0]])
+    assert coverage(obs, posed, 0.25) == pytest.approx(2 / 3)
+    assert coverage_naive(obs, posed, 0.25) == pytest.approx(2 / 3)
+    assert coverage(obs[:0], posed, 0.2) == 0.0 and coverage(obs, posed[:0], 0.2) == 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_register_bev_matches_naive(seed):
+    rng = np.random.default_rng(seed)
+    posed = to_box_frame(_car(rng, np.zeros(3), 0.0, n=120), np.zeros(7) + [0, 0, 0, 1, 1, 1, 0])
+    region = posed[rng.choice(len(posed), 40)] + np.r_[rng.uniform(-0.4, 0.4, 2), 0] + rng.normal(0, 0.03, (40, 3))
+    dims = np.array([4.2, 1.8, 1.5])
+    assert register_bev(region, posed, dims, 0.6) == pytest.approx(register_bev_naive(region, posed, dims, 0.6))
+
+
+def test_register_bev_recovers_a_shift():
+    rng = np.random.default_rng(1)
+    car = to_box_frame(_car(rng, np.zeros(3), 0.0, n=600), np.array([0, 0, 0, 1, 1, 1, 0.0]))
+    # the sensor saw two sides (an L): +y side and -x end, shifted by (0.4, -0.2)
+    seen = car[(car[:, 1] > 0.85) | (car[:, 0] < -2.05)]
+    tx, ty = register_bev(seen + [0.4, -0.2, 0], car, np.array([4.2, 1.8, 1.5]), 0.6)
+    assert abs(tx - 0.4) <= 0.051 and abs(ty + 0.2) <= 0.051
+    assert register_bev(seen[:0], car, np.array([4.2, 1.8, 1.5]), 0.6) == (0.0, 0.0)
+
+
+def _wall_scan(x_wall, ys, zs):
+    pts = np.array([[x_wall, y, z] for y in ys for z in zs], np.float32)
+    return scan_rays(pts, np.zeros(3))
+
+
+def test_free_space_hand_cases():
+    ys, zs = np.linspace(-0.8, 0.8, 9), np.linspace(-0.5, 0.5, 5)
+    posed = np.array([[10.0, y, z] for y in np.linspace(-1, 1, 21) for z in np.linspace(-0.6, 0.6, 7)])
+    box = np.array([10.2, 0, 0, 1.0, 2.2, 1.4, 0])
+    fs, n = free_space(posed, box, _wall_scan(10.05, ys, zs))  # the real returns are on the surface
+    assert fs == 0.0 and n == 45
+    fs, n = free_space(posed, box, _wall_scan(14.0, ys, zs))  # they went 4 m through it
+    assert fs == 1.0 and n == 45
+    fs, n = free_space(posed, box, _wall_scan(6.0, ys, zs))  # all occluded in front: no evidence
+    assert (fs, n) == (1.0, 0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_free_space_matches_naive(seed):
+    rng = np.random.default_rng(seed)
+    posed = _car(rng, np.array([12.0, 3.0, -0.8]), 0.4, n=60).astype(np.float64)
+    scan = np.r_[_car(rng, np.array([12.3, 3.1, -0.8]), 0.3, n=80), rng.uniform(-20, 20, (80, 3)).astype(np.float32)]
+    rays = scan_rays(scan, np.zeros(3))
+    box = np.array([12.0, 3.0, -0.8, 4.2, 1.8, 1.5, 0.4])
+    fast = free_space(posed, box, rays)
+    ref = free_space_naive(posed, box, rays)
+    assert fast[1] == ref[1] and fast[0] == pytest.approx(ref[0])
+
+
+def test_pose_in_box_frame_matches_simulate_target():
+    """The gate scores exactly the geometry Target Simulation (heading="pseudo") inserts."""
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        src_box = np.r_[rng.uniform(-30, 30, 2), -0.9, 4.0, 1.8, 1.6, rng.uniform(-np.pi, np.pi)]
+        # points strictly inside the source box, so the replacement-box crop keeps them all
+        pts = from_box_frame(rng.uniform(-0.47, 0.47, (200, 3)) * src_box[3:6], src_box).astype(np.float32)
+        inst = SourceInstance(pts, src_box, 1, np.zeros(3), "s", 0)
+        box = np.r_[rng.uniform(-30, 30, 2), -1.0, 4.3, 1.9, 1.4, rng.uniform(-np.pi, np.pi)]
+        o_t = np.r_[rng.uniform(-2, 2, 2), rng.uniform(0, 3)]
+        full = SimulationConfig(tau_az=math.pi, tau_el=math.pi, n_min=0, heading="pseudo")
+        obj = simulate_target(box, inst, (np.zeros(3), o_t), config=full)
+        flip = view_flip(pts, src_box, np.zeros(3), box[:3], box, o_t)
+        posed = from_box_frame(pose_in_box_frame(pts, src_box, flip, box), box)
+        got = np.sort(obj.points[:, :3].astype(np.float64), axis=0)
+        want = np.sort(posed, axis=0)
+        assert got.shape == want.shape and np.allclose(got, want, atol=1e-4), trial
+
+
+# -------------------------------------------------------------------------------- the config
+def test_verify_config_validation():
+    with pytest.raises(ValueError, match="config.size_tol"):
+        VerifyConfig(size_tol=0)
+    with pytest.raises(ValueError, match="config.pool"):
+        VerifyConfig(candidates=8, pool=4)
+    with pytest.raises(ValueError, match="config.bins"):
+        VerifyConfig(bins=(30, 10))
+    with pytest.raises(ValueError, match="config.thresholds"):
+        VerifyConfig(thresholds="sometimes")
+    with pytest.raises(ValueError, match="4 .* triples"):
+        VerifyConfig(thresholds=((0.1, 1.0, -1.0),))
+    with pytest.raises(TypeError, match="config.thresholds"):
+        VerifyConfig(thresholds=((0.1, 1.0),) * 4)
+    assert VerifyConfig(thresholds=OPEN).thresholds == OPEN
+    assert len(BUILTIN_THRESHOLDS) == VerifyConfig().n_bins
+    assert VerifyConfig().bin_of([0, 9, 10, 29, 30, 99, 100]).tolist() == [0, 0, 1, 1, 2, 2, 3]
+
+
+# ------------------------------------------------------------------------------- end to end
+def _memory(rng, sizes, n_frames=4, label=1):
+    inst = []
+    for f in range(n_frames):
+        for k, size in enumerate(sizes):
+            box = np.r_[rng.uniform(8, 20), rng.uniform(-6, 6), -0.9, size, rng.uniform(-np.pi, np.pi)]
+            inst.append(SourceInstance(_car(rng, box[:3], box[6], size=size), box, label, np.zeros(3), f"f{f}", k))
+    # the tiny test descriptor gives cosines ~0.93 between different cars: lower the voter floor
+    return ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+
+
+def _scan(rng, boxes, clutter=()):
+    """Car surfaces, clutter and a ground grid without the ground a car hides from the origin (a
+    real scan never sees through a car; the free-space check relies on it)."""
+    parts = [_car(rng, b[:3], b[6], size=b[3:6]) for b in boxes]
+    gx, gy = np.meshgrid(np.linspace(0, 30, 90), np.linspace(-12, 12, 70))
+    ground = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.65)]
+    rng_g = np.linalg.norm(ground, axis=1)
+    dirs = ground / rng_g[:, None]
+    for b in boxes:
+        hit, t_in = slab(dirs, np.zeros(3), np.asarray(b, float))
+        ground, dirs, rng_g = ground[~(hit & (t_in < rng_g))], dirs[~(hit & (t_in < rng_g))], rng_g[~(hit & (t_in < rng_g))]
+    return np.concatenate(parts + [ground.astype(np.float32)] + list(clutter)).astype(np.float32)
+
+
+def test_verified_gate_accepts_a_matching_object_and_rejects_wrong_sizes():
+    rng = np.random.default_rng(0)
+    memory = _memory(rng, [(4.2, 1.8, 1.5)])
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
+    van = np.array([14.0, -4.0, -0.3, 6.5, 2.4, 2.7, -0.2])  # no source entry has this size
+    pts = _scan(rng, [car, van])
+    res = memory.query_verified(pts, np.stack([car, van]), config=VerifyConfig(thresholds=OPEN))
+    assert isinstance(res, VerifiedMatch)
+    assert res.accepted.tolist() == [True, False]
+    assert res.index[1] == -1 and res.label.tolist() == [1, 0]
+    assert res.coverage[0] > 0.3 and res.support[0] > 100
+    assert np.all(np.abs(memory.boxes[res.index[0], 3:6] / car[3:6] - 1) < 0.3)
+    # the paper's gate has no size check: it accepts the van too (a too-generous gate)
+    paper = memory.with_config(delta_1=-1.0).query(pts, np.stack([car, van]))
+    assert paper.accepted.tolist() == [True, True]
+
+
+def test_verified_gate_thresholds_per_bin_decide():
+    rng = np.random.default_rng(1)
+    memory = _memory(rng, [(4.2, 1.8, 1.5)])
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
+    pts = _scan(rng, [car])
+    res = memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=OPEN))
+    b = int(VerifyConfig().bin_of(res.support)[0])
+    strict = [list(t) for t in OPEN]
+    strict[b][0] = float(res.coverage[0]) + 1e-3  # just above this object's coverage: rejected
+    assert not memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+    strict[b][0] = float(res.coverage[0])  # equal: accepted (closed inequality)
+    assert memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+    strict[b][2] = float(res.similarity[0]) + 1e-6  # cosine floor above the match: rejected
+    assert not memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+
+
+def test_verified_gate_votes_among_size_consistent_candidates():
+    rng = np.random.default_rng(2)
+    a = _memory(rng, [(4.2, 1.8, 1.5)], n_frames=3, label=2)
+    b = _memory(rng, [(9.0, 2.5, 3.0)], n_frames=5, label=3)  # the bus class: more entries, wrong size
+    inst = [a.instance(j) for j in range(len(a))] + [b.instance(j) for j in range(len(b))]
+    memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
+    res = memory.query_verified(_scan(rng, [car]), car[None], config=VerifyConfig(thresholds=OPEN))
+    assert res.accepted[0] and res.label[0] == 2
+    nb = res.neighbours[0][res.neighbours[0] >= 0]
+    assert nb.size and np.all(np.asarray(memory.labels)[nb] == 2)
+
+
+def test_verified_gate_bad_input_and_fallbacks():
+    rng = np.random.default_rng(3)
+    memory = _memory(rng, [(4.2, 1.8, 1.5)])
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
+    pts = _scan(rng, [car])
+    with pytest.raises(ValueError, match="no gate calibration"):
+        memory.query_verified(pts, car[None], config=VerifyConfig(thresholds="calibration"))
+    with pytest.warns(UserWarning, match="built-in thresholds"):
+        memory.query_verified(pts, car[None])
+    with pytest.raises(ValueError, match="bins"):
+        memory.query_verified(pts, car[None], config=VerifyConfig(bins=(5, 50)))
+    with pytest.raises(TypeError, match="VerifyConfig"):
+        memory.query_verified(pts, car[None], config=RepairConfig())
+    empty = ObjectMemory.build([], MemoryConfig(descriptor=TINY, index="exact"), progress=False)
+    res = empty.query_verified(pts, car[None], config=VerifyConfig(thresholds=OPEN))
+    assert res.accepted.tolist() == [False] and res.index.tolist() == [-1]
+    with pytest.raises(ValueError, match="empty memory"):
+        empty.calibrate([], progress=False)
+
+
+class _Frame:
+    def __init__(self, points, boxes, frame_id):
+        self.points, self.boxes, self.origin, self.frame_id = points, boxes, np.zeros(3), frame_id
+
+
+def _frames(rng, n, sizes=((4.2, 1.8, 1.5),)):
+    out = []
+    for f in range(n):
+        boxes = np.array([np.r_[8 + 5 * k, rng.uniform(-6, 6), -0.9, sizes[k % len(sizes)], rng.uniform(-3, 3)]
+                          for k in range(4)])
+        bush = (rng.normal(0, 0.4, (80, 3)) + [rng.uniform(5, 25), rng.choice([-10, 10]), -1.0]).astype(np.float32)
+        out.append(_Frame(_scan(rng, boxes, [bush]), boxes, f"f{f}"))
+    return out
+
+
+def test_calibrate_fits_stores_and_checks(tmp_path):
+    rng = np.random.default_rng(4)
+    frames = _frames(rng, 6)
+    inst = [SourceInstance(f.points[np.all(np.abs(to_box_frame(f.points, b)) <= b[3:6] / 2, axis=1)], b, 1,
+                           np.zeros(3), f.frame_id, k) for f in frames for k, b in enumerate(f.boxes)]
+    memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+    cal_mem = memory.calibrate(frames, progress=False, min_positives=3, seed=0)
+    cal = cal_mem.calibration
+    assert memory.calibration is None and isinstance(cal, GateCalibration)
+    assert len(cal.thresholds) == 4 and cal.n_frames == 6
+    assert sum(p for p, _ in cal.counts) >= 12 and sum(n for _, n in cal.counts) >= 12
+    for t, (tpr, _), inh in zip(cal.thresholds, cal.rates, cal.inherited):
+        assert -1.0 <= t[0] <= 0.6 and 0.1 <= t[1] <= 1.0
+    # deterministic for a seed
+    assert memory.calibrate(frames, progress=False, min_positives=3, seed=0).calibration == cal
+    # stored in the manifest, back on load
+    cal_mem.save(tmp_path / "m")
+    back = ObjectMemory.load(tmp_path / "m")
+    assert back.calibration == cal
+    import json
+
+    assert json.loads((tmp_path / "m" / "manifest.json").read_text())["calibration"]["thresholds"] == \
+        [list(t) for t in cal.thresholds]
+    # a calibrated memory answers without a warning, with the calibration's thresholds
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back.query_verified(frames[0].points, frames[0].boxes)
+    # a calibration fitted with other verify settings: a clear error, not a silent change
+    with pytest.raises(ValueError, match="radius"):
+        back.query_verified(frames[0].points, frames[0].boxes, config=VerifyConfig(radius=0.3))
+    # a calibration from another descriptor config
+    other = ObjectMemory.build(inst, MemoryConfig(descriptor=dataclasses.replace(TINY, k=3), index="exact",
+                                                  delta_n=0.5), progress=False)
+    with pytest.raises(ValueError, match="descriptor"):
+        other.with_calibration(cal)
+    with pytest.raises(TypeError, match="GateCalibration"):
+        memory.with_calibration({"thresholds": []})
+    with pytest.raises(ValueError, match="no usable source frame|positive queries"):
+        memory.calibrate([_Frame(frames[0].points[:10], np.zeros((0, 7)), "x")], progress=False)
+
+
+# ------------------------------------------------------------------------------------ repair
+def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
+    rng = np.random.default_rng(5)
+    memory = _memory(rng, [(4.2, 1.8, 1.5)])
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.0])
+    pts = _scan(rng, [car])
+    pseudo = car + [0.35, 0.0, 0, 0, 0, 0, 0]  # the teacher's box is 35 cm off along the heading
+    cfg = RepairConfig(gate="verified", verify=VerifyConfig(thresholds=OPEN),
+                       simulation=SimulationConfig(heading="pseudo", cone="box"))
+    out = repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg)
+    assert out.simulated.tolist() == [True] and out.scores.tolist() == [1.0]
+    assert abs(out.boxes[0, 0] - car[0]) < abs(pseudo[0] - car[0]) - 0.15
+    assert out.edit.clear_boxes[0].tolist() == pseudo.tolist()  # Eq. 6 clears the original pseudo box
+    with pytest.raises(TypeError, match="QueryResult"):
+        repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg, query=memory.query(pts, pseudo[None]))
+    with pytest.raises(TypeError, match="gate='paper'"):
+        repair_scan(pts, pseudo[None], [1], [0.4], memory, query=memory.search(np.zeros((1, TINY.dim), np.float32)))
+    with pytest.raises(ValueError, match="config.gate"):
+        RepairConfig(gate="strict")
