@@ -11,8 +11,22 @@ pseudo box belongs to (synthetic: the GT car's points in the target scan). The l
 Chamfer wins; the repair report (match rate, IoU/yaw before/after, points per object,
 box-point consistency) is printed for the winner and for the provisional default.
 
-    python benchmarks/repair_quality.py                      # all pairs + the KITTI frame
+    python benchmarks/repair_quality.py                      # all pairs + the real KITTI frames
     python benchmarks/repair_quality.py --pairs vehicle:drone --frames 20 --quick
+
+Held-out reporting (issue 16): the preset grid and the target-tuned reference thresholds are
+chosen on *selection* target frames (seeds 200,000+), every number reported comes from other,
+*held-out* target frames (seeds 300,000+) of the same pair.
+
+The gate and replacement study (issue 11 item 4, ``_gate_study.py``) compares, on the held-out
+frames: the paper's gate with today's default and with the pair's preset; the verified gate with
+target-faithful replacement (``gate="verified"``, ``heading="pseudo"``, ``cone="box"``,
+``resample=Resample()``) on a memory calibrated from *source* frames only
+(``ObjectMemory.calibrate``); the same with thresholds tuned on the selection frames' target GT
+(the reference the calibration goal is measured against); and ablations (no resampling, no
+registration, the paper's gate with resampling or the box cone). The real frames
+(``../shared/data``: kitti_000008 and the openpcdet_kitti_mini cars) are repaired leave-one-frame-
+out from the other real KITTI cars, and from the synthetic nuscenes_hdl32 memory.
 
 The nuscenes_hdl32 source goes through the real file formats: its scenes are written as an
 OpenPCDet nuScenes gt database (5 columns, intensity 0-255, time lag) and read back with the
@@ -36,14 +50,16 @@ from scipy.spatial import cKDTree
 
 from simfuse.boxes import points_in_boxes_mask, points_to_box_frame
 from simfuse.io import instances_from_scenes, iter_openpcdet_gt_database, write_openpcdet_gt_database
-from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.metrics import RepairAccumulator, match_to_gt
 from simfuse.repair import RepairConfig, repair_scan
-from simfuse.simulation import SimulationConfig
+from simfuse.simulation import SIMULATION_PRESETS, Resample, SimulationConfig
 from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
 from simfuse.simulation.view_filters import BeamPattern, Visibility
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
+
+SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0
 GRID = {
     "tau_az": [5 * DEG, 10 * DEG, 20 * DEG, 180 * DEG],
@@ -62,7 +78,8 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(0.5 * (d1.mean() + d2.mean()))
 
 
-def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_config: MemoryConfig) -> Tuple[ObjectMemory, RepairConfig]:
+def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_config: MemoryConfig,
+                  with_scenes: bool = False):
     scenes = generate_scenes(source, list(range(seed, seed + n_frames)), progress=progress)
     if source == "nuscenes_hdl32":
         with tempfile.TemporaryDirectory() as tmp:
@@ -74,11 +91,13 @@ def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_
         instances = list(instances_from_scenes(scenes))
         scale = None
     memory = ObjectMemory.build(instances, config=memory_config, progress=progress)
+    if with_scenes:
+        return memory, RepairConfig(feature_scale=scale), scenes
     return memory, RepairConfig(feature_scale=scale)
 
 
-def target_frames(target: str, n_frames: int, seed: int, progress: bool) -> List[Tuple[Scene, object]]:
-    scenes = generate_scenes(target, list(range(200_000 + seed, 200_000 + seed + n_frames)), progress=progress)
+def target_frames(target: str, n_frames: int, seed: int, progress: bool, offset: int = 200_000) -> List[Tuple[Scene, object]]:
+    scenes = generate_scenes(target, list(range(offset + seed, offset + seed + n_frames)), progress=progress)
     return [(s, emulate_teacher(s, seed=seed + i)) for i, s in enumerate(scenes)]
 
 
@@ -144,32 +163,111 @@ def grid_configs(quick: bool, heading: str = "aligned") -> Dict[str, SimulationC
 
 
 def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool,
-             memory_config: MemoryConfig, heading: str = "aligned") -> dict:
+             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12) -> dict:
     t0 = time.perf_counter()
-    memory, base = source_memory(source, n_src, seed, progress, memory_config)
-    frames = target_frames(target, n_tgt, seed, progress) if target != "kitti_real" else [kitti_frame()]
+    memory, base, src_scenes = source_memory(source, n_src, seed, progress, memory_config, with_scenes=True)
+    select = target_frames(target, n_tgt, seed, progress, offset=200_000)
+    held = target_frames(target, n_tgt, seed, progress, offset=300_000)
     sims = {"default": SimulationConfig(heading=heading), **grid_configs(quick, heading)}
-    res = evaluate(frames, memory, base, sims)
+    res = evaluate(select, memory, base, sims)  # the grid is scored on the selection frames only
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
     best = min(scored, key=lambda k: scored[k]["fidelity_chamfer_median_m"]) if scored else "default"
-    extra, extra_bp = {}, {}
-    if best in res:
-        # the beyond-the-paper visibility filter, measured on top of the winner
-        vis = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
-        extra = evaluate(frames, memory, vis, {f"{best}+visibility": sims[best]})
-        # the beyond-the-paper beam-pattern filter, with the target sensor's nominal (level) beams
-        sensor = sensor_preset("kitti_hdl64" if target == "kitti_real" else target)
-        bp = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale,
-                          beam_pattern=BeamPattern(elevations=tuple(np.asarray(sensor.beam_elevations))))
-        extra_bp = evaluate(frames, memory, bp, {f"{best}+beam_pattern": sims[best]})
+    held_res = evaluate(held, memory, base, {"default": sims["default"], best: sims[best]})
+    vis = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
+    extra = evaluate(held, memory, vis, {f"{best}+visibility": sims[best]})
+    sensor = sensor_preset(target)
+    bp = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale,
+                      beam_pattern=BeamPattern(elevations=tuple(np.asarray(sensor.beam_elevations))))
+    extra_bp = evaluate(held, memory, bp, {f"{best}+beam_pattern": sims[best]})
+    t1 = time.perf_counter()
+    gate = gate_study(source, target, memory, base, src_scenes[:n_cal], select, held, progress)
     return {"pair": f"{source}->{target}", "memory_entries": len(memory), "frame": memory.config.descriptor.frame,
-            "heading": heading,
-            "delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n, "frames": len(frames),
-            "best": best, "best_result": res[best], "default_result": res["default"],
+            "heading": heading, "delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n,
+            "selection_frames": len(select), "held_out_frames": len(held),
+            "best": best, "best_result": held_res[best], "default_result": held_res["default"],
+            "best_on_selection": res[best]["fidelity_chamfer_median_m"],
             "visibility_result": next(iter(extra.values()), None),
-            "beam_pattern_result": next(iter(extra_bp.values()), None) if extra else None,
-            "grid": {k: v["fidelity_chamfer_median_m"] for k, v in res.items()},
-            "seconds": round(time.perf_counter() - t0, 1)}
+            "beam_pattern_result": next(iter(extra_bp.values()), None),
+            "grid_on_selection": {k: v["fidelity_chamfer_median_m"] for k, v in res.items()},
+            "gate_study": gate, "seconds": round(time.perf_counter() - t0, 1),
+            "gate_study_seconds": round(time.perf_counter() - t1, 1)}
+
+
+def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfig, cal_scenes, select, held,
+               progress: bool) -> dict:
+    """Issue 11 item 4 on one synthetic pair (module docstring)."""
+    t = time.perf_counter()
+    cal_memory = memory.calibrate(cal_scenes, progress=progress)
+    t_cal = time.perf_counter() - t
+    tuned = G.target_tuned_thresholds(select, memory)
+    preset = SIMULATION_PRESETS.get((source, target), SimulationConfig())
+    configs = {
+        "paper_default": base,
+        "paper_preset": dataclasses.replace(base, simulation=preset),
+        "verified_faithful": G.faithful(base),
+        "verified_no_resample": G.faithful(base, resample=None),
+        "verified_no_register": G.faithful(base, verify=VerifyConfig(register=False)),
+        "paper_preset+resample": dataclasses.replace(base, simulation=preset, resample=Resample()),
+        "paper_preset+cone_box": dataclasses.replace(base, simulation=dataclasses.replace(preset, cone="box")),
+    }
+    out = {"calibration": cal_memory.calibration.to_dict(), "calibration_seconds": round(t_cal, 1),
+           "target_tuned_thresholds": tuned, "configs": {}}
+    for name, cfg in configs.items():
+        out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg))
+    if tuned is not None:
+        cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned))
+        out["configs"]["verified_faithful_target_tuned"] = G.summarise(G.evaluate(held, cal_memory, cfg))
+    return out
+
+
+def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config: MemoryConfig) -> dict:
+    """The real KITTI frames, leave-one-frame-out (module docstring)."""
+    scenes = G.real_scenes(shared)
+    frames = G.real_frames(scenes, seed)
+    syn, syn_base, syn_scenes = source_memory("nuscenes_hdl32", n_src, seed, progress, memory_config, with_scenes=True)
+    syn = syn.calibrate(syn_scenes[:12], progress=progress)
+    preset = SIMULATION_PRESETS[("nuscenes_hdl32", "kitti_hdl64")]
+    out = {"frames": [s.frame_id for s in scenes], "cars": int(sum(s.boxes.shape[0] for s in scenes)),
+           "pseudo": int(sum(p.boxes.shape[0] for _, p in frames)), "memories": {}}
+    syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
+                "verified_faithful": G.faithful(syn_base)}
+    out["memories"]["synthetic_nuscenes_hdl32"] = {
+        "entries": len(syn), "configs": {k: G.summarise(G.evaluate(frames, syn, c)) for k, c in syn_cfgs.items()}}
+    rows: Dict[str, list] = {"paper_default": [], "verified_faithful": [], "verified_builtin": []}
+    sizes = []
+    for scene, pl in frames:
+        inst = G.real_instances(scenes, skip=scene.frame_id)
+        mem = ObjectMemory.build(inst, config=dataclasses.replace(memory_config, index="exact"), progress=False)
+        sizes.append(len(mem))
+        others = [s for s in scenes if s.frame_id != scene.frame_id and s.boxes.shape[0]]
+        try:
+            cal = mem.calibrate(others, progress=False, min_positives=3)
+        except ValueError:
+            cal = None
+        base = RepairConfig()
+        rows["paper_default"] += G.evaluate([(scene, pl)], mem, base)
+        if cal is not None:
+            rows["verified_faithful"] += G.evaluate([(scene, pl)], cal, G.faithful(base))
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the documented fallback: BUILTIN_THRESHOLDS
+            rows["verified_builtin"] += G.evaluate([(scene, pl)], mem, G.faithful(base))
+    out["memories"]["real_kitti_leave_one_frame_out"] = {
+        "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items()}}
+    return out
+
+
+def _print_gate(title: str, configs: dict) -> None:
+    print(f"  {title}")
+    print(f"    {'config':<32} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5}  {'IoU3D b->a':>13} {'dims b->a':>13} "
+          f"{'ratio':>5} {'chamf':>6}")
+    f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
+    for name, r in configs.items():
+        print(f"    {name:<32} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
+              f"{f(r['wrong_size_share'])}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+              f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
+              f"{f(r['chamfer_median'], '.3f')}")
 
 
 def main(argv=None) -> int:
@@ -177,7 +275,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", nargs="+", default=["vehicle:drone", "vehicle:quadruped", "nuscenes_hdl32:kitti_hdl64",
                                                    "nuscenes_hdl32:kitti_real"])
     ap.add_argument("--source-frames", type=int, default=60)
-    ap.add_argument("--frames", type=int, default=30, help="target frames per pair")
+    ap.add_argument("--frames", type=int, default=20, help="target frames per pair, in each of the selection and "
+                                                           "held-out sets")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="half the grid")
     ap.add_argument("--out", type=Path, default=Path("out/repair_quality.json"))
@@ -198,20 +297,34 @@ def main(argv=None) -> int:
     results = []
     for pair in a.pairs:
         src, tgt = pair.split(":")
-        if tgt == "kitti_real" and not (SHARED / "data" / "kitti_000008").is_dir():
-            print(f"skipping {pair}: {SHARED / 'data/kitti_000008'} not found")
+        if tgt == "kitti_real":
+            if not (SHARED / "data").is_dir():
+                print(f"skipping {pair}: {SHARED / 'data'} not found")
+                continue
+            r = run_real(SHARED, a.source_frames, a.seed, not a.quiet, mcfg)
+            r["pair"] = pair
+            results.append(r)
+            print(f"\n== real KITTI frames {r['frames']}: {r['cars']} cars, {r['pseudo']} pseudo objects (held out: "
+                  f"each frame repaired from the other frames' cars)")
+            for name, m in r["memories"].items():
+                _print_gate(f"memory {name}", m["configs"])
             continue
         r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
         results.append(r)
         b, d = r["best_result"], r["default_result"]
-        print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['frames']} target frames, {r['seconds']} s")
-        print(f"best preset {r['best']}: chamfer {b['fidelity_chamfer_median_m']} m (default "
-              f"{d['fidelity_chamfer_median_m']} m)")
+        print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
+              f"{r['held_out_frames']} held-out target frames, {r['seconds']} s")
+        print(f"preset chosen on the selection frames: {r['best']} (chamfer there {r['best_on_selection']} m); "
+              f"held out: chamfer {b['fidelity_chamfer_median_m']} m (default {d['fidelity_chamfer_median_m']} m)")
         if r["visibility_result"]:
             print(f"  + visibility filter: chamfer {r['visibility_result']['fidelity_chamfer_median_m']} m")
         if r["beam_pattern_result"]:
             print(f"  + beam-pattern filter: chamfer {r['beam_pattern_result']['fidelity_chamfer_median_m']} m")
-        print(json.dumps(b["report"], indent=1)[:3000])
+        g = r["gate_study"]
+        print(f"  calibration (source only, {g['calibration']['n_frames']} frames, {g['calibration_seconds']} s): "
+              f"{g['calibration']['thresholds']}; target-tuned: {g['target_tuned_thresholds']}")
+        _print_gate("gate and replacement, held-out frames (accept rates; wsize = wrong-size share of accepted)",
+                    g["configs"])
     a.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = a.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(results, indent=2, default=float))

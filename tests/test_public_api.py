@@ -31,7 +31,8 @@ MODULES = {
     "simfuse.descriptor": {"DescriptorConfig", "EncodedCrops", "encode", "encode_naive", "encode_crops",
                            "encode_crops_packed"},
     "simfuse.simulation": {"SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "SimulatedObject", "simulate_target", "viewpoint_angles",
-                           "wrap_angle", "azimuth", "elevation"},
+                           "wrap_angle", "azimuth", "elevation", "Resample", "ScanRays", "scan_rays",
+                           "resample_to_scan", "box_angular_extent"},
     "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
                        "adapt_features", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
                        "repair_frames_distributed", "dist_info", "DistributedRepairError", "EditStore",
@@ -61,7 +62,8 @@ MODULES = {
         "resolve_callable", "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY", "positive_gt_weights",
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-                       "ObjectMemory", "MemoryFormatError"},
+                       "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
+                       "BUILTIN_THRESHOLDS"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
 }
 

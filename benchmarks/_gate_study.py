@@ -1,0 +1,194 @@
+"""The acceptance and replacement study of benchmarks/repair_quality.py (issue 11 item 4).
+
+Per pseudo object (teacher emulator on synthetic or real frames) and configuration: accepted or
+not, by category (well-localised IoU_3D >= 0.5 / poorly localised / false positive), whether the
+inserted source's size is > 25 % off the GT on any axis (wrong-size), IoU_3D / IoU_BEV and dims
+error (L1 over dx, dy, dz, metres) before -> after, the ratio of inserted points to the points the
+target sensor really recorded on that GT object (the GT box's points in the target scan), and the
+box-frame Chamfer distance of the inserted points to those real points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame
+from simfuse.memory import ObjectMemory, SourceInstance, VerifyConfig
+from simfuse.memory._calibrate import _fit_bin
+from simfuse.repair import RepairConfig, repair_scan
+from simfuse.simulation import Resample, SimulationConfig
+from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher
+
+WRONG_SIZE = float(np.log(1.25))
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return float("inf")
+    return float(0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()))
+
+
+def faithful(base: RepairConfig, **changes) -> RepairConfig:
+    """The proposed configuration: verified gate, pseudo heading, box-extent cone, resampling."""
+    kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample(),
+              feature_scale=base.feature_scale)
+    kw.update(changes)
+    return RepairConfig(**kw)
+
+
+def categories(scene: Scene, pl) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cat (P,) str, gt row (P,), IoU_3D to it (P,)) for the teacher's pseudo boxes."""
+    g = np.asarray(pl.gt_index, np.int64)
+    iou = np.zeros(g.shape[0])
+    if scene.boxes.shape[0] and g.size:
+        full = np.asarray(iou_3d(pl.boxes, scene.boxes))
+        iou = np.where(g >= 0, full[np.arange(g.size), np.maximum(g, 0)], 0.0)
+    cat = np.where(g < 0, "fp", np.where(iou >= 0.5, "well", "poor"))
+    return cat, g, iou
+
+
+def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig) -> List[dict]:
+    """Per-object records of one configuration over ``frames`` [(scene, pseudo labels)]."""
+    rows: List[dict] = []
+    mboxes = np.asarray(memory.boxes)
+    for scene, pl in frames:
+        if pl.boxes.shape[0] == 0:
+            continue
+        r = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin, config=cfg)
+        cat, g, iou_b = categories(scene, pl)
+        edit_row = {int(row): e for e, row in enumerate(r.edit.rows)}
+        for i in range(pl.boxes.shape[0]):
+            rec = {"cat": str(cat[i]), "accepted": bool(r.simulated[i]), "iou3d_before": float(iou_b[i])}
+            if r.simulated[i] and g[i] >= 0:
+                gt = scene.boxes[g[i]]
+                j = int(r.memory_index[i])
+                rec["wrong_size"] = bool(np.max(np.abs(np.log(mboxes[j, 3:6] / gt[3:6]))) > WRONG_SIZE)
+                rec["iou3d_after"] = float(np.asarray(iou_3d(r.boxes[i][None], gt[None]))[0, 0])
+                rec["ioubev_before"] = float(np.asarray(iou_bev(pl.boxes[i][None], gt[None]))[0, 0])
+                rec["ioubev_after"] = float(np.asarray(iou_bev(r.boxes[i][None], gt[None]))[0, 0])
+                rec["dims_before"] = float(np.abs(pl.boxes[i, 3:6] - gt[3:6]).sum())
+                rec["dims_after"] = float(np.abs(r.boxes[i, 3:6] - gt[3:6]).sum())
+                e = edit_row[i]
+                ins = r.edit.points[r.edit.offsets[e]:r.edit.offsets[e + 1]]
+                truth = scene.points[points_in_boxes_mask(scene.points, gt[None])[0]]
+                rec["ratio"] = ins.shape[0] / truth.shape[0] if truth.shape[0] else None
+                if truth.shape[0] >= 5:
+                    rec["chamfer"] = chamfer(np.asarray(points_to_box_frame(ins[:, :3], r.boxes[i]), np.float64),
+                                             np.asarray(points_to_box_frame(truth[:, :3], gt), np.float64))
+            rows.append(rec)
+    return rows
+
+
+def _mean(v) -> Optional[float]:
+    v = [x for x in v if x is not None]
+    return round(float(np.mean(v)), 4) if v else None
+
+
+def _median(v) -> Optional[float]:
+    v = [x for x in v if x is not None and np.isfinite(x)]
+    return round(float(np.median(v)), 4) if v else None
+
+
+def summarise(rows: List[dict]) -> dict:
+    out = {"n": {c: sum(r["cat"] == c for r in rows) for c in ("well", "poor", "fp")}}
+    for c in ("well", "poor", "fp"):
+        sel = [r for r in rows if r["cat"] == c]
+        out[f"accept_{c}"] = round(sum(r["accepted"] for r in sel) / len(sel), 4) if sel else None
+    acc = [r for r in rows if r["accepted"] and "iou3d_after" in r]
+    out["n_accepted_with_gt"] = len(acc)
+    out["wrong_size_share"] = round(sum(r["wrong_size"] for r in acc) / len(acc), 4) if acc else None
+    for k in ("iou3d", "ioubev", "dims"):
+        out[f"{k}_before"] = _mean([r.get(f"{k}_before") for r in acc])
+        out[f"{k}_after"] = _mean([r.get(f"{k}_after") for r in acc])
+    out["ratio_median"] = _median([r.get("ratio") for r in acc])
+    out["chamfer_median"] = _median([r.get("chamfer") for r in acc])
+    return out
+
+
+def target_tuned_thresholds(frames: Sequence, memory: ObjectMemory, config: VerifyConfig = VerifyConfig(),
+                            negative_weight: float = 0.5, min_positives: int = 5):
+    """The same per-bin rule as ``ObjectMemory.calibrate``, fitted on target GT (well = positive,
+    poor and false positives = negative): the reference the calibration is compared against."""
+    open_cfg = dataclasses.replace(config, register=False, thresholds=((-1.0, 1.0, -1.0),) * config.n_bins)
+    cov, fs, cos, sup, pos = [], [], [], [], []
+    for scene, pl in frames:
+        if pl.boxes.shape[0] == 0:
+            continue
+        res = memory.query_verified(scene.points, pl.boxes, origin=scene.origin, config=open_cfg)
+        cat, _, _ = categories(scene, pl)
+        cov.append(res.coverage), fs.append(res.free_space), sup.append(res.support), pos.append(cat == "well")
+        cos.append(np.where(res.index >= 0, res.similarity, -1.0))
+    cov, fs, cos = (np.concatenate(x).astype(np.float64) for x in (cov, fs, cos))
+    bins, pos = config.bin_of(np.concatenate(sup)), np.concatenate(pos)
+    fitted = {b: _fit_bin(cov[bins == b], fs[bins == b], cos[bins == b], pos[bins == b], negative_weight)
+              for b in range(config.n_bins) if (pos & (bins == b)).sum() >= min_positives}
+    if not fitted:
+        return None
+    return tuple(fitted[b] if b in fitted else fitted[min(fitted, key=lambda c: (abs(c - b), -c))]
+                 for b in range(config.n_bins))
+
+
+# ------------------------------------------------------------------------------- real frames
+def shared_dir(here: Path) -> Optional[Path]:
+    """``../shared`` beside the checkout (a worktree under /work/wt/<name> looks two levels up)."""
+    for p in (here.parents[1].parent / "shared", here.parents[1].parent.parent / "shared"):
+        if (p / "data").is_dir():
+            return p
+    return None
+
+
+def real_scenes(shared: Path) -> List[Scene]:
+    """kitti_000008 (6 cars) and the six openpcdet_kitti_mini frames (5 cars; the Truck, Cyclist,
+    Pedestrians and Misc object are clutter the emulated teacher fires false positives on)."""
+    out = []
+    d = shared / "data" / "kitti_000008"
+    if d.is_dir():
+        pts = np.load(d / "points.npy").astype(np.float32)
+        boxes = np.load(d / "boxes.npy").astype(np.float64)
+        out.append(Scene(points=pts, boxes=boxes, labels=np.ones(len(boxes), np.int64),
+                         num_points=points_in_boxes_mask(pts, boxes).sum(1), origin=np.zeros(3),
+                         platform="kitti_real", frame_id="kitti_000008", sensor_height=1.73, roll=0.0, pitch=0.0))
+    m = shared / "data" / "openpcdet_kitti_mini"
+    if (m / "kitti_infos_train.pkl").is_file():
+        seen = set()
+        for name in ("kitti_infos_train.pkl", "kitti_infos_val.pkl"):
+            for info in pickle.load(open(m / name, "rb")):
+                idx = info["point_cloud"]["lidar_idx"]
+                if idx in seen:
+                    continue
+                seen.add(idx)
+                a = info["annos"]
+                b = np.asarray(a["gt_boxes_lidar"], np.float64).reshape(-1, 7)
+                names = np.asarray(a["name"])[:b.shape[0]]
+                pts = np.fromfile(m / "training" / "velodyne" / f"{idx}.bin", np.float32).reshape(-1, 4)
+                cars = b[names == "Car"]
+                out.append(Scene(points=pts, boxes=cars, labels=np.ones(len(cars), np.int64),
+                                 num_points=points_in_boxes_mask(pts, cars).sum(1) if len(cars) else np.zeros(0),
+                                 origin=np.zeros(3), platform="kitti_real", frame_id=f"kitti_mini_{idx}",
+                                 sensor_height=1.73, roll=0.0, pitch=0.0, clutter_boxes=b[names != "Car"]))
+    return out
+
+
+def real_frames(scenes: Sequence[Scene], seed: int) -> List:
+    """Teacher pseudo labels on the real scenes; every clutter object yields a car-sized false
+    positive (fp_prob = 1: the real frames have few of them)."""
+    cfg = TeacherConfig(fp_prob=1.0)
+    return [(s, emulate_teacher(s, seed=seed + i, config=cfg)) for i, s in enumerate(scenes)]
+
+
+def real_instances(scenes: Sequence[Scene], skip: str) -> List[SourceInstance]:
+    out = []
+    for s in scenes:
+        if s.frame_id == skip:
+            continue
+        masks = points_in_boxes_mask(s.points, s.boxes) if s.boxes.shape[0] else np.zeros((0, 0), bool)
+        for k, b in enumerate(s.boxes):
+            if masks[k].any():
+                out.append(SourceInstance(s.points[masks[k]], b, 1, np.zeros(3), s.frame_id, k))
+    return out
