@@ -36,10 +36,7 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 def faithful(base: RepairConfig, **changes) -> RepairConfig:
     """The proposed configuration: verified gate, pseudo heading, box-extent cone, resampling."""
-    kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample(),
-              feature_scale=base.feature_scale)
-    kw.update(changes)
-    return RepairConfig(**kw)
+    return RepairConfig.verified(**{"feature_scale": base.feature_scale, **changes})
 
 
 def categories(scene: Scene, pl) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -26,10 +26,10 @@ import numpy as np
 from simfuse.boxes import points_in_boxes_mask
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
-from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.repair.frames import Frame, repair_frames
 from simfuse.repair import RepairConfig, apply_edit, repair_scan
-from simfuse.simulation import simulate_target, simulation_preset
+from simfuse.simulation import Resample, SimulationConfig, simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes
 
 
@@ -114,6 +114,16 @@ def refresh(mem: ObjectMemory, n_frames: int) -> None:
           f"-> 7,000 frames in {7000 / (n_frames / t_batch) / 60:.2f} min")
     print(f"  repair_scan loop (baseline)             {t_loop:7.2f} s  {n_frames / t_loop:7.1f} frames/s  "
           f"ratio {t_loop / t_batch:.2f}x")
+    # issue 11: the verified gate with target-faithful replacement, same frames, same memory
+    # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
+    ver = RepairConfig(gate="verified", verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS),
+                       simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample())
+    t0 = time.perf_counter()
+    res_v = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
+    t_ver = time.perf_counter() - t0
+    print(f"  repair_frames, verified gate + resample {t_ver:7.2f} s  {n_frames / t_ver:7.1f} frames/s  "
+          f"-> 7,000 frames in {7000 / (n_frames / t_ver) / 60:.2f} min  ({res_v.store.meta['simulated']} simulated; "
+          f"{t_ver / t_batch:.2f}x the paper gate)")
 
 
 def main(argv=None) -> int:

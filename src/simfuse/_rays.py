@@ -32,7 +32,7 @@ def scan_rays(points: np.ndarray, origin: np.ndarray, occluder: Optional[np.ndar
 
     >>> r = scan_rays(np.float32([[0, 2, 0], [3, 0, 0]]), np.zeros(3))
     >>> r.ranges.tolist(), r.azimuth.round(4).tolist()
-    [[3.0, 2.0], [0.0, 1.5708]]
+    ([3.0, 2.0], [0.0, 1.5708])
     """
     o = np.asarray(origin, np.float64)
     v = np.asarray(points, np.float64)[:, :3] - o

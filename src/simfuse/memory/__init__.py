@@ -432,7 +432,7 @@ class ObjectMemory:
 
     def calibrate(self, frames: Iterable[Any], *, config: Optional[VerifyConfig] = None, seed: Any = 0,
                   negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
-                  progress: bool = True) -> "ObjectMemory":
+                  per_frame: int = 8, progress: bool = True) -> "ObjectMemory":
         """Fit the verified gate's thresholds from labelled **source** frames (no target labels)
         and return this memory with the :class:`GateCalibration` attached (:meth:`save` stores it
         in the manifest). Method: :mod:`simfuse.memory._calibrate`.
@@ -445,7 +445,7 @@ class ObjectMemory:
 
         cal = calibrate(self, frames, config=VerifyConfig() if config is None else config, seed=seed,
                         negative_weight=negative_weight, min_positives=min_positives, max_frames=max_frames,
-                        progress=progress)
+                        per_frame=per_frame, progress=progress)
         return self.with_calibration(cal)
 
     def query_verified(self, points: Any, boxes: Any, *, origin: Any = None,

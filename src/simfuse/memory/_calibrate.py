@@ -135,7 +135,10 @@ def _iou_max(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.asarray(iou_3d(a, b), np.float64).max(axis=1)
 
 
-def _queries(pts: np.ndarray, gt: np.ndarray, dims: np.ndarray, rng: np.random.Generator, ground_margin: float):
+def _queries(pts: np.ndarray, gt: np.ndarray, dims: np.ndarray, rng: np.random.Generator, ground_margin: float,
+             per_kind: int):
+    if gt.shape[0] > per_kind:  # a seeded subset of the frame's objects: calibration time ~ frames
+        gt = gt[np.sort(rng.choice(gt.shape[0], per_kind, replace=False))]
     m = gt.shape[0]
     pos = gt.copy()
     pos[:, :2] += rng.normal(0.0, _POS_SIGMA, (m, 2))
@@ -216,7 +219,7 @@ def _fit_bin(cov: np.ndarray, fs: np.ndarray, cos: np.ndarray, pos: np.ndarray, 
 
 def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = VerifyConfig(), seed: Any = 0,
               negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
-              progress: bool = True) -> GateCalibration:
+              per_frame: int = 8, progress: bool = True) -> GateCalibration:
     """Fit the verified gate's thresholds per support bin from labelled **source** frames (module
     docstring). No target labels are used.
 
@@ -226,6 +229,8 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
       of a frame with the same ``frame_id`` are excluded from its queries
     negative_weight: w in ``TPR - w * FPR`` (0.5: measured on the synthetic transfers, D-11.2)
     min_positives: positives a bin needs to fit its own thresholds
+    per_frame: at most this many GT objects of a frame are queried (each as a positive and a
+      mis-localised negative, plus as many background boxes); a seeded subset when a frame has more
     """
     from tqdm.auto import tqdm
 
@@ -238,6 +243,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
         raise ValueError("memory: cannot calibrate an empty memory (it rejects every query)")
     w = check_positive(negative_weight, "negative_weight", allow_zero=True)
     min_positives = check_int(min_positives, "min_positives", minimum=1)
+    per_frame = check_int(per_frame, "per_frame", minimum=1)
     rng = make_rng(seed)
     open_cfg = dataclasses.replace(config, register=False,
                                    thresholds=tuple((-1.0, 1.0, -1.0) for _ in range(config.n_bins)))
@@ -245,6 +251,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     fid_to_group = {}
     mem_fids = np.asarray(memory.frame_ids)
     uniq, groups = np.unique(mem_fids, return_inverse=True)
+    groups = groups.astype(np.int64)
     fid_to_group = {str(u): g for g, u in enumerate(uniq)}
     cov, fsp, cos, sup, is_pos = [], [], [], [], []
     n_frames = 0
@@ -253,7 +260,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
             break
         pts, gt, org, fid = _frame_fields(f, i)
         n_frames += 1
-        pos, mis, bg = _queries(pts, gt, dims, rng, config.ground_margin)
+        pos, mis, bg = _queries(pts, gt, dims, rng, config.ground_margin, per_frame)
         q = np.concatenate([pos, mis, bg], axis=0)
         if q.shape[0] == 0:
             continue

@@ -66,6 +66,21 @@ class RepairConfig:
     (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
     sensor would have recorded (docs/decisions.md D-11.3). None keeps the source's sampling."""
 
+    @classmethod
+    def verified(cls, **changes: Any) -> "RepairConfig":
+        """The issue-11 configuration: the verified gate (``gate="verified"``), the pseudo box's
+        heading with the box-extent angular window (``SimulationConfig(heading="pseudo",
+        cone="box")``) and resampling onto the target scan's rays (``resample=Resample()``); any
+        field can be overridden. Not the default: docs/decisions.md D-11.5 says why.
+
+        >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
+        >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.resample is not None
+        ('verified', 'pseudo', 'box', True)
+        """
+        kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample())
+        kw.update(changes)
+        return cls(**kw)
+
     def __post_init__(self) -> None:
         if self.gate not in ("paper", "verified"):
             raise ValueError(f"config.gate: expected 'paper' or 'verified', got {self.gate!r}")

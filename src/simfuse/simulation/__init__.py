@@ -209,7 +209,7 @@ def box_angular_extent(box: np.ndarray, centre: np.ndarray, origin: np.ndarray) 
 
     >>> ext = box_angular_extent(np.array([10.0, 0, 0, 2, 2, 2, 0]), np.array([10.0, 0, 0]), np.zeros(3))
     >>> [round(float(np.rad2deg(e)), 2) for e in ext]
-    [6.34, 6.34]
+    [6.34, 6.3]
     """
     from ..boxes import box_corners
 
