@@ -39,14 +39,16 @@ class Resample:
     """Settings of :func:`resample_to_scan`. Frozen; validated.
 
     >>> Resample().neighbours, Resample().tol_max
-    (4, 0.3)
+    (3, 0.3)
     """
 
-    neighbours: int = 4
+    neighbours: int = 3
     """The surface tolerance is the median distance to the ``neighbours``-th nearest posed point.
     Measured (inserted / recorded points, median; vehicle -> drone, vehicle -> quadruped,
-    nuscenes_hdl32 -> kitti_hdl64): k = 2 gave 0.85 / 0.89 / 0.60 (rays between the source's
-    rings missed it), k = 4 1.08 / 1.13 / 1.12, k = 8 1.20 on the last."""
+    nuscenes_hdl32 -> kitti_hdl64; /tmp probes of issue 11, 12-25 target frames): k = 1 gave
+    0.85 / 0.89 / 0.60 (rays between the source's rings missed the surface), k = 3
+    1.17 / 1.14 / 1.22, k = 4 1.20 / 1.14 / 1.29 (a wider halo around the silhouette). The
+    remaining excess is that halo: a ray passing within the tolerance of the outline counts."""
     tol_min: float = 0.05
     """Metres, smallest surface tolerance (range noise of the sensors modelled here, ~2 cm, x2.5)."""
     tol_max: float = 0.3
