@@ -306,3 +306,27 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
         repair_scan(pts, pseudo[None], [1], [0.4], memory, query=memory.search(np.zeros((1, TINY.dim), np.float32)))
     with pytest.raises(ValueError, match="config.gate"):
         RepairConfig(gate="strict")
+
+
+def test_repair_frames_with_the_verified_gate_equals_per_frame_repair():
+    from simfuse.repair import Frame, repair_frames
+    from simfuse.simulation import Resample
+
+    rng = np.random.default_rng(6)
+    memory = _memory(rng, [(4.2, 1.8, 1.5), (4.6, 1.9, 1.6)])
+    cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=OPEN))
+    assert cfg.gate == "verified" and isinstance(cfg.resample, Resample) and cfg.simulation.cone == "box"
+    frames = []
+    for f in range(3):
+        boxes = np.array([np.r_[9 + 6 * k, rng.uniform(-5, 5), -0.9, 4.2, 1.8, 1.5, rng.uniform(-3, 3)] for k in range(2)])
+        pseudo = boxes + np.c_[rng.normal(0, 0.2, (2, 2)), np.zeros((2, 5))]
+        frames.append(Frame(f"t{f}", _scan(rng, boxes), pseudo, np.array([1, 1]), np.array([0.5, 0.6])))
+    out = repair_frames(frames, memory, config=cfg, progress=False, chunk_frames=2)
+    n_sim = 0
+    for f in frames:
+        one = repair_scan(f.points, f.boxes, f.labels, f.scores, memory, config=cfg)
+        lab = out.labels[f.frame_id]
+        assert np.array_equal(lab.simulated, one.simulated) and np.allclose(lab.boxes, one.boxes)
+        assert np.array_equal(out.store[f.frame_id].points, one.edit.points)
+        n_sim += int(one.simulated.sum())
+    assert n_sim >= 4
