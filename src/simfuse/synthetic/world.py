@@ -16,19 +16,21 @@ from __future__ import annotations
 import zlib
 from functools import lru_cache
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .._validation import check_boxes, check_int, check_positive
+from .._validation import check_boxes, check_int
 from ._layout import Layout, layout_from_boxes, sample_layout
+from ._world_config import WORLD_PRESETS, WorldConfig, resolve_world, world_preset
 from .raycast import GROUND, MISS, _cast_checked_inputs
 from .scene import Scene
 from .sensors import PRESETS, SensorConfig, sensor_preset
 
 __all__ = [
     "WorldConfig",
+    "WORLD_PRESETS",
+    "world_preset",
     "generate_scene",
     "generate_scenes",
     "generate_scene_from_boxes",
@@ -40,95 +42,6 @@ __all__ = [
 
 VISIBLE_MIN_POINTS = 5
 """A car counts as *visible* (elevation statistics, demo table) with at least this many points."""
-
-
-def _count_range(v: Any, name: str) -> Tuple[int, int]:
-    try:
-        a, b = v
-    except Exception:
-        raise TypeError(f"{name}: expected a (low, high) pair of ints, got {v!r}") from None
-    a, b = check_int(a, f"{name}[0]", minimum=0), check_int(b, f"{name}[1]", minimum=0)
-    if a > b:
-        raise ValueError(f"{name}: expected low <= high, got {v!r}")
-    return a, b
-
-
-def _dist_range(v: Any, name: str) -> Tuple[float, float]:
-    try:
-        a, b = v
-    except Exception:
-        raise TypeError(f"{name}: expected a (low, high) pair of numbers, got {v!r}") from None
-    a, b = check_positive(a, f"{name}[0]", allow_zero=True), check_positive(b, f"{name}[1]")
-    if a >= b:
-        raise ValueError(f"{name}: expected low < high, got {v!r}")
-    return a, b
-
-
-def _size_dist(v: Any, name: str) -> Tuple[float, float, float, float]:
-    try:
-        m, s, lo, hi = (float(x) for x in v)
-    except Exception:
-        raise TypeError(f"{name}: expected (mean, std, low, high) numbers, got {v!r}") from None
-    if not all(np.isfinite([m, s, lo, hi])) or s < 0 or not 0 < lo <= hi:
-        raise ValueError(f"{name}: expected finite (mean, std >= 0, 0 < low <= high), got {v!r}")
-    return m, s, lo, hi
-
-
-@dataclass(frozen=True)
-class WorldConfig:
-    """What a scene contains. Counts are inclusive ``(low, high)`` ranges drawn uniformly per scene;
-    distances are BEV distances of object centres from the sensor (area-uniform in the annulus).
-
-    >>> w = WorldConfig(num_cars=(3, 3), num_poles=(0, 0), num_walls=(0, 0), num_bushes=(0, 0))
-    >>> w.num_cars, w.car_range
-    ((3, 3), (4.0, 27.0))
-    """
-
-    num_cars: Tuple[int, int] = (10, 40)
-    """Cars per scene (the issue's 10-40)."""
-    num_poles: Tuple[int, int] = (4, 12)
-    """Poles (thin boxes 0.15-0.35 m, 3-8 m tall): our choice, enough to make false positives."""
-    num_walls: Tuple[int, int] = (1, 4)
-    """Walls (4-15 m long, 0.2-0.4 m thick, 1.5-3 m tall): our choice."""
-    num_bushes: Tuple[int, int] = (4, 12)
-    """Bushes (ellipsoids, semi-axes 0.4-1.2 m): our choice."""
-    car_range: Tuple[float, float] = (4.0, 27.0)
-    """Car centres' distance from the sensor (m). 27 m calibrated so the ``vehicle`` preset at 1.8 m
-    reproduces Pi3DET's -3.7 deg mean box elevation (docs/synthetic_world.md)."""
-    clutter_range: Tuple[float, float] = (5.0, 60.0)
-    """Clutter centres' distance from the sensor (m)."""
-    clear_radius: float = 2.5
-    """No object footprint comes closer than this to the sensor (m)."""
-    gap: float = 0.3
-    """Minimum free gap between the footprints of any two objects (m)."""
-    car_length: Tuple[float, float, float, float] = (4.4, 0.4, 3.4, 5.6)
-    """Car length ~ N(mean, std) clipped to [low, high] (m); between KITTI (3.9) and nuScenes (4.6)."""
-    car_width: Tuple[float, float, float, float] = (1.8, 0.1, 1.55, 2.1)
-    """Car width ~ N(1.8, 0.1) clipped (m); KITTI 1.63, nuScenes 1.95."""
-    car_height: Tuple[float, float, float, float] = (1.5, 0.1, 1.4, 1.9)
-    """Car height ~ N(1.5, 0.1) (+0.2 for SUVs/vans) clipped to [1.4, 1.9] (m); KITTI mean 1.53."""
-    suv_fraction: float = 0.3
-    """Share of SUVs / vans (long, tall cabin): our choice."""
-    three_part_fraction: float = 0.4
-    """Share of cars built from three boxes (bumper line + upper body + cabin) instead of two."""
-    max_tries: int = 100
-    """Rejection-sampling attempts per object before it is dropped."""
-
-    def __post_init__(self) -> None:
-        for f in ("num_cars", "num_poles", "num_walls", "num_bushes"):
-            object.__setattr__(self, f, _count_range(getattr(self, f), f))
-        for f in ("car_range", "clutter_range"):
-            object.__setattr__(self, f, _dist_range(getattr(self, f), f))
-        for f in ("car_length", "car_width", "car_height"):
-            object.__setattr__(self, f, _size_dist(getattr(self, f), f))
-        object.__setattr__(self, "clear_radius", check_positive(self.clear_radius, "clear_radius", allow_zero=True))
-        object.__setattr__(self, "gap", check_positive(self.gap, "gap", allow_zero=True))
-        for f in ("suv_fraction", "three_part_fraction"):
-            v = check_positive(getattr(self, f), f, allow_zero=True)
-            if v > 1:
-                raise ValueError(f"{f}: expected a value in [0, 1], got {v!r}")
-            object.__setattr__(self, f, v)
-        object.__setattr__(self, "max_tries", check_int(self.max_tries, "max_tries", minimum=1))
 
 
 def _resolve_sensor(sensor: Union[str, SensorConfig]) -> SensorConfig:
@@ -245,19 +158,22 @@ def _scene_fields(cfg: SensorConfig, seed: int, world: WorldConfig, frame_id: Op
     idx = _in_box_index(points, boxes) if boxes.shape[0] else np.full(points.shape[0], -1)
     num_points = np.bincount(idx[idx >= 0], minlength=boxes.shape[0]).astype(np.int64)
     return dict(
-        points=points, boxes=boxes, labels=np.ones(boxes.shape[0], np.int64), num_points=num_points,
+        points=points, boxes=boxes, labels=layout.labels.copy(), num_points=num_points,
         origin=np.zeros(3), platform=cfg.name, frame_id=frame_id or f"{cfg.name}_{seed:06d}",
         sensor_height=height, roll=roll, pitch=pitch, clutter_boxes=clutter, seed=seed,
+        clutter_kinds=layout.clutter_kind.copy(),
     )
 
 
-def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldConfig = WorldConfig(),
+def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: Union[str, WorldConfig] = WorldConfig(),
                    frame_id: Optional[str] = None) -> Scene:
     """One synthetic sweep (deterministic: the same arguments give a bitwise-identical Scene).
 
     sensor: a preset name (:data:`~simfuse.synthetic.PRESETS`) or a SensorConfig
     seed: non-negative int; the object layout depends only on ``seed`` and ``world``, so every
         platform sees the same cars for the same seed
+    world: a :class:`WorldConfig` or a :data:`WORLD_PRESETS` name (``"default"``, ``"hard"``: compacts
+        to vans, trucks / buses as class 2, car-sized clutter)
     frame_id: defaults to ``f"{sensor.name}_{seed:06d}"``
 
     Example (a 16-beam sensor and three cars, to stay fast):
@@ -273,15 +189,14 @@ def generate_scene(sensor: Union[str, SensorConfig], seed: int, *, world: WorldC
     """
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
-    if not isinstance(world, WorldConfig):
-        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    world = resolve_world(world)
     if frame_id is not None and not isinstance(frame_id, str):
         raise TypeError(f"frame_id: expected a str or None, got {type(frame_id).__name__}")
     return Scene(**_scene_fields(cfg, seed, world, frame_id))
 
 
 def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed: int, *,
-                              world: WorldConfig = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
+                              world: Union[str, WorldConfig] = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
     """A scene of exactly the given cars (no clutter), e.g. to re-create a real frame's cars.
 
     boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1); only x, y, sizes and yaw
@@ -298,11 +213,12 @@ def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed
     cfg = _resolve_sensor(sensor)
     seed = _check_seed(seed)
     boxes = check_boxes(boxes, "boxes")
+    world = resolve_world(world)
     layout = layout_from_boxes(np.random.default_rng(np.random.SeedSequence([seed, 2])), boxes, world)
     return Scene(**_scene_fields(cfg, seed, world, frame_id, layout))
 
 
-def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, world: WorldConfig = WorldConfig(),
+def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, world: Union[str, WorldConfig] = WorldConfig(),
                     workers: int = 2, progress: bool = True) -> List[Scene]:
     """``[generate_scene(sensor, s, world=world) for s in seeds]``, computed on ``workers`` threads.
 
@@ -319,8 +235,7 @@ def generate_scenes(sensor: Union[str, SensorConfig], seeds: Sequence[int], *, w
     cfg = _resolve_sensor(sensor)
     seeds = [_check_seed(s) for s in seeds]
     workers = check_int(workers, "workers", minimum=1)
-    if not isinstance(world, WorldConfig):
-        raise TypeError(f"world: expected a WorldConfig, got {type(world).__name__}")
+    world = resolve_world(world)
     from tqdm.auto import tqdm
 
     out: List[Scene] = []
