@@ -59,6 +59,7 @@ from simfuse.simulation.view_filters import BeamPattern, Visibility
 
 import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
 
+WORLD = {"world": "default"}  # --world: the synthetic world preset (simfuse.synthetic.WORLD_PRESETS)
 SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0
 GRID = {
@@ -80,7 +81,7 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_config: MemoryConfig,
                   with_scenes: bool = False):
-    scenes = generate_scenes(source, list(range(seed, seed + n_frames)), progress=progress)
+    scenes = generate_scenes(source, list(range(seed, seed + n_frames)), progress=progress, world=WORLD["world"])
     if source == "nuscenes_hdl32":
         with tempfile.TemporaryDirectory() as tmp:
             pkl = write_openpcdet_gt_database(scenes, tmp, dataset="nuscenes")
@@ -97,7 +98,8 @@ def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_
 
 
 def target_frames(target: str, n_frames: int, seed: int, progress: bool, offset: int = 200_000) -> List[Tuple[Scene, object]]:
-    scenes = generate_scenes(target, list(range(offset + seed, offset + seed + n_frames)), progress=progress)
+    scenes = generate_scenes(target, list(range(offset + seed, offset + seed + n_frames)), progress=progress,
+                             world=WORLD["world"])
     return [(s, emulate_teacher(s, seed=seed + i)) for i, s in enumerate(scenes)]
 
 
@@ -286,8 +288,11 @@ def main(argv=None) -> int:
     ap.add_argument("--delta-n", type=float, default=None, help="voter threshold (default: MemoryConfig()'s)")
     ap.add_argument("--heading", choices=("aligned", "pseudo"), default="aligned",
                     help="replacement heading (SimulationConfig.heading)")
+    ap.add_argument("--world", choices=("default", "hard"), default="hard",
+                    help="synthetic world preset (issue 11: the harder world, vans, trucks and car-sized clutter)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
+    WORLD["world"] = a.world
     mcfg = MemoryConfig()
     if a.delta_1 is not None or a.delta_n is not None:
         mcfg = dataclasses.replace(mcfg, delta_1=a.delta_1 if a.delta_1 is not None else mcfg.delta_1,
@@ -310,6 +315,7 @@ def main(argv=None) -> int:
                 _print_gate(f"memory {name}", m["configs"])
             continue
         r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
+        r["world"] = a.world
         results.append(r)
         b, d = r["best_result"], r["default_result"]
         print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "

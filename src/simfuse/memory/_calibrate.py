@@ -38,7 +38,7 @@ from ..boxes import iou_3d, points_in_boxes_mask
 
 __all__ = ["GateCalibration", "calibrate", "COVERAGE_GRID", "FREE_SPACE_GRID", "COSINE_GRID"]
 
-# Query perturbations (module docstring). Measured on vehicle -> drone (docs/decisions.md D-11.2):
+# Query perturbations (module docstring). Measured on vehicle -> drone (docs/decisions.md D-11.3):
 # positives jittered by 0.15 m and mis-localisations of 0.3-0.8 lengths were easier than the target's
 # teacher boxes (well-localised acceptance 75 %); 0.25 m and 0.15-0.6 lengths match them better (82 %).
 _POS_SIGMA = 0.25
@@ -227,7 +227,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     frames: iterable of source frames with ``points (N, 3+C)``, ``boxes (M, 7)`` (GT), ``origin (3,)``
       and ``frame_id`` (e.g. synthetic ``Scene`` objects or :class:`simfuse.repair.Frame`); entries
       of a frame with the same ``frame_id`` are excluded from its queries
-    negative_weight: w in ``TPR - w * FPR`` (0.5: measured on the synthetic transfers, D-11.2)
+    negative_weight: w in ``TPR - w * FPR`` (0.5: measured on the synthetic transfers, D-11.3)
     min_positives: positives a bin needs to fit its own thresholds
     per_frame: at most this many GT objects of a frame are queried (each as a positive and a
       mis-localised negative, plus as many background boxes); a seeded subset when a frame has more

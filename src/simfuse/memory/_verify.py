@@ -1,7 +1,7 @@
 """The verified gate: size-consistent candidates, posed at the pseudo box and scored by how much
 of the observed object they explain (private; public names re-exported by :mod:`simfuse.memory`).
 
-Beyond the paper (issue 11; docs/decisions.md D-11.1). The paper's gate (method.md §2.4) accepts on
+Beyond the paper (issue 11; docs/decisions.md D-11.2). The paper's gate (method.md §2.4) accepts on
 descriptor cosine alone; on our transfers cosines crowd at 0.98-0.99 for good, poorly localised and
 false pseudo objects alike. This gate, in the spirit of spatial verification in image retrieval:
 
@@ -27,7 +27,7 @@ false pseudo objects alike. This gate, in the spirit of spatial verification in 
    fits the posed source footprint to the observed non-ground points around the box
    (:func:`register_bev`); Target Simulation then poses the source at the shifted box.
 
-Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.1 lists the signals measured
+Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.2 lists the signals measured
 and what did not work).
 """
 
@@ -48,7 +48,7 @@ __all__ = ["VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "c
 #: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifyConfig().bins``, the
 #: fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them). They
 #: are the source-only calibration of a synthetic ``vehicle`` memory (60 scenes, 1,464 entries;
-#: ``ObjectMemory.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.2).
+#: ``ObjectMemory.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.3).
 BUILTIN_THRESHOLDS: Tuple[Tuple[float, float, float], ...] = ((0.0, 1.0, -1.0), (0.15, 1.0, -1.0), (0.15, 1.0, -1.0),
                                                               (0.3, 1.0, -1.0))
 

@@ -58,20 +58,20 @@ class RepairConfig:
     and the vote, :meth:`ObjectMemory.query`). ``"verified"`` (beyond the paper, issue 11):
     size-consistent candidates posed at the pseudo box, scored by how much of the observed object
     they explain, per-support-bin thresholds from :meth:`ObjectMemory.calibrate`, and a BEV
-    registration of the accepted box (:mod:`simfuse.memory._verify`; docs/decisions.md D-11.1)."""
+    registration of the accepted box (:mod:`simfuse.memory._verify`; docs/decisions.md D-11.2)."""
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     """Settings of the verified gate (used when ``gate="verified"``)."""
     resample: Optional[Resample] = None
     """Beyond the paper: put inserted points on the target scan's own rays
     (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
-    sensor would have recorded (docs/decisions.md D-11.3). None keeps the source's sampling."""
+    sensor would have recorded (docs/decisions.md D-11.4). None keeps the source's sampling."""
 
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
         """The issue-11 configuration: the verified gate (``gate="verified"``), the pseudo box's
         heading with the box-extent angular window (``SimulationConfig(heading="pseudo",
         cone="box")``) and resampling onto the target scan's rays (``resample=Resample()``); any
-        field can be overridden. Not the default: docs/decisions.md D-11.5 says why.
+        field can be overridden. Not the default: docs/decisions.md D-11.6 says why.
 
         >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
         >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.resample is not None

@@ -1,5 +1,5 @@
 """Target-faithful resampling of inserted points onto the target scan's own rays (beyond the paper,
-issue 11 item 3; docs/decisions.md D-11.3). Public names re-exported by :mod:`simfuse.simulation`.
+issue 11 item 3; docs/decisions.md D-11.4). Public names re-exported by :mod:`simfuse.simulation`.
 
 A posed source object keeps the *source* sensor's sampling: ~1,000 points on a car 25 m away where
 the target sensor records 1-300. The target scan itself tells where the target sensor sampled:
