@@ -12,7 +12,12 @@ __all__ = ["ScanRays", "scan_rays", "slab", "rays_in_box", "surface_tolerance", 
 
 
 class ScanRays(NamedTuple):
-    """The rays of one scan (:func:`scan_rays`), sorted by azimuth. R rays."""
+    """The rays of one scan (:func:`scan_rays`), sorted by azimuth. R rays.
+
+    >>> r = ScanRays(np.array([[1.0, 0, 0]]), np.array([5.0]), np.array([0.0]), np.array([True]), np.zeros(3))
+    >>> r.ranges.tolist(), r.occluder.tolist()
+    ([5.0], [True])
+    """
 
     dirs: np.ndarray
     """(R, 3) float64 — unit directions from the origin."""

@@ -73,6 +73,16 @@ def resample_to_scan(points: np.ndarray, box: np.ndarray, rays: ScanRays, config
     points: (P, 3+C) float32 — posed source points (features kept)
     box: (7,) float — the replacement box; rays: :func:`scan_rays` of the target scan
     Returns (P', 3+C) float32, P' <= number of rays crossing the box.
+
+    A dense posed wall at x = 10 m; the target sensor sampled that direction with 3 rays (their
+    returns lie on the ground 20 m behind): one inserted point per ray, on the wall.
+
+    >>> wall = np.array([[10.0, y, z, 0.7] for y in np.linspace(-1, 1, 41) for z in np.linspace(-0.5, 0.5, 21)],
+    ...                 np.float32)
+    >>> rays = scan_rays(np.float32([[30, -1, 0], [30, 0, 0], [30, 1, 0]]), np.zeros(3))
+    >>> out = resample_to_scan(wall, np.array([10.0, 0, 0, 0.2, 2.2, 1.2, 0]), rays)
+    >>> out.shape, np.round(out[:, 0], 2).tolist(), out[:, 3].tolist()
+    ((3, 4), [10.0, 10.0, 10.0], [0.699999988079071, 0.699999988079071, 0.699999988079071])
     """
     if points.shape[0] == 0:
         return points[:0].copy()
