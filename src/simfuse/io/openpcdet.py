@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Iterable, Iterator, Optional
 
 import numpy as np
 
@@ -78,12 +78,29 @@ def _object_points(scene: Scene, mask: np.ndarray, ref: np.ndarray, columns: int
     return out
 
 
+def _each_checked_scene(scenes: Any) -> Iterator[Scene]:
+    """The scenes one by one, each checked as :func:`~simfuse.io.kitti._check_scenes` and
+    :func:`~simfuse.io.kitti._check_class_labels` check a list; raises at the end when there were none."""
+    if isinstance(scenes, Scene) or isinstance(scenes, (str, bytes)) or not isinstance(scenes, Iterable):
+        _check_scenes(scenes)  # raises the TypeError
+    n = 0
+    for i, scene in enumerate(scenes):
+        _check_scenes([scene], name=f"scenes[{i}]")
+        _check_class_labels([scene], name=f"scenes[{i}]")
+        n += 1
+        yield scene
+    if n == 0:
+        raise ValueError("scenes: expected at least one Scene, got an empty sequence")
+
+
 def write_openpcdet_gt_database(
-    scenes: Sequence[Scene], root: PathLike, *, dataset: str = "kitti", class_name: Optional[str] = None
+    scenes: Iterable[Scene], root: PathLike, *, dataset: str = "kitti", class_name: Optional[str] = None
 ) -> Path:
     """Write an OpenPCDet gt database of the scenes' GT boxes; returns the dbinfos pkl path.
 
-    scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
+    scenes: non-empty iterable of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car);
+        consumed one scene at a time, so a generator can stream a nuScenes-sized database
+        (hundreds of thousands of objects) without holding every scan in memory
     root: the data root (created if missing); layout and record keys in the module docstring
     dataset: ``"kitti"`` or ``"nuscenes"``
     class_name: the name of class 1 (default ``"Car"`` for kitti, ``"car"`` for nuscenes)
@@ -106,8 +123,7 @@ def write_openpcdet_gt_database(
     if dataset not in OPENPCDET_LAYOUTS:
         raise ValueError(f"dataset: expected one of {sorted(OPENPCDET_LAYOUTS)}, got {dataset!r}")
     pkl_name, db_dir, columns, default_name = OPENPCDET_LAYOUTS[dataset]
-    scenes = _check_scenes(scenes)
-    _check_class_labels(scenes)
+    scenes = _each_checked_scene(scenes)
     name = _check_class_name(class_name, default_name)
     root = as_path(root, "root")
     calib = kitti_calibration()

@@ -25,13 +25,15 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 from typing import Any, Dict, Iterable, Optional, Sequence
 
 import numpy as np
 
 from . import _retrieval as _r
-from ._build import Packer, check_instance, unit_rows
+from . import _codes
+from ._build import Column, Packer, check_instance, row_blocks, unit_rows
 from ._config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
                              SourceInstance, config_diff)
 from ._store import MemoryFormatError
@@ -72,7 +74,8 @@ class ObjectMemory:
     # ------------------------------------------------------------------------------ construction
     @classmethod
     def _from_state(cls, config: MemoryConfig, arrays: Dict[str, np.ndarray], *, n_skipped: int,
-                    n_features: int, projection: Optional[np.ndarray], index: Any, info: dict) -> "ObjectMemory":
+                    n_features: int, projection: Optional[np.ndarray], index: Any, info: dict,
+                    book: Optional[_codes.CodeBook] = None) -> "ObjectMemory":
         self = object.__new__(cls)
         self._config = config
         for name, arr in arrays.items():
@@ -83,29 +86,38 @@ class ObjectMemory:
         self._n_features = int(n_features)
         self._projection = projection
         self._index = index
+        self._book = book
         self._info = dict(info)
         return self
 
     @classmethod
     def build(cls, instances: Iterable[Any], config: Optional[MemoryConfig] = None, *,
-              progress: bool = True) -> "ObjectMemory":
+              progress: bool = True, path: Any = None, overwrite: bool = True) -> "ObjectMemory":
         """Encode ``instances`` (an iterable of :class:`SourceInstance`) and index them.
 
         Entries whose crop is empty (no points) or that the encoder marks invalid are skipped and
         counted (:attr:`n_skipped`, :attr:`build_info`); bad input (NaN points, label < 1,
         non-positive box sizes, differing feature columns) raises ``ValueError`` naming the instance.
         Encodes ``config.chunk_size`` instances per call with a tqdm bar (``progress=False`` hides it).
+
+        path: build straight into this memory directory (as :meth:`save` writes it) and return the
+          memory memory-mapped from there. Descriptors and points stream to disk chunk by chunk,
+          the index projection is fitted on ``config.pca_sample`` entries, so memory stays bounded
+          (a nuScenes-sized memory builds in a few GB). Atomic: everything goes into a hidden
+          sibling directory that replaces ``path`` only when complete; an error or an interrupt
+          (Ctrl-C) removes it and leaves ``path`` as it was. ``overwrite`` as in :meth:`save`.
         """
         config = cls._check_config(config)
-        return cls._assemble(instances, config, None, progress)
+        return cls._assemble(instances, config, None, progress, path, overwrite)
 
     @classmethod
     def from_descriptors(cls, descriptors: Any, instances: Sequence[Any], config: Optional[MemoryConfig] = None,
-                         *, progress: bool = True) -> "ObjectMemory":
+                         *, progress: bool = True, path: Any = None, overwrite: bool = True) -> "ObjectMemory":
         """Like :meth:`build` with precomputed descriptors (e.g. encoded on a GPU).
 
         descriptors: (N, D) float32 — unit rows, row j for ``instances[j]``, computed with
           ``config.descriptor`` (the caller vouches for that); zero rows mark unencodable entries.
+        path, overwrite: as in :meth:`build`.
         """
         config = cls._check_config(config)
         dim = config.descriptor.dim
@@ -120,7 +132,7 @@ class ObjectMemory:
         if z.shape[0] != len(instances):
             raise ValueError(f"descriptors: expected one row per instance ({len(instances)}), got {z.shape[0]}")
         unit_rows(z, "descriptors", allow_zero=True)
-        return cls._assemble(instances, config, z, progress)
+        return cls._assemble(instances, config, z, progress, path, overwrite)
 
     @staticmethod
     def _check_config(config: Any) -> MemoryConfig:
@@ -132,7 +144,26 @@ class ObjectMemory:
 
     @classmethod
     def _assemble(cls, instances: Iterable[Any], config: MemoryConfig, given: Optional[np.ndarray],
-                  progress: bool) -> "ObjectMemory":
+                  progress: bool, path: Any = None, overwrite: bool = True) -> "ObjectMemory":
+        import shutil
+
+        from ._store import load_memory, save_memory, staging_dir
+
+        if path is None:
+            return cls._assemble_into(instances, config, given, progress, None)
+        target, tmp = staging_dir(path, overwrite=overwrite)
+        try:
+            memory = cls._assemble_into(instances, config, given, progress, tmp)
+            staged = tuple(name for name, arr in memory._a.items() if isinstance(arr, np.memmap))
+            save_memory(memory, None, staging=(target, tmp), staged=staged)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return load_memory(cls, target, mmap=True, verify=False, config=None)
+
+    @classmethod
+    def _assemble_into(cls, instances: Iterable[Any], config: MemoryConfig, given: Optional[np.ndarray],
+                       progress: bool, staging: Any) -> "ObjectMemory":
         from tqdm.auto import tqdm
 
         t0 = time.perf_counter()
@@ -140,10 +171,10 @@ class ObjectMemory:
             total = len(instances)  # type: ignore[arg-type]
         except TypeError:
             total = None
-        packer = Packer(config.descriptor.dim, total)
+        packer = Packer(config.descriptor.dim, config.storage, staging)
         n_seen = n_empty = n_unenc = n_sparse_no_ctx = 0
         chunk: list = []
-        bar = tqdm(total=total, desc="ObjectMemory: encoding", unit="obj", disable=not progress)
+        bar = tqdm(total=total, desc="ObjectMemory: encoding", unit="entry", disable=not progress)
 
         def flush() -> None:
             nonlocal n_empty, n_unenc
@@ -184,11 +215,23 @@ class ObjectMemory:
                 if len(chunk) >= config.chunk_size:
                     flush()
             flush()
+        except BaseException:
+            packer.close()
+            raise
         finally:
             bar.close()
         arrays = packer.finish()
         t1 = time.perf_counter()
         projection, index = cls._build_index(arrays["descriptors"], config, progress)
+        book = None
+        if config.storage == "compact":
+            z = arrays.pop("descriptors")
+            book, codes = cls._build_codes(z, config, staging)
+            arrays.update(codes)
+            if isinstance(z, np.memmap):  # the float32 rows were only needed to fit and code
+                fn = z.filename
+                del z
+                os.remove(fn)
         t2 = time.perf_counter()
         n = arrays["labels"].shape[0]
         info = {"received": n_seen, "entries": n, "skipped_empty": n_empty, "skipped_unencodable": n_unenc,
@@ -200,7 +243,27 @@ class ObjectMemory:
         _log.info("ObjectMemory.build: %d entries from %d instances (skipped %d empty, %d unencodable), "
                   "%.1f s encoding, %.1f s indexing", n, n_seen, n_empty, n_unenc, t1 - t0, t2 - t1)
         return cls._from_state(config, arrays, n_skipped=n_empty + n_unenc, n_features=packer.n_features or 0,
-                               projection=projection, index=index, info=info)
+                               projection=projection, index=index, info=info, book=book)
+
+    @staticmethod
+    def _build_codes(z: np.ndarray, config: MemoryConfig, staging: Any):
+        book = _codes.fit_codebook(z, config.code_dim, sample=config.pca_sample, seed=config.seed)
+        for a in book:
+            a.setflags(write=False)
+        h = book.hi
+        cols = {"codes_hi": Column(np.int16, (h,), None if staging is None else staging / "codes_hi.npy"),
+                "codes_lo": Column(np.int8, (config.code_dim - h,),
+                                   None if staging is None else staging / "codes_lo.npy")}
+        try:
+            for _, block in row_blocks(z, 16384):
+                hi, lo = _codes.encode_codes(block, book)
+                cols["codes_hi"].append(hi)
+                cols["codes_lo"].append(lo)
+        except BaseException:
+            for c in cols.values():
+                c.close()
+            raise
+        return book, {name: c.finish() for name, c in cols.items()}
 
     @staticmethod
     def _build_index(z: np.ndarray, config: MemoryConfig, progress: bool):
@@ -209,11 +272,12 @@ class ObjectMemory:
         from tqdm.auto import tqdm
 
         projection = None
-        vectors = z
         if config.index == "hnsw_pca":
             projection = _r.fit_projection(z, config.pca_dim, sample=config.pca_sample, seed=config.seed)
             projection.setflags(write=False)
-            vectors = _r.project(z, projection)
+        vectors = np.empty((z.shape[0], z.shape[1] if projection is None else projection.shape[1]), np.float32)
+        for s, block in row_blocks(z, 16384):  # plain reads: a memory-mapped staging file stays on disk
+            vectors[s:s + block.shape[0]] = block if projection is None else block @ projection
         with tqdm(total=z.shape[0], desc="ObjectMemory: indexing", unit="obj", disable=not progress) as bar:
             index = _r.HnswIndex.build(vectors, m=config.hnsw_m, ef_construction=config.ef_construction,
                                        seed=config.seed, num_threads=config.num_threads, progress=bar)
@@ -233,7 +297,15 @@ class ObjectMemory:
     n_features = property(lambda self: self._n_features, doc="Feature columns C of the stored points.")
     dim = property(lambda self: self._config.descriptor.dim, doc="Descriptor length D.")
     build_info = property(lambda self: dict(self._info), doc="Counts and timings of the build.")
-    descriptors = property(lambda self: self._a["descriptors"], doc="(N, D) float32 unit descriptors (read-only).")
+    storage = property(lambda self: self._config.storage, doc="``config.storage``: ``'exact'`` or ``'compact'``.")
+
+    @property
+    def descriptors(self) -> Any:
+        """(N, D) float32 unit descriptors (read-only); for ``storage="compact"`` an array-like view
+        that reconstructs rows from the codes on access (approximate, not unit-norm)."""
+        if self._book is None:
+            return self._a["descriptors"]
+        return _codes.ReconstructedRows(self._a["codes_hi"], self._a["codes_lo"], self._book)
     boxes = property(lambda self: self._a["boxes"], doc="(N, 7) float64 source boxes (read-only).")
     labels = property(lambda self: self._a["labels"], doc="(N,) int64 class ids (read-only).")
     origins = property(lambda self: self._a["origins"], doc="(N, 3) float64 source origins (read-only).")
@@ -251,7 +323,14 @@ class ObjectMemory:
         if not 0 <= j < len(self):
             raise IndexError(f"j: entry index out of range [0, {len(self)}), got {j}")
         off = self._a["offsets"]
-        return SourceInstance(points=self._a["points"][int(off[j]):int(off[j + 1])],
+        a, b = int(off[j]), int(off[j + 1])
+        if self._book is None and "points" in self._a:
+            points = self._a["points"][a:b]
+        else:  # compact: int16 offsets from the box centre
+            points = _codes.unpack_points(self._a["points_xyz"][a:b], self._a["points_scale"][j],
+                                          self._a["points_feat"][a:b], self._a["boxes"][j, :3])
+            points.setflags(write=False)
+        return SourceInstance(points=points,
                               box=np.array(self._a["boxes"][j]), label=int(self._a["labels"][j]),
                               origin=np.array(self._a["origins"][j]), frame_id=str(self._a["frame_ids"][j]),
                               box_index=int(self._a["box_index"][j]))
@@ -295,7 +374,7 @@ class ObjectMemory:
         if kc == 0 or q.shape[0] == 0:
             return np.full((q.shape[0], kc), -1, np.int64)
         if exact or self._index is None:
-            return _r.exact_candidates(self._a["descriptors"], q, kc)
+            return self._brute_force(q, kc)
         x = _r.project(q, self._projection)
         try:
             return self._index.knn(x, kc, ef=max(self._config.ef_search, kc), num_threads=self._config.num_threads)
@@ -303,7 +382,22 @@ class ObjectMemory:
             import warnings
 
             warnings.warn(f"ObjectMemory: HNSW search failed ({exc}); falling back to exact search", RuntimeWarning)
-            return _r.exact_candidates(self._a["descriptors"], q, kc)
+            return self._brute_force(q, kc)
+
+    def _brute_force(self, q: np.ndarray, kc: int, exclude: Any = None) -> np.ndarray:
+        if self._book is None:
+            return _r.exact_candidates(self._a["descriptors"], q, kc, exclude=exclude)
+        qp = np.asarray(q, np.float32) @ self._book.basis  # the mean's term is the same for every entry
+        return _r.exact_candidates(_codes.CodeMatrix(self._a["codes_hi"], self._a["codes_lo"], self._book), qp, kc,
+                                   exclude=exclude)
+
+    def _rerank(self, q: np.ndarray, cand: np.ndarray):
+        if self._book is None:
+            return _r.rerank(self._a["descriptors"], q, cand)
+        cand = np.ascontiguousarray(cand, np.int64)
+        _r._check_rerank(self._a["codes_hi"], q[:, :self._a["codes_hi"].shape[1]], cand)
+        sims = _codes.code_rerank(self._a["codes_hi"], self._a["codes_lo"], _codes.code_queries(q, self._book), cand)
+        return _r._sort_ranked(cand, sims)
 
     def _ranked(self, q: np.ndarray, ok: np.ndarray, k: int, exact: bool):
         width = min(_r.candidate_count(k), len(self))
@@ -312,7 +406,7 @@ class ObjectMemory:
         rows = np.nonzero(ok)[0]
         if rows.size and width:
             cand = self._candidates(q[rows], width, exact)
-            idx[rows], sim[rows] = _r.rerank(self._a["descriptors"], q[rows], cand)
+            idx[rows], sim[rows] = self._rerank(q[rows], cand)
         return idx, sim
 
     def search(self, z: Any, k: Optional[int] = None, *, exact: bool = False, valid: Any = None,
@@ -393,11 +487,10 @@ class ObjectMemory:
             _, groups = np.unique(np.asarray(self._a["frame_ids"]), return_inverse=True)
         else:
             groups = np.arange(n)
-        z = self._a["descriptors"]
-        q = np.asarray(z[rows], np.float32)
+        q = np.asarray(self.descriptors[rows], np.float32)
         k = self._config.k
-        cand = _r.exact_candidates(z, q, _r.candidate_count(k), exclude=(groups[rows], groups))
-        idx, sim = _r.rerank(z, q, cand)
+        cand = self._brute_force(q, _r.candidate_count(k), exclude=(groups[rows], groups))
+        idx, sim = self._rerank(q, cand)
         out_i = np.full((s, k), -1, np.int64)
         out_s = np.full((s, k), -np.inf, np.float32)
         w = min(k, idx.shape[1])

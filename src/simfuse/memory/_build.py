@@ -1,15 +1,18 @@
 """Building blocks of :meth:`simfuse.ObjectMemory.build` (private): per-instance validation and the
-accumulator that packs accepted entries into the arrays of method.md §2.3."""
+accumulator that packs accepted entries into the arrays of method.md §2.3, in RAM or streamed into
+a staging directory (``build(..., path=...)``: bounded memory for a nuScenes-sized memory)."""
 
 from __future__ import annotations
 
-from typing import Any, List, Optional
+import os
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 
 from .._validation import check_box, check_int, check_points, check_vector
 
-__all__ = ["UNIT_TOL", "check_instance", "Packer", "unit_rows"]
+__all__ = ["UNIT_TOL", "check_instance", "Column", "Packer", "row_blocks", "unit_rows"]
 
 #: A descriptor row counts as unit-norm when ``| ||z|| - 1 | <= UNIT_TOL``.
 UNIT_TOL = 1e-3
@@ -53,23 +56,106 @@ def unit_rows(z: np.ndarray, name: str, *, allow_zero: bool) -> np.ndarray:
     return nonzero
 
 
-class Packer:
-    """Collects accepted entries chunk by chunk; :meth:`finish` returns the packed arrays."""
+_HEADER = 128  # bytes reserved for the .npy header of a column streamed to disk
 
-    def __init__(self, dim: int, total: Optional[int]) -> None:
-        self.dim = dim
+
+def _npy_header(dtype: np.dtype, shape: tuple) -> bytes:
+    """A version-1.0 .npy header of exactly ``_HEADER`` bytes (numpy reads any 64-aligned length)."""
+    text = repr({"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
+                 "shape": tuple(int(x) for x in shape)})
+    pad = _HEADER - 10 - len(text) - 1
+    if pad < 0:  # pragma: no cover - shapes with > 40 digits
+        raise ValueError(f"npy header too long for shape {shape}")
+    body = (text + " " * pad + "\n").encode("latin1")
+    return b"\x93NUMPY\x01\x00" + len(body).to_bytes(2, "little") + body
+
+
+class Column:
+    """Rows of one dtype and trailing shape appended chunk by chunk: kept in RAM, or streamed to
+    ``path`` as a .npy file (header written last) so a large build never holds them."""
+
+    def __init__(self, dtype: Any, trailing: tuple, path: Optional[Path] = None) -> None:
+        self.dtype, self.trailing, self.path, self.n = np.dtype(dtype), tuple(trailing), path, 0
+        self._parts: List[np.ndarray] = []
+        self._file = None
+        if path is not None:
+            self._file = open(path, "wb")
+            self._file.write(b"\0" * _HEADER)
+
+    def append(self, rows: np.ndarray) -> None:
+        rows = np.ascontiguousarray(rows, dtype=self.dtype)
+        rows = rows.reshape((rows.shape[0],) + self.trailing)
+        self.n += rows.shape[0]
+        if self._file is not None:
+            self._file.write(rows.tobytes())
+        else:
+            self._parts.append(rows)
+
+    def finish(self) -> np.ndarray:
+        """The rows: an array (RAM), or a read-only memory map of the finished file."""
+        shape = (self.n,) + self.trailing
+        if self._file is None:
+            out = np.concatenate(self._parts, axis=0) if self._parts else np.zeros(shape, self.dtype)
+            self._parts = []
+            return out
+        self._file.seek(0)
+        self._file.write(_npy_header(self.dtype, shape))
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._file = None
+        return np.load(self.path, mmap_mode="r")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def row_blocks(arr: np.ndarray, step: int) -> Iterator[Tuple[int, np.ndarray]]:
+    """``(start, rows)`` blocks of ``arr``; a memory map is read with plain file reads, so a pass
+    over a multi-GB file does not leave it resident in this process (RSS stays bounded)."""
+    n = arr.shape[0]
+    fn = getattr(arr, "filename", None)
+    if isinstance(arr, np.memmap) and fn is not None and arr.flags.c_contiguous:
+        row_bytes = int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize
+        with open(fn, "rb") as f:
+            for s in range(0, n, step):
+                e = min(n, s + step)
+                f.seek(arr.offset + s * row_bytes)
+                yield s, np.fromfile(f, dtype=arr.dtype, count=(e - s) * row_bytes // arr.dtype.itemsize
+                                     ).reshape((e - s,) + arr.shape[1:])
+        return
+    for s in range(0, n, step):
+        yield s, np.asarray(arr[s:s + step])
+
+
+class Packer:
+    """Collects accepted entries chunk by chunk; :meth:`finish` returns the packed arrays.
+
+    storage: ``"exact"`` (float32 points) or ``"compact"`` (int16 xyz + float16 features,
+      :func:`~simfuse.memory._codes.pack_points`).
+    staging: a directory to stream the large columns (descriptors, points) into, or None (RAM).
+    """
+
+    def __init__(self, dim: int, storage: str = "exact", staging: Optional[Path] = None) -> None:
+        self.dim, self.storage, self.staging = dim, storage, staging
         self.n = 0
         self.n_features: Optional[int] = None
         self.feature_source = ""
-        self._prealloc = np.empty((total, dim), np.float32) if total else None
-        self._desc: List[np.ndarray] = []
-        self._points: List[np.ndarray] = []
+        self._cols: Dict[str, Column] = {}
         self._counts: List[np.ndarray] = []
         self._boxes: List[np.ndarray] = []
         self._labels: List[int] = []
         self._origins: List[np.ndarray] = []
         self._frames: List[str] = []
         self._box_index: List[int] = []
+        self._scales: List[np.ndarray] = []
+
+    def _col(self, name: str, dtype: Any, trailing: tuple, file: str) -> Column:
+        if name not in self._cols:
+            self._cols[name] = Column(dtype, trailing, None if self.staging is None else self.staging / file)
+        return self._cols[name]
 
     def check_features(self, points: np.ndarray, where: str) -> None:
         c = points.shape[1] - 3
@@ -84,40 +170,49 @@ class Packer:
         m = len(entries)
         if m == 0:
             return
-        if self._prealloc is not None and self.n + m <= self._prealloc.shape[0]:
-            self._prealloc[self.n:self.n + m] = descriptors
+        c = self.n_features or 0
+        # descriptors always stream to "descriptors.npy"; a compact build deletes it after coding
+        self._col("descriptors", np.float32, (self.dim,), "descriptors.npy").append(descriptors)
+        pts = np.concatenate([e[0] for e in entries], axis=0)
+        counts = np.array([e[0].shape[0] for e in entries], np.int64)
+        boxes = np.stack([e[1] for e in entries])
+        if self.storage == "compact":
+            from ._codes import pack_points
+
+            off = np.zeros(m + 1, np.int64)
+            np.cumsum(counts, out=off[1:])
+            xyz, scale, feat = pack_points(pts, off, boxes[:, :3], where=f"entries {self.n}..{self.n + m - 1}")
+            self._col("points_xyz", np.int16, (3,), "points_xyz.npy").append(xyz)
+            self._col("points_feat", np.float16, (c,), "points_feat.npy").append(feat)
+            self._scales.append(scale)
         else:
-            if self._prealloc is not None:  # more entries than announced: fall back to chunks
-                self._desc.append(self._prealloc[:self.n].copy())
-                self._prealloc = None
-            self._desc.append(np.ascontiguousarray(descriptors, np.float32))
-        self._points.append(np.concatenate([e[0] for e in entries], axis=0))
-        self._counts.append(np.array([e[0].shape[0] for e in entries], np.int64))
-        self._boxes.append(np.stack([e[1] for e in entries]))
+            self._col("points", np.float32, (3 + c,), "points.npy").append(pts)
+        self._counts.append(counts)
+        self._boxes.append(boxes)
         self._labels.extend(e[2] for e in entries)
         self._origins.append(np.stack([e[3] for e in entries]))
         self._frames.extend(e[4] for e in entries)
         self._box_index.extend(e[5] for e in entries)
         self.n += m
 
+    def close(self) -> None:
+        for col in self._cols.values():
+            col.close()
+
     def finish(self) -> dict:
         n, c = self.n, (self.n_features or 0)
-        if self._prealloc is not None:
-            desc = self._prealloc
-            if desc.shape[0] != n:
-                desc.resize((n, self.dim), refcheck=False)
-        elif self._desc:
-            desc = np.concatenate(self._desc, axis=0)
+        self._col("descriptors", np.float32, (self.dim,), "descriptors.npy")
+        if self.storage == "compact":
+            self._col("points_xyz", np.int16, (3,), "points_xyz.npy")
+            self._col("points_feat", np.float16, (c,), "points_feat.npy")
         else:
-            desc = np.zeros((0, self.dim), np.float32)
-        self._desc = []
+            self._col("points", np.float32, (3 + c,), "points.npy")
+        out = {name: col.finish() for name, col in self._cols.items()}
         offsets = np.zeros(n + 1, np.int64)
         if n:
             np.cumsum(np.concatenate(self._counts), out=offsets[1:])
         width = max([len(f) for f in self._frames] + [1])
-        return dict(
-            descriptors=desc,
-            points=np.concatenate(self._points, axis=0) if self._points else np.zeros((0, 3 + c), np.float32),
+        out.update(
             offsets=offsets,
             boxes=np.concatenate(self._boxes, axis=0) if self._boxes else np.zeros((0, 7)),
             labels=np.array(self._labels, np.int64),
@@ -125,3 +220,6 @@ class Packer:
             frame_ids=np.array(self._frames, dtype=f"<U{width}"),
             box_index=np.array(self._box_index, np.int64),
         )
+        if self.storage == "compact":
+            out["points_scale"] = np.concatenate(self._scales, axis=0) if self._scales else np.zeros((0, 3), np.float32)
+        return out

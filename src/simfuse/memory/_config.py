@@ -15,6 +15,7 @@ __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "Sim
            "QUERY_FIELDS", "config_diff"]
 
 _INDEX_KINDS = ("hnsw_pca", "hnsw", "exact")
+_STORAGE = ("exact", "compact")
 #: MemoryConfig fields that only affect queries; a loaded memory may take new values for them.
 QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "num_threads")
 
@@ -74,12 +75,23 @@ class MemoryConfig:
     """Seeds the index build (hnswlib ``random_seed``) and the projection's fitting sample."""
     chunk_size: int = 512
     """Instances encoded per call during :meth:`ObjectMemory.build`."""
+    storage: str = "exact"
+    """What the memory keeps (docs/decisions.md D-15.1): ``"exact"`` — float32 descriptors and
+    points (9.2 kB of descriptor per entry), the gate is the paper's exact cosine; ``"compact"`` —
+    ``code_dim`` PCA codes (1.15 kB) and int16/float16 points, candidates re-ranked on the codes.
+    Measured on real nuscenes_hdl32 descriptors (benchmarks/bench_memory_340k.py): the compact gate
+    takes the same accept decision for >= 99.9 % of cross-platform queries but not always the
+    same top-1 entry, because near-ties between entries are closer (median top-1/top-2 gap
+    3e-4 at 7k entries) than any ~1 kB code reproduces; hence exact is the default."""
+    code_dim: int = 1024
+    """PCA coefficients per entry in ``storage="compact"``: the first 128 as float16, the rest
+    int8 (1,152 bytes at 1024; :mod:`simfuse.memory._codes`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.descriptor, DescriptorConfig):
             raise TypeError(f"config.descriptor: expected a DescriptorConfig, got {type(self.descriptor).__name__}")
         for name, lo in (("k", 1), ("pca_dim", 1), ("pca_sample", 1), ("hnsw_m", 2), ("ef_construction", 1),
-                         ("ef_search", 1), ("num_threads", 1), ("seed", 0), ("chunk_size", 1)):
+                         ("ef_search", 1), ("num_threads", 1), ("seed", 0), ("chunk_size", 1), ("code_dim", 1)):
             object.__setattr__(self, name, check_int(getattr(self, name), f"config.{name}", minimum=lo))
         for name in ("delta_1", "delta_n"):
             v = getattr(self, name)
@@ -90,6 +102,10 @@ class MemoryConfig:
             object.__setattr__(self, name, float(v))
         if not isinstance(self.index, str) or self.index not in _INDEX_KINDS:
             raise ValueError(f"config.index: expected one of {_INDEX_KINDS}, got {self.index!r}")
+        if not isinstance(self.storage, str) or self.storage not in _STORAGE:
+            raise ValueError(f"config.storage: expected one of {_STORAGE}, got {self.storage!r}")
+        if self.storage == "compact" and self.code_dim > self.descriptor.dim:
+            raise ValueError(f"config.code_dim: expected <= descriptor dim {self.descriptor.dim}, got {self.code_dim}")
         if self.index == "hnsw_pca" and self.pca_dim >= self.descriptor.dim:
             raise ValueError(f"config.pca_dim: expected < descriptor dim {self.descriptor.dim}, got {self.pca_dim}")
 

@@ -47,6 +47,8 @@ from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
+from ._codes import HI, CodeBook
+
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
@@ -54,6 +56,11 @@ __all__ = [
     "INDEX_FILE",
     "MemoryFormatError",
     "write_store",
+    "staging_dir",
+    "commit_store",
+    "STORAGE_ARRAYS",
+    "memory_arrays",
+    "memory_manifest",
     "read_store",
     "sha256_file",
     "read_manifest",
@@ -62,7 +69,7 @@ __all__ = [
 ]
 
 FORMAT_NAME = "simfuse.ObjectMemory"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 INDEX_FILE = "index.bin"
 _CHUNK = 8 << 20
@@ -140,10 +147,10 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), os.fspath(b))
 
 
-def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
-                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
-    """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
-    ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
+def staging_dir(path: Any, *, overwrite: bool = True) -> Tuple[Path, Path]:
+    """Check that ``path`` may be (re)written and create the hidden sibling that a save or a
+    streaming build fills: ``(target, staging)``. Checked before any work, so a long build fails
+    at once on a target it would refuse to replace."""
     target = Path(os.fspath(path)).absolute()
     if target.exists():
         if not target.is_dir():
@@ -156,21 +163,38 @@ def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, An
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:12]}"
     tmp.mkdir()
+    return target, tmp
+
+
+def _file_entry(fn: Path, arr: Optional[np.ndarray]) -> Dict[str, Any]:
+    entry: Dict[str, Any] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn)}
+    if arr is not None:
+        entry.update(shape=list(arr.shape), dtype=np.dtype(arr.dtype).str)
+    return entry
+
+
+def commit_store(target: Path, tmp: Path, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
+                 staged: Dict[str, np.ndarray] = {}, index_writer: Optional[Callable[[str], None]] = None) -> Path:
+    """Write ``arrays`` (name -> array, as ``name.npy``) and the index into the staging directory
+    ``tmp``, which may already hold ``staged`` (name -> its finished ``name.npy``, e.g. columns a
+    streaming build wrote), then the manifest (with a ``files`` table) last, and swap ``tmp`` in
+    for ``target``. On any failure ``tmp`` is removed and ``target`` is untouched."""
     try:
         files: Dict[str, Dict[str, Any]] = {}
+        for name, arr in staged.items():
+            files[f"{name}.npy"] = _file_entry(tmp / f"{name}.npy", arr)
         for name, arr in arrays.items():
             fn = tmp / f"{name}.npy"
             with open(fn, "wb") as f:
                 np.save(f, arr, allow_pickle=False)
                 f.flush()
                 os.fsync(f.fileno())
-            files[fn.name] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn),
-                              "shape": list(arr.shape), "dtype": np.dtype(arr.dtype).str}
+            files[fn.name] = _file_entry(fn, arr)
         if index_writer is not None:
             fn = tmp / INDEX_FILE
             index_writer(os.fspath(fn))
             _fsync_file(fn)
-            files[INDEX_FILE] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn)}
+            files[INDEX_FILE] = _file_entry(fn, None)
         full = dict(manifest)
         full["files"] = files
         with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
@@ -198,6 +222,14 @@ def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, An
     _fsync_dir(target.parent)
     shutil.rmtree(tmp, ignore_errors=True)
     return target
+
+
+def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
+                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
+    """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
+    ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
+    target, tmp = staging_dir(path, overwrite=overwrite)
+    return commit_store(target, tmp, arrays, manifest, index_writer=index_writer)
 
 
 def read_manifest(path: Any) -> Tuple[Path, Dict[str, Any]]:
@@ -274,24 +306,39 @@ def read_store(path: Any, names: Tuple[str, ...], optional: Tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------- ObjectMemory <-> store
-_ARRAYS = ("descriptors", "points", "offsets", "boxes", "labels", "origins", "frame_ids", "box_index")
+_COMMON = ("offsets", "boxes", "labels", "origins", "frame_ids", "box_index")
+#: the per-entry arrays of each storage mode (MemoryConfig.storage)
+STORAGE_ARRAYS = {"exact": ("descriptors", "points") + _COMMON,
+                  "compact": ("codes_hi", "codes_lo", "points_xyz", "points_feat", "points_scale") + _COMMON}
+_CODEBOOK = ("code_mean", "code_basis", "code_step_hi", "code_step")
 
 
-def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
-    """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout)."""
+def memory_arrays(memory: Any) -> Dict[str, np.ndarray]:
+    """name -> array of everything :func:`save_memory` writes as ``.npy`` (index file aside)."""
+    arrays = {name: memory._a[name] for name in STORAGE_ARRAYS[memory.config.storage]}
+    if memory._projection is not None:
+        arrays["projection"] = memory._projection
+    if memory._book is not None:
+        b = memory._book
+        arrays.update(code_mean=b.mean, code_basis=b.basis, code_step_hi=b.step_hi, code_step=b.step)
+    return arrays
+
+
+def memory_manifest(memory: Any) -> Dict[str, Any]:
+    """The manifest of :func:`save_memory` without its ``files`` table: a plain dict, so other
+    parts (e.g. a stored calibration) can add their own top-level keys; readers ignore keys they
+    do not know."""
     from .._version import __version__
 
     cfg = memory.config
-    arrays = {name: memory._a[name] for name in _ARRAYS}
-    if memory._projection is not None:
-        arrays["projection"] = memory._projection
     index = memory._index
-    manifest = {
+    n_points = int(memory._a["offsets"][-1]) if len(memory._a["offsets"]) else 0
+    return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "simfuse_version": __version__,
         "config": cfg.to_dict(),
-        "counts": {"entries": len(memory), "points": int(arrays["points"].shape[0]),
+        "counts": {"entries": len(memory), "points": n_points,
                    "features": memory.n_features, "dim": memory.dim, "skipped": memory.n_skipped},
         "build_info": {k: v for k, v in memory.build_info.items() if isinstance(v, (int, float, str))},
         "index": None if index is None else {"kind": cfg.index, "library": "hnswlib", "space": "ip",
@@ -299,8 +346,19 @@ def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
                                              "M": cfg.hnsw_m, "ef_construction": cfg.ef_construction,
                                              "seed": cfg.seed, "file": INDEX_FILE},
     }
-    return write_store(path, arrays, manifest, index_writer=None if index is None else index.save,
-                       overwrite=overwrite)
+
+
+def save_memory(memory: Any, path: Any, *, overwrite: bool = True, staging: Optional[Tuple[Path, Path]] = None,
+                staged: Tuple[str, ...] = ()) -> Path:
+    """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout).
+    ``staging = (target, tmp)`` from :func:`staging_dir` commits a directory a streaming build has
+    filled; ``staged`` names the arrays whose ``.npy`` files are already in it."""
+    arrays = memory_arrays(memory)
+    done = {name: arrays.pop(name) for name in staged}
+    index = memory._index
+    target, tmp = staging if staging is not None else staging_dir(path, overwrite=overwrite)
+    return commit_store(target, tmp, arrays, memory_manifest(memory), staged=done,
+                        index_writer=None if index is None else index.save)
 
 
 def _fail(root: Path, name: str, message: str) -> MemoryFormatError:
@@ -329,11 +387,23 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
                                         + "; ".join(diff) + ")")
         stored = dataclasses.replace(stored, **{f: getattr(config, f) for f in QUERY_FIELDS})
     need_index = stored.index != "exact" and n > 0
-    _, arrays, index_path = read_store(root, _ARRAYS, ("projection",), mmap=mmap, verify=verify,
+    compact = stored.storage == "compact"
+    if compact and manifest["format_version"] < 2:
+        raise _fail(root, MANIFEST, "corrupt: storage 'compact' in a format-1 directory")
+    names = STORAGE_ARRAYS[stored.storage] + (_CODEBOOK if compact else ())
+    _, arrays, index_path = read_store(root, names, ("projection",), mmap=mmap, verify=verify,
                                        need_index=need_index)
     d = stored.descriptor.dim
-    expect = {"descriptors": (n, d), "points": (n_points, 3 + n_features), "offsets": (n + 1,),
-              "boxes": (n, 7), "labels": (n,), "origins": (n, 3), "frame_ids": (n,), "box_index": (n,)}
+    expect = {"offsets": (n + 1,), "boxes": (n, 7), "labels": (n,), "origins": (n, 3), "frame_ids": (n,),
+              "box_index": (n,)}
+    if compact:
+        r = min(stored.code_dim, d)
+        h = min(HI, r)
+        expect.update(codes_hi=(n, h), codes_lo=(n, r - h), points_xyz=(n_points, 3),
+                      points_feat=(n_points, n_features), points_scale=(n, 3), code_mean=(d,),
+                      code_basis=(d, r), code_step_hi=(h,), code_step=(r - h,))
+    else:
+        expect.update(descriptors=(n, d), points=(n_points, 3 + n_features))
     for name, shape in expect.items():
         if tuple(arrays[name].shape) != shape:
             raise _fail(root, f"{name}.npy", f"inconsistent: shape {tuple(arrays[name].shape)}, expected {shape} "
@@ -359,7 +429,10 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
             index = HnswIndex.load(index_path, dim=idim, n=n)
         except Exception as exc:
             raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
+    book = None
+    if compact:
+        book = CodeBook(*(np.array(arrays.pop(name)) for name in _CODEBOOK))
     build_info = dict(manifest.get("build_info") or {})
     build_info["loaded_from"] = os.fspath(root)
     return cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
-                           index=index, info=build_info)
+                           index=index, info=build_info, book=book)
