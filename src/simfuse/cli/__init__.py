@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--num-point-features", type=int, default=4, help="columns per stored point (KITTI 4, nuScenes 5)")
     b.add_argument("--min-points", type=int, default=1, help="skip records with fewer points")
     b.add_argument("--out", required=True, type=Path, help="output directory of the memory")
+    b.add_argument("--storage", choices=("exact", "compact"), default="exact",
+                   help="exact: float32 descriptors, the paper's exact gate (9.2 kB/entry); compact: PCA codes and "
+                        "int16 points (~3.5 kB/entry in all), approximate re-ranking (docs/decisions.md D-15.1)")
 
     i = _sub(mem_sub, "inspect", "summarise a saved Object Memory", _MEMORY_INSPECT_EXAMPLE)
     i.add_argument("directory", type=Path, help="a directory written by `simfuse memory build`")
@@ -198,8 +201,9 @@ def _cmd_memory_build(args: argparse.Namespace) -> int:
         min_points=args.min_points,
         num_point_features=args.num_point_features,
     )
-    memory = ObjectMemory.build(instances, config=MemoryConfig(), progress=not args.quiet)
-    memory.save(args.out)
+    # streams into --out (bounded memory, atomic: an interrupted build leaves --out untouched)
+    memory = ObjectMemory.build(instances, config=MemoryConfig(storage=args.storage), progress=not args.quiet,
+                                path=args.out)
     print(f"simfuse: wrote {len(memory)} entries to {args.out} (skipped {memory.n_skipped} unencodable)")
     return 0
 

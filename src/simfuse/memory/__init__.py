@@ -124,14 +124,15 @@ class ObjectMemory:
         if (isinstance(descriptors, np.ndarray) and descriptors.dtype == np.float32 and descriptors.ndim == 2
                 and descriptors.shape[1] == dim):
             z = descriptors  # no copy of a large input (rows are copied into the memory below)
-            for s in range(0, z.shape[0], 16384):
-                if not np.all(np.isfinite(z[s:s + 16384])):
+            for _, block in row_blocks(z, 16384):  # plain reads: a memory map stays on disk
+                if not np.all(np.isfinite(block)):
                     raise ValueError("descriptors: expected finite values, got NaN/inf entries")
+                unit_rows(block, "descriptors", allow_zero=True)
         else:
             z = check_array(descriptors, "descriptors", shape=(None, dim), dtype=np.float32)
+            unit_rows(z, "descriptors", allow_zero=True)
         if z.shape[0] != len(instances):
             raise ValueError(f"descriptors: expected one row per instance ({len(instances)}), got {z.shape[0]}")
-        unit_rows(z, "descriptors", allow_zero=True)
         return cls._assemble(instances, config, z, progress, path, overwrite)
 
     @staticmethod
@@ -387,7 +388,7 @@ class ObjectMemory:
     def _brute_force(self, q: np.ndarray, kc: int, exclude: Any = None) -> np.ndarray:
         if self._book is None:
             return _r.exact_candidates(self._a["descriptors"], q, kc, exclude=exclude)
-        qp = np.asarray(q, np.float32) @ self._book.basis  # the mean's term is the same for every entry
+        qp = np.asarray(q, np.float64) @ self._book.basis  # the mean's term is the same for every entry
         return _r.exact_candidates(_codes.CodeMatrix(self._a["codes_hi"], self._a["codes_lo"], self._book), qp, kc,
                                    exclude=exclude)
 

@@ -40,7 +40,7 @@ class CodeBook(NamedTuple):
     """What turns descriptors into codes and back (stored as ``code_mean/basis/step.npy``)."""
 
     mean: np.ndarray     # (D,) float64 — mean descriptor of the fitting sample
-    basis: np.ndarray    # (D, r) float32 — orthonormal columns, decreasing variance
+    basis: np.ndarray    # (D, r) float64 holding float32 values (stored as float32) — orthonormal columns
     step_hi: np.ndarray  # (h,) float64 — int16 step of the first h coefficients
     step: np.ndarray     # (r - h,) float64 — int8 step of the others
 
@@ -72,12 +72,12 @@ def fit_codebook(descriptors: np.ndarray, code_dim: int, *, sample: int, seed: i
     v = v[:, ::-1]
     flip = np.sign(v[np.argmax(np.abs(v), axis=0), np.arange(r)])
     flip[flip == 0] = 1.0
-    basis = np.ascontiguousarray((v * flip).astype(np.float32))
+    basis = np.ascontiguousarray((v * flip).astype(np.float32).astype(np.float64))
     h = min(HI, r)
     sq = np.zeros(r - h)
     amax = np.zeros(h)
     for s in range(0, rows.size, 4096):
-        c = (np.asarray(descriptors[rows[s:s + 4096]], dtype=np.float64) - mean) @ basis.astype(np.float64)
+        c = (np.asarray(descriptors[rows[s:s + 4096]], dtype=np.float64) - mean) @ basis
         sq += (c[:, h:] ** 2).sum(axis=0)
         amax = np.maximum(amax, np.abs(c[:, :h]).max(axis=0, initial=0.0))
     step = np.maximum(CLIP_SIGMA * np.sqrt(sq / m) / 127.0, 1e-12)
@@ -87,7 +87,7 @@ def fit_codebook(descriptors: np.ndarray, code_dim: int, *, sample: int, seed: i
 
 def encode_codes(z: np.ndarray, book: CodeBook) -> Tuple[np.ndarray, np.ndarray]:
     """``z: (M, D) float32`` -> ``(hi (M, h) int16, lo (M, r - h) int8)``."""
-    c = ((np.asarray(z, np.float32) - book.mean.astype(np.float32)) @ book.basis).astype(np.float64)
+    c = ((np.asarray(z, np.float32) - book.mean.astype(np.float32)) @ book.basis.astype(np.float32)).astype(np.float64)
     h = book.hi
     hi = np.clip(np.rint(c[:, :h] / book.step_hi), -_Q, _Q).astype(np.int16)
     lo = np.clip(np.rint(c[:, h:] / book.step), -127, 127).astype(np.int8)
@@ -97,14 +97,14 @@ def encode_codes(z: np.ndarray, book: CodeBook) -> Tuple[np.ndarray, np.ndarray]
 def code_rows(hi: np.ndarray, lo: np.ndarray, book: CodeBook) -> np.ndarray:
     """Reconstructed descriptors ``(M, D) float32`` of code rows (not unit-norm in general)."""
     c = np.concatenate([np.asarray(hi, np.float64) * book.step_hi, np.asarray(lo, np.float64) * book.step], axis=1)
-    return (book.mean + c @ book.basis.T.astype(np.float64)).astype(np.float32)
+    return (book.mean + c @ book.basis.T).astype(np.float32)
 
 
 def code_queries(q: np.ndarray, book: CodeBook) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-query terms of the code similarity: ``(q . mean (Q,), (basis^T q)[:h] * step_hi (Q, h),
     (basis^T q)[h:] * step (Q, r - h))``, float64."""
     q64 = np.asarray(q, np.float64)
-    p = q64 @ book.basis.astype(np.float64)
+    p = q64 @ book.basis
     h = book.hi
     return (q64 @ book.mean, np.ascontiguousarray(p[:, :h] * book.step_hi),
             np.ascontiguousarray(p[:, h:] * book.step))

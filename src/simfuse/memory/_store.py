@@ -320,7 +320,8 @@ def memory_arrays(memory: Any) -> Dict[str, np.ndarray]:
         arrays["projection"] = memory._projection
     if memory._book is not None:
         b = memory._book
-        arrays.update(code_mean=b.mean, code_basis=b.basis, code_step_hi=b.step_hi, code_step=b.step)
+        arrays.update(code_mean=b.mean, code_basis=b.basis.astype(np.float32), code_step_hi=b.step_hi,
+                      code_step=b.step)
     return arrays
 
 
@@ -431,7 +432,7 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
             raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
     book = None
     if compact:
-        book = CodeBook(*(np.array(arrays.pop(name)) for name in _CODEBOOK))
+        book = CodeBook(*(np.array(arrays.pop(name), np.float64) for name in _CODEBOOK))
     build_info = dict(manifest.get("build_info") or {})
     build_info["loaded_from"] = os.fspath(root)
     return cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
