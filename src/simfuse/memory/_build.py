@@ -60,14 +60,17 @@ _HEADER = 128  # bytes reserved for the .npy header of a column streamed to disk
 
 
 def _npy_header(dtype: np.dtype, shape: tuple) -> bytes:
-    """A version-1.0 .npy header of exactly ``_HEADER`` bytes (numpy reads any 64-aligned length)."""
-    text = repr({"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
-                 "shape": tuple(int(x) for x in shape)})
-    pad = _HEADER - 10 - len(text) - 1
-    if pad < 0:  # pragma: no cover - shapes with > 40 digits
-        raise ValueError(f"npy header too long for shape {shape}")
-    body = (text + " " * pad + "\n").encode("latin1")
-    return b"\x93NUMPY\x01\x00" + len(body).to_bytes(2, "little") + body
+    """The version-1.0 .npy header ``np.save`` writes, which is ``_HEADER`` bytes for any shape
+    below ~10^30 elements (numpy pads to 64 bytes), so a streamed file is byte-identical to a saved one."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+                                               "fortran_order": False, "shape": tuple(int(x) for x in shape)})
+    out = buf.getvalue()
+    if len(out) != _HEADER:  # pragma: no cover - shapes with > 40 digits
+        raise ValueError(f"npy header of {len(out)} bytes for shape {shape}, expected {_HEADER}")
+    return out
 
 
 class Column:

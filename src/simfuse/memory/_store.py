@@ -1,14 +1,14 @@
 """On-disk format of :class:`simfuse.ObjectMemory` (private): a directory of ``.npy`` files, an
 optional hnswlib index file and a versioned ``manifest.json``.
 
-Layout (format version 1)::
+Layout (format version 2; version 1, written by simfuse 0.1, is the ``storage="exact"`` layout
+and still loads)::
 
     manifest.json    format name and version, simfuse version, MemoryConfig (with its
-                     DescriptorConfig), counts, index parameters (ef is not in hnswlib's file),
-                     and per file: byte size, sha256, npy shape and dtype
-    descriptors.npy  (N, D) float32 unit descriptors
-    points.npy       (sum P, 3+C) float32 packed source points, entry j = points[offsets[j]:offsets[j+1]]
-    offsets.npy      (N+1,) int64
+                     DescriptorConfig and ``storage``), counts, index parameters (ef is not in
+                     hnswlib's file), and per file: byte size, sha256, npy shape and dtype; a
+                     plain dict, readers ignore top-level keys they do not know
+    offsets.npy      (N+1,) int64, entry j's points are rows offsets[j]:offsets[j+1]
     boxes.npy        (N, 7) float64
     labels.npy       (N,) int64
     origins.npy      (N, 3) float64
@@ -16,6 +16,16 @@ Layout (format version 1)::
     box_index.npy    (N,) int64
     projection.npy   (D, r) float32, PCA-projected index only
     index.bin        hnswlib index, unless the memory is exact-only
+  storage="exact":
+    descriptors.npy  (N, D) float32 unit descriptors
+    points.npy       (sum P, 3+C) float32 packed source points
+  storage="compact" (simfuse.memory._codes):
+    codes_hi.npy     (N, h) int16, codes_lo.npy (N, r-h) int8 — PCA codes of the descriptors
+    code_mean.npy    (D,) float64, code_basis.npy (D, r) float32, code_step_hi.npy (h,) and
+                     code_step.npy (r-h,) float64 — the code book
+    points_xyz.npy   (sum P, 3) int16 — offsets from the box centre in units of
+    points_scale.npy (N, 3) float32 — one step per entry and axis
+    points_feat.npy  (sum P, C) float16 — the feature columns
 
 Every ``.npy`` can be opened with ``np.load(mmap_mode='r')``, so a large memory need not sit in RAM.
 
@@ -27,9 +37,12 @@ any point before the swap leaves the target untouched and removes the temporary 
 
 Reading checks, naming the offending file in every error: the manifest parses and is ours and not
 from a newer format; every listed file exists with the recorded byte size (truncation) and npy
-header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s here, so a 340k-entry
-nuScenes memory of ~5 GB takes ~4 s); the index file is always hashed, because hnswlib does not
-validate what it loads.
+header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s on a quiet core:
+a 340k-entry exact memory holds ~4 GB, a compact one ~1.3 GB; benchmarks/memory_340k.py); the
+index file is always hashed, because hnswlib does not validate what it loads.
+
+A streaming build (``ObjectMemory.build(..., path=...)``) writes its large columns straight into
+the hidden sibling (:func:`staging_dir`) and commits it like a save (:func:`commit_store`).
 """
 
 from __future__ import annotations
