@@ -1,14 +1,14 @@
 """On-disk format of :class:`simfuse.ObjectMemory` (private): a directory of ``.npy`` files, an
 optional hnswlib index file and a versioned ``manifest.json``.
 
-Layout (format version 1)::
+Layout (format version 2; version 1, written by simfuse 0.1, is the ``storage="exact"`` layout
+and still loads)::
 
     manifest.json    format name and version, simfuse version, MemoryConfig (with its
-                     DescriptorConfig), counts, index parameters (ef is not in hnswlib's file),
-                     and per file: byte size, sha256, npy shape and dtype
-    descriptors.npy  (N, D) float32 unit descriptors
-    points.npy       (sum P, 3+C) float32 packed source points, entry j = points[offsets[j]:offsets[j+1]]
-    offsets.npy      (N+1,) int64
+                     DescriptorConfig and ``storage``), counts, index parameters (ef is not in
+                     hnswlib's file), and per file: byte size, sha256, npy shape and dtype; a
+                     plain dict, readers ignore top-level keys they do not know
+    offsets.npy      (N+1,) int64, entry j's points are rows offsets[j]:offsets[j+1]
     boxes.npy        (N, 7) float64
     labels.npy       (N,) int64
     origins.npy      (N, 3) float64
@@ -16,6 +16,16 @@ Layout (format version 1)::
     box_index.npy    (N,) int64
     projection.npy   (D, r) float32, PCA-projected index only
     index.bin        hnswlib index, unless the memory is exact-only
+  storage="exact":
+    descriptors.npy  (N, D) float32 unit descriptors
+    points.npy       (sum P, 3+C) float32 packed source points
+  storage="compact" (simfuse.memory._codes):
+    codes_hi.npy     (N, h) int16, codes_lo.npy (N, r-h) int8 — PCA codes of the descriptors
+    code_mean.npy    (D,) float64, code_basis.npy (D, r) float32, code_step_hi.npy (h,) and
+                     code_step.npy (r-h,) float64 — the code book
+    points_xyz.npy   (sum P, 3) int16 — offsets from the box centre in units of
+    points_scale.npy (N, 3) float32 — one step per entry and axis
+    points_feat.npy  (sum P, C) float16 — the feature columns
 
 Every ``.npy`` can be opened with ``np.load(mmap_mode='r')``, so a large memory need not sit in RAM.
 
@@ -27,9 +37,12 @@ any point before the swap leaves the target untouched and removes the temporary 
 
 Reading checks, naming the offending file in every error: the manifest parses and is ours and not
 from a newer format; every listed file exists with the recorded byte size (truncation) and npy
-header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s here, so a 340k-entry
-nuScenes memory of ~5 GB takes ~4 s); the index file is always hashed, because hnswlib does not
-validate what it loads.
+header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s on a quiet core:
+a 340k-entry exact memory holds ~4 GB, a compact one ~1.3 GB; benchmarks/memory_340k.py); the
+index file is always hashed, because hnswlib does not validate what it loads.
+
+A streaming build (``ObjectMemory.build(..., path=...)``) writes its large columns straight into
+the hidden sibling (:func:`staging_dir`) and commits it like a save (:func:`commit_store`).
 """
 
 from __future__ import annotations
@@ -47,6 +60,8 @@ from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
+from ._codes import HI, CodeBook
+
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
@@ -54,6 +69,11 @@ __all__ = [
     "INDEX_FILE",
     "MemoryFormatError",
     "write_store",
+    "staging_dir",
+    "commit_store",
+    "STORAGE_ARRAYS",
+    "memory_arrays",
+    "memory_manifest",
     "read_store",
     "sha256_file",
     "read_manifest",
@@ -62,7 +82,7 @@ __all__ = [
 ]
 
 FORMAT_NAME = "simfuse.ObjectMemory"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 INDEX_FILE = "index.bin"
 _CHUNK = 8 << 20
@@ -140,10 +160,10 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), os.fspath(b))
 
 
-def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
-                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
-    """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
-    ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
+def staging_dir(path: Any, *, overwrite: bool = True) -> Tuple[Path, Path]:
+    """Check that ``path`` may be (re)written and create the hidden sibling that a save or a
+    streaming build fills: ``(target, staging)``. Checked before any work, so a long build fails
+    at once on a target it would refuse to replace."""
     target = Path(os.fspath(path)).absolute()
     if target.exists():
         if not target.is_dir():
@@ -156,21 +176,38 @@ def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, An
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:12]}"
     tmp.mkdir()
+    return target, tmp
+
+
+def _file_entry(fn: Path, arr: Optional[np.ndarray]) -> Dict[str, Any]:
+    entry: Dict[str, Any] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn)}
+    if arr is not None:
+        entry.update(shape=list(arr.shape), dtype=np.dtype(arr.dtype).str)
+    return entry
+
+
+def commit_store(target: Path, tmp: Path, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
+                 staged: Dict[str, np.ndarray] = {}, index_writer: Optional[Callable[[str], None]] = None) -> Path:
+    """Write ``arrays`` (name -> array, as ``name.npy``) and the index into the staging directory
+    ``tmp``, which may already hold ``staged`` (name -> its finished ``name.npy``, e.g. columns a
+    streaming build wrote), then the manifest (with a ``files`` table) last, and swap ``tmp`` in
+    for ``target``. On any failure ``tmp`` is removed and ``target`` is untouched."""
     try:
         files: Dict[str, Dict[str, Any]] = {}
+        for name, arr in staged.items():
+            files[f"{name}.npy"] = _file_entry(tmp / f"{name}.npy", arr)
         for name, arr in arrays.items():
             fn = tmp / f"{name}.npy"
             with open(fn, "wb") as f:
                 np.save(f, arr, allow_pickle=False)
                 f.flush()
                 os.fsync(f.fileno())
-            files[fn.name] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn),
-                              "shape": list(arr.shape), "dtype": np.dtype(arr.dtype).str}
+            files[fn.name] = _file_entry(fn, arr)
         if index_writer is not None:
             fn = tmp / INDEX_FILE
             index_writer(os.fspath(fn))
             _fsync_file(fn)
-            files[INDEX_FILE] = {"bytes": fn.stat().st_size, "sha256": sha256_file(fn)}
+            files[INDEX_FILE] = _file_entry(fn, None)
         full = dict(manifest)
         full["files"] = files
         with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
@@ -198,6 +235,14 @@ def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, An
     _fsync_dir(target.parent)
     shutil.rmtree(tmp, ignore_errors=True)
     return target
+
+
+def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
+                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
+    """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
+    ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
+    target, tmp = staging_dir(path, overwrite=overwrite)
+    return commit_store(target, tmp, arrays, manifest, index_writer=index_writer)
 
 
 def read_manifest(path: Any) -> Tuple[Path, Dict[str, Any]]:
@@ -274,24 +319,40 @@ def read_store(path: Any, names: Tuple[str, ...], optional: Tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------- ObjectMemory <-> store
-_ARRAYS = ("descriptors", "points", "offsets", "boxes", "labels", "origins", "frame_ids", "box_index")
+_COMMON = ("offsets", "boxes", "labels", "origins", "frame_ids", "box_index")
+#: the per-entry arrays of each storage mode (MemoryConfig.storage)
+STORAGE_ARRAYS = {"exact": ("descriptors", "points") + _COMMON,
+                  "compact": ("codes_hi", "codes_lo", "points_xyz", "points_feat", "points_scale") + _COMMON}
+_CODEBOOK = ("code_mean", "code_basis", "code_step_hi", "code_step")
 
 
-def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
-    """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout)."""
+def memory_arrays(memory: Any) -> Dict[str, np.ndarray]:
+    """name -> array of everything :func:`save_memory` writes as ``.npy`` (index file aside)."""
+    arrays = {name: memory._a[name] for name in STORAGE_ARRAYS[memory.config.storage]}
+    if memory._projection is not None:
+        arrays["projection"] = memory._projection
+    if memory._book is not None:
+        b = memory._book
+        arrays.update(code_mean=b.mean, code_basis=b.basis.astype(np.float32), code_step_hi=b.step_hi,
+                      code_step=b.step)
+    return arrays
+
+
+def memory_manifest(memory: Any) -> Dict[str, Any]:
+    """The manifest of :func:`save_memory` without its ``files`` table: a plain dict, so other
+    parts (e.g. a stored calibration) can add their own top-level keys; readers ignore keys they
+    do not know."""
     from .._version import __version__
 
     cfg = memory.config
-    arrays = {name: memory._a[name] for name in _ARRAYS}
-    if memory._projection is not None:
-        arrays["projection"] = memory._projection
     index = memory._index
+    n_points = int(memory._a["offsets"][-1]) if len(memory._a["offsets"]) else 0
     manifest = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "simfuse_version": __version__,
         "config": cfg.to_dict(),
-        "counts": {"entries": len(memory), "points": int(arrays["points"].shape[0]),
+        "counts": {"entries": len(memory), "points": n_points,
                    "features": memory.n_features, "dim": memory.dim, "skipped": memory.n_skipped},
         "build_info": {k: v for k, v in memory.build_info.items() if isinstance(v, (int, float, str))},
         "index": None if index is None else {"kind": cfg.index, "library": "hnswlib", "space": "ip",
@@ -301,8 +362,20 @@ def save_memory(memory: Any, path: Any, *, overwrite: bool = True) -> Path:
     }
     if getattr(memory, "calibration", None) is not None:  # the verified gate's thresholds (issue 11)
         manifest["calibration"] = memory.calibration.to_dict()
-    return write_store(path, arrays, manifest, index_writer=None if index is None else index.save,
-                       overwrite=overwrite)
+    return manifest
+
+
+def save_memory(memory: Any, path: Any, *, overwrite: bool = True, staging: Optional[Tuple[Path, Path]] = None,
+                staged: Tuple[str, ...] = ()) -> Path:
+    """Write an :class:`~simfuse.memory.ObjectMemory` (see the module docstring for the layout).
+    ``staging = (target, tmp)`` from :func:`staging_dir` commits a directory a streaming build has
+    filled; ``staged`` names the arrays whose ``.npy`` files are already in it."""
+    arrays = memory_arrays(memory)
+    done = {name: arrays.pop(name) for name in staged}
+    index = memory._index
+    target, tmp = staging if staging is not None else staging_dir(path, overwrite=overwrite)
+    return commit_store(target, tmp, arrays, memory_manifest(memory), staged=done,
+                        index_writer=None if index is None else index.save)
 
 
 def _fail(root: Path, name: str, message: str) -> MemoryFormatError:
@@ -331,11 +404,23 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
                                         + "; ".join(diff) + ")")
         stored = dataclasses.replace(stored, **{f: getattr(config, f) for f in QUERY_FIELDS})
     need_index = stored.index != "exact" and n > 0
-    _, arrays, index_path = read_store(root, _ARRAYS, ("projection",), mmap=mmap, verify=verify,
+    compact = stored.storage == "compact"
+    if compact and manifest["format_version"] < 2:
+        raise _fail(root, MANIFEST, "corrupt: storage 'compact' in a format-1 directory")
+    names = STORAGE_ARRAYS[stored.storage] + (_CODEBOOK if compact else ())
+    _, arrays, index_path = read_store(root, names, ("projection",), mmap=mmap, verify=verify,
                                        need_index=need_index)
     d = stored.descriptor.dim
-    expect = {"descriptors": (n, d), "points": (n_points, 3 + n_features), "offsets": (n + 1,),
-              "boxes": (n, 7), "labels": (n,), "origins": (n, 3), "frame_ids": (n,), "box_index": (n,)}
+    expect = {"offsets": (n + 1,), "boxes": (n, 7), "labels": (n,), "origins": (n, 3), "frame_ids": (n,),
+              "box_index": (n,)}
+    if compact:
+        r = min(stored.code_dim, d)
+        h = min(HI, r)
+        expect.update(codes_hi=(n, h), codes_lo=(n, r - h), points_xyz=(n_points, 3),
+                      points_feat=(n_points, n_features), points_scale=(n, 3), code_mean=(d,),
+                      code_basis=(d, r), code_step_hi=(h,), code_step=(r - h,))
+    else:
+        expect.update(descriptors=(n, d), points=(n_points, 3 + n_features))
     for name, shape in expect.items():
         if tuple(arrays[name].shape) != shape:
             raise _fail(root, f"{name}.npy", f"inconsistent: shape {tuple(arrays[name].shape)}, expected {shape} "
@@ -361,10 +446,13 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
             index = HnswIndex.load(index_path, dim=idim, n=n)
         except Exception as exc:
             raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
+    book = None
+    if compact:
+        book = CodeBook(*(np.array(arrays.pop(name), np.float64) for name in _CODEBOOK))
     build_info = dict(manifest.get("build_info") or {})
     build_info["loaded_from"] = os.fspath(root)
     memory = cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
-                             index=index, info=build_info)
+                             index=index, info=build_info, book=book)
     if manifest.get("calibration") is not None:  # the verified gate's thresholds (issue 11)
         from ._calibrate import GateCalibration
 
