@@ -18,8 +18,11 @@ import simfuse
 
 #: Thin re-exports at the pre-issue-10 module paths (pinned in test_public_api.py): nothing of their own to test.
 MOVED_SHIMS = {"simfuse.refresh", "simfuse.edit_store", "simfuse.distributed", "simfuse.view_filters", "simfuse.demo"}
+#: Modules that import mmdet3d (subclasses of its transforms and heads): their doctests run in the
+#: real-framework tier (tests_frameworks/, `make test-frameworks`), not here.
+NEEDS_MMDET3D = {"simfuse.integrations.mmdet3d_pipeline", "simfuse.integrations.mmdet3d_heads"}
 MODULES = sorted(m.name for m in pkgutil.walk_packages(simfuse.__path__, "simfuse.")
-                 if not m.name.endswith("__main__") and m.name not in MOVED_SHIMS)
+                 if not m.name.endswith("__main__") and m.name not in MOVED_SHIMS and m.name not in NEEDS_MMDET3D)
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 #: Modules whose every public function / class has a docstring example (enforced below).

@@ -187,21 +187,34 @@ def test_transform_errors_and_pass_through(world, refreshed, tmp_path):
     raw = np.load(world["scans"] / "0.npy")
     with pytest.raises(KeyError, match="sample '9' has no pseudo labels in refresh 'e4'"):
         t({"sample_idx": 9, "points": raw})
-    keep = sm.ApplySimFuseEdits(out, on_missing="keep")
+    keep = sm.ApplySimFuseEdits(out, on_missing="keep_gt")                      # asked for: own annotations
     kept = keep({"sample_idx": 9, "points": raw, "gt_bboxes_3d": np.zeros((2, 7))})
-    assert kept[sm.REFRESH_ID_KEY] is None and kept[sm.GT_WEIGHTS_KEY].tolist() == [1.0, 1.0]
+    assert kept[sm.REFRESH_ID_KEY] == "e4" and kept[sm.GT_WEIGHTS_KEY].tolist() == [1.0, 1.0]
+    assert kept["gt_bboxes_3d"].shape == (2, 7)
+    gone = sm.ApplySimFuseEdits(out, on_missing="empty")({"sample_idx": 9, "points": raw,
+                                                          "gt_bboxes_3d": np.ones((2, 7)), "gt_labels_3d": [0, 0]})
+    assert gone["gt_bboxes_3d"].shape == (0, 7) and gone["gt_labels_3d"].shape == (0,)
+    assert gone[sm.GT_WEIGHTS_KEY].shape == (0,) and gone["points"] is raw
     with pytest.raises(ValueError, match="results\\['points'\\]: 5 columns, the refresh 'e4' was made on scans with 4"):
         t({"sample_idx": 0, "points": np.c_[raw, raw[:, :1]]})
     with pytest.raises(KeyError, match="results lacks \\['sample_idx'\\]"):
         t({"points": raw})
-    empty = sm.ApplySimFuseEdits(tmp_path)                                         # no pointer yet: pass through
-    r = empty({"sample_idx": 0, "points": raw, "gt_bboxes_3d": np.zeros((3, 7))})
-    assert r["points"] is raw and r[sm.GT_WEIGHTS_KEY].tolist() == [1.0] * 3
+    empty = sm.ApplySimFuseEdits(tmp_path)                       # no pointer yet: target GT never passes by default
+    with pytest.raises(RuntimeError, match="no refresh published in .* add SimFuseRefreshHook"):
+        empty({"sample_idx": 0, "points": raw, "gt_bboxes_3d": np.zeros((3, 7))})
+    r = sm.ApplySimFuseEdits(tmp_path, before_refresh="keep_gt")({"sample_idx": 0, "points": raw,
+                                                                   "gt_bboxes_3d": np.zeros((3, 7))})
+    assert r["points"] is raw and r[sm.GT_WEIGHTS_KEY].tolist() == [1.0] * 3 and r[sm.REFRESH_ID_KEY] is None
+    r = sm.ApplySimFuseEdits(tmp_path, before_refresh="empty")({"sample_idx": 0, "points": raw,
+                                                                 "gt_bboxes_3d": np.zeros((3, 7))})
+    assert r["gt_bboxes_3d"].shape == (0, 7) and r[sm.GT_WEIGHTS_KEY].shape == (0,)
     (tmp_path / sm.POINTER_NAME).write_text("{not json")
     with pytest.raises(EditStoreError, match="refresh pointer: .* is corrupt"):
         empty({"sample_idx": 0, "points": raw})
     with pytest.raises(ValueError, match="on_missing"):
         sm.ApplySimFuseEdits(out, on_missing="skip")
+    with pytest.raises(ValueError, match="before_refresh: 'keep' is now 'keep_gt'"):
+        sm.ApplySimFuseEdits(out, before_refresh="keep")
     with pytest.raises(ValueError, match=r"beta: expected a value in \[0, 1\]"):
         sm.ApplySimFuseEdits(out, beta=2.0)
 
@@ -350,7 +363,8 @@ def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
     lp = _load_points_from(world["scans"])
     # a stale refresh of an earlier run in the same directory must not be applied at epoch 0
     sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=5, out_dir=out)
-    train = TargetDataset(world["scans"], world["teacher"], [dict(type="ApplySimFuseEdits", refresh_dir=str(out))])
+    train = TargetDataset(world["scans"], world["teacher"], [dict(type="ApplySimFuseEdits", refresh_dir=str(out),
+                                                                   before_refresh="empty")])
     train_loader = torch.utils.data.DataLoader(train, batch_size=2, shuffle=False, num_workers=1,
                                                persistent_workers=True, collate_fn=pseudo_collate)
     target_loader = torch.utils.data.DataLoader(TargetDataset(world["scans"], world["teacher"]), batch_size=3,
@@ -375,9 +389,8 @@ def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
     recs = model.records
     assert len(recs) == 3 * len(SAMPLES)
     epochs = [recs[k * len(SAMPLES):(k + 1) * len(SAMPLES)] for k in range(3)]
-    for r in epochs[0]:                                             # before the first refresh: pass through
-        b = world["teacher"][r["sample_idx"]][0]
-        assert r["refresh"] is None and np.array_equal(r["boxes"], b) and np.all(r["weights"] == 1)
+    for r in epochs[0]:                              # before the first refresh: no target boxes ("empty")
+        assert r["refresh"] is None and r["boxes"].shape == (0, 7) and r["weights"].shape == (0,)
         np.testing.assert_array_equal(r["points"], lp(r["sample_idx"]))
     for ep in epochs[1:]:                                           # the refresh of epoch 1 is applied
         for r in ep:

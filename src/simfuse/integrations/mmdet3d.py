@@ -18,16 +18,20 @@ core sees centre boxes and labels >= 1 (:mod:`~simfuse.integrations.mmdet3d_labe
   sharded over ``torch.distributed`` ranks, :mod:`simfuse.repair.distributed` —, write
   ``simfuse_e{E}.npz`` + ``simfuse_e{E}_labels.npz``, publish ``simfuse_latest.json``, restart
   persistent train workers), :func:`repair_predictions`, :func:`load_refresh`,
-  :func:`predict_with_model`, :func:`reset_dataloader_workers`;
+  :func:`predict_with_model`, :func:`reset_dataloader_workers`, :class:`LidarFileLoader`
+  (``load_points`` from scan files), :func:`check_keeps_empty_samples`;
 - load time (:mod:`~simfuse.integrations.mmdet3d_transform`): :class:`ApplySimFuseEdits`
   (repaired points, pseudo boxes and ``gt_weights_3d``);
+- with mmdet3d installed, two more imports register the weight-aware pipeline transforms
+  (:mod:`~simfuse.integrations.mmdet3d_pipeline`) and heads (:mod:`~simfuse.integrations.mmdet3d_heads`);
 - loss recipe (:mod:`~simfuse.integrations.mmdet3d_losses`): :func:`anchor_bbox_weights`,
   :func:`anchor_avg_factor`, :func:`rcnn_bbox_weights`, :func:`positive_gt_weights`.
 """
 
 from mmengine.registry import HOOKS, TRANSFORMS
 
-from .mmdet3d_hook import SimFuseRefreshHook, predict_with_model, reset_dataloader_workers, resolve_callable
+from .mmdet3d_hook import (LidarFileLoader, SimFuseRefreshHook, check_keeps_empty_samples, predict_with_model,
+                           reset_dataloader_workers, resolve_callable)
 from .mmdet3d_labels import (POINTER_NAME, Mmdet3dRefresh, PseudoLabels, RefreshState, as_array, clear_refresh,
                              find_refreshes, frame_from_predictions, iter_gt_database, labels_path, labels_to_mmdet3d,
                              load_pseudo_labels, load_refresh, publish_refresh, repair_predictions,
@@ -40,6 +44,7 @@ __all__ = ["iter_gt_database", "as_array", "frame_from_predictions", "labels_to_
            "POINTER_NAME", "save_pseudo_labels", "load_pseudo_labels", "publish_refresh", "clear_refresh",
            "load_refresh", "find_refreshes",
            "SimFuseRefreshHook", "predict_with_model", "reset_dataloader_workers", "resolve_callable",
+           "LidarFileLoader", "check_keeps_empty_samples",
            "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY",
            "positive_gt_weights", "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights"]
 

@@ -22,7 +22,76 @@ from .._validation import check_int
 from ..repair import RepairConfig
 from .mmdet3d_labels import (as_array, clear_refresh, find_refreshes, publish_refresh, repair_predictions)
 
-__all__ = ["SimFuseRefreshHook", "resolve_callable", "reset_dataloader_workers", "predict_with_model"]
+__all__ = ["SimFuseRefreshHook", "LidarFileLoader", "resolve_callable", "reset_dataloader_workers",
+           "predict_with_model", "check_keeps_empty_samples"]
+
+
+class LidarFileLoader:
+    """``sample_idx -> (N, use_dim) float32``: the scan file of a sample, read as mmdet3d's
+    ``LoadPointsFromFile`` reads it (``np.fromfile`` float32, reshaped to ``load_dim`` columns,
+    the first ``use_dim`` kept when it is an int, those columns when it is a list).
+
+    data_root, pts_prefix: the dataset's ``data_root`` and ``data_prefix['pts']`` (KITTI:
+        ``'training/velodyne_reduced'``, what the PointPillars/SECOND configs train on)
+    name_format: the file name of a sample (default ``'{:06d}.bin'``, KITTI's ``sample_idx``)
+    A config gives it to :class:`SimFuseRefreshHook` as ``load_points=dict(data_root=..., ...)``.
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     os.makedirs(os.path.join(d, "training", "velodyne_reduced"))
+    ...     np.arange(8, dtype=np.float32).tofile(os.path.join(d, "training", "velodyne_reduced", "000007.bin"))
+    ...     pts = LidarFileLoader(d, "training/velodyne_reduced", load_dim=4, use_dim=3)(7)
+    >>> pts.tolist()
+    [[0.0, 1.0, 2.0], [4.0, 5.0, 6.0]]
+    """
+
+    def __init__(self, data_root: Any, pts_prefix: str = "", *, load_dim: int = 4, use_dim: Any = 4,
+                 name_format: str = "{:06d}.bin") -> None:
+        if not isinstance(data_root, (str, os.PathLike)) or str(data_root) == "":
+            raise TypeError(f"data_root: expected a non-empty str or os.PathLike, got {data_root!r}")
+        self.data_root = os.fspath(data_root)
+        self.pts_prefix = str(pts_prefix)
+        self.load_dim = check_int(load_dim, "load_dim", minimum=3)
+        cols = list(range(check_int(use_dim, "use_dim", minimum=3))) if isinstance(use_dim, (int, np.integer)) \
+            else [check_int(c, "use_dim[]", minimum=0) for c in use_dim]
+        if not cols or max(cols) >= self.load_dim:
+            raise ValueError(f"use_dim: expected columns below load_dim={self.load_dim}, got {use_dim!r}")
+        self.use_dim = cols
+        self.name_format = str(name_format)
+
+    def path(self, sample_idx: Any) -> str:
+        """The scan file of ``sample_idx``."""
+        name = self.name_format.format(int(sample_idx) if "d}" in self.name_format else sample_idx)
+        return os.path.join(self.data_root, self.pts_prefix, name)
+
+    def __call__(self, sample_idx: Any) -> np.ndarray:
+        raw = np.fromfile(self.path(sample_idx), dtype=np.float32)
+        if raw.size % self.load_dim:
+            raise ValueError(f"{self.path(sample_idx)}: {raw.size} floats is not a multiple of load_dim={self.load_dim}")
+        return np.ascontiguousarray(raw.reshape(-1, self.load_dim)[:, self.use_dim])
+
+
+def check_keeps_empty_samples(dataset: Any) -> None:
+    """Raise ``ValueError`` when an mmdet3d dataset (or a wrapper's ``.dataset``) has
+    ``filter_empty_gt=True``: ``Det3DDataset`` then drops every target info without labels
+    *before* the pipeline (``ApplySimFuseEdits`` never sees it) and every sample whose pseudo
+    labels are empty after it.
+
+    >>> from types import SimpleNamespace as NS
+    >>> check_keeps_empty_samples(NS(dataset=NS(filter_empty_gt=False)))
+    >>> check_keeps_empty_samples(NS(filter_empty_gt=True))
+    Traceback (most recent call last):
+    ...
+    ValueError: train dataset: filter_empty_gt=True drops unlabelled target samples before ApplySimFuseEdits sees them and samples without pseudo boxes after it; set filter_empty_gt=False in train_dataloader.dataset
+    """
+    seen = 0
+    while dataset is not None and seen < 8:
+        if getattr(dataset, "filter_empty_gt", False):
+            raise ValueError("train dataset: filter_empty_gt=True drops unlabelled target samples before "
+                             "ApplySimFuseEdits sees them and samples without pseudo boxes after it; set "
+                             "filter_empty_gt=False in train_dataloader.dataset")
+        dataset, seen = getattr(dataset, "dataset", None), seen + 1
 
 
 def resolve_callable(obj: Any, name: str) -> Callable:
@@ -135,8 +204,9 @@ class SimFuseRefreshHook(Hook):
 
     memory_dir: the Object Memory directory (``ObjectMemory.save``); each rank opens it
         memory-mapped, read-only, at every refresh
-    load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path) — the scan as the
-        training pipeline has it right after ``LoadAnnotations3D`` (same loader, ``use_dim``, sweeps)
+    load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path, or a dict of
+        :class:`LidarFileLoader` arguments) — the scan as the training pipeline has it right
+        after ``LoadAnnotations3D`` (same files, ``load_dim``, ``use_dim``, sweeps)
     out_dir: the refresh directory (give the transform the same ``refresh_dir``); on a filesystem
         every rank sees
     predict: ``predict(runner) -> {sample_idx: (bboxes_3d bottom centre (M, 7|9), scores_3d (M,),
@@ -157,7 +227,8 @@ class SimFuseRefreshHook(Hook):
     reset_train_loader: after a refresh, make a persistent-worker train loader restart its workers
         (:func:`reset_dataloader_workers`)
 
-    ``before_train`` (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
+    ``before_train`` checks that the train dataset keeps samples without labels
+    (:func:`check_keeps_empty_samples`) and (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
     E < S on disk when resuming, none for a fresh run (a stale pointer of an earlier run is never
     applied). After each refresh ``self.refreshed`` lists ``(epoch, refresh_id)`` and
     ``self.last_refresh`` holds the :class:`Mmdet3dRefresh`.
@@ -187,7 +258,8 @@ class SimFuseRefreshHook(Hook):
                              "loader the model predicts on)")
         self.memory_dir = os.fspath(memory_dir)
         self.out_dir = os.fspath(out_dir)
-        self.load_points = resolve_callable(load_points, "load_points")
+        self.load_points = (LidarFileLoader(**load_points) if isinstance(load_points, Mapping)
+                            else resolve_callable(load_points, "load_points"))
         self.predict = resolve_callable(predict, "predict") if predict is not None else None
         self.dataloader = dataloader
         if isinstance(refresh_epochs, (int, np.integer)):
@@ -218,6 +290,10 @@ class SimFuseRefreshHook(Hook):
     def before_train(self, runner: Any) -> None:
         from ..repair.distributed import dist_info
 
+        loop = getattr(runner, "train_loop", None)
+        loader = getattr(loop, "dataloader", None)
+        if loader is not None:
+            check_keeps_empty_samples(getattr(loader, "dataset", None))
         rank, world = dist_info()
         if rank == 0:
             start = int(runner.epoch)

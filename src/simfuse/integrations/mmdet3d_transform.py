@@ -29,6 +29,18 @@ REFRESH_ID_KEY = "simfuse_refresh_id"
 """The refresh id applied to a sample (``None`` before the first refresh); informational."""
 
 
+_POLICIES = ("raise", "empty", "keep_gt")
+
+
+def _check_policy(value: Any, name: str) -> str:
+    if value == "keep":
+        raise ValueError(f"{name}: 'keep' is now 'keep_gt' (it trains on the sample's own target annotations at "
+                         f"weight 1); 'empty' trains on no target boxes instead")
+    if value not in _POLICIES:
+        raise ValueError(f"{name}: expected one of {list(_POLICIES)}, got {value!r}")
+    return value
+
+
 class ApplySimFuseEdits:
     """Replace a sample's annotations by the current refresh's repaired pseudo labels and its
     points by the repaired scan (method.md §3 Eq. 6), and add CMLR weights (method.md §4).
@@ -39,12 +51,19 @@ class ApplySimFuseEdits:
     refresh_dir: the :class:`SimFuseRefreshHook`'s ``out_dir``. The transform follows its
         ``simfuse_latest.json`` pointer: every call ``stat``\\ s it and reloads the store and
         labels when it changed (so persistent workers, spawned workers and resumed runs all
-        apply the newest published refresh); before the first refresh (no pointer) samples pass
-        through with weight 1.
+        apply the newest published refresh).
     gamma, omega_min, beta: CMLR parameters (:class:`~simfuse.cmlr.CMLRConfig`; defaults there)
-    on_missing: a sample the refresh did not predict: ``"raise"`` (default, ``KeyError`` naming
-        it — a target sample without pseudo labels is a configuration error) or ``"keep"`` (pass
-        it through unchanged, weight 1)
+    before_refresh: a sample loaded while no refresh is published (no pointer):
+        ``"raise"`` (default, ``RuntimeError``: the hook is missing, or its ``refresh_epochs`` do
+        not cover the start epoch), ``"empty"`` (train on no target boxes: every anchor is
+        background, pasted source objects still count) or ``"keep_gt"`` (train on the sample's
+        own target annotations at weight 1 — only when that is meant, e.g. an oracle run)
+    on_missing: a sample the published refresh did not predict: ``"raise"`` (default,
+        ``KeyError`` naming it — the hook's target loader is not the training dataset),
+        ``"empty"`` or ``"keep_gt"`` (as above)
+
+    Target ground truth therefore never reaches training unless a ``"keep_gt"`` says so
+    (docs/decisions.md D-12.1).
 
     On ``results`` (mmcv style: the dict is updated in place and returned; arrays the caller
     passed in are never modified):
@@ -88,11 +107,11 @@ class ApplySimFuseEdits:
     """
 
     def __init__(self, refresh_dir: Any, *, gamma: Optional[float] = None, omega_min: Optional[float] = None,
-                 beta: Optional[float] = None, on_missing: str = "raise") -> None:
+                 beta: Optional[float] = None, before_refresh: str = "raise", on_missing: str = "raise") -> None:
         if not isinstance(refresh_dir, (str, os.PathLike)) or isinstance(refresh_dir, bytes) or str(refresh_dir) == "":
             raise TypeError(f"refresh_dir: expected a non-empty str or os.PathLike, got {refresh_dir!r}")
-        if on_missing not in ("raise", "keep"):
-            raise ValueError(f"on_missing: expected 'raise' or 'keep', got {on_missing!r}")
+        self.before_refresh = _check_policy(before_refresh, "before_refresh")
+        _check_policy(on_missing, "on_missing")
         given = {k: v for k, v in (("gamma", gamma), ("omega_min", omega_min), ("beta", beta)) if v is not None}
         self.refresh_dir = os.fspath(refresh_dir)
         self.weights_config = CMLRConfig(**given)
@@ -103,7 +122,7 @@ class ApplySimFuseEdits:
     def __repr__(self) -> str:
         c = self.weights_config
         return (f"ApplySimFuseEdits(refresh_dir={self.refresh_dir!r}, gamma={c.gamma}, omega_min={c.omega_min}, "
-                f"beta={c.beta}, on_missing={self.on_missing!r})")
+                f"beta={c.beta}, before_refresh={self.before_refresh!r}, on_missing={self.on_missing!r})")
 
     def __getstate__(self) -> dict:  # workers reload the refresh themselves
         d = dict(self.__dict__)
@@ -139,16 +158,17 @@ class ApplySimFuseEdits:
                            f"LoadAnnotations3D)")
         state = self.current()
         sid = str(results["sample_idx"])
-        if state is None or sid not in state.labels:
-            if state is not None and self.on_missing == "raise":
-                raise KeyError(f"ApplySimFuseEdits: sample {sid!r} has no pseudo labels in refresh {state.refresh_id!r} "
-                               f"({self.refresh_dir}); is the hook's target loader the training dataset? "
-                               f"(on_missing='keep' passes such samples through)")
-            if "gt_bboxes_3d" in results:
-                n = as_array(results["gt_bboxes_3d"], "results['gt_bboxes_3d']").shape[0]
-                results[GT_WEIGHTS_KEY] = np.ones(n, np.float32)
-            results[REFRESH_ID_KEY] = None
-            return results
+        if state is None:
+            return self._without_refresh(results, self.before_refresh, None, RuntimeError(
+                f"ApplySimFuseEdits: no refresh published in {self.refresh_dir} (no {POINTER_NAME}) when sample "
+                f"{sid!r} was loaded: add SimFuseRefreshHook with out_dir={self.refresh_dir!r} and a refresh at the "
+                f"start epoch (refresh_epochs=[0]); before_refresh='empty' trains on no target boxes, "
+                f"'keep_gt' on the target's own annotations"))
+        if sid not in state.labels:
+            return self._without_refresh(results, self.on_missing, state.refresh_id, KeyError(
+                f"ApplySimFuseEdits: sample {sid!r} has no pseudo labels in refresh {state.refresh_id!r} "
+                f"({self.refresh_dir}); is the hook's target loader the training dataset? "
+                f"(on_missing='empty' trains on no target boxes for such samples, 'keep_gt' on their annotations)"))
         lab = state.labels[sid]
         edit = state.store.get(sid)
         if edit is not None and edit.n_objects:
@@ -168,6 +188,21 @@ class ApplySimFuseEdits:
         results[GT_WEIGHTS_KEY] = self.weights_config.weights(lab.scores_3d.astype(np.float64),
                                                               simulated=lab.simulated).astype(np.float32)
         results[REFRESH_ID_KEY] = state.refresh_id
+        return results
+
+    def _without_refresh(self, results: dict, policy: str, refresh_id: Optional[str], error: Exception) -> dict:
+        if policy == "raise":
+            raise error
+        if policy == "empty":
+            old = results.get("gt_bboxes_3d")
+            d = int(as_array(old, "results['gt_bboxes_3d']").shape[-1]) if old is not None else 7
+            results["gt_bboxes_3d"] = self._boxes(results, np.zeros((0, d), np.float32))
+            results["gt_labels_3d"] = np.zeros(0, np.int64)
+            results[GT_WEIGHTS_KEY] = np.zeros(0, np.float32)
+        elif "gt_bboxes_3d" in results:  # keep_gt: asked for explicitly
+            n = as_array(results["gt_bboxes_3d"], "results['gt_bboxes_3d']").shape[0]
+            results[GT_WEIGHTS_KEY] = np.ones(n, np.float32)
+        results[REFRESH_ID_KEY] = refresh_id
         return results
 
     @staticmethod

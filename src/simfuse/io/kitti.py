@@ -3,10 +3,25 @@
 Layout written by :func:`write_kitti_dataset` (the layout OpenPCDet's and MMDetection3D's KITTI
 converters read)::
 
-    root/ImageSets/train.txt            (test.txt for split="testing"): one "000000" id a line
+    root/ImageSets/train.txt            split="training": one "000000" id a line (all but ``val``)
+    root/ImageSets/val.txt              split="training": the ``val`` ids (the file exists, maybe empty)
+    root/ImageSets/test.txt             split="testing": every id
     root/{split}/velodyne/000000.bin    float32 (N, 4) x y z reflectance, sensor frame
     root/{split}/label_2/000000.txt     one KITTI label line per GT box
     root/{split}/calib/000000.txt       P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo
+    root/{split}/image_2/000000.png     ``images=True``: a black 1242 x 375 greyscale placeholder
+
+**For MMDetection3D's converter** (``tools/create_data.py kitti``, checked against mmdet3d 1.4.0
+by ``tests_frameworks/test_kitti_converter.py``) write both splits — ``write_kitti_dataset(train,
+root, val=[...])`` then ``write_kitti_dataset(test, root, split="testing")`` — with ``val`` and
+the testing split non-empty: the converter reads all three ImageSets files, reads each frame's
+image size from ``image_2`` (it crops ``velodyne_reduced`` to that camera view) and its info
+update crashes on an empty list. What then differs from real KITTI: the converter's
+``velodyne_reduced`` and therefore its gt database keep only points in front of the camera and
+inside the placeholder image (mmdet3d cuts its database from ``velodyne_reduced``, not
+``velodyne``); its ``difficulty`` comes from the placeholder 2D boxes (every synthetic object
+is unoccluded and untruncated), and no ground ``planes`` are written (``use_ground_plane`` must
+be off). OpenPCDet's KITTI converter reads ``image_2`` sizes the same way.
 
 Frame ids are the scenes' positions in the input sequence (``f"{idx:06d}"``), not their
 ``frame_id`` strings (KITTI ids are numeric).
@@ -56,6 +71,24 @@ KITTI_IMAGE_SIZE = (1242, 375)
 _F, _CX, _CY, _BASELINE = 721.5377, 609.5593, 172.854, 0.54
 
 _SPLITS = {"training": "train.txt", "testing": "test.txt"}
+
+
+def _png_placeholder(width: int, height: int) -> bytes:
+    """A black 8-bit greyscale PNG of ``width`` x ``height`` (the converters read only its size).
+
+    >>> png = _png_placeholder(4, 2)
+    >>> png[:8] == b"\\x89PNG\\r\\n\\x1a\\n", int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
+    (True, 4, 2)
+    """
+    import struct
+    import zlib
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    rows = b"".join(b"\x00" + bytes(width) for _ in range(height))  # filter byte 0, then the pixels
+    header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows, 9)) + chunk(b"IEND", b"")
 
 
 class KittiLabels(NamedTuple):
@@ -240,15 +273,20 @@ def _label_lines(calib: dict, boxes: np.ndarray, class_name: str) -> str:
 
 
 def write_kitti_dataset(
-    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car"
+    scenes: Sequence[Scene], root: PathLike, *, split: str = "training", class_name: str = "Car",
+    val: Iterable[int] = (), images: bool = True,
 ) -> Path:
     """Write scenes as a KITTI-style object dataset under ``root`` (layout in the module docstring).
 
     scenes: non-empty sequence of :class:`~simfuse.synthetic.Scene` (GT labels must be 1 = car)
     root: output directory (created if missing); returns ``root / split``.
-    split: ``"training"`` (ImageSets/train.txt) or ``"testing"`` (ImageSets/test.txt); labels are
-        written for both.
+    split: ``"training"`` (ImageSets/train.txt and val.txt) or ``"testing"`` (ImageSets/test.txt);
+        labels are written for both.
     class_name: the label ``type`` of class 1 (default KITTI's ``"Car"``).
+    val: positions in ``scenes`` listed in ``val.txt`` instead of ``train.txt`` (``"training"``
+        only; both files are written, val.txt possibly empty).
+    images: write ``image_2`` placeholder PNGs (the converters read the image size from them).
+    MMDetection3D's converter needs a non-empty ``val`` and testing split (module docstring).
 
     Atomic: ``velodyne``, ``label_2`` and ``calib`` are each written into a temp directory and
     swapped in one after another (each replaced atomically, never half-written), then the
@@ -267,8 +305,8 @@ def write_kitti_dataset(
     ...     files = sorted(str(p.relative_to(d)) for p in Path(d).rglob("*.*"))
     ...     scan = np.fromfile(base / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
     >>> files
-    ['ImageSets/train.txt', 'training/calib/000000.txt', 'training/label_2/000000.txt',
-     'training/velodyne/000000.bin']
+    ['ImageSets/train.txt', 'ImageSets/val.txt', 'training/calib/000000.txt', 'training/image_2/000000.png',
+     'training/label_2/000000.txt', 'training/velodyne/000000.bin']
     >>> scan.shape
     (2, 4)
     """
@@ -277,20 +315,44 @@ def write_kitti_dataset(
     class_name = _check_class_name(class_name, "Car")
     if split not in _SPLITS:
         raise ValueError(f"split: expected one of {sorted(_SPLITS)}, got {split!r}")
+    if isinstance(val, (str, bytes)) or not isinstance(val, Iterable):
+        raise TypeError(f"val: expected an iterable of scene positions, got {type(val).__name__}")
+    val_set = set()
+    for v in val:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= int(v) < len(scenes):
+            raise ValueError(f"val: expected positions in [0, {len(scenes)}), got {v!r}")
+        val_set.add(int(v))
+    if val_set and split != "training":
+        raise ValueError(f"val: only the 'training' split has a val list, got split={split!r}")
+    if not isinstance(images, bool):
+        raise TypeError(f"images: expected a bool, got {type(images).__name__}")
     root = as_path(root, "root")
     calib = kitti_calibration()
     calib_txt = _calib_text(calib)
     base = root / split
     ids = [f"{i:06d}" for i in range(len(scenes))]
+    png = _png_placeholder(*KITTI_IMAGE_SIZE) if images else b""
+
+    def listing(names: List[str]) -> bytes:
+        return ("\n".join(names) + "\n").encode() if names else b""
+
     with _batch() as batch:
         velo = batch.directory(base / "velodyne")
         label = batch.directory(base / "label_2")
         cal = batch.directory(base / "calib")
+        img = batch.directory(base / "image_2") if images else None
         for sid, scene in zip(ids, scenes):
             np.ascontiguousarray(scene.points[:, :4], dtype=np.float32).tofile(velo / f"{sid}.bin")
             (label / f"{sid}.txt").write_text(_label_lines(calib, scene.boxes, class_name))
             (cal / f"{sid}.txt").write_text(calib_txt)
-        batch.file(root / "ImageSets" / _SPLITS[split], ("\n".join(ids) + "\n").encode())
+            if img is not None:
+                (img / f"{sid}.png").write_bytes(png)
+        if split == "training":
+            batch.file(root / "ImageSets" / "val.txt", listing([ids[i] for i in sorted(val_set)]))
+            batch.file(root / "ImageSets" / "train.txt",
+                       listing([sid for i, sid in enumerate(ids) if i not in val_set]))
+        else:
+            batch.file(root / "ImageSets" / _SPLITS[split], listing(ids))
     return base
 
 
