@@ -33,6 +33,13 @@ EXAMPLE_CONFIG = ROOT / "examples" / "mmdet3d" / "pointpillars_simfuse_kitti-3d-
 MIM_TOOLS = Path(mmdet3d.__file__).parent / ".mim"
 
 
+def mmdet3d_config(rel: str) -> str:
+    """The path of a config shipped in the installed mmdet3d wheel (``configs/`` + ``rel``)."""
+    path = MIM_TOOLS / "configs" / rel
+    assert path.is_file(), path
+    return str(path)
+
+
 def run_mmdet3d_kitti_converter(root: Path) -> None:
     """What ``python tools/create_data.py kitti --root-path ROOT --out-dir ROOT --extra-tag kitti``
     does (``kitti_data_prep``), step by step, with the installed mmdet3d's converter modules.

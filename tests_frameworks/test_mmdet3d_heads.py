@@ -18,7 +18,7 @@ from mmdet3d.utils import register_all_modules
 
 import simfuse.integrations.mmdet3d_heads as heads
 
-from .conftest import EXAMPLE_CONFIG
+from .conftest import EXAMPLE_CONFIG, mmdet3d_config
 
 register_all_modules(init_default_scope=True)
 
@@ -143,7 +143,7 @@ def test_cmlr_weights_change_only_the_box_regression_loss(car_model_cfg):
 def test_per_class_assignment_finds_the_weights_of_each_class_subset():
     """The 3-class PointPillars head (assign_per_class, one assigner per class): upstream rebuilds
     per-class InstanceData without the weights."""
-    model_cfg = Config.fromfile("mmdet3d::_base_/models/pointpillars_hv_secfpn_kitti.py").model
+    model_cfg = Config.fromfile(mmdet3d_config("_base_/models/pointpillars_hv_secfpn_kitti.py")).model
     sf, up = _pair(model_cfg)
     preds = _preds(up, 3, seed=2)
     labels = [[2, 0, 2], [1], []]
@@ -154,7 +154,7 @@ def test_per_class_assignment_finds_the_weights_of_each_class_subset():
     for k in ("loss_cls", "loss_dir"):
         assert all(torch.equal(a, b) for a, b in zip(same[k], ref[k]))
     # different weights per class reach the per-class subsets: the box loss moves, nothing else
-    diff = _loss(sf, preds, _gts(weights=[[1.0, 0.2, 1.0], [0.3], []], labels=labels))
+    diff = _loss(sf, preds, _gts(weights=[[0.4, 1.0, 0.7], [1.0], []], labels=labels))  # the Car rows (class 2)
     for k in ("loss_cls", "loss_dir"):
         assert all(torch.equal(a, b) for a, b in zip(diff[k], ref[k]))
     assert sum(float(x) for x in diff["loss_bbox"]) != pytest.approx(sum(float(x) for x in ref["loss_bbox"]), rel=1e-4)
@@ -176,9 +176,9 @@ def test_same_weight_everywhere_leaves_the_box_loss_unchanged(car_model_cfg):
 
 # ------------------------------------------------------------------------------ R-CNN
 RCNN = [
-    ("mmdet3d::parta2/parta2_hv_secfpn_8xb2-cyclic-80e_kitti-3d-3class.py", "PartA2BboxHead", "SimFusePartA2BboxHead"),
-    ("mmdet3d::pv_rcnn/pv_rcnn_8xb2-80e_kitti-3d-3class.py", "PVRCNNBBoxHead", "SimFusePVRCNNBBoxHead"),
-    ("mmdet3d::point_rcnn/point-rcnn_8xb2_kitti-3d-3class.py", "PointRCNNBboxHead", "SimFusePointRCNNBboxHead"),
+    ("parta2/parta2_hv_secfpn_8xb2-cyclic-80e_kitti-3d-3class.py", "PartA2BboxHead", "SimFusePartA2BboxHead"),
+    ("pv_rcnn/pv_rcnn_8xb2-80e_kitti-3d-3class.py", "PVRCNNBBoxHead", "SimFusePVRCNNBBoxHead"),
+    ("point_rcnn/point-rcnn_8xb2_kitti-3d-3class.py", "PointRCNNBboxHead", "SimFusePointRCNNBboxHead"),
 ]
 
 
@@ -197,7 +197,7 @@ def _sampling_results(seed, weights):
 
 @pytest.mark.parametrize("config,upstream,simfuse", RCNN, ids=[r[1] for r in RCNN])
 def test_rcnn_targets_weight_each_sample_before_the_concatenation(config, upstream, simfuse):
-    model_cfg = Config.fromfile(config).model
+    model_cfg = Config.fromfile(mmdet3d_config(config)).model
     bbox_cfg = copy.deepcopy(model_cfg.roi_head.bbox_head)
     rcnn_cfg = model_cfg.train_cfg.rcnn
     up = MODELS.build(dict(bbox_cfg, type=upstream))
@@ -216,7 +216,7 @@ def test_rcnn_targets_weight_each_sample_before_the_concatenation(config, upstre
 
 
 def test_partaggregation_roi_head_hands_each_sample_its_weights():
-    model_cfg = Config.fromfile(RCNN[0][0]).model
+    model_cfg = Config.fromfile(mmdet3d_config(RCNN[0][0])).model
     roi_cfg = copy.deepcopy(model_cfg.roi_head)
     roi_cfg.update(type="SimFusePartAggregationROIHead", train_cfg=model_cfg.train_cfg.rcnn)
     roi = MODELS.build(roi_cfg)
