@@ -60,7 +60,7 @@ MODULES = {
         "find_refreshes", "SimFuseRefreshHook", "predict_with_model", "reset_dataloader_workers",
         "resolve_callable", "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY", "positive_gt_weights",
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights", "LidarFileLoader",
-        "check_keeps_empty_samples"},
+        "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},

@@ -44,6 +44,9 @@ def run_mmdet3d_kitti_converter(root: Path) -> None:
     """What ``python tools/create_data.py kitti --root-path ROOT --out-dir ROOT --extra-tag kitti``
     does (``kitti_data_prep``), step by step, with the installed mmdet3d's converter modules.
     (``create_data.py`` itself imports every converter, Waymo's TensorFlow one included.)"""
+    from mmdet3d.utils import register_all_modules
+
+    register_all_modules(init_default_scope=True)  # the gt database step builds a KittiDataset by name
     if str(MIM_TOOLS) not in sys.path:
         sys.path.insert(0, str(MIM_TOOLS))
     from tools.dataset_converters import kitti_converter as kitti

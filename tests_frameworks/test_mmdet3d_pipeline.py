@@ -40,9 +40,9 @@ def refreshed(kitti_source, kitti_target, source_memory, tmp_path_factory):
         preds[info["sample_idx"]] = (boxes, rng.uniform(0.2, 0.95, len(boxes)).astype(np.float32),
                                      np.zeros(len(boxes), np.int64))
     assert sum(len(p[0]) for p in preds.values()) > 10
-    root = kitti_target[0]
-    sm.repair_predictions(preds, lambda sid: lidar_file_points(root, sid), source_memory, epoch=0,
-                          out_dir=simfuse_dir)
+    load = sm.LidarFileLoader(sm.dataset_lidar_path(raw), load_dim=4, use_dim=4)   # what the hook binds
+    assert np.array_equal(load(1), lidar_file_points(kitti_target[0], 1))
+    sm.repair_predictions(preds, load, source_memory, epoch=0, out_dir=simfuse_dir)
     return cfg, sm.load_refresh(simfuse_dir), preds
 
 
@@ -109,9 +109,11 @@ def test_stock_transforms_lose_the_weights(refreshed):
     with pytest.raises(ValueError, match="gt_weights_3d has .* rows, gt_bboxes_3d"):
         ours(stock_filter(dict(far)))
     fixed = TRANSFORMS.build(dict(type="ObjectRangeFilterWithWeights", point_cloud_range=[0, -39.68, -3, 69.12, 39.68, 1]))
+    inside = far["gt_bboxes_3d"].in_range_bev([0, -39.68, 69.12, 39.68]).numpy().astype(bool)
+    assert not inside[0] and inside.sum() > 0
     kept = fixed(dict(far))
-    assert len(kept[sm.GT_WEIGHTS_KEY]) == len(kept["gt_bboxes_3d"]) == len(results["gt_bboxes_3d"]) - 1
-    np.testing.assert_array_equal(kept[sm.GT_WEIGHTS_KEY], results[sm.GT_WEIGHTS_KEY][1:])
+    assert len(kept[sm.GT_WEIGHTS_KEY]) == len(kept["gt_bboxes_3d"]) == int(inside.sum())
+    np.testing.assert_array_equal(kept[sm.GT_WEIGHTS_KEY], results[sm.GT_WEIGHTS_KEY][inside])
 
 
 def test_object_name_filter_masks_the_weights():

@@ -105,8 +105,9 @@ custom_hooks = [
         type='SimFuseRefreshHook',
         memory_dir=memory_dir,
         out_dir=simfuse_dir,
-        # the scan as the train pipeline has it after LoadAnnotations3D (same files, load_dim, use_dim)
-        load_points=dict(data_root=target_root, pts_prefix='training/velodyne_reduced', load_dim=4, use_dim=4),
+        # the scan as the train pipeline has it after LoadAnnotations3D: the files of the dataset below,
+        # read with the train pipeline's load_dim / use_dim
+        load_points=dict(load_dim=4, use_dim=4),
         dataloader=dict(  # the target train split, un-shuffled, with the test pipeline
             batch_size=1,
             num_workers=2,

@@ -30,8 +30,8 @@ core sees centre boxes and labels >= 1 (:mod:`~simfuse.integrations.mmdet3d_labe
 
 from mmengine.registry import HOOKS, TRANSFORMS
 
-from .mmdet3d_hook import (LidarFileLoader, SimFuseRefreshHook, check_keeps_empty_samples, predict_with_model,
-                           reset_dataloader_workers, resolve_callable)
+from .mmdet3d_hook import (LidarFileLoader, SimFuseRefreshHook, check_keeps_empty_samples, check_same_samples,
+                           dataset_lidar_path, predict_with_model, reset_dataloader_workers, resolve_callable)
 from .mmdet3d_labels import (POINTER_NAME, Mmdet3dRefresh, PseudoLabels, RefreshState, as_array, clear_refresh,
                              find_refreshes, frame_from_predictions, iter_gt_database, labels_path, labels_to_mmdet3d,
                              load_pseudo_labels, load_refresh, publish_refresh, repair_predictions,
@@ -44,7 +44,7 @@ __all__ = ["iter_gt_database", "as_array", "frame_from_predictions", "labels_to_
            "POINTER_NAME", "save_pseudo_labels", "load_pseudo_labels", "publish_refresh", "clear_refresh",
            "load_refresh", "find_refreshes",
            "SimFuseRefreshHook", "predict_with_model", "reset_dataloader_workers", "resolve_callable",
-           "LidarFileLoader", "check_keeps_empty_samples",
+           "LidarFileLoader", "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples",
            "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY",
            "positive_gt_weights", "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights"]
 

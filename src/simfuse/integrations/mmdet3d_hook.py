@@ -22,54 +22,91 @@ from .._validation import check_int
 from ..repair import RepairConfig
 from .mmdet3d_labels import (as_array, clear_refresh, find_refreshes, publish_refresh, repair_predictions)
 
-__all__ = ["SimFuseRefreshHook", "LidarFileLoader", "resolve_callable", "reset_dataloader_workers",
-           "predict_with_model", "check_keeps_empty_samples"]
+__all__ = ["SimFuseRefreshHook", "LidarFileLoader", "dataset_lidar_path", "check_same_samples", "resolve_callable",
+           "reset_dataloader_workers", "predict_with_model", "check_keeps_empty_samples"]
 
 
 class LidarFileLoader:
-    """``sample_idx -> (N, use_dim) float32``: the scan file of a sample, read as mmdet3d's
+    """``sample_idx -> (N, use_dim) float32``: a sample's scan file read as mmdet3d's
     ``LoadPointsFromFile`` reads it (``np.fromfile`` float32, reshaped to ``load_dim`` columns,
     the first ``use_dim`` kept when it is an int, those columns when it is a list).
 
-    data_root, pts_prefix: the dataset's ``data_root`` and ``data_prefix['pts']`` (KITTI:
-        ``'training/velodyne_reduced'``, what the PointPillars/SECOND configs train on)
-    name_format: the file name of a sample (default ``'{:06d}.bin'``, KITTI's ``sample_idx``)
-    A config gives it to :class:`SimFuseRefreshHook` as ``load_points=dict(data_root=..., ...)``.
+    lidar_path: ``sample_idx -> path`` — for an mmdet3d dataset :func:`dataset_lidar_path`.
+        ``sample_idx`` is what the pipeline sees in ``results['sample_idx']``: mmengine's
+        ``BaseDataset.get_data_info`` sets it to the sample's *position in the dataset*, not
+        the KITTI frame id, so the file comes from the dataset's own info.
+    A config gives :class:`SimFuseRefreshHook` ``load_points=dict(load_dim=4, use_dim=4)``: the
+    hook binds it to its target dataset (the training dataset, same ann_file and order).
 
     >>> import os, tempfile
     >>> import numpy as np
     >>> with tempfile.TemporaryDirectory() as d:
-    ...     os.makedirs(os.path.join(d, "training", "velodyne_reduced"))
-    ...     np.arange(8, dtype=np.float32).tofile(os.path.join(d, "training", "velodyne_reduced", "000007.bin"))
-    ...     pts = LidarFileLoader(d, "training/velodyne_reduced", load_dim=4, use_dim=3)(7)
+    ...     np.arange(8, dtype=np.float32).tofile(os.path.join(d, "000007.bin"))
+    ...     pts = LidarFileLoader(lambda i: os.path.join(d, "000007.bin"), load_dim=4, use_dim=3)(0)
     >>> pts.tolist()
     [[0.0, 1.0, 2.0], [4.0, 5.0, 6.0]]
     """
 
-    def __init__(self, data_root: Any, pts_prefix: str = "", *, load_dim: int = 4, use_dim: Any = 4,
-                 name_format: str = "{:06d}.bin") -> None:
-        if not isinstance(data_root, (str, os.PathLike)) or str(data_root) == "":
-            raise TypeError(f"data_root: expected a non-empty str or os.PathLike, got {data_root!r}")
-        self.data_root = os.fspath(data_root)
-        self.pts_prefix = str(pts_prefix)
+    def __init__(self, lidar_path: Callable[[Any], Any], *, load_dim: int = 4, use_dim: Any = 4) -> None:
+        if not callable(lidar_path):
+            raise TypeError(f"lidar_path: expected a callable sample_idx -> path, got {type(lidar_path).__name__}")
+        self.lidar_path = lidar_path
         self.load_dim = check_int(load_dim, "load_dim", minimum=3)
         cols = list(range(check_int(use_dim, "use_dim", minimum=3))) if isinstance(use_dim, (int, np.integer)) \
             else [check_int(c, "use_dim[]", minimum=0) for c in use_dim]
         if not cols or max(cols) >= self.load_dim:
             raise ValueError(f"use_dim: expected columns below load_dim={self.load_dim}, got {use_dim!r}")
         self.use_dim = cols
-        self.name_format = str(name_format)
-
-    def path(self, sample_idx: Any) -> str:
-        """The scan file of ``sample_idx``."""
-        name = self.name_format.format(int(sample_idx) if "d}" in self.name_format else sample_idx)
-        return os.path.join(self.data_root, self.pts_prefix, name)
 
     def __call__(self, sample_idx: Any) -> np.ndarray:
-        raw = np.fromfile(self.path(sample_idx), dtype=np.float32)
+        path = os.fspath(self.lidar_path(sample_idx))
+        raw = np.fromfile(path, dtype=np.float32)
         if raw.size % self.load_dim:
-            raise ValueError(f"{self.path(sample_idx)}: {raw.size} floats is not a multiple of load_dim={self.load_dim}")
+            raise ValueError(f"{path}: {raw.size} floats is not a multiple of load_dim={self.load_dim}")
         return np.ascontiguousarray(raw.reshape(-1, self.load_dim)[:, self.use_dim])
+
+
+def dataset_lidar_path(dataset: Any) -> Callable[[Any], str]:
+    """``sample_idx -> info['lidar_points']['lidar_path']`` of an mmdet3d dataset (the path
+    with ``data_prefix['pts']`` already joined, as ``LoadPointsFromFile`` opens it).
+
+    >>> from types import SimpleNamespace as NS
+    >>> ds = NS(get_data_info=lambda i: {"lidar_points": {"lidar_path": f"v/{i:06d}.bin"}})
+    >>> dataset_lidar_path(ds)(3)
+    'v/000003.bin'
+    """
+    def lidar_path(sample_idx: Any) -> str:
+        return dataset.get_data_info(int(sample_idx))["lidar_points"]["lidar_path"]
+
+    return lidar_path
+
+
+def check_same_samples(train: Any, target: Any) -> None:
+    """Raise ``ValueError`` unless two mmdet3d datasets list the same scan files in the same
+    order: refreshes are keyed by ``sample_idx``, the position in the dataset.
+
+    >>> class Scans(list):  # stands in for a Det3DDataset
+    ...     def get_data_info(self, i):
+    ...         return {"lidar_points": {"lidar_path": self[i]}}
+    >>> check_same_samples(Scans(["a", "b"]), Scans(["a", "b"]))
+    >>> check_same_samples(Scans(["a", "b"]), Scans(["b", "a"]))
+    Traceback (most recent call last):
+    ...
+    ValueError: the hook's target dataset and the train dataset differ at sample_idx 0 ('b' vs 'a'): refreshes are keyed by the position in the dataset; give both the same ann_file (and no filtering)
+    """
+    def path(d: Any, i: int) -> str:
+        return os.path.normpath(d.get_data_info(i)["lidar_points"]["lidar_path"])
+
+    n_train, n_target = len(train), len(target)
+    if n_train != n_target:
+        raise ValueError(f"the hook's target dataset has {n_target} samples, the train dataset {n_train}: refreshes "
+                         f"are keyed by the position in the dataset; give both the same ann_file (and no filtering)")
+    for i in range(n_train):
+        a, b = path(target, i), path(train, i)
+        if a != b:
+            raise ValueError(f"the hook's target dataset and the train dataset differ at sample_idx {i} ({a!r} vs "
+                             f"{b!r}): refreshes are keyed by the position in the dataset; give both the same "
+                             f"ann_file (and no filtering)")
 
 
 def check_keeps_empty_samples(dataset: Any) -> None:
@@ -204,9 +241,11 @@ class SimFuseRefreshHook(Hook):
 
     memory_dir: the Object Memory directory (``ObjectMemory.save``); each rank opens it
         memory-mapped, read-only, at every refresh
-    load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path, or a dict of
-        :class:`LidarFileLoader` arguments) — the scan as the training pipeline has it right
-        after ``LoadAnnotations3D`` (same files, ``load_dim``, ``use_dim``, sweeps)
+    load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path) — the scan as the
+        training pipeline has it right after ``LoadAnnotations3D`` (same files, ``load_dim``,
+        ``use_dim``, sweeps); or ``dict(load_dim=..., use_dim=...)``: :class:`LidarFileLoader`
+        over the scan files of the ``dataloader``'s dataset. ``sample_idx`` is the position in
+        the dataset (mmengine's ``get_data_info`` sets it), not a KITTI frame id.
     out_dir: the refresh directory (give the transform the same ``refresh_dir``); on a filesystem
         every rank sees
     predict: ``predict(runner) -> {sample_idx: (bboxes_3d bottom centre (M, 7|9), scores_3d (M,),
@@ -228,7 +267,8 @@ class SimFuseRefreshHook(Hook):
         (:func:`reset_dataloader_workers`)
 
     ``before_train`` checks that the train dataset keeps samples without labels
-    (:func:`check_keeps_empty_samples`) and (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
+    (:func:`check_keeps_empty_samples`) and lists the same scans as the target loader's
+    (:func:`check_same_samples`), and (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
     E < S on disk when resuming, none for a fresh run (a stale pointer of an earlier run is never
     applied). After each refresh ``self.refreshed`` lists ``(epoch, refresh_id)`` and
     ``self.last_refresh`` holds the :class:`Mmdet3dRefresh`.
@@ -258,8 +298,16 @@ class SimFuseRefreshHook(Hook):
                              "loader the model predicts on)")
         self.memory_dir = os.fspath(memory_dir)
         self.out_dir = os.fspath(out_dir)
-        self.load_points = (LidarFileLoader(**load_points) if isinstance(load_points, Mapping)
-                            else resolve_callable(load_points, "load_points"))
+        if isinstance(load_points, Mapping):  # read the files of the target dataset (bound in before_train)
+            if dataloader is None:
+                raise ValueError("load_points: a dict (LidarFileLoader arguments) needs dataloader= (its dataset "
+                                 "names the scan files)")
+            self._load_points_args = dict(load_points)
+            LidarFileLoader(lambda i: "", **self._load_points_args)  # validates the arguments now
+            self.load_points = None
+        else:
+            self._load_points_args = None
+            self.load_points = resolve_callable(load_points, "load_points")
         self.predict = resolve_callable(predict, "predict") if predict is not None else None
         self.dataloader = dataloader
         if isinstance(refresh_epochs, (int, np.integer)):
@@ -292,8 +340,15 @@ class SimFuseRefreshHook(Hook):
 
         loop = getattr(runner, "train_loop", None)
         loader = getattr(loop, "dataloader", None)
-        if loader is not None:
-            check_keeps_empty_samples(getattr(loader, "dataset", None))
+        train_ds = getattr(loader, "dataset", None)
+        if train_ds is not None:
+            check_keeps_empty_samples(train_ds)
+        if self.dataloader is not None:
+            target_ds = self._target_loader(runner).dataset
+            if self._load_points_args is not None:
+                self.load_points = LidarFileLoader(dataset_lidar_path(target_ds), **self._load_points_args)
+            if train_ds is not None and hasattr(target_ds, "get_data_info") and hasattr(train_ds, "get_data_info"):
+                check_same_samples(train_ds, target_ds)
         rank, world = dist_info()
         if rank == 0:
             start = int(runner.epoch)
@@ -335,7 +390,10 @@ class SimFuseRefreshHook(Hook):
                 raise TypeError(f"predict: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "
                                 f"{type(preds).__name__}")
             return preds
+        return predict_with_model(runner.model, self._target_loader(runner))
+
+    def _target_loader(self, runner: Any) -> Any:
         if self._loader is None:
             self._loader = (runner.build_dataloader(self.dataloader, seed=runner.seed)
                             if isinstance(self.dataloader, dict) else self.dataloader)
-        return predict_with_model(runner.model, self._loader)
+        return self._loader
