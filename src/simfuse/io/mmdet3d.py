@@ -1,7 +1,12 @@
 """MMDetection3D's ground-truth database (integration notes §3.2).
 
-:func:`write_mmdet3d_gt_database` writes what ``tools/dataset_converters/create_gt_database.py``
-writes::
+:func:`write_mmdet3d_gt_database` writes the files and record keys that
+``tools/dataset_converters/create_gt_database.py`` writes, but **not the same points**: it cuts
+each object from the full scene, while mmdet3d's converter cuts them from ``velodyne_reduced``
+(KITTI: only points in the camera view), so objects partly or wholly outside the view have more
+points here (tested against mmdet3d 1.4.0 in ``tests_frameworks/test_kitti_converter.py``). To get
+mmdet3d's own database, write the scenes with :func:`simfuse.io.write_kitti_dataset` and run
+mmdet3d's converter. Layout::
 
     root/{prefix}_dbinfos_train.pkl
     root/{prefix}_gt_database/{image_idx}_{name}_{i}.bin
