@@ -138,6 +138,36 @@ def test_kitti_testing_split_and_empty_frame(tmp_path):
     assert boxes.shape == (0, 7) and names == []
 
 
+def test_kitti_val_list_and_image_placeholders(tmp_path, scenes):
+    """What MMDetection3D's converter reads besides the scans (tests_frameworks/ runs the real one)."""
+    import struct
+    import zlib
+
+    write_kitti_dataset(scenes, tmp_path, val=[2, 0])
+    assert (tmp_path / "ImageSets" / "train.txt").read_text().split() == ["000001"]
+    assert (tmp_path / "ImageSets" / "val.txt").read_text().split() == ["000000", "000002"]
+    pngs = sorted((tmp_path / "training" / "image_2").iterdir())
+    assert [p.name for p in pngs] == ["000000.png", "000001.png", "000002.png"]
+    png = pngs[0].read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR"
+    width, height, depth, colour = struct.unpack(">IIBB", png[16:26])
+    assert (width, height, depth, colour) == (1242, 375, 8, 0)
+    n = struct.unpack(">I", png[33:37])[0]                      # the IDAT chunk after IHDR
+    assert png[37:41] == b"IDAT"
+    raw = zlib.decompress(png[41:41 + n])
+    assert len(raw) == height * (width + 1) and not any(raw)     # filter byte 0 + black pixels, every row
+    assert struct.unpack(">I", png[41 + n:45 + n])[0] == zlib.crc32(png[37:41 + n]) & 0xFFFFFFFF
+    write_kitti_dataset(scenes, tmp_path / "plain", images=False)
+    assert not (tmp_path / "plain" / "training" / "image_2").exists()
+    assert (tmp_path / "plain" / "ImageSets" / "val.txt").read_text() == ""
+    with pytest.raises(ValueError, match=r"val: expected positions in \[0, 3\), got 3"):
+        write_kitti_dataset(scenes, tmp_path, val=[3])
+    with pytest.raises(ValueError, match="only the 'training' split has a val list"):
+        write_kitti_dataset(scenes, tmp_path, split="testing", val=[0])
+    with pytest.raises(TypeError, match="images: expected a bool"):
+        write_kitti_dataset(scenes, tmp_path, images="yes")
+
+
 def test_read_kitti_labels_skips_dontcare_and_checks_fields(tmp_path, scenes):
     write_kitti_dataset(scenes[:1], tmp_path)
     label = tmp_path / "training" / "label_2" / "000000.txt"
