@@ -235,3 +235,12 @@ def test_partaggregation_roi_head_hands_each_sample_its_weights():
         assert torch.equal(r.gt_weights, gi.weights_3d)
         assert len(r.pos_assigned_gt_inds) > 0
         torch.testing.assert_close(r.pos_gt_bboxes, gi.bboxes_3d.tensor[r.pos_assigned_gt_inds])  # global gt rows
+
+
+def test_weighted_head_survives_deepcopy_and_pickle(car_model_cfg):
+    import pickle
+
+    head = MODELS.build(_head_cfg(car_model_cfg))
+    for clone in (copy.deepcopy(head), pickle.loads(pickle.dumps(head))):
+        assert isinstance(clone.bbox_sampler, heads._RecordingSampler)
+        assert type(clone.bbox_sampler.sampler) is type(head.bbox_sampler.sampler)

@@ -67,6 +67,8 @@ class _RecordingSampler:
         return self.last
 
     def __getattr__(self, name: str) -> Any:  # everything else is the wrapped sampler's
+        if name in ("sampler", "last") or name.startswith("__"):  # not yet set (copy, unpickle)
+            raise AttributeError(name)
         return getattr(self.sampler, name)
 
 
