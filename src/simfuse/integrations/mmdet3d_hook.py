@@ -22,7 +22,113 @@ from .._validation import check_int
 from ..repair import RepairConfig
 from .mmdet3d_labels import (as_array, clear_refresh, find_refreshes, publish_refresh, repair_predictions)
 
-__all__ = ["SimFuseRefreshHook", "resolve_callable", "reset_dataloader_workers", "predict_with_model"]
+__all__ = ["SimFuseRefreshHook", "LidarFileLoader", "dataset_lidar_path", "check_same_samples", "resolve_callable",
+           "reset_dataloader_workers", "predict_with_model", "check_keeps_empty_samples"]
+
+
+class LidarFileLoader:
+    """``sample_idx -> (N, use_dim) float32``: a sample's scan file read as mmdet3d's
+    ``LoadPointsFromFile`` reads it (``np.fromfile`` float32, reshaped to ``load_dim`` columns,
+    the first ``use_dim`` kept when it is an int, those columns when it is a list).
+
+    lidar_path: ``sample_idx -> path`` — for an mmdet3d dataset :func:`dataset_lidar_path`.
+        ``sample_idx`` is what the pipeline sees in ``results['sample_idx']``: mmengine's
+        ``BaseDataset.get_data_info`` sets it to the sample's *position in the dataset*, not
+        the KITTI frame id, so the file comes from the dataset's own info.
+    A config gives :class:`SimFuseRefreshHook` ``load_points=dict(load_dim=4, use_dim=4)``: the
+    hook binds it to its target dataset (the training dataset, same ann_file and order).
+
+    >>> import os, tempfile
+    >>> import numpy as np
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     np.arange(8, dtype=np.float32).tofile(os.path.join(d, "000007.bin"))
+    ...     pts = LidarFileLoader(lambda i: os.path.join(d, "000007.bin"), load_dim=4, use_dim=3)(0)
+    >>> pts.tolist()
+    [[0.0, 1.0, 2.0], [4.0, 5.0, 6.0]]
+    """
+
+    def __init__(self, lidar_path: Callable[[Any], Any], *, load_dim: int = 4, use_dim: Any = 4) -> None:
+        if not callable(lidar_path):
+            raise TypeError(f"lidar_path: expected a callable sample_idx -> path, got {type(lidar_path).__name__}")
+        self.lidar_path = lidar_path
+        self.load_dim = check_int(load_dim, "load_dim", minimum=3)
+        cols = list(range(check_int(use_dim, "use_dim", minimum=3))) if isinstance(use_dim, (int, np.integer)) \
+            else [check_int(c, "use_dim[]", minimum=0) for c in use_dim]
+        if not cols or max(cols) >= self.load_dim:
+            raise ValueError(f"use_dim: expected columns below load_dim={self.load_dim}, got {use_dim!r}")
+        self.use_dim = cols
+
+    def __call__(self, sample_idx: Any) -> np.ndarray:
+        path = os.fspath(self.lidar_path(sample_idx))
+        raw = np.fromfile(path, dtype=np.float32)
+        if raw.size % self.load_dim:
+            raise ValueError(f"{path}: {raw.size} floats is not a multiple of load_dim={self.load_dim}")
+        return np.ascontiguousarray(raw.reshape(-1, self.load_dim)[:, self.use_dim])
+
+
+def dataset_lidar_path(dataset: Any) -> Callable[[Any], str]:
+    """``sample_idx -> info['lidar_points']['lidar_path']`` of an mmdet3d dataset (the path
+    with ``data_prefix['pts']`` already joined, as ``LoadPointsFromFile`` opens it).
+
+    >>> from types import SimpleNamespace as NS
+    >>> ds = NS(get_data_info=lambda i: {"lidar_points": {"lidar_path": f"v/{i:06d}.bin"}})
+    >>> dataset_lidar_path(ds)(3)
+    'v/000003.bin'
+    """
+    def lidar_path(sample_idx: Any) -> str:
+        return dataset.get_data_info(int(sample_idx))["lidar_points"]["lidar_path"]
+
+    return lidar_path
+
+
+def check_same_samples(train: Any, target: Any) -> None:
+    """Raise ``ValueError`` unless two mmdet3d datasets list the same scan files in the same
+    order: refreshes are keyed by ``sample_idx``, the position in the dataset.
+
+    >>> class Scans(list):  # stands in for a Det3DDataset
+    ...     def get_data_info(self, i):
+    ...         return {"lidar_points": {"lidar_path": self[i]}}
+    >>> check_same_samples(Scans(["a", "b"]), Scans(["a", "b"]))
+    >>> check_same_samples(Scans(["a", "b"]), Scans(["b", "a"]))
+    Traceback (most recent call last):
+    ...
+    ValueError: the hook's target dataset and the train dataset differ at sample_idx 0 ('b' vs 'a'): refreshes are keyed by the position in the dataset; give both the same ann_file (and no filtering)
+    """
+    def path(d: Any, i: int) -> str:
+        return os.path.normpath(d.get_data_info(i)["lidar_points"]["lidar_path"])
+
+    n_train, n_target = len(train), len(target)
+    if n_train != n_target:
+        raise ValueError(f"the hook's target dataset has {n_target} samples, the train dataset {n_train}: refreshes "
+                         f"are keyed by the position in the dataset; give both the same ann_file (and no filtering)")
+    for i in range(n_train):
+        a, b = path(target, i), path(train, i)
+        if a != b:
+            raise ValueError(f"the hook's target dataset and the train dataset differ at sample_idx {i} ({a!r} vs "
+                             f"{b!r}): refreshes are keyed by the position in the dataset; give both the same "
+                             f"ann_file (and no filtering)")
+
+
+def check_keeps_empty_samples(dataset: Any) -> None:
+    """Raise ``ValueError`` when an mmdet3d dataset (or a wrapper's ``.dataset``) has
+    ``filter_empty_gt=True``: ``Det3DDataset`` then drops every target info without labels
+    *before* the pipeline (``ApplySimFuseEdits`` never sees it) and every sample whose pseudo
+    labels are empty after it.
+
+    >>> from types import SimpleNamespace as NS
+    >>> check_keeps_empty_samples(NS(dataset=NS(filter_empty_gt=False)))
+    >>> check_keeps_empty_samples(NS(filter_empty_gt=True))
+    Traceback (most recent call last):
+    ...
+    ValueError: train dataset: filter_empty_gt=True drops unlabelled target samples before ApplySimFuseEdits sees them and samples without pseudo boxes after it; set filter_empty_gt=False in train_dataloader.dataset
+    """
+    seen = 0
+    while dataset is not None and seen < 8:
+        if getattr(dataset, "filter_empty_gt", False):
+            raise ValueError("train dataset: filter_empty_gt=True drops unlabelled target samples before "
+                             "ApplySimFuseEdits sees them and samples without pseudo boxes after it; set "
+                             "filter_empty_gt=False in train_dataloader.dataset")
+        dataset, seen = getattr(dataset, "dataset", None), seen + 1
 
 
 def resolve_callable(obj: Any, name: str) -> Callable:
@@ -136,7 +242,10 @@ class SimFuseRefreshHook(Hook):
     memory_dir: the Object Memory directory (``ObjectMemory.save``); each rank opens it
         memory-mapped, read-only, at every refresh
     load_points: ``sample_idx -> (N, 3+C) float32`` (callable or import path) — the scan as the
-        training pipeline has it right after ``LoadAnnotations3D`` (same loader, ``use_dim``, sweeps)
+        training pipeline has it right after ``LoadAnnotations3D`` (same files, ``load_dim``,
+        ``use_dim``, sweeps); or ``dict(load_dim=..., use_dim=...)``: :class:`LidarFileLoader`
+        over the scan files of the ``dataloader``'s dataset. ``sample_idx`` is the position in
+        the dataset (mmengine's ``get_data_info`` sets it), not a KITTI frame id.
     out_dir: the refresh directory (give the transform the same ``refresh_dir``); on a filesystem
         every rank sees
     predict: ``predict(runner) -> {sample_idx: (bboxes_3d bottom centre (M, 7|9), scores_3d (M,),
@@ -157,7 +266,9 @@ class SimFuseRefreshHook(Hook):
     reset_train_loader: after a refresh, make a persistent-worker train loader restart its workers
         (:func:`reset_dataloader_workers`)
 
-    ``before_train`` (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
+    ``before_train`` checks that the train dataset keeps samples without labels
+    (:func:`check_keeps_empty_samples`) and lists the same scans as the target loader's
+    (:func:`check_same_samples`), and (rank 0) re-points ``out_dir`` for the start epoch S: at the newest refresh
     E < S on disk when resuming, none for a fresh run (a stale pointer of an earlier run is never
     applied). After each refresh ``self.refreshed`` lists ``(epoch, refresh_id)`` and
     ``self.last_refresh`` holds the :class:`Mmdet3dRefresh`.
@@ -187,7 +298,16 @@ class SimFuseRefreshHook(Hook):
                              "loader the model predicts on)")
         self.memory_dir = os.fspath(memory_dir)
         self.out_dir = os.fspath(out_dir)
-        self.load_points = resolve_callable(load_points, "load_points")
+        if isinstance(load_points, Mapping):  # read the files of the target dataset (bound in before_train)
+            if dataloader is None:
+                raise ValueError("load_points: a dict (LidarFileLoader arguments) needs dataloader= (its dataset "
+                                 "names the scan files)")
+            self._load_points_args = dict(load_points)
+            LidarFileLoader(lambda i: "", **self._load_points_args)  # validates the arguments now
+            self.load_points = None
+        else:
+            self._load_points_args = None
+            self.load_points = resolve_callable(load_points, "load_points")
         self.predict = resolve_callable(predict, "predict") if predict is not None else None
         self.dataloader = dataloader
         if isinstance(refresh_epochs, (int, np.integer)):
@@ -218,6 +338,17 @@ class SimFuseRefreshHook(Hook):
     def before_train(self, runner: Any) -> None:
         from ..repair.distributed import dist_info
 
+        loop = getattr(runner, "train_loop", None)
+        loader = getattr(loop, "dataloader", None)
+        train_ds = getattr(loader, "dataset", None)
+        if train_ds is not None:
+            check_keeps_empty_samples(train_ds)
+        if self.dataloader is not None:
+            target_ds = self._target_loader(runner).dataset
+            if self._load_points_args is not None:
+                self.load_points = LidarFileLoader(dataset_lidar_path(target_ds), **self._load_points_args)
+            if train_ds is not None and hasattr(target_ds, "get_data_info") and hasattr(train_ds, "get_data_info"):
+                check_same_samples(train_ds, target_ds)
         rank, world = dist_info()
         if rank == 0:
             start = int(runner.epoch)
@@ -259,7 +390,10 @@ class SimFuseRefreshHook(Hook):
                 raise TypeError(f"predict: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "
                                 f"{type(preds).__name__}")
             return preds
+        return predict_with_model(runner.model, self._target_loader(runner))
+
+    def _target_loader(self, runner: Any) -> Any:
         if self._loader is None:
             self._loader = (runner.build_dataloader(self.dataloader, seed=runner.seed)
                             if isinstance(self.dataloader, dict) else self.dataloader)
-        return predict_with_model(runner.model, self._loader)
+        return self._loader
