@@ -284,3 +284,49 @@ def test_st3d_repair_sharded_over_two_ranks(tmp_path, memory_dir):
                 np.testing.assert_array_equal(a, c)
     errs = [pickle.load(open(tmp_path / f"st3d_err_rank{r}.pkl", "rb")) for r in (0, 1)]
     assert errs[0] == errs[1] and errs[0].startswith("repair_pseudo_labels: saving ") and "rank 0 failed" in errs[0]
+
+
+# ------------------------------------------------------------------------------ mmdet3d refresh, two ranks
+def _mmdet3d_predictions():
+    from simfuse.boxes import boxes_to_bottom_center
+
+    out = {}
+    for i in range(N_FRAMES):
+        f = _pseudo_frame(i)
+        out[i] = (boxes_to_bottom_center(f.boxes).astype(np.float32), f.scores.astype(np.float32),
+                  np.zeros(f.boxes.shape[0], np.int64))
+    return out
+
+
+def _mmdet3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None:
+    pytest.importorskip("mmengine")
+    import simfuse.integrations.mmdet3d as sm
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        preds = _mmdet3d_predictions()
+        load = lambda sid: _pseudo_frame(int(sid)).points  # noqa: E731
+        sm.repair_predictions(preds, load, memory_dir, epoch=2, out_dir=os.path.join(out, "ok"), progress=False)
+        try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
+            sm.repair_predictions(preds, load, memory_dir, epoch=4, out_dir=os.path.join(out, "not_a_dir"),
+                                  progress=False)
+            err = None
+        except DistributedRepairError as exc:
+            err = str(exc).split("\n")[0]
+        with open(os.path.join(out, f"mm_err_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(err, f)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_mmdet3d_refresh_every_rank_raises_when_rank0_cannot_save(tmp_path, memory_dir):
+    pytest.importorskip("mmengine", reason="the mmdet3d adapter needs mmengine (test extra)")
+    import simfuse.integrations.mmdet3d as sm
+
+    (tmp_path / "not_a_dir").write_text("a file where a directory should be")
+    init = f"file://{tmp_path / 'rendezvous'}"
+    _spawn_with_deadline(_mmdet3d_worker, (2, init, str(memory_dir), str(tmp_path)), 300)
+    assert sm.find_refreshes(tmp_path / "ok") == [2]  # the healthy refresh was published once
+    errs = [pickle.load(open(tmp_path / f"mm_err_rank{r}.pkl", "rb")) for r in (0, 1)]
+    assert errs[0] == errs[1] and errs[0].startswith("repair_predictions: saving the refresh: rank 0 failed"), errs

@@ -336,7 +336,7 @@ class SimFuseRefreshHook(Hook):
 
     # ------------------------------------------------------------------------------ hooks
     def before_train(self, runner: Any) -> None:
-        from ..repair.distributed import dist_info
+        from ..repair.distributed import collective_call
 
         loop = getattr(runner, "train_loop", None)
         loader = getattr(loop, "dataloader", None)
@@ -349,8 +349,7 @@ class SimFuseRefreshHook(Hook):
                 self.load_points = LidarFileLoader(dataset_lidar_path(target_ds), **self._load_points_args)
             if train_ds is not None and hasattr(target_ds, "get_data_info") and hasattr(train_ds, "get_data_info"):
                 check_same_samples(train_ds, target_ds)
-        rank, world = dist_info()
-        if rank == 0:
+        def point_at_latest() -> None:
             start = int(runner.epoch)
             older = [e for e in find_refreshes(self.out_dir) if e < start]
             if older:
@@ -361,10 +360,9 @@ class SimFuseRefreshHook(Hook):
                 publish_refresh(self.out_dir, e, refresh_id=state.refresh_id, memory_id=state.store.memory_id)
             else:
                 clear_refresh(self.out_dir)
-        if world > 1:
-            import torch.distributed as dist
 
-            dist.barrier()
+        # rank 0 resolves the resume pointer; a failure there raises on every rank (no barrier hang)
+        collective_call(point_at_latest, ranks=0, what="SimFuseRefreshHook.before_train: resuming the refresh")
 
     def before_train_epoch(self, runner: Any) -> None:
         epoch = int(runner.epoch)

@@ -216,7 +216,8 @@ def repair_predictions(
     epoch: the refresh epoch E (refresh id ``"e{E}"``)
     out_dir: when given, rank 0 writes ``simfuse_e{E}.npz``, ``simfuse_e{E}_labels.npz`` and then
         the pointer (all atomic, only after every sample was repaired; on failure nothing is
-        published); other ranks wait for it (barrier)
+        published); other ranks wait for it, and a failure on rank 0 raises the same
+        :class:`~simfuse.repair.distributed.DistributedRepairError` on every rank
     config, memory_config, chunk_frames, progress, group: as
         :func:`simfuse.repair.distributed.repair_frames_distributed`
     score_thr: boxes below it (a float, or one per 0-based class) are dropped from the pseudo labels
@@ -244,7 +245,7 @@ def repair_predictions(
     >>> p.boxes_3d.shape, p.simulated.tolist(), p.scores_3d.tolist(), res.store["7"].n_objects
     ((1, 7), [True], [1.0], 1)
     """
-    from ..repair.distributed import dist_info, repair_frames_distributed
+    from ..repair.distributed import collective_call, repair_frames_distributed
 
     if not isinstance(predictions, Mapping):
         raise TypeError(f"predictions: expected a dict sample_idx -> (bboxes_3d, scores_3d, labels_3d), got "
@@ -298,13 +299,11 @@ def repair_predictions(
                  "boxes_kept": int(sum(v[1].shape[0] for v in kept.values()))})
     store = EditStore(edits, refresh_id=f"e{epoch}", memory_id=res.store.memory_id, n_columns=n_cols, meta=meta)
     if out_dir is not None:
-        rank, world = dist_info(group)
-        if rank == 0:
+        def save() -> None:
             save_pseudo_labels(labels_path(out_dir, epoch), out, refresh_id=store.refresh_id, memory_id=store.memory_id)
             store.save(store_path(out_dir, epoch))
             publish_refresh(out_dir, epoch, refresh_id=store.refresh_id, memory_id=store.memory_id)
-        if world > 1:
-            import torch.distributed as dist
 
-            dist.barrier(group=group)
+        # rank 0 writes; a failure there raises on every rank instead of leaving them at a barrier
+        collective_call(save, ranks=0, group=group, what="repair_predictions: saving the refresh")
     return Mmdet3dRefresh(store, out)
