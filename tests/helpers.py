@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from simfuse.boxes import points_in_boxes_mask
@@ -51,3 +53,14 @@ def eq6_literal(scan, cleared_boxes, inserted):
     for b in np.asarray(cleared_boxes).reshape(-1, 7):
         keep &= ~in_box_literal(scan, b)
     return np.concatenate([scan[keep], np.asarray(inserted, np.float32).reshape(-1, scan.shape[1])], axis=0)
+
+
+def assert_same_ap(a, b):
+    """Two :class:`simfuse.metrics.APResult` agree: same keys and counts, every AP within 1e-9
+    (nan where the other is nan)."""
+    assert a.ap.keys() == b.ap.keys() and a.n_gt == b.n_gt and a.n_pred == b.n_pred
+    for k in a.ap:
+        if math.isnan(b.ap[k]):
+            assert math.isnan(a.ap[k]), k
+        else:
+            assert abs(a.ap[k] - b.ap[k]) <= 1e-9, (k, a.ap[k], b.ap[k])

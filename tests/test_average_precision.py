@@ -18,6 +18,8 @@ from simfuse.metrics import average_precision as _average_precision
 from simfuse.metrics import average_precision_naive as _average_precision_naive
 from simfuse.synthetic import emulate_teacher, generate_scene
 
+from .helpers import assert_same_ap
+
 # Every case in this file is about the exact protocol (the default is "kitti", whose hand cases
 # and reference comparisons live in test_average_precision_kitti.py).
 average_precision = functools.partial(_average_precision, protocol="exact")
@@ -231,15 +233,6 @@ def random_frames(seed, n_frames=4, max_gt=6):
         preds.append((np.array(boxes).reshape(-1, 7), scores, np.array(labels, np.int64)))
         gts.append((gb, gl, ign))
     return preds, gts
-
-
-def assert_same_ap(a: APResult, b: APResult):
-    assert a.ap.keys() == b.ap.keys() and a.n_gt == b.n_gt and a.n_pred == b.n_pred
-    for k in a.ap:
-        if math.isnan(b.ap[k]):
-            assert math.isnan(a.ap[k]), k
-        else:
-            assert abs(a.ap[k] - b.ap[k]) <= 1e-9, (k, a.ap[k], b.ap[k])
 
 
 @pytest.mark.parametrize("seed", range(12))

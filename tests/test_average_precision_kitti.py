@@ -17,7 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from simfuse.boxes import iou_3d, iou_bev
-from simfuse.metrics import APGroundTruth, APPredictions, APResult, average_precision, average_precision_naive
+from simfuse.metrics import APGroundTruth, APPredictions, average_precision, average_precision_naive
+
+from .helpers import assert_same_ap
 
 CAR = np.array([4.0, 2.0, 1.5])
 
@@ -279,15 +281,6 @@ def random_frames(seed, n_frames=5, max_gt=7, difficulty=True):
                                  rng.integers(0, 4, g) if difficulty else np.zeros(g, int),
                                  rng.uniform(0, 0.6, g) if difficulty else np.zeros(g)))
     return preds, gts
-
-
-def assert_same_ap(a: APResult, b: APResult):
-    assert a.ap.keys() == b.ap.keys() and a.n_gt == b.n_gt and a.n_pred == b.n_pred
-    for k in a.ap:
-        if math.isnan(b.ap[k]):
-            assert math.isnan(a.ap[k]), k
-        else:
-            assert abs(a.ap[k] - b.ap[k]) <= 1e-9, (k, a.ap[k], b.ap[k])
 
 
 CASES = [(seed, d, p, r) for seed in range(8) for d, p, r in (("all", "kitti", 40), ("moderate", "kitti", 11),
