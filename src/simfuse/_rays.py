@@ -1,6 +1,10 @@
 """Rays of a LiDAR scan and where they meet a posed point surface (private foundation; used by
 :mod:`simfuse.simulation._resample` (faithful resampling) and :mod:`simfuse.memory._verify`
-(free-space verification)). Angles follow method.md §1."""
+(free-space verification)). Angles follow method.md §1.
+
+The searches run as numba kernels (:mod:`simfuse._rays_kernels`); each has its numpy/scipy
+reference beside it (``*_naive``, the code they replaced), and the two agree exactly (tests;
+docs/decisions.md D-11.10)."""
 
 from __future__ import annotations
 
@@ -8,7 +12,8 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-__all__ = ["ScanRays", "scan_rays", "slab", "rays_in_box", "surface_tolerance", "surface_depth"]
+__all__ = ["ScanRays", "scan_rays", "scan_rays_indexed", "slab", "rays_in_box", "rays_in_box_naive",
+           "surface_tolerance", "surface_tolerance_naive", "surface_depth", "surface_depth_naive"]
 
 
 class ScanRays(NamedTuple):
@@ -39,15 +44,25 @@ def scan_rays(points: np.ndarray, origin: np.ndarray, occluder: Optional[np.ndar
     >>> r.ranges.tolist(), r.azimuth.round(4).tolist()
     ([3.0, 2.0], [0.0, 1.5708])
     """
+    rays, src = scan_rays_indexed(points, origin)
+    if occluder is None:
+        return rays
+    return rays._replace(occluder=np.asarray(occluder, bool)[src])
+
+
+def scan_rays_indexed(points: np.ndarray, origin: np.ndarray) -> Tuple[ScanRays, np.ndarray]:
+    """:func:`scan_rays` with every return an occluder, and ``src`` (R,) int64: the row of
+    ``points`` each ray comes from, so that ``rays._replace(occluder=occluder[src])`` equals
+    ``scan_rays(points, origin, occluder)`` without a second sort (one scan, two uses)."""
     o = np.asarray(origin, np.float64)
     v = np.asarray(points, np.float64)[:, :3] - o
     rng = np.linalg.norm(v, axis=1)
-    occ = np.ones(v.shape[0], bool) if occluder is None else np.asarray(occluder, bool)
-    ok = rng > 1e-9
-    v, rng, occ = v[ok], rng[ok], occ[ok]
+    ok = np.nonzero(rng > 1e-9)[0]
+    v, rng = v[ok], rng[ok]
     az = np.arctan2(v[:, 1], v[:, 0])
     order = np.argsort(az, kind="stable")
-    return ScanRays(v[order] / rng[order, None], rng[order], az[order], occ[order], o)
+    return (ScanRays(v[order] / rng[order, None], rng[order], az[order], np.ones(order.size, bool), o),
+            ok[order].astype(np.int64))
 
 
 def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
@@ -92,7 +107,28 @@ def window(rays: ScanRays, box: np.ndarray) -> np.ndarray:
 
 def surface_tolerance(xyz: np.ndarray, neighbours: int, lo: float, hi: float) -> float:
     """Median distance from a point to its ``neighbours``-th nearest neighbour, clipped to
-    ``[lo, hi]`` (``lo`` for fewer than two points). xyz: (P, 3) float."""
+    ``[lo, hi]`` (``lo`` for fewer than two points). xyz: (P, 3) float.
+    :func:`surface_tolerance_naive` is the reference.
+
+    Distances of ``3 hi`` or more are not computed exactly (the kernel stops searching there):
+    the clipped median is the same, since a middle value that large, or a two-value average that
+    includes one, is above ``hi`` either way.
+
+    >>> grid = np.array([[x, y, 0.0] for x in range(5) for y in range(5)]) * 0.1
+    >>> surface_tolerance(grid, 1, 0.05, 0.3), surface_tolerance(grid, 8, 0.05, 0.3)
+    (0.1, 0.2)
+    """
+    if xyz.shape[0] < 2:
+        return float(lo)
+    from ._rays_kernels import _kth_distance_kernel
+
+    k = min(int(neighbours) + 1, xyz.shape[0])
+    d = _kth_distance_kernel(np.ascontiguousarray(np.asarray(xyz, np.float64)[:, :3]), k, 3.0 * float(hi))
+    return float(np.clip(np.median(d), lo, hi))
+
+
+def surface_tolerance_naive(xyz: np.ndarray, neighbours: int, lo: float, hi: float) -> float:
+    """Reference for :func:`surface_tolerance`: scipy's cKDTree."""
     if xyz.shape[0] < 2:
         return float(lo)
     from scipy.spatial import cKDTree
@@ -102,32 +138,71 @@ def surface_tolerance(xyz: np.ndarray, neighbours: int, lo: float, hi: float) ->
     return float(np.clip(np.median(d), lo, hi))
 
 
+def _box_frame_origin(origin: np.ndarray, box: np.ndarray):
+    c, s = np.cos(box[6]), np.sin(box[6])
+    o = origin - box[:3]
+    return np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1], o[2]]), c, s
+
+
 def rays_in_box(rays: ScanRays, box: np.ndarray) -> np.ndarray:
-    """Indices of the rays that cross the oriented ``box`` (any depth > 0)."""
+    """Indices of the rays that cross the oriented ``box`` (any depth > 0).
+    :func:`rays_in_box_naive` is the reference."""
+    from ._rays_kernels import _slab_hit_kernel
+
+    w = window(rays, box)
+    if w.size == 0:
+        return w
+    ol, c, s = _box_frame_origin(rays.origin, box)
+    hit = _slab_hit_kernel(rays.dirs, np.ascontiguousarray(w, np.int64), ol, float(c), float(s),
+                           np.asarray(box[3:6], np.float64) / 2.0)
+    return w[hit]
+
+
+def rays_in_box_naive(rays: ScanRays, box: np.ndarray) -> np.ndarray:
+    """Reference for :func:`rays_in_box`: :func:`slab` in numpy."""
     w = window(rays, box)
     hit, _ = slab(rays.dirs[w], rays.origin, box)
     return w[hit]
 
 
-def surface_depth(points: np.ndarray, dirs: np.ndarray, origin: np.ndarray, tol: float,
-                  k: int = 16) -> Tuple[np.ndarray, np.ndarray]:
-    """For each ray, the depth of the nearest (along the ray) point within perpendicular distance
-    ``tol`` of it, and that point's index; ``inf`` / ``-1`` where none. Candidates per ray are the
-    ``k`` points closest to it in direction (a cap for speed).
-
-    points: (P, 3) float; dirs: (R, 3) float unit; origin: (3,) float.
-    """
-    r = dirs.shape[0]
-    if r == 0 or points.shape[0] == 0:
-        return np.full(r, np.inf), np.full(r, -1, np.int64)
-    from scipy.spatial import cKDTree
-
+def _direction_search(points: np.ndarray, origin: np.ndarray, tol: float, k: int):
     pv = np.asarray(points, np.float64)[:, :3] - origin
     pr = np.linalg.norm(pv, axis=1)
     pd = pv / np.maximum(pr, 1e-9)[:, None]
     kq = min(int(k), points.shape[0])
     ang = np.arcsin(min(1.0, tol / max(float(pr.min()), tol)))
     bound = 2.0 * np.sin(min(np.pi / 2, ang) / 2.0) * 1.0001 + 1e-12
+    return pv, pd, kq, float(bound)
+
+
+def surface_depth(points: np.ndarray, dirs: np.ndarray, origin: np.ndarray, tol: float,
+                  k: int = 16) -> Tuple[np.ndarray, np.ndarray]:
+    """For each ray, the depth of the nearest (along the ray) point within perpendicular distance
+    ``tol`` of it, and that point's index; ``inf`` / ``-1`` where none. Candidates per ray are the
+    ``k`` points closest to it in direction (a cap for speed). :func:`surface_depth_naive` is the
+    reference (equal-distance ties at the ``k``-th candidate may be broken differently).
+
+    points: (P, 3) float; dirs: (R, 3) float unit; origin: (3,) float.
+    """
+    r = dirs.shape[0]
+    if r == 0 or points.shape[0] == 0:
+        return np.full(r, np.inf), np.full(r, -1, np.int64)
+    from ._rays_kernels import _surface_depth_kernel
+
+    pv, pd, kq, bound = _direction_search(points, origin, tol, k)
+    return _surface_depth_kernel(np.ascontiguousarray(pv), np.ascontiguousarray(pd),
+                                 np.ascontiguousarray(dirs, np.float64), float(tol), bound, kq)
+
+
+def surface_depth_naive(points: np.ndarray, dirs: np.ndarray, origin: np.ndarray, tol: float,
+                        k: int = 16) -> Tuple[np.ndarray, np.ndarray]:
+    """Reference for :func:`surface_depth`: scipy's cKDTree over the directions, numpy after."""
+    r = dirs.shape[0]
+    if r == 0 or points.shape[0] == 0:
+        return np.full(r, np.inf), np.full(r, -1, np.int64)
+    from scipy.spatial import cKDTree
+
+    pv, pd, kq, bound = _direction_search(points, origin, tol, k)
     dd, jj = cKDTree(pd).query(dirs, k=kq, distance_upper_bound=bound)
     dd, jj = dd.reshape(r, kq), jj.reshape(r, kq)
     valid = np.isfinite(dd)

@@ -3,6 +3,7 @@ geometry, :meth:`simfuse.memory.ObjectMemory.query_verified` is the public entry
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any, Optional
 
@@ -10,11 +11,13 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
-from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, coverage, free_space, from_box_frame,
-                      pose_in_box_frame, register_bev, to_box_frame, view_flip)
+from ._register import _register_bev_numpy, register_bev
+from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _free_space, coverage_naive, free_space,
+                      from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
+from ._verify_kernels import _pose_cover_kernel
 from ..boxes import points_in_boxes_mask
 
-__all__ = ["resolve_thresholds", "verified_query"]
+__all__ = ["resolve_thresholds", "verified_query", "verified_query_naive"]
 
 
 def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
@@ -40,6 +43,22 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
     return np.asarray(BUILTIN_THRESHOLDS, np.float64)
 
 
+def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
+    """``(xyz (S, 3) float64, offsets (C+1,) int64)``: the stored points of memory ``entries``,
+    one after another (the same points :meth:`ObjectMemory.instance` returns, as float64)."""
+    parts = []
+    for j in entries:
+        j = int(j)
+        xyz = cache.get(j)
+        if xyz is None:
+            xyz = np.asarray(memory.instance(j).points, np.float64)[:, :3]
+            cache[j] = xyz
+        parts.append(xyz)
+    off = np.zeros(len(parts) + 1, np.int64)
+    off[1:] = np.cumsum([q.shape[0] for q in parts])
+    return np.ascontiguousarray(np.concatenate(parts)), off
+
+
 def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int, delta_n: float):
     g = _r.gate(cons_idx, cons_sim, labels, k, -np.inf, delta_n)
     return np.asarray(g.label, np.int64), np.asarray(g.neighbours, np.int64)
@@ -56,6 +75,97 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`);
     rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed).
     """
+    nq = boxes.shape[0]
+    thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
+    if search is None:
+        from ..descriptor import encode_crops
+
+        enc = encode_crops(points, boxes, origin=origin, config=memory.config.descriptor)
+        search = memory.search(enc.descriptors, k=config.pool, valid=enc.valid)
+    idx = np.asarray(search.index, np.int64)
+    sim = np.asarray(search.similarity, np.float64)
+    if idx.shape[0] != nq:
+        raise ValueError(f"search: expected results for {nq} boxes, got {idx.shape[0]}")
+    k = memory.config.k
+    labels = np.asarray(memory.labels)
+    mboxes = np.asarray(memory.boxes)
+    morigins = np.asarray(memory.origins, np.float64)
+    xyz_cache: dict = {}
+    accepted = np.zeros(nq, bool)
+    index = np.full(nq, -1, np.int64)
+    if idx.shape[1]:
+        chosen_sim = np.where(idx[:, 0] >= 0, sim[:, 0], -1.0).astype(np.float32)
+    else:
+        chosen_sim = np.full(nq, -1.0, np.float32)
+    top1 = chosen_sim.copy()
+    cov = np.zeros(nq, np.float32)
+    fs = np.ones(nq, np.float32)
+    support = np.zeros(nq, np.int64)
+    shift = np.zeros((nq, 2), np.float64)
+    cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
+    cons_sim = np.full(cons_idx.shape, -np.inf)
+    if nq == 0 or len(memory) == 0:  # nothing to match: every query is "no match"
+        return VerifiedMatch(accepted, index, np.full(nq, -1.0, np.float32), np.zeros(nq, np.int64),
+                             np.full((nq, k), -1, np.int64), cov, fs, support, shift, np.full(nq, -1.0, np.float32))
+    margin = config.search + 0.5
+    grown = boxes.copy()
+    grown[:, 3:5] += 2.0 * margin
+    region_mask = points_in_boxes_mask(points, grown)
+    posed_best = [None] * nq
+    for i in range(nq):
+        b = boxes[i]
+        area = points[region_mask[i]]
+        loc = to_box_frame(area, b)
+        inb = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2) & (np.abs(loc[:, 2]) <= b[5] / 2)
+        support[i] = int(inb.sum())
+        above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
+        obs = loc[inb & above]
+        tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
+        ratio = np.abs(np.log(mboxes[np.maximum(idx[i], 0), 3:6] / b[3:6])).max(axis=1)
+        ok = (idx[i] >= 0) & (ratio <= config.size_tol)
+        cons = np.nonzero(ok)[0]
+        cons_idx[i, :cons.size] = idx[i, cons]
+        cons_sim[i, :cons.size] = sim[i, cons]
+        if cons.size == 0:
+            continue
+        ents = idx[i, cons[:config.candidates]]
+        src, off = _entry_xyz(memory, ents, xyz_cache)
+        at = math.atan2(float(tmed[1] - origin[1]), float(tmed[0] - origin[0]))
+        cnt, flips, posed_all, done = _pose_cover_kernel(src, off, mboxes[ents], morigins[ents], at, b,
+                                                          np.ascontiguousarray(obs), float(config.radius))
+        scores = cnt[:done] / obs.shape[0] if obs.shape[0] else np.zeros(done)
+        c_best = int(np.argmax(scores))  # the first of the best: ties keep the earlier candidate
+        cov[i] = scores[c_best]
+        chosen_sim[i] = np.float32(sim[i, cons[c_best]])
+        index[i] = ents[c_best]
+        posed = posed_all[off[c_best]:off[c_best + 1]]
+        posed_best[i] = (loc[above], posed)
+        if cov[i] > 0:
+            if rays is None:
+                from .._rays import scan_rays
+
+                rays = scan_rays(points, origin)
+            src_box = mboxes[index[i]]
+            rep = np.array([b[0], b[1], b[2] - b[5] / 2 + src_box[5] / 2, src_box[3], src_box[4], src_box[5], b[6]])
+            fs[i] = free_space(from_box_frame(posed, b), rep, rays)[0]
+    voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
+    bins = config.bin_of(support)
+    accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
+                & (voted > 0))
+    if config.register:
+        for i in np.nonzero(accepted)[0]:
+            region, posed = posed_best[i]
+            shift[i] = register_bev(region, posed, mboxes[index[i], 3:6], config.search)
+    index = np.where(accepted, index, -1)
+    return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
+                         neighbours, cov, fs, support, shift, top1.astype(np.float32))
+
+
+def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+                   search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
+                   rays: Any = None) -> VerifiedMatch:
+    """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
+    coverage, scipy distance transform), as before the numba kernels (docs/decisions.md D-11.10)."""
     nq = boxes.shape[0]
     thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
     if search is None:
@@ -110,7 +220,7 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
             inst = memory.instance(int(idx[i, c]))
             flip = view_flip(inst.points, inst.box, inst.origin, tmed, b, origin)
             posed = pose_in_box_frame(inst.points, inst.box, flip, b)
-            score = coverage(obs, posed, config.radius)
+            score = coverage_naive(obs, posed, config.radius)
             if best is None or score > best[0]:
                 best = (score, c, posed)
         if best is None:
@@ -126,7 +236,7 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
                 rays = scan_rays(points, origin)
             src_box = mboxes[index[i]]
             rep = np.array([b[0], b[1], b[2] - b[5] / 2 + src_box[5] / 2, src_box[3], src_box[4], src_box[5], b[6]])
-            fs[i] = free_space(from_box_frame(best[2], b), rep, rays)[0]
+            fs[i] = _free_space(from_box_frame(best[2], b), rep, rays, 4, naive=True)[0]
     voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
     bins = config.bin_of(support)
     accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
@@ -134,7 +244,7 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
-            shift[i] = register_bev(region, posed, mboxes[index[i], 3:6], config.search)
+            shift[i] = _register_bev_numpy(region, posed, mboxes[index[i], 3:6], config.search)
     index = np.where(accepted, index, -1)
     return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
                          neighbours, cov, fs, support, shift, top1.astype(np.float32))

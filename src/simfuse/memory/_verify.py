@@ -241,19 +241,19 @@ def pose_in_box_frame(source_points: np.ndarray, source_box: np.ndarray, flip: b
 
 def coverage(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
     """Fraction of ``observed`` points within ``radius`` (Euclidean) of a ``posed`` point; 0 when
-    either set is empty. observed: (O, 3) float; posed: (P, 3) float. :func:`coverage_naive` is
-    the reference.
+    either set is empty. observed: (O, 3) float; posed: (P, 3) float. A numba kernel (a grid over
+    the observed points); :func:`coverage_naive` is the reference.
 
     >>> coverage(np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.array([[0.1, 0, 0]]), 0.2)
     0.5
     """
     if observed.shape[0] == 0 or posed.shape[0] == 0:
         return 0.0
-    from scipy.spatial import cKDTree
+    from ._verify_kernels import _coverage_kernel
 
-    d, _ = cKDTree(posed).query(observed, distance_upper_bound=radius * (1 + 1e-12) + 1e-12)
-    # cKDTree's bound is exclusive; compare the returned distances to the inclusive radius.
-    return float(np.mean(d <= radius))
+    n = _coverage_kernel(np.ascontiguousarray(np.asarray(observed, np.float64)[:, :3]),
+                         np.ascontiguousarray(np.asarray(posed, np.float64)[:, :3]), float(radius))
+    return n / observed.shape[0]
 
 
 def coverage_naive(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
@@ -278,15 +278,22 @@ def free_space(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighbours: 
     posed_world: (P, 3) float — posed source points in the scan frame; box: (7,) float — the
     replacement box; rays: :class:`simfuse._rays.ScanRays` of the whole target scan.
     """
-    from .._rays import rays_in_box, surface_depth, surface_tolerance
+    return _free_space(posed_world, box, rays, neighbours, naive=False)
+
+
+def _free_space(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighbours: int, naive: bool) -> Tuple[float, int]:
+    """:func:`free_space` on the numba kernels, or (``naive``) on their numpy/scipy references
+    (the code before issue 11's speed-up, docs/decisions.md D-11.10; same answers)."""
+    from .. import _rays as r
 
     if posed_world.shape[0] == 0:
         return 1.0, 0
-    w = rays_in_box(rays, np.asarray(box, np.float64))
+    w = (r.rays_in_box_naive if naive else r.rays_in_box)(rays, np.asarray(box, np.float64))
     if w.size == 0:
         return 1.0, 0
-    tol = surface_tolerance(np.asarray(posed_world, np.float64), neighbours, 0.05, 0.3)
-    t, _ = surface_depth(posed_world, rays.dirs[w], rays.origin, tol)
+    tol = (r.surface_tolerance_naive if naive else r.surface_tolerance)(np.asarray(posed_world, np.float64),
+                                                                        neighbours, 0.05, 0.3)
+    t, _ = (r.surface_depth_naive if naive else r.surface_depth)(posed_world, rays.dirs[w], rays.origin, tol)
     rr = rays.ranges[w]
     met = np.isfinite(t)
     through = int(np.count_nonzero(met & (rr > t + _FS_MARGIN)))
@@ -321,101 +328,4 @@ def free_space_naive(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighb
     return (through / n if n else 1.0), n
 
 
-# -------------------------------------------------------------------------------- registration
-_STEP, _CAP, _LAMBDA, _COARSE, _FINE = 0.1, 0.5, 0.3, 0.2, 0.05
-
-
-def _grid(posed: np.ndarray, dims: np.ndarray, search: float):
-    half = np.array([dims[0] / 2 + search + _CAP, dims[1] / 2 + search + _CAP])
-    n = (np.ceil(2 * half / _STEP).astype(np.int64) + 1)
-    ix = np.clip(np.round((posed[:, 0] + half[0]) / _STEP).astype(np.int64), 0, n[0] - 1)
-    iy = np.clip(np.round((posed[:, 1] + half[1]) / _STEP).astype(np.int64), 0, n[1] - 1)
-    return half, n, ix, iy
-
-
-def _shifts(search: float) -> Tuple[np.ndarray, np.ndarray]:
-    g = np.arange(-search, search + 1e-9, _COARSE)
-    coarse = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    f = np.arange(-2, 3) * _FINE
-    fine = np.stack(np.meshgrid(f, f, indexing="ij"), -1).reshape(-1, 2)
-    return coarse, fine
-
-
-def _scores(region: np.ndarray, dist: np.ndarray, half: np.ndarray, n: np.ndarray, dims: np.ndarray,
-            shifts: np.ndarray) -> np.ndarray:
-    qx = region[None, :, 0] - shifts[:, :1]
-    qy = region[None, :, 1] - shifts[:, 1:]
-    inside = (np.abs(qx) <= dims[0] / 2) & (np.abs(qy) <= dims[1] / 2)
-    jx = np.clip(np.round((qx + half[0]) / _STEP).astype(np.int64), 0, n[0] - 1)
-    jy = np.clip(np.round((qy + half[1]) / _STEP).astype(np.int64), 0, n[1] - 1)
-    dv = np.minimum(dist[jx, jy], _CAP)
-    cnt = inside.sum(axis=1)
-    mean = np.where(cnt > 0, (dv * inside).sum(axis=1) / np.maximum(cnt, 1), np.inf)
-    return mean - _LAMBDA * cnt / max(region.shape[0], 1)
-
-
-def register_bev(region: np.ndarray, posed: np.ndarray, dims: np.ndarray, search: float) -> Tuple[float, float]:
-    """BEV translation ``(tx, ty)`` (metres, in the box frame) of the posed source that best fits
-    the observed non-ground points around the box.
-
-    region: (R, 3) float — observed non-ground points around the pseudo box, in its frame
-    posed: (P, 3) float — the posed source points in the same frame (:func:`pose_in_box_frame`)
-    dims: (3,) float — the source box size (the replacement box's footprint)
-    search: translations within ``+-search`` on both axes are tried
-
-    The score of a shift t, minimised: the mean BEV distance (on a 0.1 m grid, capped at 0.5 m)
-    from the region points inside the shifted footprint to the nearest posed point, minus 0.3 x
-    the fraction of region points the shifted footprint holds (so that the box does not slide off
-    the object). A coarse grid (0.2 m) then a fine one (0.05 m) around its best; ties to the
-    first shift in grid order; (0, 0) when there is nothing to register.
-    :func:`register_bev_naive` is the reference.
-    """
-    if region.shape[0] == 0 or posed.shape[0] == 0:
-        return 0.0, 0.0
-    from scipy import ndimage
-
-    dims = np.asarray(dims, np.float64)
-    half, n, ix, iy = _grid(posed, dims, search)
-    free = np.ones((int(n[0]), int(n[1])), bool)
-    free[ix, iy] = False
-    dist = ndimage.distance_transform_edt(free) * _STEP
-    coarse, fine = _shifts(search)
-    sc = _scores(region, dist, half, n, dims, coarse)
-    if not np.isfinite(sc).any():
-        return 0.0, 0.0
-    best = coarse[int(np.argmin(sc))]
-    cand = best + fine
-    sc2 = _scores(region, dist, half, n, dims, cand)
-    k = int(np.argmin(sc2))
-    return float(cand[k, 0]), float(cand[k, 1])
-
-
-def register_bev_naive(region: np.ndarray, posed: np.ndarray, dims: np.ndarray, search: float) -> Tuple[float, float]:
-    """Reference for :func:`register_bev`: the same score, one shift at a time, with the grid
-    distances computed by brute force over the occupied cells."""
-    if region.shape[0] == 0 or posed.shape[0] == 0:
-        return 0.0, 0.0
-    dims = np.asarray(dims, np.float64)
-    half, n, ix, iy = _grid(posed, dims, search)
-    occ = np.unique(np.stack([ix, iy], 1), axis=0).astype(np.float64)
-
-    def score(t):
-        vals, cnt = [], 0
-        for p in region:
-            qx, qy = p[0] - t[0], p[1] - t[1]
-            if abs(qx) <= dims[0] / 2 and abs(qy) <= dims[1] / 2:
-                cnt += 1
-                jx = min(max(int(np.round((qx + half[0]) / _STEP)), 0), int(n[0]) - 1)
-                jy = min(max(int(np.round((qy + half[1]) / _STEP)), 0), int(n[1]) - 1)
-                d = math.sqrt(float(((occ - [jx, jy]) ** 2).sum(1).min())) * _STEP
-                vals.append(min(d, _CAP))
-        return (sum(vals) / cnt if cnt else math.inf) - _LAMBDA * cnt / region.shape[0]
-
-    coarse, fine = _shifts(search)
-    sc = [score(t) for t in coarse]
-    if not any(math.isfinite(s) for s in sc):
-        return 0.0, 0.0
-    best = coarse[int(np.argmin(sc))]
-    cand = best + fine
-    k = int(np.argmin([score(t) for t in cand]))
-    return float(cand[k, 0]), float(cand[k, 1])
+from ._register import register_bev, register_bev_naive  # noqa: E402  (the gate's last step, split out)

@@ -26,7 +26,8 @@ import numpy as np
 from .._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
 from ..boxes import points_in_boxes, points_in_boxes_mask
 from ..memory import SearchResult, VerifiedMatch, VerifyConfig
-from ..simulation import Resample, SimulationConfig, scan_rays, resample_to_scan, simulate_target
+from .._rays import scan_rays_indexed
+from ..simulation import Resample, SimulationConfig, resample_to_scan, simulate_target
 from ..simulation.view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
 
 __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
@@ -284,11 +285,15 @@ def repair_scan(
     o_t = check_vector(origin, "origin")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    scan = None  # (rays of the scan, the point row of each ray): sorted once, shared by gate and resampling
     if config.gate == "verified":
         if isinstance(query, SearchResult) or query is None:
             from ..memory._gate_verified import verified_query
 
-            query = verified_query(memory, pts, bx, o_t, config.verify, search=query)
+            if config.resample is not None and m:
+                scan = scan_rays_indexed(pts, o_t)
+            query = verified_query(memory, pts, bx, o_t, config.verify, search=query,
+                                   rays=None if scan is None else scan[0])
         elif not isinstance(query, VerifiedMatch):
             raise TypeError(f"query: with gate='verified' expected a SearchResult or VerifiedMatch, got "
                             f"{type(query).__name__} (a paper-gate QueryResult cannot be verified)")
@@ -310,7 +315,11 @@ def repair_scan(
     if rows.size:
         crops = points_in_boxes_mask(pts, bx[rows])
         shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
-        rays = (scan_rays(pts, o_t, occluder=~crops.any(axis=0)) if config.resample is not None else None)
+        rays = None
+        if config.resample is not None:
+            if scan is None:
+                scan = scan_rays_indexed(pts, o_t)
+            rays = scan[0]._replace(occluder=(~crops.any(axis=0))[scan[1]])  # == scan_rays(pts, o_t, occluder)
         for r, row in enumerate(rows):
             inst = memory.instance(int(top[row]))
             b_sim = bx[row]

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._rays import ScanRays, rays_in_box, scan_rays, slab, surface_depth, surface_tolerance
+from .._rays import ScanRays, scan_rays, slab, surface_tolerance
 from .._validation import check_int, check_positive
 
 __all__ = ["Resample", "ScanRays", "scan_rays", "resample_to_scan", "resample_to_scan_naive"]
@@ -84,15 +84,24 @@ def resample_to_scan(points: np.ndarray, box: np.ndarray, rays: ScanRays, config
     >>> out.shape, np.round(out[:, 0], 2).tolist(), out[:, 3].tolist()
     ((3, 4), [10.0, 10.0, 10.0], [0.699999988079071, 0.699999988079071, 0.699999988079071])
     """
+    return _resample(points, box, rays, config, naive=False)
+
+
+def _resample(points: np.ndarray, box: np.ndarray, rays: ScanRays, config: Resample, naive: bool) -> np.ndarray:
+    """:func:`resample_to_scan` on the numba kernels of :mod:`simfuse._rays`, or (``naive``) on
+    their numpy/scipy references (the code before issue 11's speed-up; same answers, D-11.10)."""
+    from .. import _rays as r
+
     if points.shape[0] == 0:
         return points[:0].copy()
     box = np.asarray(box, np.float64)
-    w = rays_in_box(rays, box)
+    w = (r.rays_in_box_naive if naive else r.rays_in_box)(rays, box)
     if w.size == 0:
         return points[:0].copy()
     d, rr, occ = rays.dirs[w], rays.ranges[w], rays.occluder[w]
-    tol = surface_tolerance(points[:, :3].astype(np.float64), config.neighbours, config.tol_min, config.tol_max)
-    t, src = surface_depth(points[:, :3], d, rays.origin, tol)
+    tol = (r.surface_tolerance_naive if naive else r.surface_tolerance)(
+        points[:, :3].astype(np.float64), config.neighbours, config.tol_min, config.tol_max)
+    t, src = (r.surface_depth_naive if naive else r.surface_depth)(points[:, :3], d, rays.origin, tol)
     keep = np.isfinite(t) & ~(occ & (rr < t - config.depth_margin))
     out = np.array(points[src[keep]], dtype=np.float32, copy=True)
     out[:, :3] = (t[keep, None] * d[keep] + rays.origin).astype(np.float32)

@@ -1,0 +1,196 @@
+"""numba kernels behind the verified gate (private, pure; :mod:`simfuse.memory._verify` holds the
+public functions and their references, :mod:`simfuse.memory._gate_verified` the loop over boxes).
+
+Each kernel repeats its reference's floating-point operations in the same order (box-frame
+rotations, cKDTree's x, y, z squared-distance sum, numpy's pairwise summation of a row), so the
+fast gate gives the same answers as the numpy one it replaced (docs/decisions.md D-11.10).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .._rays_kernels import _cell_of, _grid_build, _sq3
+
+__all__ = []  # private kernels only
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+@numba.njit(cache=True)
+def _wrap(a):  # pragma: no cover - numba
+    """``simfuse.memory._verify._wrap``: numba's float ``%`` follows Python's (the sign of the
+    divisor; tested against it), then -pi -> pi."""
+    w = (a + _PI) % _TWO_PI - _PI
+    return _PI if w == -_PI else w
+
+
+@numba.njit(cache=True)
+def _coverage_count(obs, posed, a, b, radius, lo, h, nx, ny, nz, start, order, covered):  # pragma: no cover
+    """Observed points (gridded: ``_grid_build(obs)``) within ``radius`` of ``posed[a:b]``."""
+    o = obs.shape[0]
+    for i in range(o):
+        covered[i] = False
+    n = 0
+    for i in range(a, b):
+        px, py, pz = posed[i, 0], posed[i, 1], posed[i, 2]
+        cx = _cell_of(px, lo[0], h, nx)
+        cy = _cell_of(py, lo[1], h, ny)
+        cz = _cell_of(pz, lo[2], h, nz)
+        for gx in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
+            for gy in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
+                for gz in range(max(cz - 1, 0), min(cz + 1, nz - 1) + 1):
+                    c = (gx * ny + gy) * nz + gz
+                    for t in range(start[c], start[c + 1]):
+                        j = order[t]
+                        if covered[j]:
+                            continue
+                        # the reference queries cKDTree(posed) with the observed points
+                        if math.sqrt(_sq3(obs[j, 0], obs[j, 1], obs[j, 2], px, py, pz)) <= radius:
+                            covered[j] = True
+                            n += 1
+        if n == o:
+            break
+    return n
+
+
+@numba.njit(cache=True)
+def _coverage_kernel(obs, posed, radius):  # pragma: no cover - numba
+    """Number of rows of ``obs`` (O, 3) within ``radius`` of a row of ``posed`` (P, 3)."""
+    if obs.shape[0] == 0 or posed.shape[0] == 0:
+        return 0
+    lo, h, nx, ny, nz, start, order = _grid_build(obs, radius * (1.0 + 1e-6))
+    covered = np.zeros(obs.shape[0], np.bool_)
+    return _coverage_count(obs, posed, 0, posed.shape[0], radius, lo, h, nx, ny, nz, start, order, covered)
+
+
+@numba.njit(cache=True)
+def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: no cover - numba
+    """Pose candidates ``c`` (source xyz ``src[off[c]:off[c + 1]]``, boxes ``sbox``, origins
+    ``sorig``) at ``box`` as :func:`~simfuse.memory._verify.view_flip` and
+    :func:`~simfuse.memory._verify.pose_in_box_frame` do, and count the observed points
+    (``obs``, box frame) each explains. ``at``: azimuth of the target median from the target
+    origin. Candidates after one that explains every observed point are skipped (a later one
+    cannot beat it: ties keep the first). Returns ``(count (C,), flip (C,), posed (S, 3), done)``;
+    only the first ``done`` candidates were scored."""
+    nc = off.shape[0] - 1
+    cnt = np.zeros(nc, np.int64)
+    flips = np.zeros(nc, np.bool_)
+    posed = np.empty((src.shape[0], 3))
+    o = obs.shape[0]
+    covered = np.zeros(o, np.bool_)
+    if o > 0:
+        lo, h, nx, ny, nz, start, order = _grid_build(obs, radius * (1.0 + 1e-6))
+    else:
+        lo, h, nx, ny, nz, start, order = np.zeros(3), 1.0, 1, 1, 1, np.zeros(2, np.int64), np.zeros(0, np.int64)
+    done = nc
+    for ci in range(nc):
+        a, b = off[ci], off[ci + 1]
+        mu0 = np.median(src[a:b, 0])
+        mu1 = np.median(src[a:b, 1])
+        d_yaw = _wrap(at - math.atan2(mu1 - sorig[ci, 1], mu0 - sorig[ci, 0]))
+        turn = _wrap(box[6] - sbox[ci, 6])
+        flip = _wrap(turn + _PI)
+        fl = abs(_wrap(turn - d_yaw)) > abs(_wrap(flip - d_yaw))
+        flips[ci] = fl
+        cs = math.cos(sbox[ci, 6])
+        sn = math.sin(sbox[ci, 6])
+        lift = (sbox[ci, 5] - box[5]) / 2.0
+        for i in range(a, b):
+            d0 = src[i, 0] - sbox[ci, 0]
+            d1 = src[i, 1] - sbox[ci, 1]
+            l0 = cs * d0 + sn * d1
+            l1 = -sn * d0 + cs * d1
+            if fl:
+                l0 = l0 * -1.0
+                l1 = l1 * -1.0
+            posed[i, 0] = l0
+            posed[i, 1] = l1
+            posed[i, 2] = (src[i, 2] - sbox[ci, 2]) + lift
+        if o > 0:
+            cnt[ci] = _coverage_count(obs, posed, a, b, radius, lo, h, nx, ny, nz, start, order, covered)
+            if cnt[ci] == o:
+                done = ci + 1
+                break
+    return cnt, flips, posed, done
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
+    """numpy's pairwise summation of ``a[lo:lo + n]`` (what ``ndarray.sum`` does along a contiguous
+    row: 8 running sums per block of <= 128, halves above), so sums equal numpy's bit for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        while i < n - (n % 8):
+            r0 += a[lo + i]
+            r1 += a[lo + i + 1]
+            r2 += a[lo + i + 2]
+            r3 += a[lo + i + 3]
+            r4 += a[lo + i + 4]
+            r5 += a[lo + i + 5]
+            r6 += a[lo + i + 6]
+            r7 += a[lo + i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise_sum(a, lo, n2) + _pairwise_sum(a, lo + n2, n - n2)
+
+
+@numba.njit(cache=True)
+def _register_scores_kernel(rx, ry, occ, half, n0, n1, dims, shifts, step, cap, lam, dist):  # pragma: no cover
+    """Score of each BEV shift (:func:`~simfuse.memory._verify.register_bev`): ``rx, ry`` the
+    region points, ``occ`` the (n0, n1) occupancy grid of the posed points, ``dist`` a (n0, n1)
+    cache of capped grid distances (negative = not computed yet; filled as needed)."""
+    r_n = rx.shape[0]
+    s_n = shifts.shape[0]
+    out = np.empty(s_n)
+    vals = np.empty(r_n)
+    w = int(math.ceil(cap / step))  # cells: an occupied cell farther than this is beyond the cap
+    hx, hy = dims[0] / 2, dims[1] / 2
+    for si in range(s_n):
+        cnt = 0
+        for p in range(r_n):
+            qx = rx[p] - shifts[si, 0]
+            qy = ry[p] - shifts[si, 1]
+            if abs(qx) <= hx and abs(qy) <= hy:
+                cnt += 1
+                jx = min(max(np.rint((qx + half[0]) / step), 0.0), n0 - 1.0)
+                jy = min(max(np.rint((qy + half[1]) / step), 0.0), n1 - 1.0)
+                ix, iy = int(jx), int(jy)
+                d = dist[ix, iy]
+                if d < 0:
+                    best = -1
+                    for gx in range(max(ix - w, 0), min(ix + w, n0 - 1) + 1):
+                        for gy in range(max(iy - w, 0), min(iy + w, n1 - 1) + 1):
+                            if occ[gx, gy]:
+                                e = (gx - ix) * (gx - ix) + (gy - iy) * (gy - iy)
+                                if best < 0 or e < best:
+                                    best = e
+                    # scipy's exact EDT: sqrt of the integer squared cell distance, times the step
+                    d = cap if best < 0 else min(math.sqrt(float(best)) * step, cap)
+                    dist[ix, iy] = d
+                vals[p] = d
+            else:
+                vals[p] = 0.0
+        if cnt > 0:
+            mean = _pairwise_sum(vals, 0, r_n) / cnt
+        else:
+            mean = np.inf
+        out[si] = mean - lam * cnt / max(r_n, 1)
+    return out
