@@ -12,7 +12,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-__all__ = ["ScanRays", "scan_rays", "scan_rays_indexed", "slab", "rays_in_box", "rays_in_box_naive",
+__all__ = ["ScanRays", "scan_rays", "scan_rays_indexed", "scan_rays_naive", "slab", "rays_in_box", "rays_in_box_naive",
            "surface_tolerance", "surface_tolerance_naive", "surface_depth", "surface_depth_naive"]
 
 
@@ -54,15 +54,33 @@ def scan_rays_indexed(points: np.ndarray, origin: np.ndarray) -> Tuple[ScanRays,
     """:func:`scan_rays` with every return an occluder, and ``src`` (R,) int64: the row of
     ``points`` each ray comes from, so that ``rays._replace(occluder=occluder[src])`` equals
     ``scan_rays(points, origin, occluder)`` without a second sort (one scan, two uses)."""
+    from ._rays_kernels import _ray_gather_kernel, _ray_vectors_kernel
+
+    o = np.ascontiguousarray(origin, np.float64)
+    xyz = np.asarray(points)[:, :3]
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    v, rng = _ray_vectors_kernel(xyz, o)
+    ok = np.nonzero(rng > 1e-9)[0]
+    vk = v[ok]
+    az = np.arctan2(vk[:, 1], vk[:, 0])
+    order = np.argsort(az, kind="stable")
+    src = ok[order].astype(np.int64)
+    dirs, ranges = _ray_gather_kernel(v, rng, src)
+    return ScanRays(dirs, ranges, az[order], np.ones(order.size, bool), o), src
+
+
+def scan_rays_naive(points: np.ndarray, origin: np.ndarray, occluder: Optional[np.ndarray] = None) -> ScanRays:
+    """Reference for :func:`scan_rays`: numpy."""
     o = np.asarray(origin, np.float64)
     v = np.asarray(points, np.float64)[:, :3] - o
     rng = np.linalg.norm(v, axis=1)
-    ok = np.nonzero(rng > 1e-9)[0]
-    v, rng = v[ok], rng[ok]
+    occ = np.ones(v.shape[0], bool) if occluder is None else np.asarray(occluder, bool)
+    ok = rng > 1e-9
+    v, rng, occ = v[ok], rng[ok], occ[ok]
     az = np.arctan2(v[:, 1], v[:, 0])
     order = np.argsort(az, kind="stable")
-    return (ScanRays(v[order] / rng[order, None], rng[order], az[order], np.ones(order.size, bool), o),
-            ok[order].astype(np.int64))
+    return ScanRays(v[order] / rng[order, None], rng[order], az[order], occ[order], o)
 
 
 def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):

@@ -96,10 +96,12 @@ def _sq3(ax, ay, az, bx, by, bz):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
-def _kth_distance_kernel(x, k, cap):  # pragma: no cover - numba
+def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
     """(P,) distance from each row of ``x`` (P, 3) float64 to its ``k``-th nearest row (itself
     included, at distance 0): exact wherever it is below ``cap``; ``inf`` where it is at least
-    ``cap`` (then it is not computed)."""
+    ``cap`` (then it is not computed). ``h0``: grid cell (0: from the points' spacing)."""
+    # squared distances are ranked (sqrt is monotone and correctly rounded: the k-th smallest
+    # root is the root of the k-th smallest square), one root per point at the end
     p = x.shape[0]
     out = np.full(p, np.inf)
     if p == 0:
@@ -110,16 +112,29 @@ def _kth_distance_kernel(x, k, cap):  # pragma: no cover - numba
             for m in range(k):
                 best[m] = np.inf
             for j in range(p):
-                d = math.sqrt(_sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2]))
+                d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
                 if d < best[k - 1]:
                     m = k - 1
                     while m > 0 and best[m - 1] > d:
                         best[m] = best[m - 1]
                         m -= 1
                     best[m] = d
-            out[i] = best[k - 1]
+            out[i] = math.sqrt(best[k - 1])
         return out
-    lo, h, nx, ny, nz, start, order = _grid_build(x, cap / 8.0)
+    if h0 <= 0.0:
+        # cell ~ 1.5 x the spacing of P points spread over half the bounding box's surface (the
+        # side a sensor sees), within [cap / 16, cap / 2]: about one ring of cells holds the k-th
+        # neighbour. Any cell gives the same distances; this one only sets the speed.
+        e = np.empty(3)
+        for a in range(3):
+            e[a] = x[:, a].max() - x[:, a].min()
+        area = e[0] * e[1] + e[1] * e[2] + e[0] * e[2]
+        h0 = min(max(1.5 * math.sqrt(area / p), cap / 16.0), cap / 2.0)
+    lo, h, nx, ny, nz, start, order = _grid_build(x, h0)
+    scale = 0.0
+    for a in range(3):
+        scale = max(scale, max(abs(lo[a]), abs(lo[a] + (nx if a == 0 else (ny if a == 1 else nz)) * h)))
+    slack = 1e-9 * (1.0 + scale)  # absolute rounding margin of the cell boundaries
     nmax = max(nx, max(ny, nz))
     for i in range(p):
         for m in range(k):
@@ -137,17 +152,26 @@ def _kth_distance_kernel(x, k, cap):  # pragma: no cover - numba
                         c = (gx * ny + gy) * nz + gz
                         for t in range(start[c], start[c + 1]):
                             j = order[t]
-                            d = math.sqrt(_sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2]))
+                            d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
                             if d < best[k - 1]:
                                 m = k - 1
                                 while m > 0 and best[m - 1] > d:
                                     best[m] = best[m - 1]
                                     m -= 1
                                 best[m] = d
-            # every point not yet visited lies at least r cells away on some axis: farther than r * h
-            reach = r * h * (1.0 - 1e-9)
-            if best[k - 1] <= reach or r >= nmax:
-                out[i] = best[k - 1]
+            # every point not yet visited lies outside the searched cube of cells: at least the
+            # distance from x[i] to the cube's nearest face that has grid cells beyond it
+            reach = np.inf
+            for a in range(3):
+                ca = cx if a == 0 else (cy if a == 1 else cz)
+                na = nx if a == 0 else (ny if a == 1 else nz)
+                if ca - r > 0:
+                    reach = min(reach, x[i, a] - (lo[a] + (ca - r) * h))
+                if ca + r < na - 1:
+                    reach = min(reach, (lo[a] + (ca + r + 1) * h) - x[i, a])
+            reach -= slack
+            if math.sqrt(best[k - 1]) <= reach or r >= nmax:
+                out[i] = math.sqrt(best[k - 1])
                 break
             if reach >= cap:
                 break  # the k-th distance is at least cap: left at inf
@@ -247,3 +271,37 @@ def _slab_hit_kernel(dirs, w, ol, c, s, half):  # pragma: no cover - numba
                 t_out = hi_a
         out[i] = t_out >= max(t_in, 0.0)
     return out
+
+
+@numba.njit(cache=True)
+def _ray_vectors_kernel(xyz, origin):  # pragma: no cover - numba
+    """``(v (N, 3) float64, range (N,) float64)``: ``xyz - origin`` and its length, summed
+    x, y, z from 0 as ``np.linalg.norm(v, axis=1)`` sums it."""
+    n = xyz.shape[0]
+    v = np.empty((n, 3))
+    rng = np.empty(n)
+    for i in range(n):
+        a = np.float64(xyz[i, 0]) - origin[0]
+        b = np.float64(xyz[i, 1]) - origin[1]
+        c = np.float64(xyz[i, 2]) - origin[2]
+        v[i, 0] = a
+        v[i, 1] = b
+        v[i, 2] = c
+        rng[i] = math.sqrt(a * a + b * b + c * c)
+    return v, rng
+
+
+@numba.njit(cache=True)
+def _ray_gather_kernel(v, rng, rows):  # pragma: no cover - numba
+    """``(dirs (R, 3), ranges (R,))`` of ``rows``: ``v[rows] / rng[rows, None]``, ``rng[rows]``."""
+    r = rows.shape[0]
+    dirs = np.empty((r, 3))
+    out = np.empty(r)
+    for i in range(r):
+        j = rows[i]
+        q = rng[j]
+        dirs[i, 0] = v[j, 0] / q
+        dirs[i, 1] = v[j, 1] / q
+        dirs[i, 2] = v[j, 2] / q
+        out[i] = q
+    return dirs, out

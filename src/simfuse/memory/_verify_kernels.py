@@ -120,36 +120,86 @@ def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: 
 
 
 @numba.njit(cache=True)
-def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
-    """numpy's pairwise summation of ``a[lo:lo + n]`` (what ``ndarray.sum`` does along a contiguous
-    row: 8 running sums per block of <= 128, halves above), so sums equal numpy's bit for bit."""
+def _pairwise_block(a, lo, n):  # pragma: no cover - numba
+    """numpy's pairwise summation of a block of ``n <= 128`` values (8 running sums)."""
     if n < 8:
         res = 0.0
         for i in range(n):
             res += a[lo + i]
         return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
+    """numpy's pairwise summation of ``a[lo:lo + n]`` (what ``ndarray.sum`` does along a contiguous
+    row: blocks of <= 128 values with 8 running sums, halved above that, the halves a multiple of
+    8 long), so sums equal numpy's bit for bit. Iterative (numba's cache mishandles recursion):
+    the split tree is walked depth first with an explicit stack, each node's value combined as
+    ``left + right`` once both are known."""
     if n <= 128:
-        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-        i = 8
-        while i < n - (n % 8):
-            r0 += a[lo + i]
-            r1 += a[lo + i + 1]
-            r2 += a[lo + i + 2]
-            r3 += a[lo + i + 3]
-            r4 += a[lo + i + 4]
-            r5 += a[lo + i + 5]
-            r6 += a[lo + i + 6]
-            r7 += a[lo + i + 7]
-            i += 8
-        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[lo + i]
-            i += 1
-        return res
-    n2 = n // 2
-    n2 -= n2 % 8
-    return _pairwise_sum(a, lo, n2) + _pairwise_sum(a, lo + n2, n - n2)
+        return _pairwise_block(a, lo, n)
+    # depth <= log2(n / 128) + 1; 64 levels is far beyond any array
+    st_lo = np.empty(128, np.int64)
+    st_n = np.empty(128, np.int64)
+    st_state = np.empty(128, np.int64)  # 0: left pending, 1: right pending, 2: both done
+    st_left = np.empty(128)
+    top = 0
+    st_lo[0], st_n[0], st_state[0] = lo, n, 0
+    result = 0.0
+    while top >= 0:
+        nn = st_n[top]
+        if nn <= 128:
+            v = _pairwise_block(a, st_lo[top], nn)
+            top -= 1
+            if top < 0:
+                result = v
+                break
+            if st_state[top] == 0:
+                st_left[top] = v
+                st_state[top] = 1
+            else:
+                st_left[top] = st_left[top] + v
+                st_state[top] = 2
+            continue
+        n2 = nn // 2
+        n2 -= n2 % 8
+        if st_state[top] == 0:
+            st_lo[top + 1], st_n[top + 1], st_state[top + 1] = st_lo[top], n2, 0
+            top += 1
+        elif st_state[top] == 1:
+            st_lo[top + 1], st_n[top + 1], st_state[top + 1] = st_lo[top] + n2, nn - n2, 0
+            top += 1
+        else:
+            v = st_left[top]
+            top -= 1
+            if top < 0:
+                result = v
+                break
+            if st_state[top] == 0:
+                st_left[top] = v
+                st_state[top] = 1
+            else:
+                st_left[top] = st_left[top] + v
+                st_state[top] = 2
+    return result
 
 
 @numba.njit(cache=True)

@@ -233,6 +233,13 @@ def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
     return np.concatenate([pts[keep], edit.points], axis=0)
 
 
+def _with_occluder(scan: Any, pts: np.ndarray, origin: np.ndarray, occluder: np.ndarray) -> Any:
+    """``scan_rays(pts, origin, occluder)``, reusing ``scan`` (:func:`~simfuse._rays.scan_rays_indexed`
+    of ``pts``, or None) so that a scan's rays are sorted once for the gate and the resampling."""
+    rays, src = scan_rays_indexed(pts, origin) if scan is None else scan
+    return rays._replace(occluder=occluder[src])
+
+
 def repair_scan(
     points: Any,
     boxes: Any,
@@ -315,11 +322,7 @@ def repair_scan(
     if rows.size:
         crops = points_in_boxes_mask(pts, bx[rows])
         shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
-        rays = None
-        if config.resample is not None:
-            if scan is None:
-                scan = scan_rays_indexed(pts, o_t)
-            rays = scan[0]._replace(occluder=(~crops.any(axis=0))[scan[1]])  # == scan_rays(pts, o_t, occluder)
+        rays = _with_occluder(scan, pts, o_t, ~crops.any(axis=0)) if config.resample is not None else None
         for r, row in enumerate(rows):
             inst = memory.instance(int(top[row]))
             b_sim = bx[row]
