@@ -132,8 +132,8 @@ def surface_tolerance(xyz: np.ndarray, neighbours: int, lo: float, hi: float) ->
     the clipped median is the same, since a middle value that large, or a two-value average that
     includes one, is above ``hi`` either way.
 
-    >>> grid = np.array([[x, y, 0.0] for x in range(5) for y in range(5)]) * 0.1
-    >>> surface_tolerance(grid, 1, 0.05, 0.3), surface_tolerance(grid, 8, 0.05, 0.3)
+    >>> grid = np.array([[x, y, 0.0] for x in range(5) for y in range(5)]) * 0.1  # a 0.1 m lattice
+    >>> round(surface_tolerance(grid, 1, 0.05, 0.3), 6), round(surface_tolerance(grid, 8, 0.05, 0.3), 6)
     (0.1, 0.2)
     """
     if xyz.shape[0] < 2:
