@@ -7,20 +7,24 @@
 2. A refresh: ``repair_frames`` over F frames with 5 pseudo boxes each, frames/s, and the time
    projected for 7,000 frames (the paper's Pi3DET Vehicle->Drone refresh; goal < 2 min here).
    Baseline in the same run: the same frames through ``repair_scan`` one at a time (one memory
-   query per frame instead of one per chunk).
+   query per frame instead of one per chunk). The verified configuration (issue 11,
+   ``RepairConfig.verified()``) on the same frames, interleaved with the paper gate's runs, as a
+   ratio to it; ``--naive`` adds its numpy/scipy reference path (the code before the numba kernels,
+   docs/decisions.md D-11.10), checked to give the same edits.
 
 The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
 default 5,000), each replicated with a small seeded perturbation of its descriptor (renormalised)
 so that the index holds 100k distinct, realistically structured vectors; the replicas share
 their source points.
 
-    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300]
+    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--naive]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 
@@ -32,7 +36,7 @@ from simfuse.io import instances_from_scenes
 from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.repair.frames import Frame, repair_frames
 from simfuse.repair import RepairConfig, ScanEdit, adapt_features, apply_edit, empty_edit, repair_scan
-from simfuse.simulation import Resample, SimulationConfig, simulate_target, simulation_preset
+from simfuse.simulation import simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes
 
 
@@ -129,7 +133,32 @@ def one_frame_split(mem: ObjectMemory, repeats: int) -> None:
     print(f"  (inside crop + encode: the in-box crop of the {boxes.shape[0]} boxes alone takes {med['crop alone']:.2f} ms)")
 
 
-def refresh(mem: ObjectMemory, n_frames: int) -> None:
+def _naive_verified_path():
+    """Context: the verified gate and the resampling on their numpy/scipy references (the code
+    before the numba kernels of docs/decisions.md D-11.10), to time the speed-up in the same run."""
+    import contextlib
+
+    import simfuse.memory._gate_verified as gate
+    import simfuse.repair._scan as scan
+    from simfuse import _rays
+    from simfuse.simulation import _resample
+
+    @contextlib.contextmanager
+    def ctx():
+        saved = (gate.verified_query, scan.resample_to_scan, scan.scan_rays_indexed, scan._with_occluder)
+        gate.verified_query = gate.verified_query_naive
+        scan.resample_to_scan = lambda p, b, rays, c: _resample._resample(p, b, rays, c, naive=True)
+        scan.scan_rays_indexed = lambda p, o: (_rays.scan_rays_naive(p, o), None)
+        scan._with_occluder = lambda sc, p, o, occ: _rays.scan_rays_naive(p, o, occ)
+        try:
+            yield
+        finally:
+            gate.verified_query, scan.resample_to_scan, scan.scan_rays_indexed, scan._with_occluder = saved
+
+    return ctx()
+
+
+def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool) -> None:
     scenes = generate_scenes("drone", list(range(700_000, 700_000 + n_frames)), progress=False)
     frames = []
     for i, s in enumerate(scenes):
@@ -137,29 +166,45 @@ def refresh(mem: ObjectMemory, n_frames: int) -> None:
         k = min(5, pl.boxes.shape[0])
         frames.append(Frame(s.frame_id, s.points, pl.boxes[:k], pl.labels[:k], pl.scores[:k], s.origin))
     cfg = _paper_repair_config(simulation_preset("vehicle", "drone"))
-    t0 = time.perf_counter()
-    res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
-    t_batch = time.perf_counter() - t0
+    # issue 11: the verified gate with target-faithful replacement, same frames, same memory
+    # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
+    ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+    repair_frames(frames[:2], mem, config=ver, progress=False)  # numba kernels loaded before timing
+    t_batch, t_ver, t_naive = [], [], []
+    for _ in range(repeats):  # interleaved, so that a change of load hits both alike
+        t0 = time.perf_counter()
+        res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
+        t_batch.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        res_v = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
+        t_ver.append(time.perf_counter() - t0)
+        if naive:
+            with _naive_verified_path():
+                t0 = time.perf_counter()
+                res_n = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
+                t_naive.append(time.perf_counter() - t0)
+            same = all(np.array_equal(a, b) for f in frames for a, b in zip(res_v.store[f.frame_id], res_n.store[f.frame_id]))
+            assert same, "the verified refresh differs from its naive reference"
     t0 = time.perf_counter()
     for f in frames:
         repair_scan(f.points, f.boxes, f.labels, f.scores, mem, origin=f.origin, config=cfg)
     t_loop = time.perf_counter() - t0
+    t_batch, t_ver = float(np.median(t_batch)), float(np.median(t_ver))
     n_boxes = sum(f.boxes.shape[0] for f in frames)
-    print(f"\nrefresh: {n_frames} drone frames, {n_boxes} pseudo boxes, {res.store.meta['simulated']} simulated")
+    print(f"\nrefresh: {n_frames} drone frames, {n_boxes} pseudo boxes, {res.store.meta['simulated']} simulated "
+          f"(medians of {repeats} interleaved runs; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
     print(f"  repair_frames (one query per 64 frames) {t_batch:7.2f} s  {n_frames / t_batch:7.1f} frames/s  "
           f"-> 7,000 frames in {7000 / (n_frames / t_batch) / 60:.2f} min")
     print(f"  repair_scan loop (baseline)             {t_loop:7.2f} s  {n_frames / t_loop:7.1f} frames/s  "
           f"ratio {t_loop / t_batch:.2f}x")
-    # issue 11: the verified gate with target-faithful replacement, same frames, same memory
-    # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
-    ver = RepairConfig(gate="verified", verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS),
-                       simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample())
-    t0 = time.perf_counter()
-    res_v = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
-    t_ver = time.perf_counter() - t0
     print(f"  repair_frames, verified gate + resample {t_ver:7.2f} s  {n_frames / t_ver:7.1f} frames/s  "
           f"-> 7,000 frames in {7000 / (n_frames / t_ver) / 60:.2f} min  ({res_v.store.meta['simulated']} simulated; "
           f"{t_ver / t_batch:.2f}x the paper gate)")
+    if naive:
+        t_n = float(np.median(t_naive))
+        print(f"  the same, numpy/scipy reference path    {t_n:7.2f} s  {n_frames / t_n:7.1f} frames/s  "
+              f"-> 7,000 frames in {7000 / (n_frames / t_n) / 60:.2f} min  ({t_n / t_batch:.2f}x the paper gate; "
+              f"the kernels are {t_n / t_ver:.2f}x faster, identical edits)")
 
 
 def main(argv=None) -> int:
@@ -169,10 +214,13 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--refresh-repeats", type=int, default=3, help="interleaved timings of each refresh (median)")
+    ap.add_argument("--naive", action="store_true",
+                    help="also time the verified refresh on the numpy/scipy reference path (docs/decisions.md D-11.10)")
     a = ap.parse_args(argv)
     mem = build_memory(a.entries, a.real, a.seed)
     one_frame_split(mem, a.repeats)
-    refresh(mem, a.frames)
+    refresh(mem, a.frames, a.refresh_repeats, a.naive)
     return 0
 
 

@@ -268,3 +268,14 @@ def test_verified_query_equals_naive_on_every_signal(drone_refresh):
         b = G.verified_query_naive(memory, pts, bx, o, cfg)
         for name in a._fields:
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_the_naive_gates_kdtree_coverage_equals_the_pairwise_reference():
+    from simfuse.memory._verify import _coverage_kdtree
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        obs = rng.normal(0, 1, (int(rng.integers(0, 200)), 3))
+        posed = rng.normal(0, 1, (int(rng.integers(0, 400)), 3))
+        r = float(rng.uniform(0.05, 0.6))
+        assert _coverage_kdtree(obs, posed, r) == coverage_naive(obs, posed, r) == coverage(obs, posed, r)

@@ -12,7 +12,7 @@ import numpy as np
 from . import _retrieval as _r
 from ._config import SearchResult
 from ._register import _register_bev_numpy, register_bev
-from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _free_space, coverage_naive, free_space,
+from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage_kdtree, _free_space, free_space,
                       from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
 from ._verify_kernels import _pose_cover_kernel
 from ..boxes import points_in_boxes_mask
@@ -220,7 +220,7 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
             inst = memory.instance(int(idx[i, c]))
             flip = view_flip(inst.points, inst.box, inst.origin, tmed, b, origin)
             posed = pose_in_box_frame(inst.points, inst.box, flip, b)
-            score = coverage_naive(obs, posed, config.radius)
+            score = _coverage_kdtree(obs, posed, config.radius)
             if best is None or score > best[0]:
                 best = (score, c, posed)
         if best is None:

@@ -256,6 +256,18 @@ def coverage(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
     return n / observed.shape[0]
 
 
+def _coverage_kdtree(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
+    """:func:`coverage` with scipy's cKDTree (the code before the kernel; the naive gate's, so that
+    its timing is the old one's)."""
+    if observed.shape[0] == 0 or posed.shape[0] == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(posed).query(observed, distance_upper_bound=radius * (1 + 1e-12) + 1e-12)
+    # cKDTree's bound is exclusive; compare the returned distances to the inclusive radius.
+    return float(np.mean(d <= radius))
+
+
 def coverage_naive(observed: np.ndarray, posed: np.ndarray, radius: float) -> float:
     """Reference for :func:`coverage`: all pairwise distances."""
     if observed.shape[0] == 0 or posed.shape[0] == 0:
