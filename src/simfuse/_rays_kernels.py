@@ -20,6 +20,8 @@ __all__ = []  # private kernels only
 
 _MAX_CELLS = 1 << 15
 _BRUTE = 192  # points: below this the k-th-neighbour search compares all pairs
+_CHUNK = 128  # rows (points, rays) per task: the loops are serial (numba's parallel=True was 10-20x
+# slower on this shared 2-core machine under load; measured, docs/decisions.md D-11.10)
 
 
 @numba.njit(cache=True)
@@ -96,47 +98,11 @@ def _sq3(ax, ay, az, bx, by, bz):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
-def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
-    """(P,) distance from each row of ``x`` (P, 3) float64 to its ``k``-th nearest row (itself
-    included, at distance 0): exact wherever it is below ``cap``; ``inf`` where it is at least
-    ``cap`` (then it is not computed). ``h0``: grid cell (0: from the points' spacing)."""
-    # squared distances are ranked (sqrt is monotone and correctly rounded: the k-th smallest
-    # root is the root of the k-th smallest square), one root per point at the end
-    p = x.shape[0]
-    out = np.full(p, np.inf)
-    if p == 0:
-        return out
+def _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, i0, i1, out):  # pragma: no cover - numba
+    """``_kth_distance_kernel`` for rows ``i0:i1`` (one chunk), grid already built."""
     best = np.empty(k)
-    if p <= _BRUTE:  # all pairs: cheaper than a grid for the sparse objects most entries are
-        for i in range(p):
-            for m in range(k):
-                best[m] = np.inf
-            for j in range(p):
-                d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
-                if d < best[k - 1]:
-                    m = k - 1
-                    while m > 0 and best[m - 1] > d:
-                        best[m] = best[m - 1]
-                        m -= 1
-                    best[m] = d
-            out[i] = math.sqrt(best[k - 1])
-        return out
-    if h0 <= 0.0:
-        # cell ~ 1.5 x the spacing of P points spread over half the bounding box's surface (the
-        # side a sensor sees), within [cap / 16, cap / 2]: about one ring of cells holds the k-th
-        # neighbour. Any cell gives the same distances; this one only sets the speed.
-        e = np.empty(3)
-        for a in range(3):
-            e[a] = x[:, a].max() - x[:, a].min()
-        area = e[0] * e[1] + e[1] * e[2] + e[0] * e[2]
-        h0 = min(max(1.5 * math.sqrt(area / p), cap / 16.0), cap / 2.0)
-    lo, h, nx, ny, nz, start, order = _grid_build(x, h0)
-    scale = 0.0
-    for a in range(3):
-        scale = max(scale, max(abs(lo[a]), abs(lo[a] + (nx if a == 0 else (ny if a == 1 else nz)) * h)))
-    slack = 1e-9 * (1.0 + scale)  # absolute rounding margin of the cell boundaries
     nmax = max(nx, max(ny, nz))
-    for i in range(p):
+    for i in range(i0, i1):
         for m in range(k):
             best[m] = np.inf
         cx = min(int((x[i, 0] - lo[0]) / h), nx - 1)
@@ -176,28 +142,60 @@ def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
             if reach >= cap:
                 break  # the k-th distance is at least cap: left at inf
             r += 1
+
+
+@numba.njit(cache=True)
+def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
+    """(P,) distance from each row of ``x`` (P, 3) float64 to its ``k``-th nearest row (itself
+    included, at distance 0): exact wherever it is below ``cap``; ``inf`` where it is at least
+    ``cap`` (then it is not computed). ``h0``: grid cell (0: from the points' spacing)."""
+    # squared distances are ranked (sqrt is monotone and correctly rounded: the k-th smallest
+    # root is the root of the k-th smallest square), one root per point at the end
+    p = x.shape[0]
+    out = np.full(p, np.inf)
+    if p == 0:
+        return out
+    if p <= _BRUTE:  # all pairs: cheaper than a grid for the sparse objects most entries are
+        best = np.empty(k)
+        for i in range(p):
+            for m in range(k):
+                best[m] = np.inf
+            for j in range(p):
+                d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
+                if d < best[k - 1]:
+                    m = k - 1
+                    while m > 0 and best[m - 1] > d:
+                        best[m] = best[m - 1]
+                        m -= 1
+                    best[m] = d
+            out[i] = math.sqrt(best[k - 1])
+        return out
+    if h0 <= 0.0:
+        # cell ~ 1.5 x the spacing of P points spread over half the bounding box's surface (the
+        # side a sensor sees), within [cap / 16, cap / 2]: about one ring of cells holds the k-th
+        # neighbour. Any cell gives the same distances; this one only sets the speed.
+        e = np.empty(3)
+        for a in range(3):
+            e[a] = x[:, a].max() - x[:, a].min()
+        area = e[0] * e[1] + e[1] * e[2] + e[0] * e[2]
+        h0 = min(max(1.5 * math.sqrt(area / p), cap / 16.0), cap / 2.0)
+    lo, h, nx, ny, nz, start, order = _grid_build(x, h0)
+    scale = 0.0
+    for a in range(3):
+        scale = max(scale, max(abs(lo[a]), abs(lo[a] + (nx if a == 0 else (ny if a == 1 else nz)) * h)))
+    slack = 1e-9 * (1.0 + scale)  # absolute rounding margin of the cell boundaries
+    n_chunks = (p + _CHUNK - 1) // _CHUNK
+    for ch in range(n_chunks):
+        _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, ch * _CHUNK, min(p, (ch + 1) * _CHUNK), out)
     return out
 
 
 @numba.njit(cache=True)
-def _surface_depth_kernel(pv, pd, dirs, tol, bound, kq):  # pragma: no cover - numba
-    """For each ray ``dirs[r]``: among the ``kq`` posed points nearest to it in direction
-    (``|pd - dir| < bound``, the cKDTree query of the reference), the nearest along the ray within
-    perpendicular distance ``tol``; ``(depth (R,), index (R,))``, ``inf`` / ``-1`` where none.
-
-    pv: (P, 3) float64 — posed points minus the origin; pd: (P, 3) float64 — their unit directions.
-    """
-    r_n = dirs.shape[0]
-    t_out = np.full(r_n, np.inf)
-    j_out = np.full(r_n, -1, np.int64)
-    if pv.shape[0] == 0 or r_n == 0:
-        return t_out, j_out
-    lo, h, nx, ny, nz, start, order = _grid_build(pd, bound * (1.0 + 1e-6))
-    b2 = bound * bound
-    tol2 = tol * tol
+def _depth_rows(pv, pd, dirs, tol2, b2, kq, lo, h, nx, ny, nz, start, order, r0, r1, t_out, j_out):  # pragma: no cover
+    """``_surface_depth_kernel`` for rays ``r0:r1`` (one chunk), grid already built."""
     bd = np.empty(kq)
     bj = np.empty(kq, np.int64)
-    for r in range(r_n):
+    for r in range(r0, r1):
         d0, d1, d2 = dirs[r, 0], dirs[r, 1], dirs[r, 2]
         cx = _cell_of(d0, lo[0], h, nx)
         cy = _cell_of(d1, lo[1], h, ny)
@@ -238,6 +236,28 @@ def _surface_depth_kernel(pv, pd, dirs, tol, bound, kq):  # pragma: no cover - n
                 best_j = j
         t_out[r] = best_t
         j_out[r] = best_j
+
+
+@numba.njit(cache=True)
+def _surface_depth_kernel(pv, pd, dirs, tol, bound, kq):  # pragma: no cover - numba
+    """For each ray ``dirs[r]``: among the ``kq`` posed points nearest to it in direction
+    (``|pd - dir| < bound``, the cKDTree query of the reference), the nearest along the ray within
+    perpendicular distance ``tol``; ``(depth (R,), index (R,))``, ``inf`` / ``-1`` where none.
+
+    pv: (P, 3) float64 — posed points minus the origin; pd: (P, 3) float64 — their unit directions.
+    """
+    r_n = dirs.shape[0]
+    t_out = np.full(r_n, np.inf)
+    j_out = np.full(r_n, -1, np.int64)
+    if pv.shape[0] == 0 or r_n == 0:
+        return t_out, j_out
+    lo, h, nx, ny, nz, start, order = _grid_build(pd, bound * (1.0 + 1e-6))
+    b2 = bound * bound
+    tol2 = tol * tol
+    n_chunks = (r_n + _CHUNK - 1) // _CHUNK
+    for ch in range(n_chunks):
+        _depth_rows(pv, pd, dirs, tol2, b2, kq, lo, h, nx, ny, nz, start, order, ch * _CHUNK,
+                    min(r_n, (ch + 1) * _CHUNK), t_out, j_out)
     return t_out, j_out
 
 

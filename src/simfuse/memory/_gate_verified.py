@@ -46,12 +46,18 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
 def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
     """``(xyz (S, 3) float64, offsets (C+1,) int64)``: the stored points of memory ``entries``,
     one after another (the same points :meth:`ObjectMemory.instance` returns, as float64)."""
+    arrays = getattr(memory, "_a", None)
+    flat = arrays is not None and getattr(memory, "_book", 1) is None and "points" in arrays
     parts = []
     for j in entries:
         j = int(j)
         xyz = cache.get(j)
         if xyz is None:
-            xyz = np.asarray(memory.instance(j).points, np.float64)[:, :3]
+            if flat:  # exact storage: the stored rows themselves (instance() without its record)
+                a, b = int(arrays["offsets"][j]), int(arrays["offsets"][j + 1])
+                xyz = np.asarray(arrays["points"][a:b, :3], np.float64)
+            else:
+                xyz = np.asarray(memory.instance(j).points, np.float64)[:, :3]
             cache[j] = xyz
         parts.append(xyz)
     off = np.zeros(len(parts) + 1, np.int64)

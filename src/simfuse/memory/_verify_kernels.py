@@ -30,42 +30,45 @@ def _wrap(a):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
-def _coverage_count(obs, posed, a, b, radius, lo, h, nx, ny, nz, start, order, covered):  # pragma: no cover
-    """Observed points (gridded: ``_grid_build(obs)``) within ``radius`` of ``posed[a:b]``."""
+def _coverage_count(obs, posed, radius):  # pragma: no cover - numba
+    """Rows of ``obs`` (O, 3) within ``radius`` of a row of ``posed`` (P, 3): the posed points are
+    gridded (cell >= radius), each observed point looks in its 27 neighbouring cells and stops at
+    the first posed point close enough (the reference queries cKDTree(posed) with ``obs``)."""
     o = obs.shape[0]
-    for i in range(o):
-        covered[i] = False
+    if o == 0 or posed.shape[0] == 0:
+        return 0
+    lo, h, nx, ny, nz, start, order = _grid_build(posed, radius * (1.0 + 1e-6))
     n = 0
-    for i in range(a, b):
-        px, py, pz = posed[i, 0], posed[i, 1], posed[i, 2]
-        cx = _cell_of(px, lo[0], h, nx)
-        cy = _cell_of(py, lo[1], h, ny)
-        cz = _cell_of(pz, lo[2], h, nz)
+    for i in range(o):
+        ox, oy, oz = obs[i, 0], obs[i, 1], obs[i, 2]
+        cx = _cell_of(ox, lo[0], h, nx)
+        cy = _cell_of(oy, lo[1], h, ny)
+        cz = _cell_of(oz, lo[2], h, nz)
+        hit = False
         for gx in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
             for gy in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
                 for gz in range(max(cz - 1, 0), min(cz + 1, nz - 1) + 1):
                     c = (gx * ny + gy) * nz + gz
                     for t in range(start[c], start[c + 1]):
                         j = order[t]
-                        if covered[j]:
-                            continue
-                        # the reference queries cKDTree(posed) with the observed points
-                        if math.sqrt(_sq3(obs[j, 0], obs[j, 1], obs[j, 2], px, py, pz)) <= radius:
-                            covered[j] = True
-                            n += 1
-        if n == o:
-            break
+                        if math.sqrt(_sq3(ox, oy, oz, posed[j, 0], posed[j, 1], posed[j, 2])) <= radius:
+                            hit = True
+                            break
+                    if hit:
+                        break
+                if hit:
+                    break
+            if hit:
+                break
+        if hit:
+            n += 1
     return n
 
 
 @numba.njit(cache=True)
 def _coverage_kernel(obs, posed, radius):  # pragma: no cover - numba
     """Number of rows of ``obs`` (O, 3) within ``radius`` of a row of ``posed`` (P, 3)."""
-    if obs.shape[0] == 0 or posed.shape[0] == 0:
-        return 0
-    lo, h, nx, ny, nz, start, order = _grid_build(obs, radius * (1.0 + 1e-6))
-    covered = np.zeros(obs.shape[0], np.bool_)
-    return _coverage_count(obs, posed, 0, posed.shape[0], radius, lo, h, nx, ny, nz, start, order, covered)
+    return _coverage_count(obs, posed, radius)
 
 
 @numba.njit(cache=True)
@@ -82,11 +85,6 @@ def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: 
     flips = np.zeros(nc, np.bool_)
     posed = np.empty((src.shape[0], 3))
     o = obs.shape[0]
-    covered = np.zeros(o, np.bool_)
-    if o > 0:
-        lo, h, nx, ny, nz, start, order = _grid_build(obs, radius * (1.0 + 1e-6))
-    else:
-        lo, h, nx, ny, nz, start, order = np.zeros(3), 1.0, 1, 1, 1, np.zeros(2, np.int64), np.zeros(0, np.int64)
     done = nc
     for ci in range(nc):
         a, b = off[ci], off[ci + 1]
@@ -112,7 +110,7 @@ def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: 
             posed[i, 1] = l1
             posed[i, 2] = (src[i, 2] - sbox[ci, 2]) + lift
         if o > 0:
-            cnt[ci] = _coverage_count(obs, posed, a, b, radius, lo, h, nx, ny, nz, start, order, covered)
+            cnt[ci] = _coverage_count(obs, posed[a:b], radius)
             if cnt[ci] == o:
                 done = ci + 1
                 break
