@@ -170,14 +170,16 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool) -> None
     # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
     ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
     repair_frames(frames[:2], mem, config=ver, progress=False)  # numba kernels loaded before timing
-    t_batch, t_ver, t_naive = [], [], []
+    t_batch, t_ver, t_naive, c_batch, c_ver = [], [], [], [], []
     for _ in range(repeats):  # interleaved, so that a change of load hits both alike
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
         t_batch.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        c_batch.append(time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
         res_v = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
         t_ver.append(time.perf_counter() - t0)
+        c_ver.append(time.process_time() - c0)
         if naive:
             with _naive_verified_path():
                 t0 = time.perf_counter()
@@ -200,6 +202,9 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool) -> None
     print(f"  repair_frames, verified gate + resample {t_ver:7.2f} s  {n_frames / t_ver:7.1f} frames/s  "
           f"-> 7,000 frames in {7000 / (n_frames / t_ver) / 60:.2f} min  ({res_v.store.meta['simulated']} simulated; "
           f"{t_ver / t_batch:.2f}x the paper gate)")
+    cb, cv = float(np.median(c_batch)), float(np.median(c_ver))
+    print(f"  CPU time of the process (all threads; less sensitive to other load): paper {cb:.2f} s, verified "
+          f"{cv:.2f} s = {cv / cb:.2f}x; verified extra {1000 * (cv - cb) / n_frames:.1f} ms of CPU per frame")
     if naive:
         t_n = float(np.median(t_naive))
         print(f"  the same, numpy/scipy reference path    {t_n:7.2f} s  {n_frames / t_n:7.1f} frames/s  "
