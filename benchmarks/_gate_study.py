@@ -2,10 +2,12 @@
 
 Per pseudo object (teacher emulator on synthetic or real frames) and configuration: accepted or
 not, by category (well-localised IoU_3D >= 0.5 / poorly localised / false positive), whether the
-inserted source's size is > 25 % off the GT on any axis (wrong-size), IoU_3D / IoU_BEV and dims
-error (L1 over dx, dy, dz, metres) before -> after, the ratio of inserted points to the points the
-target sensor really recorded on that GT object (the GT box's points in the target scan), and the
-box-frame Chamfer distance of the inserted points to those real points.
+inserted source's size is > 25 % off the GT on any axis (wrong-size), the same for the replacement
+box's own size (wrong-box-size: it differs from the source's with ``SimulationConfig.box_dims``),
+IoU_3D / IoU_BEV and dims error (L1 over dx, dy, dz, metres) before -> after, the ratio of
+inserted points to the points the target sensor really recorded on that GT object (the GT box's
+points in the target scan), and the box-frame Chamfer distance of the inserted points to those
+real points.
 """
 
 from __future__ import annotations
@@ -39,6 +41,17 @@ def faithful(base: RepairConfig, **changes) -> RepairConfig:
     return RepairConfig.verified(**{"feature_scale": base.feature_scale, **changes})
 
 
+def box_size_variants(base: RepairConfig, prefix: str = "verified_faithful", **changes) -> Dict[str, RepairConfig]:
+    """The verified configuration with each replacement-size policy (``SimulationConfig.box_dims`` /
+    ``fit``, docs/decisions.md D-11.12), keyed ``<prefix>_dims_<policy>``."""
+    ref = faithful(base, **changes)
+    out = {}
+    for dims, fit in (("source", "scale"), ("pseudo", "scale"), ("pseudo", "crop"), ("mean", "scale")):
+        name = f"{prefix}_dims_{dims}" + ("_crop" if fit == "crop" else "")
+        out[name] = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=dims, fit=fit))
+    return out
+
+
 def categories(scene: Scene, pl) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cat (P,) str, gt row (P,), IoU_3D to it (P,)) for the teacher's pseudo boxes."""
     g = np.asarray(pl.gt_index, np.int64)
@@ -50,14 +63,28 @@ def categories(scene: Scene, pl) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cat, g, iou
 
 
-def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig) -> List[dict]:
-    """Per-object records of one configuration over ``frames`` [(scene, pseudo labels)]."""
+def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig, cache: Optional[dict] = None) -> List[dict]:
+    """Per-object records of one configuration over ``frames`` [(scene, pseudo labels)].
+
+    cache: optional dict reused across calls: the verified gate's result per (memory, verify
+    config, frame), so that configurations differing only after the gate (box size policy,
+    resampling) query it once."""
     rows: List[dict] = []
     mboxes = np.asarray(memory.boxes)
-    for scene, pl in frames:
+    for fi, (scene, pl) in enumerate(frames):
         if pl.boxes.shape[0] == 0:
             continue
-        r = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin, config=cfg)
+        q = None
+        if cache is not None and cfg.gate == "verified":
+            key = (id(memory), cfg.verify, id(scene), fi)
+            if key not in cache:
+                from simfuse.memory._gate_verified import verified_query
+
+                cache[key] = verified_query(memory, scene.points, np.asarray(pl.boxes, np.float64),
+                                            np.asarray(scene.origin, np.float64), cfg.verify)
+            q = cache[key]
+        r = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin, config=cfg,
+                        query=q)
         cat, g, iou_b = categories(scene, pl)
         edit_row = {int(row): e for e, row in enumerate(r.edit.rows)}
         for i in range(pl.boxes.shape[0]):
@@ -66,6 +93,8 @@ def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig) -> List[
                 gt = scene.boxes[g[i]]
                 j = int(r.memory_index[i])
                 rec["wrong_size"] = bool(np.max(np.abs(np.log(mboxes[j, 3:6] / gt[3:6]))) > WRONG_SIZE)
+                # the label's own size (differs from the source's with SimulationConfig.box_dims != "source")
+                rec["wrong_box_size"] = bool(np.max(np.abs(np.log(r.boxes[i, 3:6] / gt[3:6]))) > WRONG_SIZE)
                 rec["iou3d_after"] = float(np.asarray(iou_3d(r.boxes[i][None], gt[None]))[0, 0])
                 rec["ioubev_before"] = float(np.asarray(iou_bev(pl.boxes[i][None], gt[None]))[0, 0])
                 rec["ioubev_after"] = float(np.asarray(iou_bev(r.boxes[i][None], gt[None]))[0, 0])
@@ -100,6 +129,7 @@ def summarise(rows: List[dict]) -> dict:
     acc = [r for r in rows if r["accepted"] and "iou3d_after" in r]
     out["n_accepted_with_gt"] = len(acc)
     out["wrong_size_share"] = round(sum(r["wrong_size"] for r in acc) / len(acc), 4) if acc else None
+    out["wrong_box_size_share"] = round(sum(r["wrong_box_size"] for r in acc) / len(acc), 4) if acc else None
     for k in ("iou3d", "ioubev", "dims"):
         out[f"{k}_before"] = _mean([r.get(f"{k}_before") for r in acc])
         out[f"{k}_after"] = _mean([r.get(f"{k}_after") for r in acc])

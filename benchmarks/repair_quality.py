@@ -165,11 +165,15 @@ def grid_configs(quick: bool, heading: str = "aligned") -> Dict[str, SimulationC
 
 
 def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool,
-             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12) -> dict:
+             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12, gate_only: bool = False) -> dict:
     t0 = time.perf_counter()
     memory, base, src_scenes = source_memory(source, n_src, seed, progress, memory_config, with_scenes=True)
     select = target_frames(target, n_tgt, seed, progress, offset=200_000)
     held = target_frames(target, n_tgt, seed, progress, offset=300_000)
+    if gate_only:  # --gate-only: no preset grid, only the gate and replacement study
+        gate = gate_study(source, target, memory, base, src_scenes[:n_cal], select, held, progress)
+        return {"pair": f"{source}->{target}", "memory_entries": len(memory), "selection_frames": len(select),
+                "held_out_frames": len(held), "gate_study": gate, "seconds": round(time.perf_counter() - t0, 1)}
     sims = {"default": SimulationConfig(heading=heading), **grid_configs(quick, heading)}
     res = evaluate(select, memory, base, sims)  # the grid is scored on the selection frames only
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
@@ -212,10 +216,13 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
         "paper_preset+resample": dataclasses.replace(base, simulation=preset, resample=Resample()),
         "paper_preset+cone_box": dataclasses.replace(base, simulation=dataclasses.replace(preset, cone="box")),
     }
+    configs.update(G.box_size_variants(base))
+    configs.update(G.box_size_variants(base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic")))
     out = {"calibration": cal_memory.calibration.to_dict(), "calibration_seconds": round(t_cal, 1),
            "target_tuned_thresholds": tuned, "configs": {}}
+    cache: dict = {}
     for name, cfg in configs.items():
-        out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg))
+        out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg, cache))
     if tuned is not None:
         cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned))
         out["configs"]["verified_faithful_target_tuned"] = G.summarise(G.evaluate(held, cal_memory, cfg))
@@ -232,10 +239,14 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     out = {"frames": [s.frame_id for s in scenes], "cars": int(sum(s.boxes.shape[0] for s in scenes)),
            "pseudo": int(sum(p.boxes.shape[0] for _, p in frames)), "memories": {}}
     syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
-                "verified_faithful": G.faithful(syn_base)}
+                "verified_faithful": G.faithful(syn_base), **G.box_size_variants(syn_base),
+                **G.box_size_variants(syn_base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic"))}
+    cache: dict = {}
     out["memories"]["synthetic_nuscenes_hdl32"] = {
-        "entries": len(syn), "configs": {k: G.summarise(G.evaluate(frames, syn, c)) for k, c in syn_cfgs.items()}}
-    rows: Dict[str, list] = {"paper_default": [], "verified_faithful": [], "verified_builtin": []}
+        "entries": len(syn),
+        "configs": {k: G.summarise(G.evaluate(frames, syn, c, cache)) for k, c in syn_cfgs.items()}}
+    lofo = {"paper_default": RepairConfig(), **G.box_size_variants(RepairConfig(), prefix="verified_builtin")}
+    rows: Dict[str, list] = {"verified_faithful": [], **{k: [] for k in lofo}}
     sizes = []
     for scene, pl in frames:
         inst = G.real_instances(scenes, skip=scene.frame_id)
@@ -247,14 +258,15 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
         except ValueError:
             cal = None
         base = RepairConfig()
-        rows["paper_default"] += G.evaluate([(scene, pl)], mem, base)
         if cal is not None:
             rows["verified_faithful"] += G.evaluate([(scene, pl)], cal, G.faithful(base))
         import warnings
 
+        fold: dict = {}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the documented fallback: BUILTIN_THRESHOLDS
-            rows["verified_builtin"] += G.evaluate([(scene, pl)], mem, G.faithful(base))
+            for k, c in lofo.items():
+                rows[k] += G.evaluate([(scene, pl)], mem, c, fold)
     out["memories"]["real_kitti_leave_one_frame_out"] = {
         "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items()}}
     return out
@@ -262,12 +274,13 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
 
 def _print_gate(title: str, configs: dict) -> None:
     print(f"  {title}")
-    print(f"    {'config':<32} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5}  {'IoU3D b->a':>13} {'dims b->a':>13} "
-          f"{'ratio':>5} {'chamf':>6}")
+    print(f"    {'config':<36} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5} {'wbox':>5}  {'IoU3D b->a':>13} {'IoUBEV b->a':>13} "
+          f"{'dims b->a':>13} {'ratio':>5} {'chamf':>6}")
     f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
     for name, r in configs.items():
-        print(f"    {name:<32} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
-              f"{f(r['wrong_size_share'])}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+        print(f"    {name:<36} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
+              f"{f(r['wrong_size_share'])} {f(r.get('wrong_box_size_share'))}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+              f"{f(r['ioubev_before'], '.3f')}->{f(r['ioubev_after'], '.3f')} "
               f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
               f"{f(r['chamfer_median'], '.3f')}")
 
@@ -290,6 +303,8 @@ def main(argv=None) -> int:
                     help="replacement heading (SimulationConfig.heading)")
     ap.add_argument("--world", choices=("default", "hard"), default="hard",
                     help="synthetic world preset (issue 11: the harder world, vans, trucks and car-sized clutter)")
+    ap.add_argument("--gate-only", action="store_true",
+                    help="skip the Target Simulation preset grid; run only the gate and replacement study")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     WORLD["world"] = a.world
@@ -314,9 +329,17 @@ def main(argv=None) -> int:
             for name, m in r["memories"].items():
                 _print_gate(f"memory {name}", m["configs"])
             continue
-        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
+        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading,
+                     gate_only=a.gate_only)
         r["world"] = a.world
         results.append(r)
+        if a.gate_only:
+            g = r["gate_study"]
+            print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
+                  f"{r['held_out_frames']} held-out target frames, {r['seconds']} s (--gate-only)")
+            _print_gate("gate and replacement, held-out frames (accept rates; wsize = wrong-size share of accepted)",
+                        g["configs"])
+            continue
         b, d = r["best_result"], r["default_result"]
         print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
               f"{r['held_out_frames']} held-out target frames, {r['seconds']} s")

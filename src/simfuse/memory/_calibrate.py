@@ -19,7 +19,9 @@ thresholds off); per support bin the ``(coverage, free_space, cosine)`` triple m
 ``TPR - negative_weight * FPR`` over a grid is kept (ties to the first in grid order: lowest
 coverage, strictest free space, lowest cosine). A bin with fewer
 than ``min_positives`` positives takes the thresholds of the nearest bin that has enough (ties
-to the denser side). The result, a :class:`GateCalibration`, is stored in the memory's manifest.
+to the denser side). The same queries fit the ``rule="logistic"`` model per bin
+(:mod:`simfuse.memory._logistic`; same bins, same inheritance, the score threshold by the same
+objective). The result, a :class:`GateCalibration`, is stored in the memory's manifest.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
+from ._logistic import N_FEATURES, features as logistic_features, fit_bin_logistic, logistic_scores
 from ._verify import VerifyConfig, check_thresholds
 from .._validation import check_boxes, check_int, check_points, check_positive, check_vector, make_rng
 from ..boxes import iou_3d, points_in_boxes_mask
@@ -76,6 +79,12 @@ class GateCalibration:
     n_frames: int = 0
     negative_weight: float = 0.5
     seed: int = 0
+    logistic: Tuple[Tuple[float, ...], ...] = ()
+    """Per support bin ``(b, w_1 .. w_5, t)``: the ``rule="logistic"`` model and its score
+    threshold (:mod:`simfuse.memory._logistic`; ``t = inf`` rejects the bin). Empty in a
+    calibration stored before the model existed: it still loads, and ``rule="logistic"`` raises."""
+    logistic_rates: Tuple[Tuple[float, float], ...] = ()
+    """``(accepted positives, accepted negatives)`` fraction per bin under the logistic model."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "thresholds",
@@ -84,13 +93,29 @@ class GateCalibration:
         object.__setattr__(self, "counts", tuple(tuple(int(v) for v in c) for c in self.counts))
         object.__setattr__(self, "rates", tuple(tuple(float(v) for v in c) for c in self.rates))
         object.__setattr__(self, "inherited", tuple(bool(v) for v in self.inherited))
+        object.__setattr__(self, "logistic_rates", tuple(tuple(float(v) for v in c) for c in self.logistic_rates))
+        try:
+            lg = tuple(tuple(float(v) for v in row) for row in self.logistic)
+        except (TypeError, ValueError):
+            raise TypeError(f"logistic: expected one (b, w_1 .. w_{N_FEATURES}, t) row of numbers per support bin, "
+                            f"got {self.logistic!r}") from None
+        if lg:
+            if len(lg) != len(self.thresholds) or any(len(r) != N_FEATURES + 2 for r in lg):
+                raise ValueError(f"logistic: expected {len(self.thresholds)} rows (one per support bin) of "
+                                 f"{N_FEATURES + 2} numbers, got {[len(r) for r in lg]}")
+            if not all(np.isfinite(r[:-1]).all() and not np.isnan(r[-1]) for r in lg):
+                raise ValueError(f"logistic: expected finite weights and a non-NaN threshold, got {lg!r}")
+        object.__setattr__(self, "logistic", lg)
 
     def to_dict(self) -> dict:
         """JSON-able form (the memory manifest's ``"calibration"`` entry)."""
         return {"thresholds": [list(t) for t in self.thresholds], "verify": dict(self.verify),
                 "descriptor": dict(self.descriptor), "counts": [list(c) for c in self.counts],
                 "rates": [list(r) for r in self.rates], "inherited": list(self.inherited),
-                "n_frames": self.n_frames, "negative_weight": self.negative_weight, "seed": self.seed}
+                "n_frames": self.n_frames, "negative_weight": self.negative_weight, "seed": self.seed,
+                # strict JSON has no inf: a reject-all threshold is stored as null
+                "logistic": [[v if np.isfinite(v) else None for v in r] for r in self.logistic],
+                "logistic_rates": [list(r) for r in self.logistic_rates]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "GateCalibration":
@@ -99,7 +124,9 @@ class GateCalibration:
                    descriptor=dict(d["descriptor"]), counts=tuple(tuple(c) for c in d.get("counts", ())),
                    rates=tuple(tuple(r) for r in d.get("rates", ())), inherited=tuple(d.get("inherited", ())),
                    n_frames=int(d.get("n_frames", 0)), negative_weight=float(d.get("negative_weight", 0.5)),
-                   seed=int(d.get("seed", 0)))
+                   seed=int(d.get("seed", 0)),
+                   logistic=tuple(tuple(float("inf") if v is None else v for v in r) for r in d.get("logistic", ())),
+                   logistic_rates=tuple(tuple(r) for r in d.get("logistic_rates", ())))
 
     def check_compatible(self, memory: Any, config: VerifyConfig) -> None:
         """Raise ``ValueError`` when this calibration does not fit ``memory`` / ``config``."""
@@ -245,7 +272,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     min_positives = check_int(min_positives, "min_positives", minimum=1)
     per_frame = check_int(per_frame, "per_frame", minimum=1)
     rng = make_rng(seed)
-    open_cfg = dataclasses.replace(config, register=False,
+    open_cfg = dataclasses.replace(config, register=False, rule="thresholds",
                                    thresholds=tuple((-1.0, 1.0, -1.0) for _ in range(config.n_bins)))
     dims = np.median(np.asarray(memory.boxes)[:, 3:6], axis=0)
     fid_to_group = {}
@@ -253,7 +280,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     uniq, groups = np.unique(mem_fids, return_inverse=True)
     groups = groups.astype(np.int64)
     fid_to_group = {str(u): g for g, u in enumerate(uniq)}
-    cov, fsp, cos, sup, is_pos = [], [], [], [], []
+    cov, fsp, cos, sup, is_pos, top1, ok = [], [], [], [], [], [], []
     n_frames = 0
     for i, f in enumerate(tqdm(frames, desc="ObjectMemory.calibrate", unit="frame", disable=not progress)):
         if max_frames is not None and n_frames >= max_frames:
@@ -272,6 +299,8 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
         fsp.append(res.free_space)
         cos.append(np.where(res.index >= 0, res.similarity, -1.0))
         sup.append(res.support)
+        top1.append(res.top1_similarity)
+        ok.append((res.index >= 0) & (res.coverage > 0) & (res.label > 0))
         is_pos.append(np.r_[np.ones(pos.shape[0], bool), np.zeros(mis.shape[0] + bg.shape[0], bool)])
     if not cov:
         raise ValueError("frames: no usable source frame (none had GT boxes or clutter to query)")
@@ -300,7 +329,25 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
         a = _accept(cov_a, fs_a, cos_a, thr[b])
         rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
                       float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
+    # rule="logistic": one model per bin with enough positives (and a negative), inherited like the thresholds
+    x = logistic_features(cov_a, fs_a, cos_a, np.concatenate(top1), np.concatenate(sup))
+    valid = np.concatenate(ok)
+    lg_fit = {b: fit_bin_logistic(x[bins == b], pos_a[bins == b], valid[bins == b], w) for b in range(nb)
+              if (pos_a & valid & (bins == b)).sum() >= min_positives and (~pos_a & valid & (bins == b)).any()}
+    lg, lg_rates = [], []
+    for b in range(nb):
+        row = lg_fit[b] if b in lg_fit else (lg_fit[min(lg_fit, key=lambda c: (abs(c - b), -c))] if lg_fit
+                                             else None)
+        if row is None:
+            lg = []
+            break
+        lg.append(row)
+        m = bins == b
+        a = valid & (logistic_scores(np.asarray(row), x) >= row[-1])
+        lg_rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
+                         float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
     return GateCalibration(thresholds=tuple(thr), verify=config.signature(),
                            descriptor=memory.config.descriptor.to_dict(), counts=tuple(counts), rates=tuple(rates),
                            inherited=tuple(inherited), n_frames=n_frames, negative_weight=w,
-                           seed=int(seed) if isinstance(seed, (int, np.integer)) else 0)
+                           seed=int(seed) if isinstance(seed, (int, np.integer)) else 0,
+                           logistic=tuple(lg), logistic_rates=tuple(lg_rates) if lg else ())

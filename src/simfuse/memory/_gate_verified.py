@@ -10,11 +10,12 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
+from ._logistic import features as logistic_features
 from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, coverage, free_space, from_box_frame,
                       pose_in_box_frame, register_bev, to_box_frame, view_flip)
 from ..boxes import points_in_boxes_mask
 
-__all__ = ["resolve_thresholds", "verified_query"]
+__all__ = ["resolve_thresholds", "resolve_logistic", "verified_query"]
 
 
 def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
@@ -40,6 +41,22 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
     return np.asarray(BUILTIN_THRESHOLDS, np.float64)
 
 
+def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
+    """``(n_bins, 7)`` float64 per-bin logistic models ``(b, w_1 .. w_5, t)`` of ``memory``'s
+    calibration for ``rule="logistic"`` (:mod:`simfuse.memory._logistic`); ``ValueError`` when
+    there is none."""
+    cal = getattr(memory, "calibration", None)
+    if cal is None:
+        raise ValueError("memory: has no gate calibration, but config.rule='logistic' needs the model fitted by "
+                         "memory = memory.calibrate(source_frames); calibrate (and save) the memory, or use "
+                         "rule='thresholds'")
+    cal.check_compatible(memory, config)
+    if not cal.logistic:
+        raise ValueError("calibration: holds no logistic model (it was fitted by a simfuse without rule='logistic'); "
+                         "recalibrate the memory (memory.calibrate(source_frames)) or use rule='thresholds'")
+    return np.asarray(cal.logistic, np.float64)
+
+
 def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int, delta_n: float):
     g = _r.gate(cons_idx, cons_sim, labels, k, -np.inf, delta_n)
     return np.asarray(g.label, np.int64), np.asarray(g.neighbours, np.int64)
@@ -53,11 +70,16 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     points: (N, 3+C) float32 — the scan (validated); boxes: (Q, 7) float64 (validated);
     origin: (3,) float64; search: optional precomputed :meth:`ObjectMemory.search` result with at
     least ``config.pool`` columns (else the boxes are encoded and searched here);
-    thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`);
+    thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`;
+    ignored with ``config.rule="logistic"``, whose model comes from :func:`resolve_logistic`);
     rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed).
     """
     nq = boxes.shape[0]
-    thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
+    model = resolve_logistic(memory, config) if config.rule == "logistic" else None
+    if model is not None:
+        thr = None
+    else:
+        thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
     if search is None:
         from ..descriptor import encode_crops
 
@@ -129,8 +151,13 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
             fs[i] = free_space(from_box_frame(best[2], b), rep, rays)[0]
     voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
     bins = config.bin_of(support)
-    accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
-                & (voted > 0))
+    valid = (index >= 0) & (cov > 0) & (voted > 0)
+    if model is not None:
+        x = logistic_features(cov, fs, chosen_sim, top1, support)
+        score = model[bins, 0] + np.einsum("qd,qd->q", x, model[bins, 1:-1])
+        accepted = valid & (score >= model[bins, -1])
+    else:
+        accepted = valid & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]

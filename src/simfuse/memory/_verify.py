@@ -91,6 +91,13 @@ class VerifyConfig:
     """``"auto"``: the memory's calibration (:meth:`ObjectMemory.calibrate`) when it has one,
     else:data:`BUILTIN_THRESHOLDS` with a warning; ``"calibration"``: the memory's calibration
     or a ``ValueError``; or explicit ``((coverage, cosine), ...)`` one pair per bin."""
+    rule: str = "thresholds"
+    """How a verified candidate is accepted. ``"thresholds"`` (step 5 of the module docstring):
+    per-bin thresholds on coverage, free space and cosine. ``"logistic"``: a small logistic model
+    per support bin on (coverage, free space, cosine, top-1 cosine, support), fitted with a score
+    threshold by :meth:`ObjectMemory.calibrate` from source data alone (:mod:`simfuse.memory._logistic`);
+    it needs a calibrated memory (no built-in fallback; ``thresholds`` must stay a string).
+    Measured in docs/decisions.md D-11.13."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
@@ -110,7 +117,12 @@ class VerifyConfig:
         object.__setattr__(self, "bins", bins)
         if not isinstance(self.register, bool):
             raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
+        if self.rule not in ("thresholds", "logistic"):
+            raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
         t = self.thresholds
+        if self.rule == "logistic" and not isinstance(t, str):
+            raise ValueError("config.thresholds: explicit thresholds apply to rule='thresholds'; rule='logistic' "
+                             "takes its model from the memory's calibration (thresholds='auto' or 'calibration')")
         if isinstance(t, str):
             if t not in ("auto", "calibration"):
                 raise ValueError(f"config.thresholds: expected 'auto', 'calibration' or (coverage, cosine) pairs, "

@@ -121,7 +121,26 @@ class SimulationConfig:
     sensor as well as it can; the box is the same solid either way). Measured in
     benchmarks/repair_quality.py (docs/decisions.md D10)."""
 
+    box_dims: str = "source"
+    """The replacement box's size (step 6). ``"source"`` (method.md §3 step 6, the paper): the
+    retrieved source box's ``(dx, dy, dz)``. ``"pseudo"`` (beyond the paper, issue 11): the pseudo
+    box's own size; ``"mean"``: the per-axis geometric mean of the two. With either, the source
+    points are fitted to the kept size as ``fit`` says. Measured in
+    benchmarks/repair_quality.py (docs/decisions.md D-11.12)."""
+    fit: str = "scale"
+    """How the source points are fitted to a replacement box whose size is not the source's (only
+    used when ``box_dims != "source"``). ``"scale"``: the points are rescaled per axis of the
+    source box frame by ``new_dims / source_dims`` before posing (an anisotropic stretch, reported
+    in :attr:`SimulatedObject.dims_scale`; with the verified gate's ``size_tol = 0.25`` each factor
+    lies within ``exp(+-0.25)``, and ``"mean"`` halves that in log space). ``"crop"``: no
+    rescaling; the posed source keeps its own size and step 8 crops it to the kept box (a larger
+    source loses its ends, a smaller one leaves the box partly empty)."""
+
     def __post_init__(self) -> None:
+        if self.box_dims not in ("source", "pseudo", "mean"):
+            raise ValueError(f"config.box_dims: expected 'source', 'pseudo' or 'mean', got {self.box_dims!r}")
+        if self.fit not in ("scale", "crop"):
+            raise ValueError(f"config.fit: expected 'scale' or 'crop', got {self.fit!r}")
         for name in ("tau_az", "tau_el"):
             v = check_positive(getattr(self, name), f"config.{name}")
             if v > np.pi:
@@ -178,7 +197,8 @@ class SimulatedObject(NamedTuple):
     points: np.ndarray
     """(P, 3+C) float32 — aligned, view-filtered source points cropped to ``box`` (features kept)."""
     box: np.ndarray
-    """(7,) float64 — replacement box: target BEV centre and bottom face, source size, aligned yaw."""
+    """(7,) float64 — replacement box: target BEV centre and bottom face, the size
+    ``SimulationConfig.box_dims`` picks (the source's by default), aligned yaw."""
     d_yaw: float
     """The yaw rotation applied to the source, wrapped, radians: the azimuth difference of the
     target and source rays (Eq. 4), or with ``heading="pseudo"`` the rotation onto the pseudo
@@ -190,6 +210,10 @@ class SimulatedObject(NamedTuple):
     because fewer than ``n_min`` survived (step 7)."""
     n_aligned: int
     """Source points before filtering and cropping."""
+    dims_scale: Tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Per-axis factor (source box frame: length, width, height) by which the source points were
+    stretched to fit the replacement box (``box_dims != "source"`` with ``fit="scale"``); all 1.0
+    when the points keep their size."""
 
 
 def _rz(t: float) -> np.ndarray:
@@ -307,18 +331,26 @@ def simulate_target(
         flip = float(wrap_angle(turn + np.pi))
         d_yaw = turn if abs(float(wrap_angle(turn - d_yaw))) <= abs(float(wrap_angle(flip - d_yaw))) else flip
     x, y, z, h = b_t[0], b_t[1], b_t[2], b_t[5]
-    c_s, yaw_s, h_s = b_s[:3], b_s[6], b_s[5]
-    # Step 4: target BEV centre and bottom face, source height.
-    c = np.array([x, y, z - h / 2.0 + h_s / 2.0])
-    # Step 5 (Eq. 5): p' = c + Rz(yaw_s + d_yaw) Rx(d_pitch) Rz(-yaw_s) (p - c_s).
-    rot = _rz(yaw_s + d_yaw) @ _rx(d_pitch) @ _rz(-yaw_s)
+    c_s, yaw_s = b_s[:3], b_s[6]
+    if config.box_dims == "source":
+        dims = b_s[3:6].astype(np.float64)
+    elif config.box_dims == "pseudo":
+        dims = b_t[3:6].astype(np.float64)
+    else:
+        dims = np.sqrt(b_s[3:6].astype(np.float64) * b_t[3:6])
+    scale = dims / b_s[3:6] if (config.box_dims != "source" and config.fit == "scale") else np.ones(3)
+    # Step 4: target BEV centre and bottom face, the replacement height (the source's by default).
+    c = np.array([x, y, z - h / 2.0 + dims[2] / 2.0])
+    # Step 5 (Eq. 5): p' = c + Rz(yaw_s + d_yaw) Rx(d_pitch) S Rz(-yaw_s) (p - c_s), S = diag(scale)
+    # in the source box frame (the identity unless the points are fitted to another size).
+    rot = _rz(yaw_s + d_yaw) @ _rx(d_pitch) @ np.diag(scale) @ _rz(-yaw_s)
     aligned = pts_s.copy()
     aligned[:, :3] = ((pts_s[:, :3].astype(np.float64) - c_s) @ rot.T + c).astype(np.float32)
     # Step 6: replacement box.
     # With heading="pseudo" the label keeps the teacher's heading exactly, also when the points were
     # turned by the flipped angle (a box is the same solid under yaw + pi).
     yaw_new = float(wrap_angle(b_t[6])) if config.heading == "pseudo" else float(wrap_angle(yaw_s + d_yaw))
-    new_box = np.array([x, y, c[2], b_s[3], b_s[4], b_s[5], yaw_new])
+    new_box = np.array([x, y, c[2], dims[0], dims[1], dims[2], yaw_new])
     # Step 7: angular filter around the centre ray seen from the target origin.
     rays = aligned[:, :3].astype(np.float64) - o_t
     c_ray = c - o_t
@@ -341,4 +373,5 @@ def simulate_target(
         d_pitch=d_pitch,
         filtered=bool(filtered),
         n_aligned=int(pts_s.shape[0]),
+        dims_scale=tuple(float(v) for v in scale),
     )

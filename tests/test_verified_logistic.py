@@ -1,0 +1,141 @@
+"""The verified gate's ``rule="logistic"`` (docs/decisions.md D-11.13): the fit against references,
+the threshold rule, its storage in the manifest, old calibrations, and the gate using the model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance, VerifyConfig
+from simfuse.memory._logistic import (best_threshold, features, fit_bin_logistic, fit_logistic, fit_logistic_naive,
+                                      logistic_scores)
+from simfuse.memory._verify import to_box_frame
+from simfuse.repair import RepairConfig, repair_scan
+
+from .test_verified_gate import OPEN, TINY, _frames
+
+
+def _data(seed, n=300, d=5):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, 1, (n, d))
+    w = rng.normal(0, 1.5, d)
+    y = rng.uniform(size=n) < 1 / (1 + np.exp(-(x @ w + 0.3)))
+    return x, y
+
+
+def _penalised_loss(beta, x, y, lam=1.0):
+    z = beta[0] + x @ beta[1:]
+    return np.sum(np.logaddexp(0, z) - y * z) + 0.5 * lam * beta[1:] @ beta[1:]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fit_logistic_matches_references(seed):
+    x, y = _data(seed)
+    beta = fit_logistic(x, y)
+    ref = minimize(_penalised_loss, np.zeros(x.shape[1] + 1), args=(x, y), method="BFGS", options={"gtol": 1e-10}).x
+    np.testing.assert_allclose(beta, ref, atol=1e-5)
+    np.testing.assert_allclose(fit_logistic_naive(x, y, iters=4000), beta, atol=1e-3)
+    assert _penalised_loss(beta, x, y) <= _penalised_loss(ref, x, y) + 1e-9
+
+
+def test_fit_logistic_is_finite_on_separable_and_one_class_data():
+    x = np.r_[np.zeros((5, 2)), np.ones((5, 2))]
+    y = np.r_[np.zeros(5, bool), np.ones(5, bool)]
+    beta = fit_logistic(x, y)  # separable: the L2 penalty keeps the weights finite
+    assert np.isfinite(beta).all() and beta[1] > 0 and beta[2] > 0
+    assert np.isfinite(fit_logistic(x, np.ones(10, bool))).all()
+
+
+def test_best_threshold_hand_cases():
+    s = np.array([0.1, 0.5, 0.9, 0.3])
+    pos = np.array([False, True, True, False])
+    # 0.5 keeps both positives and no negative
+    assert best_threshold(s, pos, np.ones(4, bool), 0.5) == 0.5
+    # an invalid query is rejected whatever its score: the best left is 0.9 (TPR 0.5)
+    assert best_threshold(s, pos, np.array([True, False, True, True]), 0.5) == 0.9
+    # positives below every negative: nothing beats rejecting all
+    assert best_threshold(np.array([0.9, 0.1]), np.array([False, True]), np.ones(2, bool), 2.0) == np.inf
+    # ties go to the lowest threshold (the most permissive of equal objectives)
+    assert best_threshold(np.array([0.2, 0.4]), np.array([True, True]), np.ones(2, bool), 0.5) == 0.2
+
+
+def test_fit_bin_model_scores_and_features():
+    x, y = _data(7)
+    row = fit_bin_logistic(x, y, np.ones(len(y), bool), 0.5)
+    assert len(row) == 7
+    s = logistic_scores(np.asarray(row), x)
+    np.testing.assert_allclose(s, row[0] + x @ np.asarray(row[1:6]))
+    f = features([0.5], [0.2], [0.99], [0.98], [np.e - 1])
+    np.testing.assert_allclose(f, [[0.5, 0.2, 0.4, 0.2, 0.2]])
+
+
+def test_config_rules():
+    assert VerifyConfig().rule == "thresholds"
+    with pytest.raises(ValueError, match="config.rule"):
+        VerifyConfig(rule="forest")
+    with pytest.raises(ValueError, match="config.thresholds"):
+        VerifyConfig(rule="logistic", thresholds=((-1.0, 1.0, -1.0),) * 4)
+
+
+def _calibrated(rng):
+    frames = _frames(rng, 6)
+    inst = [SourceInstance(f.points[np.all(np.abs(to_box_frame(f.points, b)) <= b[3:6] / 2, axis=1)], b, 1,
+                           np.zeros(3), f.frame_id, k) for f in frames for k, b in enumerate(f.boxes)]
+    memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+    return memory, memory.calibrate(frames, progress=False, min_positives=3, seed=0), frames
+
+
+def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_path):
+    memory, cal_mem, frames = _calibrated(np.random.default_rng(4))
+    cal = cal_mem.calibration
+    assert len(cal.logistic) == 4 and all(len(r) == 7 for r in cal.logistic)
+    assert len(cal.logistic_rates) == 4
+    # strict JSON in the manifest (a reject-all threshold is null), the same calibration back on load
+    d = cal.to_dict()
+    json.dumps(d, allow_nan=False)
+    assert GateCalibration.from_dict(json.loads(json.dumps(d))) == cal
+    cal_mem.save(tmp_path / "m")
+    back = ObjectMemory.load(tmp_path / "m")
+    assert back.calibration == cal
+    # the gate's decision is the stored model's: recompute it from the returned signals
+    cfg = VerifyConfig(rule="logistic")
+    for f in frames:
+        res = back.query_verified(f.points, f.boxes, config=cfg)
+        # open thresholds accept exactly the verified candidates (posed, coverage > 0, a class voted)
+        valid = back.query_verified(f.points, f.boxes, config=VerifyConfig(thresholds=OPEN)).accepted
+        x = features(res.coverage, res.free_space, res.similarity, res.top1_similarity, res.support)
+        model = np.asarray(cal.logistic)[cfg.bin_of(res.support)]
+        score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
+        assert res.accepted.tolist() == (valid & (score >= model[:, 6])).tolist()
+        n_acc += int(res.accepted.sum())
+    assert n_acc > 0  # the model accepts something on its own source frames
+    # repair_scan with the logistic rule goes through the same gate
+    f = frames[0]
+    r = repair_scan(f.points, f.boxes, np.ones(4, np.int64), np.full(4, 0.5), back,
+                    config=RepairConfig.verified(verify=cfg))
+    assert r.simulated.tolist() == back.query_verified(f.points, f.boxes, config=cfg).accepted.tolist()
+
+
+def test_old_calibrations_load_and_the_logistic_rule_says_recalibrate(tmp_path):
+    memory, cal_mem, frames = _calibrated(np.random.default_rng(5))
+    old = {k: v for k, v in cal_mem.calibration.to_dict().items() if k not in ("logistic", "logistic_rates")}
+    legacy = GateCalibration.from_dict(old)  # a manifest written before the model existed
+    assert legacy.logistic == () and legacy.thresholds == cal_mem.calibration.thresholds
+    mem = memory.with_calibration(legacy)
+    mem.save(tmp_path / "old")
+    back = ObjectMemory.load(tmp_path / "old")
+    f = frames[0]
+    back.query_verified(f.points, f.boxes)  # the threshold rule still works
+    with pytest.raises(ValueError, match="recalibrate"):
+        back.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+    with pytest.raises(ValueError, match="no gate calibration"):
+        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+    with pytest.raises(ValueError, match="logistic"):
+        GateCalibration(thresholds=legacy.thresholds, verify=legacy.verify, descriptor=legacy.descriptor,
+                        logistic=((0.0,) * 7,) * 3)
+    with pytest.raises(ValueError, match="logistic"):
+        GateCalibration(thresholds=legacy.thresholds, verify=legacy.verify, descriptor=legacy.descriptor,
+                        logistic=((float("nan"),) * 7,) * 4)
