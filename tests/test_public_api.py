@@ -67,7 +67,7 @@ MODULES = {
         "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-                       "BUILTIN_THRESHOLDS"},
+                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
 }
 

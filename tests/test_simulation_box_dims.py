@@ -127,3 +127,31 @@ def test_scaled_fit_keeps_every_source_point_inside_the_kept_box(box_t, seed, po
 def test_bad_policy_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"config.{field}"):
         SimulationConfig(**{field: value})
+
+
+def test_repair_scan_replacement_boxes_follow_the_policy():
+    from simfuse.memory import VerifyConfig
+    from simfuse.repair import RepairConfig, repair_scan
+
+    from .test_verified_gate import OPEN, _memory, _scan
+
+    rng = np.random.default_rng(6)
+    memory = _memory(rng, [(4.4, 1.9, 1.6)])
+    car = np.array([12.0, 2.0, -0.9, 4.0, 1.7, 1.45, 0.3])  # a pseudo box ~10 % smaller than the sources
+    pts = _scan(rng, [car])
+    ref = RepairConfig.verified(verify=VerifyConfig(thresholds=OPEN))
+    assert ref.simulation.box_dims == "mean"
+    out = {}
+    for policy in ("source", "pseudo", "mean"):
+        cfg = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=policy))
+        r = repair_scan(pts, car[None], np.array([1]), np.array([0.5]), memory, config=cfg)
+        assert r.simulated.tolist() == [True]
+        out[policy] = (r.boxes[0], np.asarray(memory.boxes)[r.memory_index[0], 3:6])
+    src = out["source"][1]
+    np.testing.assert_allclose(out["source"][0][3:6], src)
+    np.testing.assert_allclose(out["pseudo"][0][3:6], car[3:6])
+    np.testing.assert_allclose(out["mean"][0][3:6], np.sqrt(src * car[3:6]))
+    # the same registered centre and bottom face whatever the size
+    for policy in ("pseudo", "mean"):
+        np.testing.assert_allclose(out[policy][0][:2], out["source"][0][:2])
+        np.testing.assert_allclose(out[policy][0][2] - out[policy][0][5] / 2, car[2] - car[5] / 2, atol=1e-9)

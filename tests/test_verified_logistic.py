@@ -102,6 +102,7 @@ def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_pat
     assert back.calibration == cal
     # the gate's decision is the stored model's: recompute it from the returned signals
     cfg = VerifyConfig(rule="logistic")
+    n_acc = 0
     for f in frames:
         res = back.query_verified(f.points, f.boxes, config=cfg)
         # open thresholds accept exactly the verified candidates (posed, coverage > 0, a class voted)
@@ -132,10 +133,26 @@ def test_old_calibrations_load_and_the_logistic_rule_says_recalibrate(tmp_path):
     with pytest.raises(ValueError, match="recalibrate"):
         back.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
     with pytest.raises(ValueError, match="no gate calibration"):
-        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic", thresholds="calibration"))
     with pytest.raises(ValueError, match="logistic"):
         GateCalibration(thresholds=legacy.thresholds, verify=legacy.verify, descriptor=legacy.descriptor,
                         logistic=((0.0,) * 7,) * 3)
     with pytest.raises(ValueError, match="logistic"):
         GateCalibration(thresholds=legacy.thresholds, verify=legacy.verify, descriptor=legacy.descriptor,
                         logistic=((float("nan"),) * 7,) * 4)
+
+
+def test_uncalibrated_memory_falls_back_to_the_builtin_model_with_a_warning():
+    from simfuse.memory import BUILTIN_LOGISTIC
+
+    memory, _, frames = _calibrated(np.random.default_rng(6))
+    f = frames[0]
+    assert len(BUILTIN_LOGISTIC) == VerifyConfig().n_bins and all(len(r) == 7 for r in BUILTIN_LOGISTIC)
+    with pytest.warns(UserWarning, match="BUILTIN_LOGISTIC"):
+        res = memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+    x = features(res.coverage, res.free_space, res.similarity, res.top1_similarity, res.support)
+    model = np.asarray(BUILTIN_LOGISTIC)[VerifyConfig().bin_of(res.support)]
+    score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
+    assert not np.any(res.accepted & (score < model[:, 6]))
+    with pytest.raises(ValueError, match="bins"):
+        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic", bins=(5, 50)))

@@ -41,11 +41,12 @@ from .._validation import check_array, check_boxes, check_int, check_points, che
 from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
 
 from ._calibrate import GateCalibration
+from ._logistic import BUILTIN_LOGISTIC
 from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
 
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
            "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-           "BUILTIN_THRESHOLDS"]
+           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"]
 
 _log = logging.getLogger("simfuse.memory")
 

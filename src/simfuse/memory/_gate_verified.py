@@ -10,7 +10,7 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
-from ._logistic import features as logistic_features
+from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
 from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, coverage, free_space, from_box_frame,
                       pose_in_box_frame, register_bev, to_box_frame, view_flip)
 from ..boxes import points_in_boxes_mask
@@ -42,19 +42,29 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
 
 
 def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
-    """``(n_bins, 7)`` float64 per-bin logistic models ``(b, w_1 .. w_5, t)`` of ``memory``'s
-    calibration for ``rule="logistic"`` (:mod:`simfuse.memory._logistic`); ``ValueError`` when
-    there is none."""
+    """``(n_bins, 7)`` float64 per-bin logistic models ``(b, w_1 .. w_5, t)`` for ``rule="logistic"``
+    (:mod:`simfuse.memory._logistic`): the memory's calibration; without one, the same rules as
+    :func:`resolve_thresholds` (``"calibration"`` raises, ``"auto"`` warns and uses
+    :data:`BUILTIN_LOGISTIC`); a calibration stored before the model existed raises."""
     cal = getattr(memory, "calibration", None)
-    if cal is None:
-        raise ValueError("memory: has no gate calibration, but config.rule='logistic' needs the model fitted by "
-                         "memory = memory.calibrate(source_frames); calibrate (and save) the memory, or use "
-                         "rule='thresholds'")
-    cal.check_compatible(memory, config)
-    if not cal.logistic:
-        raise ValueError("calibration: holds no logistic model (it was fitted by a simfuse without rule='logistic'); "
-                         "recalibrate the memory (memory.calibrate(source_frames)) or use rule='thresholds'")
-    return np.asarray(cal.logistic, np.float64)
+    if cal is not None:
+        cal.check_compatible(memory, config)
+        if not cal.logistic:
+            raise ValueError("calibration: holds no logistic model (it was fitted by a simfuse without "
+                             "rule='logistic'); recalibrate the memory (memory.calibrate(source_frames)) or use "
+                             "rule='thresholds'")
+        return np.asarray(cal.logistic, np.float64)
+    if config.thresholds == "calibration":
+        raise ValueError("memory: has no gate calibration, but config.thresholds='calibration' requires one; "
+                         "call memory = memory.calibrate(source_frames) (and save it), or use the paper's gate "
+                         "(gate='paper')")
+    if config.bins != VerifyConfig().bins:
+        raise ValueError(f"memory: has no gate calibration and config.bins={config.bins} differ from the bins of "
+                         f"the built-in logistic model {VerifyConfig().bins}; calibrate the memory")
+    warnings.warn("ObjectMemory has no gate calibration: the verified gate's logistic rule uses the built-in model "
+                  "fitted on the synthetic world (simfuse.memory.BUILTIN_LOGISTIC); call "
+                  "memory.calibrate(source_frames) to fit it to your source data", UserWarning, stacklevel=4)
+    return np.asarray(BUILTIN_LOGISTIC, np.float64)
 
 
 def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int, delta_n: float):

@@ -20,10 +20,21 @@ from typing import Tuple
 
 import numpy as np
 
-__all__ = ["N_FEATURES", "features", "fit_logistic", "fit_logistic_naive", "best_threshold", "fit_bin_logistic",
+__all__ = ["N_FEATURES", "BUILTIN_LOGISTIC", "features", "fit_logistic", "fit_logistic_naive", "best_threshold", "fit_bin_logistic",
            "logistic_scores"]
 
 N_FEATURES = 5
+#: Built-in ``(b, w_1 .. w_5, t)`` per support bin of ``VerifyConfig().bins``, the fallback of
+#: ``rule="logistic"`` for a memory without calibration (``thresholds="auto"`` warns when it uses
+#: them). The source-only calibration of a synthetic hard-world ``vehicle`` memory (60 scenes, seeds
+#: 0-59, 1,509 entries; ``ObjectMemory.calibrate`` with its defaults on 60 further vehicle scenes,
+#: seeds 60-119; docs/decisions.md D-11.13).
+BUILTIN_LOGISTIC: Tuple[Tuple[float, ...], ...] = (
+    (0.538442, 0.432346, -0.503869, 0.811019, 0.885764, 0.224928, -0.554062),
+    (0.561447, 1.329454, -2.450511, 0.224495, 0.348712, -0.214929, -1.118131),
+    (1.397150, 1.473203, -3.689698, 0.642839, 0.655800, -0.549420, -1.151417),
+    (2.577948, 2.600820, -5.522562, 1.089719, 1.085914, -1.743549, -1.179270),
+)
 _L2 = 1.0  # penalty on the weights (not the intercept); features are unit-ish, so 1.0 is mild
 
 

@@ -96,8 +96,9 @@ class VerifyConfig:
     per-bin thresholds on coverage, free space and cosine. ``"logistic"``: a small logistic model
     per support bin on (coverage, free space, cosine, top-1 cosine, support), fitted with a score
     threshold by :meth:`ObjectMemory.calibrate` from source data alone (:mod:`simfuse.memory._logistic`);
-    it needs a calibrated memory (no built-in fallback; ``thresholds`` must stay a string).
-    Measured in docs/decisions.md D-11.13."""
+    ``thresholds`` must stay a string: ``"auto"`` uses the memory's calibration, or warns and falls
+    back to :data:`BUILTIN_LOGISTIC`; ``"calibration"`` requires one. Measured in docs/decisions.md
+    D-11.13."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))

@@ -69,15 +69,19 @@ class RepairConfig:
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
         """The issue-11 configuration: the verified gate (``gate="verified"``), the pseudo box's
-        heading with the box-extent angular window (``SimulationConfig(heading="pseudo",
-        cone="box")``) and resampling onto the target scan's rays (``resample=Resample()``); any
-        field can be overridden. Not the default: docs/decisions.md D-11.6 says why.
+        heading with the box-extent angular window and a replacement size halfway (in log space)
+        between the source's and the pseudo box's (``SimulationConfig(heading="pseudo", cone="box",
+        box_dims="mean")``: measured best of source / pseudo / mean on every transfer,
+        docs/decisions.md D-11.12) and resampling onto the target scan's rays
+        (``resample=Resample()``); any field can be overridden. Not the default: docs/decisions.md
+        D-11.6 says why.
 
         >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
-        >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.resample is not None
-        ('verified', 'pseudo', 'box', True)
+        >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.simulation.box_dims, cfg.resample is not None
+        ('verified', 'pseudo', 'box', 'mean', True)
         """
-        kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box"), resample=Resample())
+        kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box", box_dims="mean"),
+                  resample=Resample())
         kw.update(changes)
         return cls(**kw)
 
