@@ -245,7 +245,8 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     out["memories"]["synthetic_nuscenes_hdl32"] = {
         "entries": len(syn),
         "configs": {k: G.summarise(G.evaluate(frames, syn, c, cache)) for k, c in syn_cfgs.items()}}
-    lofo = {"paper_default": RepairConfig(), **G.box_size_variants(RepairConfig(), prefix="verified_builtin")}
+    lofo = {"paper_default": RepairConfig(), **G.box_size_variants(RepairConfig(), prefix="verified_builtin"),
+            "verified_builtin_logistic_dims_mean": G.faithful(RepairConfig(), verify=VerifyConfig(rule="logistic"))}
     rows: Dict[str, list] = {"verified_faithful": [], **{k: [] for k in lofo}}
     sizes = []
     for scene, pl in frames:

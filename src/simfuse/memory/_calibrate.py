@@ -329,11 +329,20 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
         a = _accept(cov_a, fs_a, cos_a, thr[b])
         rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
                       float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
-    # rule="logistic": one model per bin with enough positives (and a negative), inherited like the thresholds
+    # rule="logistic": one model per bin that fits its own thresholds (and holds two verified positives
+    # and a verified negative), inherited like the thresholds; when no bin qualifies, one model pooled
+    # over all bins (e.g. 12 nuScenes frames: verified positives spread thinly over the bins)
     x = logistic_features(cov_a, fs_a, cos_a, np.concatenate(top1), np.concatenate(sup))
     valid = np.concatenate(ok)
-    lg_fit = {b: fit_bin_logistic(x[bins == b], pos_a[bins == b], valid[bins == b], w) for b in range(nb)
-              if (pos_a & valid & (bins == b)).sum() >= min_positives and (~pos_a & valid & (bins == b)).any()}
+
+    def _fits(m: np.ndarray) -> bool:
+        return int((pos_a & valid & m).sum()) >= 2 and bool((~pos_a & valid & m).any())
+
+    lg_fit = {b: fit_bin_logistic(x[bins == b], pos_a[bins == b], valid[bins == b], w) for b in fitted
+              if _fits(bins == b)}
+    if not lg_fit and _fits(np.ones(bins.shape[0], bool)):
+        pooled = fit_bin_logistic(x, pos_a, valid, w)
+        lg_fit = {b: pooled for b in range(nb)}
     lg, lg_rates = [], []
     for b in range(nb):
         row = lg_fit[b] if b in lg_fit else (lg_fit[min(lg_fit, key=lambda c: (abs(c - b), -c))] if lg_fit
