@@ -156,3 +156,22 @@ def test_uncalibrated_memory_falls_back_to_the_builtin_model_with_a_warning():
     assert not np.any(res.accepted & (score < model[:, 6]))
     with pytest.raises(ValueError, match="bins"):
         memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic", bins=(5, 50)))
+
+
+def test_fit_bins_inherits_pools_and_gives_up_clearly():
+    from simfuse.memory._logistic import fit_bins
+
+    rng = np.random.default_rng(9)
+    x, y = _data(9, n=400)
+    bins = rng.integers(0, 4, 400)
+    valid = np.ones(400, bool)
+    rows, rates = fit_bins(x, y, valid, bins, [1, 3], 4, 0.5)
+    assert len(rows) == 4 and len(rates) == 4
+    assert rows[0] == rows[1] and rows[2] == rows[3]  # 0 inherits 1; 2 ties 1 and 3 and takes the denser side
+    assert rows[1] != rows[3]
+    # the eligible bins hold no verified negative: one pooled model for every bin
+    only_pos = valid & ~((bins == 1) & ~y) & ~((bins == 3) & ~y)
+    pooled, _ = fit_bins(x, y, only_pos, bins, [1, 3], 4, 0.5)
+    assert len(pooled) == 4 and all(r == pooled[0] for r in pooled)
+    # nothing verified at all: no model (calibrate then stores none and rule="logistic" raises)
+    assert fit_bins(x, y, np.zeros(400, bool), bins, [1, 3], 4, 0.5) == ([], [])

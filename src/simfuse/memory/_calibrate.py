@@ -34,7 +34,7 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
-from ._logistic import N_FEATURES, features as logistic_features, fit_bin_logistic, logistic_scores
+from ._logistic import N_FEATURES, features as logistic_features, fit_bins
 from ._verify import VerifyConfig, check_thresholds
 from .._validation import check_boxes, check_int, check_points, check_positive, check_vector, make_rng
 from ..boxes import iou_3d, points_in_boxes_mask
@@ -329,32 +329,8 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
         a = _accept(cov_a, fs_a, cos_a, thr[b])
         rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
                       float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
-    # rule="logistic": one model per bin that fits its own thresholds (and holds two verified positives
-    # and a verified negative), inherited like the thresholds; when no bin qualifies, one model pooled
-    # over all bins (e.g. 12 nuScenes frames: verified positives spread thinly over the bins)
     x = logistic_features(cov_a, fs_a, cos_a, np.concatenate(top1), np.concatenate(sup))
-    valid = np.concatenate(ok)
-
-    def _fits(m: np.ndarray) -> bool:
-        return int((pos_a & valid & m).sum()) >= 2 and bool((~pos_a & valid & m).any())
-
-    lg_fit = {b: fit_bin_logistic(x[bins == b], pos_a[bins == b], valid[bins == b], w) for b in fitted
-              if _fits(bins == b)}
-    if not lg_fit and _fits(np.ones(bins.shape[0], bool)):
-        pooled = fit_bin_logistic(x, pos_a, valid, w)
-        lg_fit = {b: pooled for b in range(nb)}
-    lg, lg_rates = [], []
-    for b in range(nb):
-        row = lg_fit[b] if b in lg_fit else (lg_fit[min(lg_fit, key=lambda c: (abs(c - b), -c))] if lg_fit
-                                             else None)
-        if row is None:
-            lg = []
-            break
-        lg.append(row)
-        m = bins == b
-        a = valid & (logistic_scores(np.asarray(row), x) >= row[-1])
-        lg_rates.append((float(a[m & pos_a].mean()) if (m & pos_a).any() else 0.0,
-                         float(a[m & ~pos_a].mean()) if (m & ~pos_a).any() else 0.0))
+    lg, lg_rates = fit_bins(x, pos_a, np.concatenate(ok), bins, sorted(fitted), nb, w)
     return GateCalibration(thresholds=tuple(thr), verify=config.signature(),
                            descriptor=memory.config.descriptor.to_dict(), counts=tuple(counts), rates=tuple(rates),
                            inherited=tuple(inherited), n_frames=n_frames, negative_weight=w,

@@ -16,12 +16,12 @@ maximises ``TPR - negative_weight * FPR`` over the bin's queries, as for the thr
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Sequence, Tuple
 
 import numpy as np
 
 __all__ = ["N_FEATURES", "BUILTIN_LOGISTIC", "features", "fit_logistic", "fit_logistic_naive", "best_threshold", "fit_bin_logistic",
-           "logistic_scores"]
+           "fit_bins", "logistic_scores"]
 
 N_FEATURES = 5
 #: Built-in ``(b, w_1 .. w_5, t)`` per support bin of ``VerifyConfig().bins``, the fallback of
@@ -119,6 +119,42 @@ def fit_bin_logistic(x: np.ndarray, positive: np.ndarray, valid: np.ndarray,
     beta = fit_logistic(x[val], positive[val])
     t = best_threshold(logistic_scores(np.r_[beta, 0.0], x), positive, val, negative_weight)
     return tuple(float(v) for v in beta) + (t,)
+
+
+def fit_bins(x: np.ndarray, positive: np.ndarray, valid: np.ndarray, bins: np.ndarray, eligible: Sequence[int],
+             n_bins: int, negative_weight: float):
+    """``(rows, rates)`` of the calibration: one :func:`fit_bin_logistic` row per bin among
+    ``eligible`` (the bins that fit their own thresholds) holding two verified positives and a
+    verified negative; the other bins inherit the nearest fitted bin's (ties to the denser side,
+    as the thresholds do); when no bin qualifies, one model pooled over all queries serves every
+    bin (e.g. 12 nuScenes frames spread their verified positives thinly over the bins); ``([], [])``
+    when even that is impossible. ``rates``: ``(accepted positives, accepted negatives)`` per bin.
+
+    x: (Q, 5) float; positive, valid: (Q,) bool; bins: (Q,) int support bin of each query.
+    """
+    pos = np.asarray(positive, bool)
+    val = np.asarray(valid, bool)
+    bins = np.asarray(bins, np.int64)
+
+    def fits(m: np.ndarray) -> bool:
+        return int((pos & val & m).sum()) >= 2 and bool((~pos & val & m).any())
+
+    fitted = {b: fit_bin_logistic(x[bins == b], pos[bins == b], val[bins == b], negative_weight)
+              for b in eligible if fits(bins == b)}
+    if not fitted and fits(np.ones(bins.shape[0], bool)):
+        pooled = fit_bin_logistic(x, pos, val, negative_weight)
+        fitted = {b: pooled for b in range(n_bins)}
+    if not fitted:
+        return [], []
+    rows, rates = [], []
+    for b in range(n_bins):
+        row = fitted[b] if b in fitted else fitted[min(fitted, key=lambda c: (abs(c - b), -c))]
+        rows.append(row)
+        m = bins == b
+        a = val & (logistic_scores(np.asarray(row), x) >= row[-1])
+        rates.append((float(a[m & pos].mean()) if (m & pos).any() else 0.0,
+                      float(a[m & ~pos].mean()) if (m & ~pos).any() else 0.0))
+    return rows, rates
 
 
 def logistic_scores(model: np.ndarray, x: np.ndarray) -> np.ndarray:
