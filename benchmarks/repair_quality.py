@@ -275,12 +275,14 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
 
 def _print_gate(title: str, configs: dict) -> None:
     print(f"  {title}")
-    print(f"    {'config':<36} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5} {'wbox':>5}  {'IoU3D b->a':>13} {'IoUBEV b->a':>13} "
+    print(f"    {'config':<36} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5} {'wbox':>5}  {'IoU3D b->a':>13} "
+          f"{'IoUBEV b->a':>13} "
           f"{'dims b->a':>13} {'ratio':>5} {'chamf':>6}")
     f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
     for name, r in configs.items():
         print(f"    {name:<36} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
-              f"{f(r['wrong_size_share'])} {f(r.get('wrong_box_size_share'))}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+              f"{f(r['wrong_size_share'])} {f(r.get('wrong_box_size_share'))}  "
+              f"{f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
               f"{f(r['ioubev_before'], '.3f')}->{f(r['ioubev_after'], '.3f')} "
               f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
               f"{f(r['chamfer_median'], '.3f')}")

@@ -20,8 +20,8 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["N_FEATURES", "BUILTIN_LOGISTIC", "features", "fit_logistic", "fit_logistic_naive", "best_threshold", "fit_bin_logistic",
-           "fit_bins", "logistic_scores"]
+__all__ = ["N_FEATURES", "BUILTIN_LOGISTIC", "features", "fit_logistic", "fit_logistic_naive", "best_threshold",
+           "fit_bin_logistic", "fit_bins", "logistic_scores"]
 
 N_FEATURES = 5
 #: Built-in ``(b, w_1 .. w_5, t)`` per support bin of ``VerifyConfig().bins``, the fallback of
@@ -47,8 +47,10 @@ def features(coverage: np.ndarray, free_space: np.ndarray, cosine: np.ndarray, t
 
 
 def _loss_grad(beta: np.ndarray, xb: np.ndarray, y: np.ndarray, lam: float):
+    from scipy.special import expit
+
     z = xb @ beta
-    p = 1.0 / (1.0 + np.exp(-z))
+    p = expit(z)  # no overflow warning for large |z|
     pen = np.r_[0.0, beta[1:]]
     loss = float(np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * lam * pen @ pen)
     return loss, xb.T @ (p - y) + lam * pen, p
@@ -127,8 +129,8 @@ def fit_bins(x: np.ndarray, positive: np.ndarray, valid: np.ndarray, bins: np.nd
     ``eligible`` (the bins that fit their own thresholds) holding two verified positives and a
     verified negative; the other bins inherit the nearest fitted bin's (ties to the denser side,
     as the thresholds do); when no bin qualifies, one model pooled over all queries serves every
-    bin (e.g. 12 nuScenes frames spread their verified positives thinly over the bins); ``([], [])``
-    when even that is impossible. ``rates``: ``(accepted positives, accepted negatives)`` per bin.
+    bin (few source frames can spread their verified positives too thinly over the bins);
+    ``([], [])`` when even that is impossible. ``rates``: ``(accepted positives, accepted negatives)`` per bin.
 
     x: (Q, 5) float; positive, valid: (Q,) bool; bins: (Q,) int support bin of each query.
     """
