@@ -239,7 +239,9 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     out = {"frames": [s.frame_id for s in scenes], "cars": int(sum(s.boxes.shape[0] for s in scenes)),
            "pseudo": int(sum(p.boxes.shape[0] for _, p in frames)), "memories": {}}
     syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
-                "verified_faithful": G.faithful(syn_base), **G.box_size_variants(syn_base),
+                "verified_faithful": G.faithful(syn_base),
+                "verified_no_register": G.faithful(syn_base, verify=VerifyConfig(register=False)),
+                **G.box_size_variants(syn_base),
                 **G.box_size_variants(syn_base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic"))}
     cache: dict = {}
     out["memories"]["synthetic_nuscenes_hdl32"] = {
