@@ -6,6 +6,15 @@ inserted source's size is > 25 % off the GT on any axis (wrong-size), IoU_3D / I
 error (L1 over dx, dy, dz, metres) before -> after, the ratio of inserted points to the points the
 target sensor really recorded on that GT object (the GT box's points in the target scan), and the
 box-frame Chamfer distance of the inserted points to those real points.
+
+Raw points left inside accepted replacement boxes (issue 11 item 3, D-11.8): after the edit, the
+raw (not inserted) points inside the replacement box, split by the scan's local ground estimate
+(:func:`simfuse.repair.clear_regions` with ``ClearReplacement()``, the same for every config) into
+ground, *own* (non-ground, inside the object's GT box: the real object's part the pseudo box
+missed) and *foreign* (non-ground, outside it: neighbours, clutter; everything for a false
+positive); the raw points of *other* GT objects the edit removed (collateral); and the Chamfer
+distance of everything inside the replacement box (inserted + raw left) to the GT object's real
+points (``content_chamfer``: what a detector sees inside the label box).
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ from scipy.spatial import cKDTree
 from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame
 from simfuse.memory import ObjectMemory, SourceInstance, VerifyConfig
 from simfuse.memory._calibrate import _fit_bin
-from simfuse.repair import RepairConfig, repair_scan
+from simfuse.repair import ClearReplacement, RepairConfig, clear_mask, clear_regions, repair_scan
 from simfuse.simulation import Resample, SimulationConfig
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher
 
@@ -60,8 +69,11 @@ def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig) -> List[
         r = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin, config=cfg)
         cat, g, iou_b = categories(scene, pl)
         edit_row = {int(row): e for e, row in enumerate(r.edit.rows)}
+        left = _left_points(scene, r, g)
         for i in range(pl.boxes.shape[0]):
             rec = {"cat": str(cat[i]), "accepted": bool(r.simulated[i]), "iou3d_before": float(iou_b[i])}
+            if i in edit_row:
+                rec.update(left[edit_row[i]])
             if r.simulated[i] and g[i] >= 0:
                 gt = scene.boxes[g[i]]
                 j = int(r.memory_index[i])
@@ -80,6 +92,41 @@ def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig) -> List[
                                              np.asarray(points_to_box_frame(truth[:, :3], gt), np.float64))
             rows.append(rec)
     return rows
+
+
+def _left_points(scene: Scene, r, g: np.ndarray) -> List[dict]:
+    """Per edited object: raw points left inside / removed around its replacement box (module docstring)."""
+    edit, pts = r.edit, scene.points
+    if edit.n_objects == 0:
+        return []
+    removed = np.asarray(points_in_boxes_mask(pts, edit.clear_boxes), bool)  # (E, N)
+    if edit.clear_regions is not None:
+        for e in range(edit.n_objects):
+            removed[e] |= clear_mask(pts, edit.clear_regions[e:e + 1])
+    kept = ~removed.any(axis=0)
+    floors = clear_regions(pts, edit.boxes, ClearReplacement())[:, 7]
+    in_new = np.asarray(points_in_boxes_mask(pts, edit.boxes), bool)
+    in_gt = (np.asarray(points_in_boxes_mask(pts, scene.boxes), bool) if scene.boxes.shape[0]
+             else np.zeros((0, pts.shape[0]), bool))
+    out = []
+    for e, row in enumerate(edit.rows):
+        gi = int(g[row]) if row < g.size else -1
+        own = in_gt[gi] if gi >= 0 else np.zeros(pts.shape[0], bool)
+        other = (in_gt.any(axis=0) & ~own) if in_gt.shape[0] else np.zeros(pts.shape[0], bool)
+        stay = kept & in_new[e]
+        above = pts[:, 2] > floors[e]
+        rec = {"left_ground": int((stay & ~above).sum()), "left_own": int((stay & above & own).sum()),
+               "left_foreign": int((stay & above & ~own).sum()), "collateral": int((removed[e] & other).sum())}
+        if gi >= 0:
+            truth = pts[own]
+            if truth.shape[0] >= 5:
+                ins = edit.points[edit.offsets[e]:edit.offsets[e + 1]]
+                content = np.concatenate([pts[stay][:, :3], ins[:, :3]], axis=0)
+                rec["content_chamfer"] = chamfer(np.asarray(points_to_box_frame(content, edit.boxes[e]), np.float64),
+                                                 np.asarray(points_to_box_frame(truth[:, :3], scene.boxes[gi]),
+                                                            np.float64))
+        out.append(rec)
+    return out
 
 
 def _mean(v) -> Optional[float]:
@@ -105,6 +152,13 @@ def summarise(rows: List[dict]) -> dict:
         out[f"{k}_after"] = _mean([r.get(f"{k}_after") for r in acc])
     out["ratio_median"] = _median([r.get("ratio") for r in acc])
     out["chamfer_median"] = _median([r.get("chamfer") for r in acc])
+    edited = [r for r in rows if r["accepted"] and "left_foreign" in r]
+    for k in ("left_foreign", "left_own", "left_ground", "collateral"):
+        out[f"{k}_median"] = _median([r[k] for r in edited])
+        out[f"{k}_mean"] = _mean([r[k] for r in edited])
+    fp = [r["left_foreign"] for r in edited if r["cat"] == "fp"]
+    out["left_foreign_mean_fp"] = _mean(fp)
+    out["content_chamfer_median"] = _median([r.get("content_chamfer") for r in acc])
     return out
 
 

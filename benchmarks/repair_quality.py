@@ -13,6 +13,8 @@ box-point consistency) is printed for the winner and for the provisional default
 
     python benchmarks/repair_quality.py                      # all pairs + the real KITTI frames
     python benchmarks/repair_quality.py --pairs vehicle:drone --frames 20 --quick
+    python benchmarks/repair_quality.py --pairs vehicle:drone --gate-only --configs paper_preset \
+        paper_preset+clear verified_faithful verified_faithful+clear   # the D-11.8 comparison only
 
 Held-out reporting (issue 16): the preset grid and the target-tuned reference thresholds are
 chosen on *selection* target frames (seeds 200,000+), every number reported comes from other,
@@ -24,7 +26,11 @@ target-faithful replacement (``gate="verified"``, ``heading="pseudo"``, ``cone="
 ``resample=Resample()``) on a memory calibrated from *source* frames only
 (``ObjectMemory.calibrate``); the same with thresholds tuned on the selection frames' target GT
 (the reference the calibration goal is measured against); and ablations (no resampling, no
-registration, the paper's gate with resampling or the box cone). The real frames
+registration, the paper's gate with resampling or the box cone), and each of the paper preset and
+the verified configuration with ``clear_replacement=ClearReplacement()`` (``+clear``: the raw
+non-ground points inside the replacement box are removed too, D-11.8; columns ``foreign`` / ``own``:
+mean non-ground raw points left inside accepted replacement boxes outside / inside the object's
+GT box, ``cchamf``: median Chamfer of the box's whole content to the real object). The real frames
 (``../shared/data``: kitti_000008 and the openpcdet_kitti_mini cars) are repaired leave-one-frame-
 out from the other real KITTI cars, and from the synthetic nuscenes_hdl32 memory.
 
@@ -52,7 +58,7 @@ from simfuse.boxes import points_in_boxes_mask, points_to_box_frame
 from simfuse.io import instances_from_scenes, iter_openpcdet_gt_database, write_openpcdet_gt_database
 from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.metrics import RepairAccumulator, match_to_gt
-from simfuse.repair import RepairConfig, repair_scan
+from simfuse.repair import ClearReplacement, RepairConfig, repair_scan
 from simfuse.simulation import SIMULATION_PRESETS, Resample, SimulationConfig
 from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
 from simfuse.simulation.view_filters import BeamPattern, Visibility
@@ -60,6 +66,7 @@ from simfuse.simulation.view_filters import BeamPattern, Visibility
 import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
 
 WORLD = {"world": "default"}  # --world: the synthetic world preset (simfuse.synthetic.WORLD_PRESETS)
+ONLY = {"configs": None}  # --configs: run only these gate-study configs (None: all)
 SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0
 GRID = {
@@ -165,11 +172,15 @@ def grid_configs(quick: bool, heading: str = "aligned") -> Dict[str, SimulationC
 
 
 def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool,
-             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12) -> dict:
+             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12, gate_only: bool = False) -> dict:
     t0 = time.perf_counter()
     memory, base, src_scenes = source_memory(source, n_src, seed, progress, memory_config, with_scenes=True)
     select = target_frames(target, n_tgt, seed, progress, offset=200_000)
     held = target_frames(target, n_tgt, seed, progress, offset=300_000)
+    if gate_only:  # no preset grid: the gate study alone (its paper_preset is the shipped preset)
+        gate = gate_study(source, target, memory, base, src_scenes[:n_cal], select, held, progress)
+        return {"pair": f"{source}->{target}", "memory_entries": len(memory), "selection_frames": len(select),
+                "held_out_frames": len(held), "gate_study": gate, "seconds": round(time.perf_counter() - t0, 1)}
     sims = {"default": SimulationConfig(heading=heading), **grid_configs(quick, heading)}
     res = evaluate(select, memory, base, sims)  # the grid is scored on the selection frames only
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
@@ -201,7 +212,8 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
     t = time.perf_counter()
     cal_memory = memory.calibrate(cal_scenes, progress=progress)
     t_cal = time.perf_counter() - t
-    tuned = G.target_tuned_thresholds(select, memory)
+    want_tuned = ONLY["configs"] is None or "verified_faithful_target_tuned" in ONLY["configs"]
+    tuned = G.target_tuned_thresholds(select, memory) if want_tuned else None
     preset = SIMULATION_PRESETS.get((source, target), SimulationConfig())
     configs = {
         "paper_default": base,
@@ -211,12 +223,15 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
         "verified_no_register": G.faithful(base, verify=VerifyConfig(register=False)),
         "paper_preset+resample": dataclasses.replace(base, simulation=preset, resample=Resample()),
         "paper_preset+cone_box": dataclasses.replace(base, simulation=dataclasses.replace(preset, cone="box")),
+        "paper_preset+clear": dataclasses.replace(base, simulation=preset, clear_replacement=ClearReplacement()),
+        "verified_faithful+clear": G.faithful(base, clear_replacement=ClearReplacement()),
     }
     out = {"calibration": cal_memory.calibration.to_dict(), "calibration_seconds": round(t_cal, 1),
            "target_tuned_thresholds": tuned, "configs": {}}
     for name, cfg in configs.items():
-        out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg))
-    if tuned is not None:
+        if ONLY["configs"] is None or name in ONLY["configs"]:
+            out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg))
+    if tuned is not None and (ONLY["configs"] is None or "verified_faithful_target_tuned" in ONLY["configs"]):
         cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned))
         out["configs"]["verified_faithful_target_tuned"] = G.summarise(G.evaluate(held, cal_memory, cfg))
     return out
@@ -232,10 +247,17 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     out = {"frames": [s.frame_id for s in scenes], "cars": int(sum(s.boxes.shape[0] for s in scenes)),
            "pseudo": int(sum(p.boxes.shape[0] for _, p in frames)), "memories": {}}
     syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
-                "verified_faithful": G.faithful(syn_base)}
+                "verified_faithful": G.faithful(syn_base),
+                "paper_preset+clear": dataclasses.replace(syn_base, simulation=preset,
+                                                          clear_replacement=ClearReplacement()),
+                "verified_faithful+clear": G.faithful(syn_base, clear_replacement=ClearReplacement())}
+    if ONLY["configs"] is not None:
+        syn_cfgs = {k: v for k, v in syn_cfgs.items() if k in ONLY["configs"]}
     out["memories"]["synthetic_nuscenes_hdl32"] = {
         "entries": len(syn), "configs": {k: G.summarise(G.evaluate(frames, syn, c)) for k, c in syn_cfgs.items()}}
-    rows: Dict[str, list] = {"paper_default": [], "verified_faithful": [], "verified_builtin": []}
+    rows: Dict[str, list] = {"paper_default": [], "verified_faithful": [], "verified_builtin": [],
+                             "paper_default+clear": [], "verified_builtin+clear": []}
+    clear = ClearReplacement()
     sizes = []
     for scene, pl in frames:
         inst = G.real_instances(scenes, skip=scene.frame_id)
@@ -248,6 +270,7 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
             cal = None
         base = RepairConfig()
         rows["paper_default"] += G.evaluate([(scene, pl)], mem, base)
+        rows["paper_default+clear"] += G.evaluate([(scene, pl)], mem, dataclasses.replace(base, clear_replacement=clear))
         if cal is not None:
             rows["verified_faithful"] += G.evaluate([(scene, pl)], cal, G.faithful(base))
         import warnings
@@ -255,21 +278,23 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the documented fallback: BUILTIN_THRESHOLDS
             rows["verified_builtin"] += G.evaluate([(scene, pl)], mem, G.faithful(base))
+            rows["verified_builtin+clear"] += G.evaluate([(scene, pl)], mem, G.faithful(base, clear_replacement=clear))
     out["memories"]["real_kitti_leave_one_frame_out"] = {
-        "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items()}}
+        "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items() if v}}
     return out
 
 
 def _print_gate(title: str, configs: dict) -> None:
     print(f"  {title}")
     print(f"    {'config':<32} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5}  {'IoU3D b->a':>13} {'dims b->a':>13} "
-          f"{'ratio':>5} {'chamf':>6}")
+          f"{'ratio':>5} {'chamf':>6} {'foreign':>7} {'own':>6} {'cchamf':>6}")
     f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
     for name, r in configs.items():
         print(f"    {name:<32} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
               f"{f(r['wrong_size_share'])}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
               f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
-              f"{f(r['chamfer_median'], '.3f')}")
+              f"{f(r['chamfer_median'], '.3f')} {f(r.get('left_foreign_mean'), '7.1f')} "
+              f"{f(r.get('left_own_mean'), '6.1f')} {f(r.get('content_chamfer_median'), '.3f')}")
 
 
 def main(argv=None) -> int:
@@ -290,9 +315,16 @@ def main(argv=None) -> int:
                     help="replacement heading (SimulationConfig.heading)")
     ap.add_argument("--world", choices=("default", "hard"), default="hard",
                     help="synthetic world preset (issue 11: the harder world, vans, trucks and car-sized clutter)")
+    ap.add_argument("--gate-only", action="store_true",
+                    help="skip the Target Simulation preset grid; run the gate study alone (its paper_preset is "
+                         "the shipped SIMULATION_PRESETS entry)")
+    ap.add_argument("--configs", nargs="+", default=None,
+                    help="run only these gate-study configs (e.g. paper_preset paper_preset+clear verified_faithful "
+                         "verified_faithful+clear)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     WORLD["world"] = a.world
+    ONLY["configs"] = set(a.configs) if a.configs else None
     mcfg = MemoryConfig()
     if a.delta_1 is not None or a.delta_n is not None:
         mcfg = dataclasses.replace(mcfg, delta_1=a.delta_1 if a.delta_1 is not None else mcfg.delta_1,
@@ -314,9 +346,16 @@ def main(argv=None) -> int:
             for name, m in r["memories"].items():
                 _print_gate(f"memory {name}", m["configs"])
             continue
-        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
+        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading,
+                     gate_only=a.gate_only)
         r["world"] = a.world
         results.append(r)
+        if a.gate_only:
+            print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['held_out_frames']} held-out target "
+                  f"frames, {r['seconds']} s")
+            _print_gate("gate and replacement, held-out frames (accept rates; wsize = wrong-size share of accepted)",
+                        r["gate_study"]["configs"])
+            continue
         b, d = r["best_result"], r["default_result"]
         print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
               f"{r['held_out_frames']} held-out target frames, {r['seconds']} s")

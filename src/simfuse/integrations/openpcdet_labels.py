@@ -30,6 +30,9 @@ object where the record's row still holds that box (positive label); if the row 
 the box; if the box is gone (changed or removed by a rebuild), that object's edit is stale and is
 skipped with a :class:`StaleEditWarning` (or raises, ``on_mismatch="raise"``), leaving the row and
 its raw points exactly as ST3D would have used them.
+The matching uses ``clear_boxes`` only: a store made with ``RepairConfig(clear_replacement=...)``
+carries each object's extra clear region (:attr:`ScanEdit.clear_regions`) beside it, and a stale
+object's region is skipped with it (docs/decisions.md D-11.8).
 """
 
 from __future__ import annotations
@@ -194,7 +197,8 @@ def repair_pseudo_labels(
         if fid in res.store:
             e = res.store[fid]
             # (ScanEdit overrides __len__, so NamedTuple._replace does not work on it)
-            edits[fid] = ScanEdit(rows[e.rows], e.clear_boxes, e.boxes, e.labels, e.memory_index, e.points, e.offsets)
+            edits[fid] = ScanEdit(rows[e.rows], e.clear_boxes, e.boxes, e.labels, e.memory_index, e.points, e.offsets,
+                                  e.clear_regions)
             lab = res.labels[fid]
             sim_rows = rows[lab.simulated]
             gb[sim_rows, :7] = lab.boxes[lab.simulated]
@@ -273,7 +277,8 @@ def _sub_edit(edit: ScanEdit, keep: np.ndarray, rows: np.ndarray) -> ScanEdit:
     counts = np.array([s.shape[0] for s in segs], np.int64)
     pts = np.concatenate(segs, axis=0) if segs else edit.points[:0]
     return ScanEdit(rows.astype(np.int64), edit.clear_boxes[keep], edit.boxes[keep], edit.labels[keep],
-                    edit.memory_index[keep], pts, np.r_[0, np.cumsum(counts)].astype(np.int64))
+                    edit.memory_index[keep], pts, np.r_[0, np.cumsum(counts)].astype(np.int64),
+                    None if edit.clear_regions is None else edit.clear_regions[keep])
 
 
 def apply_edits(

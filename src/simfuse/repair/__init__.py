@@ -1,12 +1,14 @@
 """Repair of target scans at a pseudo-label refresh (method.md §2.4 + §3, Eq. 6).
 
 - :func:`repair_scan` / :func:`apply_edit` / :class:`ScanEdit` — one scan (``_scan``).
+- :class:`ClearReplacement` — the optional clearing inside replacement boxes (``_clear``).
 - :mod:`simfuse.repair.frames` — :func:`repair_frames`, a whole refresh batched over frames.
 - :mod:`simfuse.repair.edit_store` — :class:`EditStore`, the on-disk record of a refresh's edits.
 - :mod:`simfuse.repair.distributed` — :func:`repair_frames_distributed`, the same over
   ``torch.distributed`` ranks.
 """
 
+from ._clear import ClearReplacement, clear_mask, clear_mask_naive, clear_regions
 from ._scan import RepairConfig, RepairedScan, ScanEdit, adapt_features, apply_edit, empty_edit, repair_scan
 from .distributed import DistributedRepairError, dist_info, repair_frames_distributed
 from .edit_store import EditStore, EditStoreError, memory_fingerprint
@@ -21,6 +23,10 @@ __all__ = [
     "apply_edit",
     "empty_edit",
     "adapt_features",
+    "ClearReplacement",
+    "clear_regions",
+    "clear_mask",
+    "clear_mask_naive",
     # a whole refresh
     "Frame",
     "RepairedLabels",

@@ -28,6 +28,7 @@ from ..boxes import points_in_boxes, points_in_boxes_mask
 from ..memory import SearchResult, VerifiedMatch, VerifyConfig
 from ..simulation import Resample, SimulationConfig, scan_rays, resample_to_scan, simulate_target
 from ..simulation.view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
+from ._clear import ClearReplacement, check_regions, clear_mask, clear_regions
 
 __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit", "adapt_features"]
 
@@ -65,6 +66,10 @@ class RepairConfig:
     """Beyond the paper: put inserted points on the target scan's own rays
     (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
     sensor would have recorded (docs/decisions.md D-11.4). None keeps the source's sampling."""
+    clear_replacement: Optional[ClearReplacement] = None
+    """Beyond the paper: also remove the raw *non-ground* points inside each replacement box, not
+    only those inside the pseudo box (:mod:`simfuse.repair._clear`; docs/decisions.md D-11.8).
+    None (default): method.md §3 step 9 (Eq. 6) exactly as the paper writes it."""
 
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
@@ -86,6 +91,9 @@ class RepairConfig:
             raise ValueError(f"config.gate: expected 'paper' or 'verified', got {self.gate!r}")
         if not isinstance(self.verify, VerifyConfig):
             raise TypeError(f"config.verify: expected a VerifyConfig, got {type(self.verify).__name__}")
+        if self.clear_replacement is not None and not isinstance(self.clear_replacement, ClearReplacement):
+            raise TypeError(f"config.clear_replacement: expected a ClearReplacement or None, got "
+                            f"{type(self.clear_replacement).__name__}")
         if self.resample is not None and not isinstance(self.resample, Resample):
             raise TypeError(f"config.resample: expected a Resample or None, got {type(self.resample).__name__}")
         if not isinstance(self.simulation, SimulationConfig):
@@ -128,6 +136,11 @@ class ScanEdit(NamedTuple):
     """(P, 3+C_t) float32 — inserted points in the scan's frame, objects one after another."""
     offsets: np.ndarray
     """(E+1,) int64 — object e's points are ``points[offsets[e]:offsets[e+1]]``."""
+    clear_regions: Optional[np.ndarray] = None
+    """(E, 8) float64 or None — beyond Eq. 6 (``RepairConfig.clear_replacement``): per object a
+    box (7 values, method.md §1: its replacement box) and a floor z; raw points inside the box
+    and above the floor are removed too. None: only the ``clear_boxes`` (the paper; every edit
+    store of format version 1)."""
 
     @property
     def n_objects(self) -> int:
@@ -207,11 +220,14 @@ def _check_edit(edit: Any, n_columns: int) -> None:
     e = edit.rows.shape[0]
     if edit.clear_boxes.shape != (e, 7) or edit.offsets.shape != (e + 1,) or int(edit.offsets[-1]) != edit.points.shape[0]:
         raise ValueError("edit: inconsistent ScanEdit (rows, clear_boxes, offsets and points disagree)")
+    if edit.clear_regions is not None and np.shape(edit.clear_regions) != (e, 8):
+        raise ValueError(f"edit.clear_regions: expected shape ({e}, 8) or None, got {np.shape(edit.clear_regions)}")
 
 
 def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
-    """Replay a :class:`ScanEdit` on a raw scan (Eq. 6): drop the points inside any cleared box,
-    append the inserted points.
+    """Replay a :class:`ScanEdit` on a raw scan (Eq. 6): drop the points inside any cleared box
+    (and, when the edit has ``clear_regions``, those inside a region above its floor), append the
+    inserted points.
 
     points: (N, 3+C) float32 — the raw scan, in the frame the edit was made in
     returns (N', 3+C) float32; the same array :func:`repair_scan` returned for that scan.
@@ -229,6 +245,8 @@ def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
     if edit.n_objects == 0:
         return pts
     keep = points_in_boxes(pts, edit.clear_boxes) < 0
+    if edit.clear_regions is not None:
+        keep &= ~clear_mask(pts, edit.clear_regions)
     return np.concatenate([pts[keep], edit.points], axis=0)
 
 
@@ -254,6 +272,9 @@ def repair_scan(
     config: :class:`RepairConfig`
     query: optional precomputed :class:`~simfuse.memory.QueryResult` for these boxes (used by
         :func:`simfuse.repair_frames`, which queries many frames in one pass)
+
+    With ``config.clear_replacement`` the raw non-ground points inside each replacement box are
+    removed as well (recorded in :attr:`ScanEdit.clear_regions`; docs/decisions.md D-11.8).
 
     Overlapping pseudo boxes: all matched boxes are cleared first, then every simulated object is
     inserted, so inserted points are never removed by a neighbour. A match whose simulated crop
@@ -306,11 +327,11 @@ def repair_scan(
     out_boxes, out_labels, out_scores = bx.copy(), lab.copy(), sc.copy()
     simulated = np.zeros(m, bool)
     rows = np.nonzero(accepted)[0]
-    inserted, new_boxes, kept_rows = [], [], []
+    inserted, new_boxes, kept_rows, kept_regions = [], [], [], []
     if rows.size:
         crops = points_in_boxes_mask(pts, bx[rows])
         shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
-        rays = (scan_rays(pts, o_t, occluder=~crops.any(axis=0)) if config.resample is not None else None)
+        sims = []
         for r, row in enumerate(rows):
             inst = memory.instance(int(top[row]))
             b_sim = bx[row]
@@ -320,8 +341,18 @@ def repair_scan(
                 b_sim = b_sim.copy()
                 b_sim[0] += c * shift[row, 0] - s_ * shift[row, 1]
                 b_sim[1] += s_ * shift[row, 0] + c * shift[row, 1]
-            obj = simulate_target(b_sim, inst, (inst.origin, o_t), target_points=pts[crops[r]],
-                                  config=config.simulation)
+            sims.append(simulate_target(b_sim, inst, (inst.origin, o_t), target_points=pts[crops[r]],
+                                        config=config.simulation))
+        regions = (clear_regions(pts, np.array([o.box for o in sims]), config.clear_replacement)
+                   if config.clear_replacement is not None else None)
+        rays = None
+        if config.resample is not None:  # a cleared raw point no longer hides the inserted surface
+            occluder = ~crops.any(axis=0)
+            if regions is not None:
+                occluder &= ~clear_mask(pts, regions)
+            rays = scan_rays(pts, o_t, occluder=occluder)
+        for r, row in enumerate(rows):
+            obj = sims[r]
             new_pts = obj.points
             if rays is not None and new_pts.shape[0]:
                 new_pts = resample_to_scan(new_pts, obj.box, rays, config.resample)
@@ -334,6 +365,8 @@ def repair_scan(
             inserted.append(adapt_features(new_pts, pts.shape[1], config.feature_scale))
             new_boxes.append(obj.box)
             kept_rows.append(row)
+            if regions is not None:
+                kept_regions.append(regions[r])
     kept = np.asarray(kept_rows, np.int64)
     if kept.size:
         simulated[kept] = True
@@ -342,7 +375,9 @@ def repair_scan(
         out_scores[kept] = 1.0
         counts = np.array([p.shape[0] for p in inserted], np.int64)
         edit = ScanEdit(kept, bx[kept].copy(), out_boxes[kept].copy(), voted[kept].copy(), top[kept].copy(),
-                        np.concatenate(inserted, axis=0), np.r_[0, np.cumsum(counts)].astype(np.int64))
+                        np.concatenate(inserted, axis=0), np.r_[0, np.cumsum(counts)].astype(np.int64),
+                        np.asarray(kept_regions, np.float64).reshape(-1, 8) if config.clear_replacement is not None
+                        else None)
     else:
         edit = empty_edit(pts.shape[1])
     index_out = np.where(accepted, top, -1)
@@ -362,4 +397,5 @@ def check_edit_arrays(edit: ScanEdit, name: str = "edit") -> ScanEdit:
                     check_boxes(edit.boxes, f"{name}.boxes") if e else np.zeros((0, 7)),
                     check_array(edit.labels, f"{name}.labels", shape=(e,), dtype=np.int64, kind="int"),
                     check_array(edit.memory_index, f"{name}.memory_index", shape=(e,), dtype=np.int64, kind="int"),
-                    pts, off)
+                    pts, off,
+                    None if edit.clear_regions is None else check_regions(edit.clear_regions, e, f"{name}.clear_regions"))

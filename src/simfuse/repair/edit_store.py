@@ -5,10 +5,17 @@ refresh (``refresh_id``, e.g. ``"e4"`` for ST3D's ``ps_label_e4.pkl``) and the m
 came from (:func:`memory_fingerprint`), so that a training loop never applies the edits of
 another refresh or another memory by mistake: :meth:`EditStore.load` checks both when asked to.
 
-File format (``.npz``, version 1): packed arrays ``frame_ids (F,)``, ``frame_offsets (F+1,)``
-over objects, per object ``rows, clear_boxes, boxes, labels, memory_index, point_offsets (E+1,)``,
+File format (``.npz``): packed arrays ``frame_ids (F,)``, ``frame_offsets (F+1,)`` over objects,
+per object ``rows, clear_boxes, boxes, labels, memory_index, point_offsets (E+1,)``,
 ``points (P, 3+C) float32`` and a JSON ``header``. Written to a temp file beside the target,
 fsynced, then renamed onto it.
+
+- **Version 1**: exactly these arrays (every store of simfuse before D-11.8, and every store
+  whose edits have no ``clear_regions``, so the paper's refreshes stay readable by older code).
+- **Version 2**: version 1 plus ``clear_regions (E, 8) float64`` over all objects
+  (:attr:`ScanEdit.clear_regions`; NaN rows for the frames whose edits have none). Written only
+  when some edit has clear regions, so an older simfuse refuses the file (its version check)
+  instead of silently replaying it without the extra clearing. This version reads 1 and 2.
 """
 
 from __future__ import annotations
@@ -28,7 +35,9 @@ from ._scan import ScanEdit, check_edit_arrays, empty_edit
 
 __all__ = ["EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""The newest format this simfuse writes (version 1 when no edit has clear regions)."""
+_READS = (1, 2)
 _MAGIC = "simfuse-edit-store"
 
 
@@ -142,9 +151,14 @@ class EditStore(Mapping):
                 f"edited_objects={n_obj})")
 
     @property
+    def format_version(self) -> int:
+        """The format :meth:`save` writes: 2 when some edit has ``clear_regions``, else 1."""
+        return 2 if any(e.clear_regions is not None for e in self._edits.values()) else 1
+
+    @property
     def header(self) -> dict:
         """The JSON header written with the store."""
-        return {"magic": _MAGIC, "format_version": FORMAT_VERSION, "simfuse_version": __version__,
+        return {"magic": _MAGIC, "format_version": self.format_version, "simfuse_version": __version__,
                 "refresh_id": self.refresh_id, "memory_id": self.memory_id, "n_columns": self.n_columns,
                 "meta": self.meta}
 
@@ -169,6 +183,9 @@ class EditStore(Mapping):
             "point_offsets": np.r_[0, np.cumsum(pts_counts)].astype(np.int64),
             "points": cat([e.points for e in edits], (0, self.n_columns), np.float32),
         }
+        if self.format_version >= 2:
+            arrays["clear_regions"] = cat([e.clear_regions.reshape(-1, 8) if e.clear_regions is not None
+                                           else np.full((e.n_objects, 8), np.nan) for e in edits], (0, 8), np.float64)
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         atomic_write_bytes(path, buf.getvalue())
@@ -204,9 +221,13 @@ class EditStore(Mapping):
         missing = [k for k in ("refresh_id", "memory_id", "n_columns") if k not in header]
         if missing:
             raise EditStoreError(f"edit store: {path} has a header without {missing}")
-        if header.get("format_version") != FORMAT_VERSION:
-            raise EditStoreError(f"edit store: {path} has format version {header.get('format_version')}, "
-                                 f"this simfuse reads {FORMAT_VERSION}")
+        version = header.get("format_version")
+        if version not in _READS:
+            raise EditStoreError(f"edit store: {path} has format version {version}, this simfuse reads "
+                                 f"{' and '.join(map(str, _READS))}")
+        if (version >= 2) != ("clear_regions" in data):
+            raise EditStoreError(f"edit store: {path} is inconsistent: format version {version} "
+                                 f"{'without' if version >= 2 else 'with'} clear_regions")
         if refresh_id is not None and header["refresh_id"] != refresh_id:
             raise EditStoreError(f"edit store: {path} is from refresh {header['refresh_id']!r}, expected {refresh_id!r}")
         want = memory_fingerprint(memory) if memory is not None else memory_id
@@ -233,8 +254,16 @@ class EditStore(Mapping):
                 out[fid] = empty_edit(n_columns)
                 continue
             p0, p1 = int(po[a]), int(po[b])
+            regions = None
+            if "clear_regions" in d:
+                regions = d["clear_regions"][a:b]
+                gone = np.isnan(regions).all(axis=1)
+                if gone.all():
+                    regions = None
+                elif gone.any():
+                    raise ValueError(f"frame {fid!r}: clear_regions for some of its objects only")
             e = ScanEdit(d["rows"][a:b], d["clear_boxes"][a:b], d["boxes"][a:b], d["labels"][a:b],
-                         d["memory_index"][a:b], d["points"][p0:p1], po[a:b + 1] - p0)
+                         d["memory_index"][a:b], d["points"][p0:p1], po[a:b + 1] - p0, regions)
             out[fid] = check_edit_arrays(e, f"edits[{fid!r}]")
         return out
 
