@@ -10,11 +10,14 @@ box-frame Chamfer distance of the inserted points to those real points.
 Raw points left inside accepted replacement boxes (issue 11 item 3, D-11.8): after the edit, the
 raw (not inserted) points inside the replacement box, split by the scan's local ground estimate
 (:func:`simfuse.repair.clear_regions` with ``ClearReplacement()``, the same for every config) into
-ground, *own* (non-ground, inside the object's GT box: the real object's part the pseudo box
-missed) and *foreign* (non-ground, outside it: neighbours, clutter; everything for a false
-positive); the raw points of *other* GT objects the edit removed (collateral); and the Chamfer
-distance of everything inside the replacement box (inserted + raw left) to the GT object's real
-points (``content_chamfer``: what a detector sees inside the label box).
+ground, *own* (non-ground, inside the object's GT box grown by ``OWN_MARGIN``: the real object's
+part the pseudo box missed; the margin because range noise puts a tight box's surface points just
+outside it — without it most "foreign" points on the synthetic world were the car's own) and
+*foreign* (non-ground, outside it: neighbours, clutter; everything for a false positive); the raw
+points of *other* GT objects the edit removed (collateral); and, against the GT object's real
+points (its tight box), the Chamfer distance of everything inside the replacement box (inserted +
+raw left, ``content_chamfer``: what a detector sees inside the label box) and the ratio of its
+non-ground points to the real ones (``content_ratio``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame
+from simfuse.boxes import enlarge_boxes, iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame
 from simfuse.memory import ObjectMemory, SourceInstance, VerifyConfig
 from simfuse.memory._calibrate import _fit_bin
 from simfuse.repair import ClearReplacement, RepairConfig, clear_mask, clear_regions, repair_scan
@@ -35,6 +38,7 @@ from simfuse.simulation import Resample, SimulationConfig
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher
 
 WRONG_SIZE = float(np.log(1.25))
+OWN_MARGIN = 0.1  # metres (module docstring)
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -106,21 +110,24 @@ def _left_points(scene: Scene, r, g: np.ndarray) -> List[dict]:
     kept = ~removed.any(axis=0)
     floors = clear_regions(pts, edit.boxes, ClearReplacement())[:, 7]
     in_new = np.asarray(points_in_boxes_mask(pts, edit.boxes), bool)
-    in_gt = (np.asarray(points_in_boxes_mask(pts, scene.boxes), bool) if scene.boxes.shape[0]
-             else np.zeros((0, pts.shape[0]), bool))
+    none = np.zeros((0, pts.shape[0]), bool)
+    in_gt = np.asarray(points_in_boxes_mask(pts, scene.boxes), bool) if scene.boxes.shape[0] else none
+    near_gt = (np.asarray(points_in_boxes_mask(pts, enlarge_boxes(scene.boxes, OWN_MARGIN)), bool)
+               if scene.boxes.shape[0] else none)
     out = []
     for e, row in enumerate(edit.rows):
         gi = int(g[row]) if row < g.size else -1
-        own = in_gt[gi] if gi >= 0 else np.zeros(pts.shape[0], bool)
+        own = near_gt[gi] if gi >= 0 else np.zeros(pts.shape[0], bool)
         other = (in_gt.any(axis=0) & ~own) if in_gt.shape[0] else np.zeros(pts.shape[0], bool)
         stay = kept & in_new[e]
         above = pts[:, 2] > floors[e]
         rec = {"left_ground": int((stay & ~above).sum()), "left_own": int((stay & above & own).sum()),
                "left_foreign": int((stay & above & ~own).sum()), "collateral": int((removed[e] & other).sum())}
         if gi >= 0:
-            truth = pts[own]
+            truth = pts[in_gt[gi]]
             if truth.shape[0] >= 5:
                 ins = edit.points[edit.offsets[e]:edit.offsets[e + 1]]
+                rec["content_ratio"] = (int((stay & above).sum()) + ins.shape[0]) / truth.shape[0]
                 content = np.concatenate([pts[stay][:, :3], ins[:, :3]], axis=0)
                 rec["content_chamfer"] = chamfer(np.asarray(points_to_box_frame(content, edit.boxes[e]), np.float64),
                                                  np.asarray(points_to_box_frame(truth[:, :3], scene.boxes[gi]),
@@ -159,6 +166,7 @@ def summarise(rows: List[dict]) -> dict:
     fp = [r["left_foreign"] for r in edited if r["cat"] == "fp"]
     out["left_foreign_mean_fp"] = _mean(fp)
     out["content_chamfer_median"] = _median([r.get("content_chamfer") for r in acc])
+    out["content_ratio_median"] = _median([r.get("content_ratio") for r in acc])
     return out
 
 

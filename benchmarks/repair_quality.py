@@ -30,7 +30,8 @@ registration, the paper's gate with resampling or the box cone), and each of the
 the verified configuration with ``clear_replacement=ClearReplacement()`` (``+clear``: the raw
 non-ground points inside the replacement box are removed too, D-11.8; columns ``foreign`` / ``own``:
 mean non-ground raw points left inside accepted replacement boxes outside / inside the object's
-GT box, ``cchamf``: median Chamfer of the box's whole content to the real object). The real frames
+GT box grown by 0.1 m, ``cchamf`` / ``cratio``: median Chamfer of the box's whole content to the real
+object and its non-ground points over the real object's). The real frames
 (``../shared/data``: kitti_000008 and the openpcdet_kitti_mini cars) are repaired leave-one-frame-
 out from the other real KITTI cars, and from the synthetic nuscenes_hdl32 memory.
 
@@ -287,14 +288,15 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
 def _print_gate(title: str, configs: dict) -> None:
     print(f"  {title}")
     print(f"    {'config':<32} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5}  {'IoU3D b->a':>13} {'dims b->a':>13} "
-          f"{'ratio':>5} {'chamf':>6} {'foreign':>7} {'own':>6} {'cchamf':>6}")
+          f"{'ratio':>5} {'chamf':>6} {'foreign':>7} {'own':>6} {'cchamf':>6} {'cratio':>6}")
     f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
     for name, r in configs.items():
         print(f"    {name:<32} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
               f"{f(r['wrong_size_share'])}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
               f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
               f"{f(r['chamfer_median'], '.3f')} {f(r.get('left_foreign_mean'), '7.1f')} "
-              f"{f(r.get('left_own_mean'), '6.1f')} {f(r.get('content_chamfer_median'), '.3f')}")
+              f"{f(r.get('left_own_mean'), '6.1f')} {f(r.get('content_chamfer_median'), '.3f')} "
+              f"{f(r.get('content_ratio_median'), '6.2f')}")
 
 
 def main(argv=None) -> int:

@@ -383,3 +383,19 @@ def test_mmdet3d_transform_applies_regions(case, tmp_path):
     out0 = sm.ApplySimFuseEdits(tmp_path)({"sample_idx": 7, "points": case["scan"].copy()})
     assert res0.store["7"].clear_regions is None
     assert out0["points"].shape[0] == out["points"].shape[0] + nb.shape[0]
+
+
+def test_st3d_refresh_and_resume_carry_regions(case, tmp_path):
+    from simfuse.integrations.openpcdet import ST3DSettings, refresh_edit_store, resume_edit_store
+
+    gb = np.array([np.r_[case["pseudo"][0], 1, 0.5]], np.float32)
+    ps = {"000001": {"gt_boxes": gb, "cls_scores": None, "iou_scores": gb[:, 8].copy(), "memory_counter": np.zeros(1)}}
+    settings = ST3DSettings(case["memory"], progress=False,
+                            repair_config=RepairConfig(simulation=KEEP_ALL, clear_replacement=ClearReplacement()))
+    store = refresh_edit_store(ps, lambda fid: case["scan"], settings, epoch=2, out_dir=tmp_path)
+    assert store["000001"].clear_regions is not None
+    calls = []
+    back = resume_edit_store(ps, tmp_path / "ps_label_e2.pkl", lambda fid: calls.append(fid), settings,
+                             out_dir=tmp_path)
+    assert calls == []                                       # read from disk, not repaired again
+    _same(back["000001"], store["000001"])

@@ -71,7 +71,7 @@ def clear_regions(points: Any, boxes: Any, config: ClearReplacement = ClearRepla
 
     >>> import numpy as np
     >>> ground = np.c_[np.random.default_rng(0).uniform(-3, 3, (200, 2)), np.full(200, -1.7)].astype(np.float32)
-    >>> clear_regions(ground, np.array([[0.0, 0, -1.0, 4, 2, 1.5, 0]]))[0, 7].round(3)  # ground -1.7, + 0.2
+    >>> round(float(clear_regions(ground, np.array([[0.0, 0, -1.0, 4, 2, 1.5, 0]]))[0, 7]), 3)  # ground -1.7, + 0.2
     -1.5
     """
     pts = check_points(points, "points")
@@ -130,6 +130,11 @@ def clear_mask_naive(points: Any, regions: Any) -> np.ndarray:
     test written out, same float64 operation order, so results are identical).
 
     points: (N, 3+C) float; regions: (E, 8) float. Returns (N,) bool.
+
+    >>> import numpy as np
+    >>> pts = np.float32([[0, 0, -1.6], [0, 0, -1.0], [5, 0, -1.0]])
+    >>> clear_mask_naive(pts, [[0, 0, -1.0, 4, 2, 1.5, 0, -1.5]]).tolist()
+    [False, True, False]
     """
     pts = check_points(points, "points", dtype=np.float64)
     reg = check_array(regions, "regions", shape=(None, 8))
