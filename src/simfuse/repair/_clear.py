@@ -49,9 +49,11 @@ class ClearReplacement:
     grow: float = 1.0
     """Metres: the footprint is the replacement box grown by this on every side (so the ground
     beside the object is seen even where the object hides the ground under it), and the column
-    starts this far below the box's bottom face (a box that floats stays above its ground)."""
+    starts this far below the box's bottom face (a box that floats stays above its ground). Chosen,
+    not tuned: about one emulated-teacher centre error (~0.5 m) plus margin."""
     min_points: int = 5
-    """Fewer raw points than this in the footprint: the box's bottom face is the ground."""
+    """Fewer raw points than this in the footprint: the box's bottom face is the ground (the count
+    :meth:`ObjectMemory.calibrate`'s background seeding requires)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ground_margin",
