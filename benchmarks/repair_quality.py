@@ -13,6 +13,8 @@ box-point consistency) is printed for the winner and for the provisional default
 
     python benchmarks/repair_quality.py                      # all pairs + the real KITTI frames
     python benchmarks/repair_quality.py --pairs vehicle:drone --frames 20 --quick
+    python benchmarks/repair_quality.py --pairs vehicle:drone --gate-only --configs paper_preset \
+        paper_preset+clear verified_faithful verified_faithful+clear   # the D-11.8 comparison only
 
 Held-out reporting (issue 16): the preset grid and the target-tuned reference thresholds are
 chosen on *selection* target frames (seeds 200,000+), every number reported comes from other,
@@ -24,7 +26,15 @@ target-faithful replacement (``gate="verified"``, ``heading="pseudo"``, ``cone="
 ``resample=Resample()``) on a memory calibrated from *source* frames only
 (``ObjectMemory.calibrate``); the same with thresholds tuned on the selection frames' target GT
 (the reference the calibration goal is measured against); and ablations (no resampling, no
-registration, the paper's gate with resampling or the box cone). The real frames
+registration, the paper's gate with resampling or the box cone), and each of the paper preset and
+the verified configuration with ``clear_replacement=ClearReplacement()`` (``+clear``: the raw
+non-ground points inside the replacement box are removed too, D-11.8; columns ``foreign`` / ``own``:
+mean non-ground raw points left inside accepted replacement boxes outside / inside the object's
+GT box grown by 0.1 m, ``cchamf`` / ``cratio``: median Chamfer of the box's whole content to the real
+object and its non-ground points over the real object's), and the verified configuration with each
+replacement-size policy (``verified_faithful_dims_<source|pseudo|pseudo_crop|mean>``, D-11.12;
+column ``wbox``: wrong-size share of the label box itself) and with the per-bin logistic rule
+(``verified_logistic_dims_*``, D-11.13). The real frames
 (``../shared/data``: kitti_000008 and the openpcdet_kitti_mini cars) are repaired leave-one-frame-
 out from the other real KITTI cars, and from the synthetic nuscenes_hdl32 memory.
 
@@ -52,7 +62,7 @@ from simfuse.boxes import points_in_boxes_mask, points_to_box_frame
 from simfuse.io import instances_from_scenes, iter_openpcdet_gt_database, write_openpcdet_gt_database
 from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.metrics import RepairAccumulator, match_to_gt
-from simfuse.repair import RepairConfig, repair_scan
+from simfuse.repair import ClearReplacement, RepairConfig, repair_scan
 from simfuse.simulation import SIMULATION_PRESETS, Resample, SimulationConfig
 from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
 from simfuse.simulation.view_filters import BeamPattern, Visibility
@@ -60,6 +70,7 @@ from simfuse.simulation.view_filters import BeamPattern, Visibility
 import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
 
 WORLD = {"world": "default"}  # --world: the synthetic world preset (simfuse.synthetic.WORLD_PRESETS)
+ONLY = {"configs": None}  # --configs: run only these gate-study configs (None: all)
 SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[1].parent / "shared"
 DEG = np.pi / 180.0
 GRID = {
@@ -68,6 +79,11 @@ GRID = {
     "n_min": [8, 32],
     "phi_max": [0.0, 5 * DEG, 10 * DEG],
 }
+
+
+def _only(configs: Dict[str, RepairConfig]) -> Dict[str, RepairConfig]:
+    """``configs`` narrowed to the names given with --configs (all of them without it)."""
+    return configs if ONLY["configs"] is None else {k: v for k, v in configs.items() if k in ONLY["configs"]}
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -165,11 +181,15 @@ def grid_configs(quick: bool, heading: str = "aligned") -> Dict[str, SimulationC
 
 
 def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick: bool, progress: bool,
-             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12) -> dict:
+             memory_config: MemoryConfig, heading: str = "aligned", n_cal: int = 12, gate_only: bool = False) -> dict:
     t0 = time.perf_counter()
     memory, base, src_scenes = source_memory(source, n_src, seed, progress, memory_config, with_scenes=True)
     select = target_frames(target, n_tgt, seed, progress, offset=200_000)
     held = target_frames(target, n_tgt, seed, progress, offset=300_000)
+    if gate_only:  # --gate-only: no preset grid, only the gate and replacement study (--configs narrows it)
+        gate = gate_study(source, target, memory, base, src_scenes[:n_cal], select, held, progress)
+        return {"pair": f"{source}->{target}", "memory_entries": len(memory), "selection_frames": len(select),
+                "held_out_frames": len(held), "gate_study": gate, "seconds": round(time.perf_counter() - t0, 1)}
     sims = {"default": SimulationConfig(heading=heading), **grid_configs(quick, heading)}
     res = evaluate(select, memory, base, sims)  # the grid is scored on the selection frames only
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
@@ -201,7 +221,8 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
     t = time.perf_counter()
     cal_memory = memory.calibrate(cal_scenes, progress=progress)
     t_cal = time.perf_counter() - t
-    tuned = G.target_tuned_thresholds(select, memory)
+    want_tuned = ONLY["configs"] is None or "verified_faithful_target_tuned" in ONLY["configs"]
+    tuned = G.target_tuned_thresholds(select, memory) if want_tuned else None
     preset = SIMULATION_PRESETS.get((source, target), SimulationConfig())
     configs = {
         "paper_default": base,
@@ -211,12 +232,18 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
         "verified_no_register": G.faithful(base, verify=VerifyConfig(register=False)),
         "paper_preset+resample": dataclasses.replace(base, simulation=preset, resample=Resample()),
         "paper_preset+cone_box": dataclasses.replace(base, simulation=dataclasses.replace(preset, cone="box")),
+        "paper_preset+clear": dataclasses.replace(base, simulation=preset, clear_replacement=ClearReplacement()),
+        "verified_faithful+clear": G.faithful(base, clear_replacement=ClearReplacement()),
     }
+    configs.update(G.box_size_variants(base))
+    configs.update(G.box_size_variants(base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic")))
     out = {"calibration": cal_memory.calibration.to_dict(), "calibration_seconds": round(t_cal, 1),
            "target_tuned_thresholds": tuned, "configs": {}}
+    cache: dict = {}
     for name, cfg in configs.items():
-        out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg))
-    if tuned is not None:
+        if ONLY["configs"] is None or name in ONLY["configs"]:
+            out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg, cache))
+    if tuned is not None and (ONLY["configs"] is None or "verified_faithful_target_tuned" in ONLY["configs"]):
         cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned))
         out["configs"]["verified_faithful_target_tuned"] = G.summarise(G.evaluate(held, cal_memory, cfg))
     return out
@@ -232,10 +259,27 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     out = {"frames": [s.frame_id for s in scenes], "cars": int(sum(s.boxes.shape[0] for s in scenes)),
            "pseudo": int(sum(p.boxes.shape[0] for _, p in frames)), "memories": {}}
     syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
-                "verified_faithful": G.faithful(syn_base)}
+                "verified_faithful": G.faithful(syn_base),
+                "verified_no_register": G.faithful(syn_base, verify=VerifyConfig(register=False)),
+                "paper_preset+clear": dataclasses.replace(syn_base, simulation=preset,
+                                                          clear_replacement=ClearReplacement()),
+                "verified_faithful+clear": G.faithful(syn_base, clear_replacement=ClearReplacement()),
+                **G.box_size_variants(syn_base),
+                **G.box_size_variants(syn_base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic"))}
+    syn_cfgs = _only(syn_cfgs)
+    cache: dict = {}
     out["memories"]["synthetic_nuscenes_hdl32"] = {
-        "entries": len(syn), "configs": {k: G.summarise(G.evaluate(frames, syn, c)) for k, c in syn_cfgs.items()}}
-    rows: Dict[str, list] = {"paper_default": [], "verified_faithful": [], "verified_builtin": []}
+        "entries": len(syn),
+        "configs": {k: G.summarise(G.evaluate(frames, syn, c, cache)) for k, c in syn_cfgs.items()}}
+    clear = ClearReplacement()
+    lofo = {"paper_default": RepairConfig(),
+            "paper_default+clear": RepairConfig(clear_replacement=clear),
+            **G.box_size_variants(RepairConfig(), prefix="verified_builtin"),
+            "verified_builtin_dims_mean+clear": G.faithful(RepairConfig(), clear_replacement=clear),
+            "verified_builtin_logistic_dims_mean": G.faithful(RepairConfig(), verify=VerifyConfig(rule="logistic"))}
+    lofo = _only(lofo)
+    want_cal = ONLY["configs"] is None or "verified_faithful" in ONLY["configs"]
+    rows: Dict[str, list] = {"verified_faithful": [], **{k: [] for k in lofo}}
     sizes = []
     for scene, pl in frames:
         inst = G.real_instances(scenes, skip=scene.frame_id)
@@ -243,33 +287,41 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
         sizes.append(len(mem))
         others = [s for s in scenes if s.frame_id != scene.frame_id and s.boxes.shape[0]]
         try:
-            cal = mem.calibrate(others, progress=False, min_positives=3)
+            cal = mem.calibrate(others, progress=False, min_positives=3) if want_cal else None
         except ValueError:
             cal = None
         base = RepairConfig()
-        rows["paper_default"] += G.evaluate([(scene, pl)], mem, base)
-        if cal is not None:
+        if cal is not None and want_cal:
             rows["verified_faithful"] += G.evaluate([(scene, pl)], cal, G.faithful(base))
         import warnings
 
+        fold: dict = {}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the documented fallback: BUILTIN_THRESHOLDS
-            rows["verified_builtin"] += G.evaluate([(scene, pl)], mem, G.faithful(base))
+            for k, c in lofo.items():
+                rows[k] += G.evaluate([(scene, pl)], mem, c, fold)
     out["memories"]["real_kitti_leave_one_frame_out"] = {
-        "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items()}}
+        "entries_per_fold": sizes, "configs": {k: G.summarise(v) for k, v in rows.items() if v}}
     return out
 
 
 def _print_gate(title: str, configs: dict) -> None:
     print(f"  {title}")
-    print(f"    {'config':<32} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5}  {'IoU3D b->a':>13} {'dims b->a':>13} "
-          f"{'ratio':>5} {'chamf':>6}")
+    print(f"    {'config':<36} {'well':>5} {'poor':>5} {'fp':>5} {'wsize':>5} {'wbox':>5}  {'IoU3D b->a':>13} "
+          f"{'IoUBEV b->a':>13} {'dims b->a':>13} {'ratio':>5} {'chamf':>6} {'foreign':>7} {'own':>6} "
+          f"{'cchamf':>6} {'cratio':>6}")
+    if not configs:
+        print("    (no configuration of this study is named in --configs)")
     f = lambda v, s=".2f": "-" if v is None else format(v, s)  # noqa: E731
     for name, r in configs.items():
-        print(f"    {name:<32} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
-              f"{f(r['wrong_size_share'])}  {f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+        print(f"    {name:<36} {f(r['accept_well'])} {f(r['accept_poor'])} {f(r['accept_fp'])} "
+              f"{f(r['wrong_size_share'])} {f(r.get('wrong_box_size_share'))}  "
+              f"{f(r['iou3d_before'], '.3f')}->{f(r['iou3d_after'], '.3f')} "
+              f"{f(r['ioubev_before'], '.3f')}->{f(r['ioubev_after'], '.3f')} "
               f"{f(r['dims_before'], '.3f')}->{f(r['dims_after'], '.3f')} {f(r['ratio_median'])} "
-              f"{f(r['chamfer_median'], '.3f')}")
+              f"{f(r['chamfer_median'], '.3f')} {f(r.get('left_foreign_mean'), '7.1f')} "
+              f"{f(r.get('left_own_mean'), '6.1f')} {f(r.get('content_chamfer_median'), '.3f')} "
+              f"{f(r.get('content_ratio_median'), '6.2f')}")
 
 
 def main(argv=None) -> int:
@@ -290,9 +342,19 @@ def main(argv=None) -> int:
                     help="replacement heading (SimulationConfig.heading)")
     ap.add_argument("--world", choices=("default", "hard"), default="hard",
                     help="synthetic world preset (issue 11: the harder world, vans, trucks and car-sized clutter)")
+    ap.add_argument("--gate-only", action="store_true",
+                    help="skip the Target Simulation preset grid; run only the gate and replacement study (its "
+                         "paper_preset is the shipped SIMULATION_PRESETS entry)")
+    ap.add_argument("--configs", nargs="+", default=None,
+                    help="run only these gate-study configs (e.g. paper_preset paper_preset+clear verified_faithful "
+                         "verified_faithful+clear verified_faithful_dims_source; the size-policy rows are "
+                         "<prefix>_dims_<source|pseudo|pseudo_crop|mean>, the real frames' leave-one-out rows "
+                         "paper_default[+clear], verified_builtin_dims_*, verified_builtin_dims_mean+clear, "
+                         "verified_builtin_logistic_dims_mean)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     WORLD["world"] = a.world
+    ONLY["configs"] = set(a.configs) if a.configs else None
     mcfg = MemoryConfig()
     if a.delta_1 is not None or a.delta_n is not None:
         mcfg = dataclasses.replace(mcfg, delta_1=a.delta_1 if a.delta_1 is not None else mcfg.delta_1,
@@ -314,9 +376,17 @@ def main(argv=None) -> int:
             for name, m in r["memories"].items():
                 _print_gate(f"memory {name}", m["configs"])
             continue
-        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading)
+        r = run_pair(src, tgt, a.source_frames, a.frames, a.seed, a.quick, not a.quiet, mcfg, a.heading,
+                     gate_only=a.gate_only)
         r["world"] = a.world
         results.append(r)
+        if a.gate_only:
+            g = r["gate_study"]
+            print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
+                  f"{r['held_out_frames']} held-out target frames, {r['seconds']} s (--gate-only)")
+            _print_gate("gate and replacement, held-out frames (accept rates; wsize = wrong-size share of accepted)",
+                        g["configs"])
+            continue
         b, d = r["best_result"], r["default_result"]
         print(f"\n== {r['pair']}: memory {r['memory_entries']} entries, {r['selection_frames']} selection + "
               f"{r['held_out_frames']} held-out target frames, {r['seconds']} s")

@@ -34,7 +34,8 @@ MODULES = {
                            "wrap_angle", "azimuth", "elevation", "Resample", "ScanRays", "scan_rays",
                            "resample_to_scan", "box_angular_extent"},
     "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
-                       "adapt_features", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
+                       "adapt_features", "ClearReplacement", "clear_regions", "clear_mask", "clear_mask_naive",
+                       "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
                        "repair_frames_distributed", "dist_info", "DistributedRepairError", "EditStore",
                        "EditStoreError", "memory_fingerprint"},
     "simfuse.repair.frames": {"Frame", "RepairedLabels", "FramesRepair", "repair_frames"},
@@ -67,7 +68,7 @@ MODULES = {
         "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-                       "BUILTIN_THRESHOLDS"},
+                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "memory_fingerprint", "FORMAT_VERSION"},
 }
 

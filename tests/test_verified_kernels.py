@@ -19,7 +19,7 @@ from simfuse.memory._register import _register_bev_numpy
 from simfuse.memory._verify import (_wrap, coverage, coverage_naive, pose_in_box_frame, register_bev,
                                     register_bev_naive, to_box_frame, view_flip)
 from simfuse.memory._verify_kernels import _pairwise_sum, _pose_cover_kernel, _wrap as _wrap_kernel
-from simfuse.repair import Frame, RepairConfig, repair_frames
+from simfuse.repair import ClearReplacement, Frame, RepairConfig, repair_frames
 from simfuse.simulation import Resample, SimulationConfig
 from simfuse.simulation import _resample as RS
 
@@ -230,11 +230,23 @@ def drone_refresh():
     return memory, frames
 
 
-def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch):
+@pytest.mark.parametrize("variant", ["thresholds", "logistic+clear"])
+def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch, variant):
     memory, frames = drone_refresh
-    cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
-    assert cfg.simulation == SimulationConfig(heading="pseudo", cone="box") and cfg.resample == Resample()
-    fast = repair_frames(frames, memory, config=cfg, progress=False)
+    if variant == "thresholds":
+        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+    else:  # the other options that ride on the kernels: the logistic rule and the replacement-box clearing
+        cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
+
+    def refresh():  # the uncalibrated memory's logistic rule is the built-in model, with its warning
+        if variant == "thresholds":
+            return repair_frames(frames, memory, config=cfg, progress=False)
+        with pytest.warns(UserWarning, match="BUILTIN_LOGISTIC"):
+            return repair_frames(frames, memory, config=cfg, progress=False)
+
+    assert cfg.simulation == SimulationConfig(heading="pseudo", cone="box", box_dims="mean")
+    assert cfg.resample == Resample()
+    fast = refresh()
     # the pipeline as it was: per-candidate numpy loop, cKDTree searches, scipy's distance transform
     monkeypatch.setattr(G, "verified_query", G.verified_query_naive)
     monkeypatch.setattr("simfuse.repair._scan.resample_to_scan",
@@ -242,7 +254,7 @@ def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch):
     monkeypatch.setattr("simfuse.repair._scan.scan_rays_indexed", lambda p, o: (R.scan_rays_naive(p, o), None))
     monkeypatch.setattr("simfuse.repair._scan._with_occluder",
                         lambda scan, p, o, occ: R.scan_rays_naive(p, o, occ), raising=True)
-    ref = repair_frames(frames, memory, config=cfg, progress=False)
+    ref = refresh()
     n_sim = 0
     for f in frames:
         a, b = fast.labels[f.frame_id], ref.labels[f.frame_id]
@@ -257,6 +269,8 @@ def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch):
     moved = [not np.allclose(fast.labels[f.frame_id].boxes[:, :2][fast.labels[f.frame_id].simulated],
                              f.boxes[:, :2][fast.labels[f.frame_id].simulated]) for f in frames]
     assert any(moved)
+    if variant != "thresholds":  # the clearing ran: its regions are in the edits, compared above
+        assert sum(fast.store[f.frame_id].clear_regions.shape[0] for f in frames) == n_sim
 
 
 def test_verified_query_equals_naive_on_every_signal(drone_refresh):
@@ -268,6 +282,24 @@ def test_verified_query_equals_naive_on_every_signal(drone_refresh):
         b = G.verified_query_naive(memory, pts, bx, o, cfg)
         for name in a._fields:
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_verified_query_equals_naive_with_the_logistic_rule(drone_refresh):
+    from simfuse.memory import BUILTIN_LOGISTIC
+
+    memory, frames = drone_refresh
+    cfg = VerifyConfig(rule="logistic")
+    n_acc = 0
+    for f in frames:
+        pts, bx, o = f.points, np.asarray(f.boxes, np.float64), np.asarray(f.origin, np.float64)
+        with pytest.warns(UserWarning, match="BUILTIN_LOGISTIC"):
+            a = G.verified_query(memory, pts, bx, o, cfg)
+        with pytest.warns(UserWarning, match="BUILTIN_LOGISTIC"):
+            b = G.verified_query_naive(memory, pts, bx, o, cfg)
+        for name in a._fields:
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        n_acc += int(a.accepted.sum())
+    assert n_acc >= 3 and len(BUILTIN_LOGISTIC) == cfg.n_bins
 
 
 def test_the_naive_gates_kdtree_coverage_equals_the_pairwise_reference():

@@ -11,13 +11,14 @@ import numpy as np
 
 from . import _retrieval as _r
 from ._config import SearchResult
+from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
 from ._register import _register_bev_numpy, register_bev
 from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage_kdtree, _free_space, free_space,
                       from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
 from ._verify_kernels import _pose_cover_kernel
 from ..boxes import points_in_boxes_mask
 
-__all__ = ["resolve_thresholds", "verified_query", "verified_query_naive"]
+__all__ = ["resolve_thresholds", "resolve_logistic", "verified_query", "verified_query_naive"]
 
 
 def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
@@ -43,6 +44,32 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
     return np.asarray(BUILTIN_THRESHOLDS, np.float64)
 
 
+def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
+    """``(n_bins, 7)`` float64 per-bin logistic models ``(b, w_1 .. w_5, t)`` for ``rule="logistic"``
+    (:mod:`simfuse.memory._logistic`): the memory's calibration; without one, the same rules as
+    :func:`resolve_thresholds` (``"calibration"`` raises, ``"auto"`` warns and uses
+    :data:`BUILTIN_LOGISTIC`); a calibration stored before the model existed raises."""
+    cal = getattr(memory, "calibration", None)
+    if cal is not None:
+        cal.check_compatible(memory, config)
+        if not cal.logistic:
+            raise ValueError("calibration: holds no logistic model (it was fitted by a simfuse without "
+                             "rule='logistic'); recalibrate the memory (memory.calibrate(source_frames)) or use "
+                             "rule='thresholds'")
+        return np.asarray(cal.logistic, np.float64)
+    if config.thresholds == "calibration":
+        raise ValueError("memory: has no gate calibration, but config.thresholds='calibration' requires one; "
+                         "call memory = memory.calibrate(source_frames) (and save it), or use the paper's gate "
+                         "(gate='paper')")
+    if config.bins != VerifyConfig().bins:
+        raise ValueError(f"memory: has no gate calibration and config.bins={config.bins} differ from the bins of "
+                         f"the built-in logistic model {VerifyConfig().bins}; calibrate the memory")
+    warnings.warn("ObjectMemory has no gate calibration: the verified gate's logistic rule uses the built-in model "
+                  "fitted on the synthetic world (simfuse.memory.BUILTIN_LOGISTIC); call "
+                  "memory.calibrate(source_frames) to fit it to your source data", UserWarning, stacklevel=4)
+    return np.asarray(BUILTIN_LOGISTIC, np.float64)
+
+
 def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
     """``(xyz (S, 3) float64, offsets (C+1,) int64)``: the stored points of memory ``entries``,
     one after another (the same points :meth:`ObjectMemory.instance` returns, as float64)."""
@@ -65,6 +92,17 @@ def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
     return np.ascontiguousarray(np.concatenate(parts)), off
 
 
+def _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted) -> np.ndarray:
+    """(Q,) bool: step 5 of :mod:`simfuse.memory._verify` (thresholds) or the logistic rule, on a
+    verified candidate (one was posed, its coverage is > 0 and the vote found a class)."""
+    valid = (index >= 0) & (cov > 0) & (voted > 0)
+    if model is not None:
+        x = logistic_features(cov, fs, chosen_sim, top1, support)
+        score = model[bins, 0] + np.einsum("qd,qd->q", x, model[bins, 1:-1])
+        return valid & (score >= model[bins, -1])
+    return valid & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
+
+
 def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int, delta_n: float):
     g = _r.gate(cons_idx, cons_sim, labels, k, -np.inf, delta_n)
     return np.asarray(g.label, np.int64), np.asarray(g.neighbours, np.int64)
@@ -78,11 +116,15 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     points: (N, 3+C) float32 — the scan (validated); boxes: (Q, 7) float64 (validated);
     origin: (3,) float64; search: optional precomputed :meth:`ObjectMemory.search` result with at
     least ``config.pool`` columns (else the boxes are encoded and searched here);
-    thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`);
+    thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`;
+    ignored with ``config.rule="logistic"``, whose model comes from :func:`resolve_logistic`);
     rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed).
     """
     nq = boxes.shape[0]
-    thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
+    # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
+    model = resolve_logistic(memory, config) if config.rule == "logistic" else None
+    thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
+                                          else np.asarray(thresholds, np.float64))
     if search is None:
         from ..descriptor import encode_crops
 
@@ -156,8 +198,7 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
             fs[i] = free_space(from_box_frame(posed, b), rep, rays)[0]
     voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
     bins = config.bin_of(support)
-    accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
-                & (voted > 0))
+    accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
@@ -173,7 +214,10 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
     coverage, scipy distance transform), as before the numba kernels (docs/decisions.md D-11.10)."""
     nq = boxes.shape[0]
-    thr = resolve_thresholds(memory, config) if thresholds is None else np.asarray(thresholds, np.float64)
+    # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
+    model = resolve_logistic(memory, config) if config.rule == "logistic" else None
+    thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
+                                          else np.asarray(thresholds, np.float64))
     if search is None:
         from ..descriptor import encode_crops
 
@@ -245,8 +289,7 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
             fs[i] = _free_space(from_box_frame(best[2], b), rep, rays, 4, naive=True)[0]
     voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
     bins = config.bin_of(support)
-    accepted = ((index >= 0) & (cov > 0) & (cov >= thr[bins, 0]) & (fs <= thr[bins, 1]) & (chosen_sim >= thr[bins, 2])
-                & (voted > 0))
+    accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
