@@ -286,7 +286,8 @@ class ObjectMemory:
             vectors[s:s + block.shape[0]] = block if projection is None else block @ projection
         with tqdm(total=z.shape[0], desc="ObjectMemory: indexing", unit="obj", disable=not progress) as bar:
             index = _r.HnswIndex.build(vectors, m=config.hnsw_m, ef_construction=config.ef_construction,
-                                       seed=config.seed, num_threads=config.num_threads, progress=bar)
+                                       seed=config.seed, num_threads=config.num_threads,
+                                       shard_size=config.shard_size, space=config.hnsw_space, progress=bar)
         return projection, index
 
     # -------------------------------------------------------------------------------- accessors
@@ -343,7 +344,7 @@ class ObjectMemory:
 
     def with_config(self, **changes: Any) -> "ObjectMemory":
         """The same memory (arrays shared) with new query-time settings (``k``, ``delta_1``,
-        ``delta_n``, ``ef_search``, ``num_threads``), e.g. for a threshold sweep."""
+        ``delta_n``, ``ef_search``, ``index_candidates``, ``num_threads``), e.g. for a threshold sweep."""
         bad = sorted(set(changes) - set(QUERY_FIELDS))
         if bad:
             raise ValueError(f"with_config: only query-time fields {QUERY_FIELDS} can change, got {bad}")
@@ -382,8 +383,9 @@ class ObjectMemory:
         if exact or self._index is None:
             return self._brute_force(q, kc)
         x = _r.project(q, self._projection)
+        kf = min(max(kc, self._config.index_candidates), n)  # more than K' for the re-rank: D-15.5
         try:
-            return self._index.knn(x, kc, ef=max(self._config.ef_search, kc), num_threads=self._config.num_threads)
+            return self._index.knn(x, kf, ef=max(self._config.ef_search, kf), num_threads=self._config.num_threads)
         except RuntimeError as exc:  # hnswlib could not return kc results: answer exactly instead
             import warnings
 
@@ -411,8 +413,9 @@ class ObjectMemory:
         sim = np.full((q.shape[0], width), -np.inf)
         rows = np.nonzero(ok)[0]
         if rows.size and width:
-            cand = self._candidates(q[rows], width, exact)
-            idx[rows], sim[rows] = self._rerank(q[rows], cand)
+            cand = self._candidates(q[rows], width, exact)  # the index may return more than width
+            i, s = self._rerank(q[rows], cand)
+            idx[rows], sim[rows] = i[:, :width], s[:, :width]
         return idx, sim
 
     def search(self, z: Any, k: Optional[int] = None, *, exact: bool = False, valid: Any = None,

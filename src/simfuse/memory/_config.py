@@ -16,8 +16,9 @@ __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "Sim
 
 _INDEX_KINDS = ("hnsw_pca", "hnsw", "exact")
 _STORAGE = ("exact", "compact")
+_HNSW_SPACES = ("l2_mips", "ip")
 #: MemoryConfig fields that only affect queries; a loaded memory may take new values for them.
-QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "num_threads")
+QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "index_candidates", "num_threads")
 
 
 @dataclass(frozen=True)
@@ -56,18 +57,37 @@ class MemoryConfig:
     """Dimensions of the index projection (``"hnsw_pca"``); benchmarks/bench_retrieval.py."""
     pca_sample: int = 20000
     """Entries (seeded sample) the projection is fitted on."""
-    hnsw_m: int = 12
-    """HNSW graph degree M. With ``ef_search``, chosen on 100k structured descriptors
-    (benchmarks/bench_retrieval.py; /tmp sweeps summarised in docs/decisions.md): M = 8/12/16 all
-    reach recall@5 1.0 at ef 192-256; M = 12 at ef = 192 was about 2x faster per query than
-    M = 16 at ef = 256 and builds faster, with the same misses on real descriptors (2 of 934 drone
-    queries differ from exact at rank 5)."""
+    hnsw_m: int = 16
+    """HNSW graph degree M. First chosen as 12 on 100k structured descriptors
+    (benchmarks/bench_retrieval.py: M = 8/12/16 all reach recall@5 1.0 at ef 192-256 there); raised
+    to 16 with the ``"l2_mips"`` space and shards (D-15.5): on the 351k nuScenes-like memory at
+    ef 192, one M-12 ``"ip"`` graph missed 1.2 % of drone queries' exact top-1, one M-16 ``"ip"``
+    graph 0.9 %, one M-16 ``"l2_mips"`` graph 0.5 %."""
+    hnsw_space: str = "l2_mips"
+    """How the graph measures the inner product (:class:`~simfuse.memory._retrieval.HnswIndex`):
+    ``"l2_mips"`` (Euclidean on norm-augmented vectors: the same ranking, a metric graph) or
+    ``"ip"`` (hnswlib's ``1 - dot``, the layout before D-15.5; memories saved so still load)."""
     ef_construction: int = 200
     """HNSW build beam width (hnswlib default)."""
-    ef_search: int = 192
-    """HNSW query beam width; the effective value is ``max(ef_search, K')``. hnswlib does not save
-    it, the manifest does. ef = 128 missed exact top-5 neighbours of outlying queries in
-    tests/test_memory.py's structured set and gave recall@5 0.9998 at 100k; 192 found all there."""
+    ef_search: int = 256
+    """HNSW query beam width per shard; the effective value is ``max(ef_search, candidates)``.
+    hnswlib does not save it, the manifest does. 192 until D-15.5 (ef = 128 missed exact top-5
+    neighbours of outlying queries in tests/test_memory.py's structured set and gave recall@5
+    0.9998 at 100k; 192 found all there); 256 since: at 351k entries in 4 ``"l2_mips"`` M-16
+    shards it takes the gate to 99.92 % identical to exact search on 10,000 drone queries
+    (192: 99.87 %) at 12.6x the speed of brute force (benchmarks/memory_340k_reindex.py)."""
+    shard_size: int = 100_000
+    """Most entries per HNSW graph: a memory of N entries builds ``ceil(N / shard_size)`` graphs
+    (round-robin rows) and a query searches them all (docs/decisions.md D-15.5). Measured on the
+    351k nuScenes-like memory with 10,000 drone queries: one graph missed the exact top-1 of
+    0.5 % of queries (M 16, ``"l2_mips"``, ef 192) and 1.2 % as first shipped (M 12, ``"ip"``);
+    4 graphs of 88k at ef 256 0.08 % at 12.6x brute force, 8 graphs of 44k at ef 192 0.07 % at
+    only 9.6x. Memories up to 100k entries (every test) keep one graph."""
+    index_candidates: int = 64
+    """Entries the index returns per query for the exact re-rank, of which the best ``K'`` are
+    kept (so answers stay the §2.4 ``K' = max(4K, 32)`` re-ranked entries). Measured: with exact
+    search on the PCA-256 projection itself, 32 candidates contain the exact top-1 of 99.87 % of
+    10,000 cross-platform queries at 351k entries, 64 of 99.96 % (D-15.5)."""
     num_threads: int = 2
     """Threads for index build and query (the 2-core machines here). With more than one build
     thread the graph can depend on scheduling; ``num_threads=1`` builds bit-reproducibly."""
@@ -91,7 +111,8 @@ class MemoryConfig:
         if not isinstance(self.descriptor, DescriptorConfig):
             raise TypeError(f"config.descriptor: expected a DescriptorConfig, got {type(self.descriptor).__name__}")
         for name, lo in (("k", 1), ("pca_dim", 1), ("pca_sample", 1), ("hnsw_m", 2), ("ef_construction", 1),
-                         ("ef_search", 1), ("num_threads", 1), ("seed", 0), ("chunk_size", 1), ("code_dim", 1)):
+                         ("ef_search", 1), ("shard_size", 1), ("index_candidates", 1), ("num_threads", 1),
+                         ("seed", 0), ("chunk_size", 1), ("code_dim", 1)):
             object.__setattr__(self, name, check_int(getattr(self, name), f"config.{name}", minimum=lo))
         for name in ("delta_1", "delta_n"):
             v = getattr(self, name)
@@ -102,6 +123,8 @@ class MemoryConfig:
             object.__setattr__(self, name, float(v))
         if not isinstance(self.index, str) or self.index not in _INDEX_KINDS:
             raise ValueError(f"config.index: expected one of {_INDEX_KINDS}, got {self.index!r}")
+        if not isinstance(self.hnsw_space, str) or self.hnsw_space not in _HNSW_SPACES:
+            raise ValueError(f"config.hnsw_space: expected one of {_HNSW_SPACES}, got {self.hnsw_space!r}")
         if not isinstance(self.storage, str) or self.storage not in _STORAGE:
             raise ValueError(f"config.storage: expected one of {_STORAGE}, got {self.storage!r}")
         if self.storage == "compact" and self.code_dim > self.descriptor.dim:

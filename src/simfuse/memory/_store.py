@@ -15,7 +15,8 @@ and still loads)::
     frame_ids.npy    (N,) fixed-width unicode
     box_index.npy    (N,) int64
     projection.npy   (D, r) float32, PCA-projected index only
-    index.bin        hnswlib index, unless the memory is exact-only
+    index.bin        hnswlib index (its first shard; shard s > 0 in index.<s>.bin, the names
+                     listed under manifest index.files), unless the memory is exact-only
   storage="exact":
     descriptors.npy  (N, D) float32 unit descriptors
     points.npy       (sum P, 3+C) float32 packed source points
@@ -56,7 +57,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -187,8 +188,9 @@ def _file_entry(fn: Path, arr: Optional[np.ndarray]) -> Dict[str, Any]:
 
 
 def commit_store(target: Path, tmp: Path, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
-                 staged: Dict[str, np.ndarray] = {}, index_writer: Optional[Callable[[str], None]] = None) -> Path:
-    """Write ``arrays`` (name -> array, as ``name.npy``) and the index into the staging directory
+                 staged: Dict[str, np.ndarray] = {}, index_writer: Optional[Callable[[str], List[str]]] = None) -> Path:
+    """Write ``arrays`` (name -> array, as ``name.npy``) and the index (``index_writer(tmp)``
+    writes its files into ``tmp`` and returns their names) into the staging directory
     ``tmp``, which may already hold ``staged`` (name -> its finished ``name.npy``, e.g. columns a
     streaming build wrote), then the manifest (with a ``files`` table) last, and swap ``tmp`` in
     for ``target``. On any failure ``tmp`` is removed and ``target`` is untouched."""
@@ -204,10 +206,9 @@ def commit_store(target: Path, tmp: Path, arrays: Dict[str, np.ndarray], manifes
                 os.fsync(f.fileno())
             files[fn.name] = _file_entry(fn, arr)
         if index_writer is not None:
-            fn = tmp / INDEX_FILE
-            index_writer(os.fspath(fn))
-            _fsync_file(fn)
-            files[INDEX_FILE] = _file_entry(fn, None)
+            for name in index_writer(os.fspath(tmp)):
+                _fsync_file(tmp / name)
+                files[name] = _file_entry(tmp / name, None)
         full = dict(manifest)
         full["files"] = files
         with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
@@ -238,7 +239,7 @@ def commit_store(target: Path, tmp: Path, arrays: Dict[str, np.ndarray], manifes
 
 
 def write_store(path: Any, arrays: Dict[str, np.ndarray], manifest: Dict[str, Any], *,
-                index_writer: Optional[Callable[[str], None]] = None, overwrite: bool = True) -> Path:
+                index_writer: Optional[Callable[[str], List[str]]] = None, overwrite: bool = True) -> Path:
     """Write ``arrays`` (name -> array, saved as ``name.npy``), the index and the manifest into
     ``path`` atomically; returns the target path. ``manifest`` gets a ``files`` entry added."""
     target, tmp = staging_dir(path, overwrite=overwrite)
@@ -287,8 +288,9 @@ def _check_file(root: Path, name: str, info: Dict[str, Any], verify: bool) -> Pa
 
 
 def read_store(path: Any, names: Tuple[str, ...], optional: Tuple[str, ...] = (), *, mmap: bool = True,
-               verify: bool = True, need_index: bool = False) -> Tuple[Dict[str, Any], Dict[str, np.ndarray], Optional[str]]:
-    """Open a memory directory: ``(manifest, arrays, index_path or None)``; see the module docstring."""
+               verify: bool = True, need_index: bool = False) -> Tuple[Dict[str, Any], Dict[str, np.ndarray], Optional[List[str]]]:
+    """Open a memory directory: ``(manifest, arrays, index paths (one per shard) or None)``; see the
+    module docstring."""
     root, manifest = read_manifest(path)
     files = manifest["files"]
     arrays: Dict[str, np.ndarray] = {}
@@ -312,9 +314,15 @@ def read_store(path: Any, names: Tuple[str, ...], optional: Tuple[str, ...] = ()
         arrays[name] = arr
     index_path = None
     if need_index:
-        if INDEX_FILE not in files:
-            raise MemoryFormatError(root / MANIFEST, f"corrupt: does not list the index file {INDEX_FILE}")
-        index_path = os.fspath(_check_file(root, INDEX_FILE, files[INDEX_FILE], verify=True))
+        info = manifest.get("index") or {}
+        names = info.get("files", [info.get("file", INDEX_FILE)])
+        if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
+            raise MemoryFormatError(root / MANIFEST, f"corrupt: index.files must be a non-empty list of names, got {names!r}")
+        index_path = []
+        for name in names:
+            if name not in files:
+                raise MemoryFormatError(root / MANIFEST, f"corrupt: does not list the index file {name}")
+            index_path.append(os.fspath(_check_file(root, name, files[name], verify=True)))
     return manifest, arrays, index_path
 
 
@@ -355,10 +363,12 @@ def memory_manifest(memory: Any) -> Dict[str, Any]:
         "counts": {"entries": len(memory), "points": n_points,
                    "features": memory.n_features, "dim": memory.dim, "skipped": memory.n_skipped},
         "build_info": {k: v for k, v in memory.build_info.items() if isinstance(v, (int, float, str))},
-        "index": None if index is None else {"kind": cfg.index, "library": "hnswlib", "space": "ip",
+        "index": None if index is None else {"kind": cfg.index, "library": "hnswlib", "space": index.space,
+                                             "phi": index.phi,
                                              "dim": index.dim, "ef_search": cfg.ef_search,
                                              "M": cfg.hnsw_m, "ef_construction": cfg.ef_construction,
-                                             "seed": cfg.seed, "file": INDEX_FILE},
+                                             "seed": cfg.seed, "file": INDEX_FILE, "shards": index.n_shards,
+                                             "files": index.file_names(INDEX_FILE)},
     }
     if getattr(memory, "calibration", None) is not None:  # the verified gate's thresholds (issue 11)
         manifest["calibration"] = memory.calibration.to_dict()
@@ -375,7 +385,7 @@ def save_memory(memory: Any, path: Any, *, overwrite: bool = True, staging: Opti
     index = memory._index
     target, tmp = staging if staging is not None else staging_dir(path, overwrite=overwrite)
     return commit_store(target, tmp, arrays, memory_manifest(memory), staged=done,
-                        index_writer=None if index is None else index.save)
+                        index_writer=None if index is None else (lambda d: index.save(d, INDEX_FILE)))
 
 
 def _fail(root: Path, name: str, message: str) -> MemoryFormatError:
@@ -395,10 +405,14 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
         n_features, dim, skipped = int(counts["features"]), int(counts["dim"]), int(counts["skipped"])
     except Exception as exc:
         raise _fail(root, MANIFEST, f"corrupt: bad config or counts ({type(exc).__name__}: {exc})") from None
+    skip = QUERY_FIELDS
+    if "shard_size" not in manifest["config"]:  # written before D-15.5: one "ip" graph
+        stored = dataclasses.replace(stored, shard_size=max(n, 1), hnsw_space="ip")
+        skip = skip + ("shard_size", "hnsw_space")
     if config is not None:
         if not isinstance(config, MemoryConfig):
             raise TypeError(f"config: expected a MemoryConfig, got {type(config).__name__}")
-        diff = config_diff(stored, config, skip=QUERY_FIELDS)
+        diff = config_diff(stored, config, skip=skip)
         if diff:
             raise _fail(root, MANIFEST, "built with another configuration (stored vs requested: "
                                         + "; ".join(diff) + ")")
@@ -442,10 +456,14 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
         info = manifest.get("index") or {}
         if info.get("dim") != idim:
             raise _fail(root, MANIFEST, f"inconsistent: index dim {info.get('dim')}, expected {idim}")
+        if info.get("space", "ip") != stored.hnsw_space:
+            raise _fail(root, MANIFEST, f"inconsistent: index space {info.get('space', 'ip')!r}, config "
+                                        f"hnsw_space {stored.hnsw_space!r}")
         try:
-            index = HnswIndex.load(index_path, dim=idim, n=n)
+            index = HnswIndex.load(index_path, dim=idim, n=n, space=info.get("space", "ip"),
+                                   phi=float(info.get("phi", 1.0)))
         except Exception as exc:
-            raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load it ({exc})") from None
+            raise _fail(root, INDEX_FILE, f"corrupt: hnswlib cannot load the index ({exc})") from None
     book = None
     if compact:
         book = CodeBook(*(np.array(arrays.pop(name), np.float64) for name in _CODEBOOK))
