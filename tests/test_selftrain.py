@@ -188,7 +188,8 @@ def test_small_ablation_end_to_end(tmp_path):
     # the timeout only guards against a hang
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    res = json.loads((tmp_path / "vehicle_drone_small.json").read_text())
+    res = json.loads((tmp_path / "vehicle_drone_hard_small.json").read_text())
+    assert res["world"] == "hard"  # the default world of the command (D-14.5)
     seeds = small_config().seeds
     assert set(res["summary"]) == set(ablation.ROWS)
     for row in ablation.ROWS:
@@ -215,11 +216,11 @@ def test_small_ablation_end_to_end(tmp_path):
     assert set(res["gap"]) == set(ablation.AP_KEYS) | {"real_gap"}
     assert res["ap_protocol"] == "kitti" and all(r["ap_protocol"] == "kitti" for r in res["per_seed"]["st3d"])
     assert len(res["source_score_calibration"]) == len(seeds)
-    md = (tmp_path / "vehicle_drone_small.md").read_text()
+    md = (tmp_path / "vehicle_drone_hard_small.md").read_text()
     assert md.count("\n| ") >= 1 + len(ablation.ROWS) + 1 + 4 + 1 + 4 + 1
     for name in ("Wall (s per seed)", "pseudo labels per refresh", "gap check", "ST3D + TS + CMLR"):
         assert name in md
-    assert (tmp_path / "ckpt" / "vehicle_drone_seed0_source_only.pt").exists()
+    assert (tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt").exists()
 
 
 def test_cmlr_sweep_configs_and_cli_errors(capsys):
@@ -284,6 +285,11 @@ def test_sweep_and_gap_modes_in_process(tmp_path):
     cfgs = [simfuse.CMLRConfig(), simfuse.CMLRConfig(beta=1.0)]
     runs = [(ablation._cmlr_key("st3d_cmlr", c), refresh.ARMS["st3d_cmlr"], c) for c in cfgs]
     res = ablation.run_ablation("vehicle", "drone", run, out_dir=tmp_path, runs=runs, log=lambda m: None)
+    # hard world by default; the pseudo-label statistics count only the car GT (trucks are not cars)
+    tgt = generate_scenes("drone", range(run.scene_seed + 2 * 10 ** 5, run.scene_seed + 2 * 10 ** 5 + 2), world="hard",
+                          progress=False)
+    assert res["world"] == "hard"
+    assert res["refresh"][res["rows"][1]][0][0]["n_gt"] == sum(int((s.labels == 1).sum()) for s in tgt)
     assert res["rows"] == ["source_only", "st3d_cmlr[g=1,o=0.1,b=0.5]", "st3d_cmlr[g=1,o=0.1,b=1]", "target_sup"]
     assert res["source_score_calibration"] == []  # no source test scans here
     assert res["arms"]["st3d_cmlr[g=1,o=0.1,b=1]"]["cmlr"]["beta"] == 1.0
@@ -292,6 +298,30 @@ def test_sweep_and_gap_modes_in_process(tmp_path):
     res = ablation.run_ablation("vehicle", high, run, out_dir=tmp_path, runs=[], log=lambda m: None)
     assert res["rows"] == ["source_only", "target_sup"] and res["refresh"] == {} and "gap" in res
     assert res["sensors"]["target"]["height_range"] == [3.0, 5.0]
+
+
+def test_car_only_and_world_choice(tmp_path, capsys):
+    """Hard-world trucks (label 2) leave the GT, their points stay; default-world scenes pass as is."""
+    hard = generate_scenes("vehicle", [5, 6, 7], world="hard", progress=False)
+    assert any((s.labels == 2).any() for s in hard)
+    for s in hard:
+        c = ablation.car_only(s)
+        keep = s.labels == ablation.CAR_LABEL
+        assert (c.labels == 1).all() and c.boxes.shape[0] == int(keep.sum()) > 0
+        np.testing.assert_array_equal(c.boxes, s.boxes[keep])
+        np.testing.assert_array_equal(c.num_points, s.num_points[keep])
+        np.testing.assert_array_equal(c.points, s.points)  # the scan keeps the trucks' points
+        assert s.boxes.shape[0] == s.labels.size == keep.size  # the input scene is unchanged
+    insts = list(simfuse.io.instances_from_scenes([ablation.car_only(s) for s in hard]))
+    assert insts and all(i.label == 1 for i in insts)
+    easy = generate_scenes("vehicle", [5], progress=False)[0]
+    assert ablation.car_only(easy) is easy
+    with pytest.raises(ValueError, match="world"):
+        ablation.run_ablation("vehicle", "drone", tiny_config(), out_dir=tmp_path, runs=[], world="harder",
+                              log=lambda m: None)
+    with pytest.raises(SystemExit):
+        ablation.main(["--world", "harder", "--tiny"])
+    assert "--world" in capsys.readouterr().err
 
 
 def test_config_validation():

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import inspect
 import itertools
 import json
@@ -51,7 +52,7 @@ import torch
 import simfuse
 from simfuse.metrics import average_precision
 from simfuse.simulation import simulation_preset
-from simfuse.synthetic import generate_scenes, sensor_preset
+from simfuse.synthetic import WORLD_PRESETS, generate_scenes, sensor_preset
 
 from .config import SIZES, RunConfig
 from .data import Sample
@@ -60,11 +61,31 @@ from .refresh import ARMS, Arm, Refresher
 from .report import AP_KEYS, format_tables, gap_check, summarize
 from .train import evaluate, predict, train_epochs
 
-__all__ = ["ARMS", "ROWS", "MODES", "run_ablation", "cmlr_sweep_configs", "score_calibration", "format_tables", "main"]
+__all__ = ["ARMS", "ROWS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_ablation", "cmlr_sweep_configs", "score_calibration", "format_tables", "main"]
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
 ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised"}
 MODES = ("ablation", "gap", "sweep-cmlr")
+WORLDS = ("default",) + tuple(k for k in WORLD_PRESETS if k != "default")
+"""World presets of ``--world``: ``default`` (issue 7's tables) and ``hard`` (issue 11's world, issue 14's
+transfers; docs/decisions.md D-14.5)."""
+CAR_LABEL = 1
+"""The synthetic world's car class id (vans included); the benchmark detector is single-class car."""
+
+
+def car_only(scene):
+    """The scene with only its car-class GT boxes (``labels == CAR_LABEL``); the scan is unchanged.
+
+    The hard world's trucks / buses (label 2) are *not cars* for the single-class detector
+    (docs/decisions.md D-14.5): their points stay in the scan, they are background in source and
+    target-supervised training, no memory entry, not counted in pseudo-label precision / recall,
+    and a car detection on one is a false positive (as KITTI's Car evaluation treats a Truck:
+    only Van is Car's neighbouring class). A scene without other classes is returned as is."""
+    keep = np.asarray(scene.labels) == CAR_LABEL
+    if keep.all():
+        return scene
+    return dataclasses.replace(scene, boxes=scene.boxes[keep], labels=scene.labels[keep],
+                               num_points=scene.num_points[keep])
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -104,7 +125,7 @@ def _cmlr_key(arm: str, c: simfuse.CMLRConfig) -> str:
 
 def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
-                 ap_options: Optional[Dict[str, Any]] = None, log=print) -> Dict[str, Any]:
+                 ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
     source, target: sensor preset names or ``SensorConfig`` s (the simulation preset is looked up
@@ -113,18 +134,26 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     :data:`ARMS` with ``CMLRConfig()``
     ap_options: extra keyword arguments of ``simfuse.metrics.average_precision`` (e.g.
     ``{"protocol": "exact"}``; default: its own default, the official KITTI protocol)
+    world: a name of ``simfuse.synthetic.WORLD_PRESETS`` (``"hard"``: issue 14's transfers,
+    ``"default"``: issue 7's world); every scene list is reduced to its car GT by :func:`car_only`
     """
+    if world not in WORLD_PRESETS:
+        raise ValueError(f"world: expected one of {sorted(WORLD_PRESETS)}, got {world!r}")
     if runs is None:
         runs = [(k, a, simfuse.CMLRConfig()) for k, a in ARMS.items()]
     src_name = source if isinstance(source, str) else source.name
     tgt_name = target if isinstance(target, str) else target.name
     t_start = time.perf_counter()
     base = run.scene_seed
-    log(f"scenes: {src_name} {run.n_source_train}+{run.n_source_test}, {tgt_name} {run.n_target_train}+{run.n_target_test}")
-    src_train = generate_scenes(source, range(base, base + run.n_source_train), progress=False)
-    src_test = generate_scenes(source, range(base + 10 ** 5, base + 10 ** 5 + run.n_source_test), progress=False)
-    tgt_train = generate_scenes(target, range(base + 2 * 10 ** 5, base + 2 * 10 ** 5 + run.n_target_train), progress=False)
-    tgt_test = generate_scenes(target, range(base + 3 * 10 ** 5, base + 3 * 10 ** 5 + run.n_target_test), progress=False)
+    log(f"scenes ({world} world): {src_name} {run.n_source_train}+{run.n_source_test}, "
+        f"{tgt_name} {run.n_target_train}+{run.n_target_test}")
+
+    def scenes(sensor, lo, n):
+        return [car_only(s) for s in generate_scenes(sensor, range(lo, lo + n), world=world, progress=False)]
+    src_train = scenes(source, base, run.n_source_train)
+    src_test = scenes(source, base + 10 ** 5, run.n_source_test)
+    tgt_train = scenes(target, base + 2 * 10 ** 5, run.n_target_train)
+    tgt_test = scenes(target, base + 3 * 10 ** 5, run.n_target_test)
     t_scenes = time.perf_counter() - t_start
     t0 = time.perf_counter()
     mem_cfg = simfuse.MemoryConfig()
@@ -160,7 +189,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         train_epochs(model, lambda e: src_samples, range(run.source_epochs), lr=run.lr, run=run,
                      rng=np.random.default_rng(seed), log=log)
         timings["source_only"].append(time.perf_counter() - t0)
-        ck = ckpt_dir / f"{src_name}_{tgt_name}_seed{seed}_source_only.pt"
+        ck = ckpt_dir / f"{src_name}_{tgt_name}_{world}_seed{seed}_source_only.pt"
         tmp = ck.with_suffix(".pt.tmp")
         torch.save({"state_dict": model.state_dict(), "detector": run.detector.__dict__, "seed": seed}, tmp)
         os.replace(tmp, ck)
@@ -208,7 +237,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
             labels[key] = f"{arm.label} (γ {cmlr.gamma:g}, ω_min {cmlr.omega_min:g}, β {cmlr.beta:g})"
     summary = summarize(per_seed)
     result = {
-        "source": src_name, "target": tgt_name,
+        "source": src_name, "target": tgt_name, "world": world,
         "source_label": src_name.capitalize(), "target_label": tgt_name.capitalize(),
         "sensors": {"source": _sensor_dict(source), "target": _sensor_dict(target)},
         "config": _config_dict(run), "rows": rows, "row_labels": labels,
@@ -290,6 +319,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--full-grid", action="store_true", help="sweep the full grid, not one parameter at a time")
     p.add_argument("--drone-height", type=float, nargs=2, metavar=("LO", "HI"),
                    help="override the drone preset's height_range (m), e.g. 3 5 (issue 14 item 3)")
+    p.add_argument("--world", choices=WORLDS, default="hard",
+                   help="synthetic world preset (default hard: issue 14's transfers; default = issue 7's world); "
+                        "trucks / buses are not cars for the single-class detector (docs/decisions.md D-14.5)")
     p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
                    help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
                         "(issue 14's tables), exact = the protocol of issue 7's tables")
@@ -346,11 +378,13 @@ def main(argv: Sequence[str] = None) -> int:
     def log(msg: str) -> None:
         print(msg, flush=True)
 
-    result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options, log=log)
+    result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
+                          world=a.world, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
-    stem = f"{a.source}{tag if a.source == 'drone' else ''}_{a.target}{tag if a.target == 'drone' else ''}_{size_name}"
+    stem = (f"{a.source}{tag if a.source == 'drone' else ''}_{a.target}{tag if a.target == 'drone' else ''}"
+            f"_{a.world}_{size_name}")
     if a.mode != "ablation":
         stem += f"_{a.mode}"
     tables = format_tables(result)

@@ -1,6 +1,6 @@
 """Why does (or doesn't) Target Simulation help? Per-component errors of pseudo vs repaired boxes.
 
-    python -m benchmarks.selftrain.diagnose --source vehicle --target drone [--ckpt PATH] [--n 100]
+    python -m benchmarks.selftrain.diagnose --source vehicle --target drone [--world hard] [--ckpt PATH] [--n 100]
 
 Loads a source-only checkpoint written by :mod:`benchmarks.selftrain.ablation` (seed 0 by
 default), runs it as the teacher on the default target-train scans (score >= the run's
@@ -26,6 +26,7 @@ from simfuse.metrics import match_to_gt, yaw_error
 from simfuse.simulation import simulation_preset
 from simfuse.synthetic import generate_scenes
 
+from .ablation import car_only
 from .config import DetectorConfig, default_config
 from .model import BEVDetector
 from .train import predict
@@ -45,6 +46,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.diagnose", description=__doc__.split("\n\n")[0])
     p.add_argument("--source", default="vehicle")
     p.add_argument("--target", default="drone")
+    p.add_argument("--world", choices=("default", "hard"), default="hard",
+                   help="the world the checkpoint was trained on (as ablation.py --world)")
     p.add_argument("--ckpt")
     p.add_argument("--n", type=int, default=100, help="target-train scans (the default run's first n)")
     p.add_argument("--out", default="out/selftrain")
@@ -55,14 +58,15 @@ def main(argv=None) -> int:
     torch.set_flush_denormal(True)
     run = default_config()
     out = Path(a.out)
-    ck = Path(a.ckpt) if a.ckpt else out / "ckpt" / f"{a.source}_{a.target}_seed0_source_only.pt"
+    ck = Path(a.ckpt) if a.ckpt else out / "ckpt" / f"{a.source}_{a.target}_{a.world}_seed0_source_only.pt"
     state = torch.load(ck, map_location="cpu")
     det = DetectorConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in state["detector"].items()})
     model = BEVDetector(det)
     model.load_state_dict(state["state_dict"])
     b = run.scene_seed
-    src = generate_scenes(a.source, range(b, b + run.n_source_train), progress=False)
-    tgt = generate_scenes(a.target, range(b + 2 * 10 ** 5, b + 2 * 10 ** 5 + a.n), progress=False)
+    src = [car_only(s) for s in generate_scenes(a.source, range(b, b + run.n_source_train), world=a.world, progress=False)]
+    tgt = [car_only(s) for s in generate_scenes(a.target, range(b + 2 * 10 ** 5, b + 2 * 10 ** 5 + a.n), world=a.world,
+                                                progress=False)]
     mem_cfg = simfuse.MemoryConfig()
     if a.frame:
         import dataclasses
