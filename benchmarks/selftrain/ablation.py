@@ -64,7 +64,8 @@ from .train import evaluate, predict, train_epochs
 __all__ = ["ARMS", "ROWS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_ablation", "cmlr_sweep_configs", "score_calibration", "format_tables", "main"]
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
-ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised"}
+ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised",
+             "source_cont": "Source only + ST epochs on source GT (control)"}
 MODES = ("ablation", "gap", "sweep-cmlr")
 WORLDS = ("default",) + tuple(k for k in WORLD_PRESETS if k != "default")
 """World presets of ``--world``: ``default`` (issue 7's tables) and ``hard`` (issue 11's world, issue 14's
@@ -125,7 +126,8 @@ def _cmlr_key(arm: str, c: simfuse.CMLRConfig) -> str:
 
 def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
-                 ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", log=print) -> Dict[str, Any]:
+                 ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", source_continue: bool = False,
+                 log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
     source, target: sensor preset names or ``SensorConfig`` s (the simulation preset is looked up
@@ -136,6 +138,9 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     ``{"protocol": "exact"}``; default: its own default, the official KITTI protocol)
     world: a name of ``simfuse.synthetic.WORLD_PRESETS`` (``"hard"``: issue 14's transfers,
     ``"default"``: issue 7's world); every scene list is reduced to its car GT by :func:`car_only`
+    source_continue: also the row ``source_cont`` — the source-only checkpoint trained on for the
+    same ``st_epochs`` at ``st_lr`` on *source* GT, with the arms' data-order seed: the equal-epochs
+    control of the gap check (``result["gap_vs_source_cont"]``, docs/decisions.md D-14.6)
     """
     if world not in WORLD_PRESETS:
         raise ValueError(f"world: expected one of {sorted(WORLD_PRESETS)}, got {world!r}")
@@ -167,7 +172,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
             f"simulation {repair_cfg.simulation}")
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
-    rows = ["source_only"] + [k for k, _, _ in runs] + (["target_sup"] if target_sup else [])
+    rows = (["source_only"] + [k for k, _, _ in runs] + (["target_sup"] if target_sup else [])
+            + (["source_cont"] if source_continue else []))
     per_seed: Dict[str, List[Dict[str, Any]]] = {r: [] for r in rows}
     refresh_log: Dict[str, List[Any]] = {k: [] for k, _, _ in runs}
     reliability: Dict[str, Any] = {}
@@ -206,6 +212,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         todo: List[Tuple[str, Optional[Arm], Optional[simfuse.CMLRConfig]]] = list(runs)
         if target_sup:
             todo.append(("target_sup", None, None))
+        if source_continue:
+            todo.append(("source_cont", None, None))
         for key, arm, cmlr in todo:
             m = BEVDetector(run.detector)
             m.load_state_dict(state)
@@ -213,7 +221,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
             t0 = time.perf_counter()
             refresher = None
             if arm is None:
-                fetch = lambda e: tgt_gt_samples  # noqa: E731
+                gt = src_samples if key == "source_cont" else tgt_gt_samples
+                fetch = lambda e, gt=gt: gt  # noqa: E731
             else:
                 refresher = Refresher(arm, tgt_train, memory, run, repair_cfg, cmlr, log)
                 current: List[List[Sample]] = []
@@ -253,6 +262,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     }
     if "target_sup" in summary:
         result["gap"] = gap_check(summary)
+        if "source_cont" in summary:
+            result["gap_vs_source_cont"] = gap_check(summary, base="source_cont")
     return result
 
 
@@ -322,6 +333,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--world", choices=WORLDS, default="hard",
                    help="synthetic world preset (default hard: issue 14's transfers; default = issue 7's world); "
                         "trucks / buses are not cars for the single-class detector (docs/decisions.md D-14.5)")
+    p.add_argument("--control", action="store_true",
+                   help="also the row source_cont: source-only trained on for the ST epochs on source GT, the "
+                        "equal-epochs control of the gap check (docs/decisions.md D-14.6)")
     p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
                    help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
                         "(issue 14's tables), exact = the protocol of issue 7's tables")
@@ -379,7 +393,7 @@ def main(argv: Sequence[str] = None) -> int:
         print(msg, flush=True)
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
-                          world=a.world, log=log)
+                          world=a.world, source_continue=a.control, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
