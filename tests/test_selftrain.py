@@ -295,13 +295,18 @@ def test_sweep_and_gap_modes_in_process(tmp_path):
     assert res["arms"]["st3d_cmlr[g=1,o=0.1,b=1]"]["cmlr"]["beta"] == 1.0
     assert "β 1" in ablation.format_tables(res)
     high = sensor_preset("drone", height_range=(3.0, 5.0))
-    res = ablation.run_ablation("vehicle", high, run, out_dir=tmp_path, runs=[], source_continue=True, log=lambda m: None)
-    assert res["rows"] == ["source_only", "target_sup", "source_cont"] and res["refresh"] == {} and "gap" in res
+    res = ablation.run_ablation("vehicle", high, run, out_dir=tmp_path, runs=[], source_continue=True, oracle=True,
+                                log=lambda m: None)
+    assert res["rows"] == ["source_only", "target_sup", "source_cont", "target_oracle"] and res["refresh"] == {} and "gap" in res
     # the equal-epochs control: its own gap check against target-supervised, in the tables too
     g = res["gap_vs_source_cont"]
     assert g["3d@0.5"]["gap"] == pytest.approx(res["summary"]["target_sup"]["ap"]["3d@0.5"]["mean"]
                                                - res["summary"]["source_cont"]["ap"]["3d@0.5"]["mean"])
     assert "same epochs on source GT" in ablation.format_tables(res)
+    assert "target oracle − source-only" in ablation.format_tables(res)
+    assert res["gap_oracle"]["3d@0.7"]["gap"] == pytest.approx(res["summary"]["target_oracle"]["ap"]["3d@0.7"]["mean"]
+                                                               - res["summary"]["source_only"]["ap"]["3d@0.7"]["mean"])
+    assert len(res["timings_s"]["target_oracle"]) == 1
     assert res["sensors"]["target"]["height_range"] == [3.0, 5.0]
 
 

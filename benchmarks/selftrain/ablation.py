@@ -65,7 +65,8 @@ __all__ = ["ARMS", "ROWS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_abla
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
 ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised",
-             "source_cont": "Source only + ST epochs on source GT (control)"}
+             "source_cont": "Source only + ST epochs on source GT (control)",
+             "target_oracle": "Target oracle (from scratch on target GT)"}
 MODES = ("ablation", "gap", "sweep-cmlr")
 WORLDS = ("default",) + tuple(k for k in WORLD_PRESETS if k != "default")
 """World presets of ``--world``: ``default`` (issue 7's tables) and ``hard`` (issue 11's world, issue 14's
@@ -127,7 +128,7 @@ def _cmlr_key(arm: str, c: simfuse.CMLRConfig) -> str:
 def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
                  ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", source_continue: bool = False,
-                 log=print) -> Dict[str, Any]:
+                 oracle: bool = False, log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
     source, target: sensor preset names or ``SensorConfig`` s (the simulation preset is looked up
@@ -141,6 +142,9 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     source_continue: also the row ``source_cont`` — the source-only checkpoint trained on for the
     same ``st_epochs`` at ``st_lr`` on *source* GT, with the arms' data-order seed: the equal-epochs
     control of the gap check (``result["gap_vs_source_cont"]``, docs/decisions.md D-14.6)
+    oracle: also the row ``target_oracle`` — a model trained from scratch on target-train GT with
+    the source-only recipe (same seed, epochs, learning rate), and ``result["gap_oracle"]``
+    (oracle − source-only): the ceiling papers call "Oracle", not capped by six fine-tuning epochs
     """
     if world not in WORLD_PRESETS:
         raise ValueError(f"world: expected one of {sorted(WORLD_PRESETS)}, got {world!r}")
@@ -173,7 +177,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
     rows = (["source_only"] + [k for k, _, _ in runs] + (["target_sup"] if target_sup else [])
-            + (["source_cont"] if source_continue else []))
+            + (["source_cont"] if source_continue else []) + (["target_oracle"] if oracle else []))
     per_seed: Dict[str, List[Dict[str, Any]]] = {r: [] for r in rows}
     refresh_log: Dict[str, List[Any]] = {k: [] for k, _, _ in runs}
     reliability: Dict[str, Any] = {}
@@ -209,6 +213,17 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
             calibration.append(score_calibration(src_dets, src_test))
             log(f"  source-only on source test: {_fmt_ap(source_on_source[-1])}")
         log(f"  source-only on target test: {_fmt_ap(r['ap'])}")
+        if oracle:
+            log(f"  row target_oracle ({run.source_epochs} epochs x {len(tgt_gt_samples)} target scans, from scratch)")
+            torch.manual_seed(seed)
+            om = BEVDetector(run.detector)
+            t0 = time.perf_counter()
+            train_epochs(om, lambda e: tgt_gt_samples, range(run.source_epochs), lr=run.lr, run=run,
+                         rng=np.random.default_rng(seed), log=log)
+            timings["target_oracle"].append(time.perf_counter() - t0)
+            per_seed["target_oracle"].append(ev(om, tgt_test_pts, tgt_test))
+            log(f"  target_oracle: {_fmt_ap(per_seed['target_oracle'][-1]['ap'])}")
+            del om
         todo: List[Tuple[str, Optional[Arm], Optional[simfuse.CMLRConfig]]] = list(runs)
         if target_sup:
             todo.append(("target_sup", None, None))
@@ -264,6 +279,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         result["gap"] = gap_check(summary)
         if "source_cont" in summary:
             result["gap_vs_source_cont"] = gap_check(summary, base="source_cont")
+    if "target_oracle" in summary:
+        result["gap_oracle"] = gap_check(summary, top="target_oracle")
     return result
 
 
@@ -336,6 +353,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--control", action="store_true",
                    help="also the row source_cont: source-only trained on for the ST epochs on source GT, the "
                         "equal-epochs control of the gap check (docs/decisions.md D-14.6)")
+    p.add_argument("--oracle", action="store_true",
+                   help="also the row target_oracle: trained from scratch on target GT with the source-only recipe, "
+                        "and its gap to source-only (docs/decisions.md D-14.6)")
     p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
                    help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
                         "(issue 14's tables), exact = the protocol of issue 7's tables")
@@ -393,7 +413,8 @@ def main(argv: Sequence[str] = None) -> int:
         print(msg, flush=True)
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
-                          world=a.world, source_continue=a.control, log=log)
+                          world=a.world, source_continue=a.control,
+                          oracle=a.oracle, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"

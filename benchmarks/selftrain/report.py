@@ -44,16 +44,17 @@ def summarize(per_seed: Dict[str, List[Dict[str, Any]]]) -> Dict[str, Any]:
     return out
 
 
-def gap_check(summary: Dict[str, Any], base: str = "source_only") -> Dict[str, Any]:
+def gap_check(summary: Dict[str, Any], base: str = "source_only", top: str = "target_sup") -> Dict[str, Any]:
     """Target-supervised minus ``base`` (default source-only) for every AP key: the gap, its
     standard error (``sqrt(s_a^2 / n_a + s_b^2 / n_b)``) and whether it is clear (>=
     :data:`GAP_MIN_AP` and >= 2 standard errors); ``real_gap`` when AP_3D is clear at both 0.5 and
-    0.7. ``base="source_cont"``: the equal-epochs control (docs/decisions.md D-14.6)."""
-    if base not in summary or "target_sup" not in summary:
-        raise ValueError(f"gap_check: needs the {base} and target_sup rows, got {sorted(summary)}")
+    0.7. ``base="source_cont"``: the equal-epochs control; ``top="target_oracle"``: the
+    from-scratch oracle instead of target-supervised fine-tuning (docs/decisions.md D-14.6)."""
+    if base not in summary or top not in summary:
+        raise ValueError(f"gap_check: needs the {base} and {top} rows, got {sorted(summary)}")
     out: Dict[str, Any] = {}
     for k in AP_KEYS:
-        a, b = summary[base]["ap"][k], summary["target_sup"]["ap"][k]
+        a, b = summary[base]["ap"][k], summary[top]["ap"][k]
         gap = b["mean"] - a["mean"]
         se = math.sqrt(a["std"] ** 2 / max(a["n"], 1) + b["std"] ** 2 / max(b["n"], 1))
         out[k] = {"gap": gap, "se": se, "clear": bool(gap >= GAP_MIN_AP and gap >= 2 * se)}
@@ -116,11 +117,13 @@ def format_tables(result: Dict[str, Any]) -> str:
                   f"mean±std over {n_seeds} seeds", "",
                   "| Row | Epoch | #pseudo | #ignored | Precision @0.5 / @0.7 | Recall @0.5 / @0.7 | "
                   "Recall@0.5 incl. ignored | Ignored that are cars (@0.5) |", "|---|--:|--:|--:|---|---|---|---|"] + ref_lines
-    for key, base in (("gap", "source-only"), ("gap_vs_source_cont", "source-only + the same epochs on source GT")):
+    for key, top, base in (("gap", "target-supervised", "source-only"),
+                           ("gap_vs_source_cont", "target-supervised", "source-only + the same epochs on source GT"),
+                           ("gap_oracle", "target oracle", "source-only")):
         if key not in result:
             continue
         g = result[key]
-        lines += ["", f"### {tr}: gap check (target-supervised − {base}, AP points; clear = ≥ {GAP_MIN_AP:g} "
+        lines += ["", f"### {tr}: gap check ({top} − {base}, AP points; clear = ≥ {GAP_MIN_AP:g} "
                   "and ≥ 2 standard errors)", "", "| AP | Gap | s.e. | Clear |", "|---|--:|--:|:-:|"]
         lines += [f"| {k} | {g[k]['gap']:.2f} | {g[k]['se']:.2f} | {'yes' if g[k]['clear'] else 'no'} |" for k in AP_KEYS]
         lines += ["", f"Real gap (AP_3D clear at 0.5 and 0.7): **{'yes' if g['real_gap'] else 'no'}**"]
