@@ -2,6 +2,7 @@
 
     python -m benchmarks.selftrain.ablation --source vehicle --target drone [--small] [--out DIR]
         [--mode ablation|gap|sweep-cmlr] [--arms ...] [--drone-height LO HI] [--ap-protocol kitti|exact]
+        [--world hard|default] [--control] [--oracle]
 
 1. Generate the scenes once (source train / source test / target train / target test, disjoint
    seeds) and build the Object Memory once from the source-train GT (``MemoryConfig()`` defaults,
@@ -22,6 +23,10 @@
 3. Report AP_BEV / AP_3D at IoU 0.7 / 0.5 through ``simfuse.metrics.average_precision`` and
    recall by GT point support, mean and std over seeds, wall time per row, pseudo-label precision
    / recall per refresh, and the pseudo-label reliability table of the last refresh.
+
+Scenes come from the ``--world`` preset (default ``hard``) reduced to their car GT
+(:func:`car_only`; docs/decisions.md D-14.5). ``--control`` adds the equal-epochs control row,
+``--oracle`` a from-scratch target-GT row, each with its own gap check (D-14.6).
 
 Modes: ``ablation`` (all rows), ``gap`` (source-only and target-supervised only, plus the gap
 check of issue 14 item 3), ``sweep-cmlr`` (one arm, default ``st3d_ts_cmlr``, once per CMLR
