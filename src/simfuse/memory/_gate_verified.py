@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
@@ -108,6 +108,56 @@ def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int
     return np.asarray(g.label, np.int64), np.asarray(g.neighbours, np.int64)
 
 
+class _Setup(NamedTuple):
+    """What both gate implementations start from (one place, so the reference cannot drift)."""
+    idx: np.ndarray  # (Q, pool) int64 re-ranked entries, -1 padded
+    sim: np.ndarray  # (Q, pool) float64 their cosines
+    k: int
+    labels: np.ndarray  # (N,) entry labels
+    mboxes: np.ndarray  # (N, 7) entry boxes
+    region_mask: Optional[np.ndarray]  # (Q, N_points) bool — points near each grown box
+    state: tuple  # accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim
+    empty: Optional[VerifiedMatch]  # the answer when there is nothing to match
+
+
+def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+           search: Optional[SearchResult]) -> _Setup:
+    nq = boxes.shape[0]
+    if search is None:
+        from ..descriptor import encode_crops
+
+        enc = encode_crops(points, boxes, origin=origin, config=memory.config.descriptor)
+        search = memory.search(enc.descriptors, k=config.pool, valid=enc.valid)
+    idx = np.asarray(search.index, np.int64)
+    sim = np.asarray(search.similarity, np.float64)
+    if idx.shape[0] != nq:
+        raise ValueError(f"search: expected results for {nq} boxes, got {idx.shape[0]}")
+    k = memory.config.k
+    labels = np.asarray(memory.labels)
+    mboxes = np.asarray(memory.boxes)
+    accepted = np.zeros(nq, bool)
+    index = np.full(nq, -1, np.int64)
+    if idx.shape[1]:
+        chosen_sim = np.where(idx[:, 0] >= 0, sim[:, 0], -1.0).astype(np.float32)
+    else:
+        chosen_sim = np.full(nq, -1.0, np.float32)
+    top1 = chosen_sim.copy()
+    cov = np.zeros(nq, np.float32)
+    fs = np.ones(nq, np.float32)
+    support = np.zeros(nq, np.int64)
+    shift = np.zeros((nq, 2), np.float64)
+    cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
+    cons_sim = np.full(cons_idx.shape, -np.inf)
+    state = (accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim)
+    if nq == 0 or len(memory) == 0:  # nothing to match: every query is "no match"
+        empty = VerifiedMatch(accepted, index, np.full(nq, -1.0, np.float32), np.zeros(nq, np.int64),
+                              np.full((nq, k), -1, np.int64), cov, fs, support, shift, np.full(nq, -1.0, np.float32))
+        return _Setup(idx, sim, k, labels, mboxes, None, state, empty)
+    grown = boxes.copy()
+    grown[:, 3:5] += 2.0 * (config.search + 0.5)
+    return _Setup(idx, sim, k, labels, mboxes, points_in_boxes_mask(points, grown), state, None)
+
+
 def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
                    rays: Any = None) -> VerifiedMatch:
@@ -125,40 +175,13 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     model = resolve_logistic(memory, config) if config.rule == "logistic" else None
     thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
                                           else np.asarray(thresholds, np.float64))
-    if search is None:
-        from ..descriptor import encode_crops
-
-        enc = encode_crops(points, boxes, origin=origin, config=memory.config.descriptor)
-        search = memory.search(enc.descriptors, k=config.pool, valid=enc.valid)
-    idx = np.asarray(search.index, np.int64)
-    sim = np.asarray(search.similarity, np.float64)
-    if idx.shape[0] != nq:
-        raise ValueError(f"search: expected results for {nq} boxes, got {idx.shape[0]}")
-    k = memory.config.k
-    labels = np.asarray(memory.labels)
-    mboxes = np.asarray(memory.boxes)
+    st = _setup(memory, points, boxes, origin, config, search)
+    if st.empty is not None:
+        return st.empty
+    idx, sim, k, labels, mboxes, region_mask = st.idx, st.sim, st.k, st.labels, st.mboxes, st.region_mask
+    accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim = st.state
     morigins = np.asarray(memory.origins, np.float64)
     xyz_cache: dict = {}
-    accepted = np.zeros(nq, bool)
-    index = np.full(nq, -1, np.int64)
-    if idx.shape[1]:
-        chosen_sim = np.where(idx[:, 0] >= 0, sim[:, 0], -1.0).astype(np.float32)
-    else:
-        chosen_sim = np.full(nq, -1.0, np.float32)
-    top1 = chosen_sim.copy()
-    cov = np.zeros(nq, np.float32)
-    fs = np.ones(nq, np.float32)
-    support = np.zeros(nq, np.int64)
-    shift = np.zeros((nq, 2), np.float64)
-    cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
-    cons_sim = np.full(cons_idx.shape, -np.inf)
-    if nq == 0 or len(memory) == 0:  # nothing to match: every query is "no match"
-        return VerifiedMatch(accepted, index, np.full(nq, -1.0, np.float32), np.zeros(nq, np.int64),
-                             np.full((nq, k), -1, np.int64), cov, fs, support, shift, np.full(nq, -1.0, np.float32))
-    margin = config.search + 0.5
-    grown = boxes.copy()
-    grown[:, 3:5] += 2.0 * margin
-    region_mask = points_in_boxes_mask(points, grown)
     posed_best = [None] * nq
     for i in range(nq):
         b = boxes[i]
@@ -218,38 +241,11 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     model = resolve_logistic(memory, config) if config.rule == "logistic" else None
     thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
                                           else np.asarray(thresholds, np.float64))
-    if search is None:
-        from ..descriptor import encode_crops
-
-        enc = encode_crops(points, boxes, origin=origin, config=memory.config.descriptor)
-        search = memory.search(enc.descriptors, k=config.pool, valid=enc.valid)
-    idx = np.asarray(search.index, np.int64)
-    sim = np.asarray(search.similarity, np.float64)
-    if idx.shape[0] != nq:
-        raise ValueError(f"search: expected results for {nq} boxes, got {idx.shape[0]}")
-    k = memory.config.k
-    labels = np.asarray(memory.labels)
-    mboxes = np.asarray(memory.boxes)
-    accepted = np.zeros(nq, bool)
-    index = np.full(nq, -1, np.int64)
-    if idx.shape[1]:
-        chosen_sim = np.where(idx[:, 0] >= 0, sim[:, 0], -1.0).astype(np.float32)
-    else:
-        chosen_sim = np.full(nq, -1.0, np.float32)
-    top1 = chosen_sim.copy()
-    cov = np.zeros(nq, np.float32)
-    fs = np.ones(nq, np.float32)
-    support = np.zeros(nq, np.int64)
-    shift = np.zeros((nq, 2), np.float64)
-    cons_idx = np.full((nq, max(idx.shape[1], 1)), -1, np.int64)
-    cons_sim = np.full(cons_idx.shape, -np.inf)
-    if nq == 0 or len(memory) == 0:  # nothing to match: every query is "no match"
-        return VerifiedMatch(accepted, index, np.full(nq, -1.0, np.float32), np.zeros(nq, np.int64),
-                             np.full((nq, k), -1, np.int64), cov, fs, support, shift, np.full(nq, -1.0, np.float32))
-    margin = config.search + 0.5
-    grown = boxes.copy()
-    grown[:, 3:5] += 2.0 * margin
-    region_mask = points_in_boxes_mask(points, grown)
+    st = _setup(memory, points, boxes, origin, config, search)
+    if st.empty is not None:
+        return st.empty
+    idx, sim, k, labels, mboxes, region_mask = st.idx, st.sim, st.k, st.labels, st.mboxes, st.region_mask
+    accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim = st.state
     posed_best = [None] * nq
     for i in range(nq):
         b = boxes[i]
