@@ -24,21 +24,19 @@ is legal (built from no encodable instance; it saves and loads).
 from __future__ import annotations
 
 import dataclasses
-import logging
-import os
-import time
 from typing import Any, Dict, Iterable, Optional, Sequence
 
 import numpy as np
 
 from . import _retrieval as _r
 from . import _codes
-from ._build import Column, Packer, check_instance, row_blocks, unit_rows
+from ._assemble import assemble, build_index
+from ._build import row_blocks, unit_rows
 from ._config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
                              SourceInstance, config_diff)
 from ._store import MemoryFormatError
 from .._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
-from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops, encode_crops_packed
+from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops
 
 from ._calibrate import GateCalibration
 from ._logistic import BUILTIN_LOGISTIC
@@ -47,8 +45,6 @@ from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
            "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
            "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"]
-
-_log = logging.getLogger("simfuse.memory")
 
 
 class ObjectMemory:
@@ -170,125 +166,11 @@ class ObjectMemory:
     @classmethod
     def _assemble_into(cls, instances: Iterable[Any], config: MemoryConfig, given: Optional[np.ndarray],
                        progress: bool, staging: Any) -> "ObjectMemory":
-        from tqdm.auto import tqdm
+        a = assemble(instances, config, given, progress, staging)
+        return cls._from_state(config, a.arrays, n_skipped=a.n_skipped, n_features=a.n_features,
+                               projection=a.projection, index=a.index, info=a.info, book=a.book)
 
-        t0 = time.perf_counter()
-        try:
-            total = len(instances)  # type: ignore[arg-type]
-        except TypeError:
-            total = None
-        packer = Packer(config.descriptor.dim, config.storage, staging)
-        n_seen = n_empty = n_unenc = n_sparse_no_ctx = 0
-        chunk: list = []
-        bar = tqdm(total=total, desc="ObjectMemory: encoding", unit="entry", disable=not progress)
-
-        def flush() -> None:
-            nonlocal n_empty, n_unenc
-            if not chunk:
-                return
-            keep = [c for c in chunk if c[1][0].shape[0] > 0]
-            n_empty += len(chunk) - len(keep)
-            if keep:
-                if given is None:
-                    crops = [c[1][6] if c[1][6] is not None else c[1][0] for c in keep]
-                    sizes = np.array([p.shape[0] for p in crops], np.int64)
-                    off = np.zeros(len(crops) + 1, np.int64)
-                    np.cumsum(sizes, out=off[1:])
-                    width = min(p.shape[1] for p in crops)
-                    pts = np.concatenate([p[:, :width] for p in crops], axis=0)
-                    enc = encode_crops_packed(pts, off, np.stack([c[1][1] for c in keep]),
-                                              origin=np.stack([c[1][3] for c in keep]), config=config.descriptor)
-                    z, ok = enc.descriptors, np.asarray(enc.valid, bool)
-                    ok &= unit_rows(z, "descriptors (encoder output)", allow_zero=True)
-                else:
-                    z = given[[c[0] for c in keep]]
-                    ok = np.any(z != 0, axis=1)
-                n_unenc += int(np.count_nonzero(~ok))
-                packer.add(z[ok], [c[1] for c, o in zip(keep, ok) if o])
-            bar.update(len(chunk))
-            chunk.clear()
-
-        try:
-            for i, inst in enumerate(instances):
-                checked = check_instance(inst, i, SourceInstance)
-                packer.check_features(checked[0], f"instances[{i}] (frame {checked[4]!r})")
-                # Queries re-crop sparse boxes from the whole scan (method.md §2.1 step 2); an entry
-                # can only do so when it carries its neighbourhood in `context`.
-                if given is None and checked[6] is None and 0 < checked[0].shape[0] < config.descriptor.sparse_threshold:
-                    n_sparse_no_ctx += 1
-                chunk.append((i, checked))
-                n_seen += 1
-                if len(chunk) >= config.chunk_size:
-                    flush()
-            flush()
-        except BaseException:
-            packer.close()
-            raise
-        finally:
-            bar.close()
-        arrays = packer.finish()
-        t1 = time.perf_counter()
-        projection, index = cls._build_index(arrays["descriptors"], config, progress)
-        book = None
-        if config.storage == "compact":
-            z = arrays.pop("descriptors")
-            book, codes = cls._build_codes(z, config, staging)
-            arrays.update(codes)
-            if isinstance(z, np.memmap):  # the float32 rows were only needed to fit and code
-                fn = z.filename
-                del z
-                os.remove(fn)
-        t2 = time.perf_counter()
-        n = arrays["labels"].shape[0]
-        info = {"received": n_seen, "entries": n, "skipped_empty": n_empty, "skipped_unencodable": n_unenc,
-                "sparse_without_context": n_sparse_no_ctx, "encode_seconds": t1 - t0, "index_seconds": t2 - t1}
-        if n_sparse_no_ctx:
-            _log.warning("ObjectMemory.build: %d sparse entries (< %d points) have no context, so unlike sparse "
-                         "queries they are encoded without the enlarged-box re-crop (method.md §2.1 step 2)",
-                         n_sparse_no_ctx, config.descriptor.sparse_threshold)
-        _log.info("ObjectMemory.build: %d entries from %d instances (skipped %d empty, %d unencodable), "
-                  "%.1f s encoding, %.1f s indexing", n, n_seen, n_empty, n_unenc, t1 - t0, t2 - t1)
-        return cls._from_state(config, arrays, n_skipped=n_empty + n_unenc, n_features=packer.n_features or 0,
-                               projection=projection, index=index, info=info, book=book)
-
-    @staticmethod
-    def _build_codes(z: np.ndarray, config: MemoryConfig, staging: Any):
-        book = _codes.fit_codebook(z, config.code_dim, sample=config.pca_sample, seed=config.seed)
-        for a in book:
-            a.setflags(write=False)
-        h = book.hi
-        cols = {"codes_hi": Column(np.int16, (h,), None if staging is None else staging / "codes_hi.npy"),
-                "codes_lo": Column(np.int8, (config.code_dim - h,),
-                                   None if staging is None else staging / "codes_lo.npy")}
-        try:
-            for _, block in row_blocks(z, 16384):
-                hi, lo = _codes.encode_codes(block, book)
-                cols["codes_hi"].append(hi)
-                cols["codes_lo"].append(lo)
-        except BaseException:
-            for c in cols.values():
-                c.close()
-            raise
-        return book, {name: c.finish() for name, c in cols.items()}
-
-    @staticmethod
-    def _build_index(z: np.ndarray, config: MemoryConfig, progress: bool):
-        if config.index == "exact" or z.shape[0] == 0:
-            return None, None
-        from tqdm.auto import tqdm
-
-        projection = None
-        if config.index == "hnsw_pca":
-            projection = _r.fit_projection(z, config.pca_dim, sample=config.pca_sample, seed=config.seed)
-            projection.setflags(write=False)
-        vectors = np.empty((z.shape[0], z.shape[1] if projection is None else projection.shape[1]), np.float32)
-        for s, block in row_blocks(z, 16384):  # plain reads: a memory-mapped staging file stays on disk
-            vectors[s:s + block.shape[0]] = block if projection is None else block @ projection
-        with tqdm(total=z.shape[0], desc="ObjectMemory: indexing", unit="obj", disable=not progress) as bar:
-            index = _r.HnswIndex.build(vectors, m=config.hnsw_m, ef_construction=config.ef_construction,
-                                       seed=config.seed, num_threads=config.num_threads,
-                                       shard_size=config.shard_size, space=config.hnsw_space, progress=bar)
-        return projection, index
+    _build_index = staticmethod(build_index)  # benchmarks/memory_340k_reindex.py rebuilds an index with it
 
     # -------------------------------------------------------------------------------- accessors
     def __len__(self) -> int:
