@@ -22,7 +22,7 @@ if str(ROOT) not in sys.path:
 import simfuse  # noqa: E402
 from simfuse.synthetic import generate_scenes, sensor_preset  # noqa: E402
 
-from benchmarks.selftrain import ablation, refresh, report  # noqa: E402
+from benchmarks.selftrain import ablation, refresh, repair_modes, report  # noqa: E402
 from benchmarks.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
 from benchmarks.selftrain.data import (Sample, augment, heatmap_targets, load_points,  # noqa: E402
                                        pillar_features, pillar_features_naive)
@@ -221,6 +221,10 @@ def test_small_ablation_end_to_end(tmp_path):
     for name in ("Wall (s per seed)", "pseudo labels per refresh", "gap check", "ST3D + TS + CMLR"):
         assert name in md
     assert (tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt").exists()
+    # the default repair is the paper's gate with the pair's preset (D-14.7), named in the titles
+    assert res["repair"] == "paper" and res["repair_setup"]["gate"] == "paper"
+    assert "calibration" not in res["repair_setup"] and res["timings_s"]["calibration"] == 0.0
+    assert "(repair: paper)" in md and "Simulated (% of pseudo)" in md
 
 
 def test_cmlr_sweep_configs_and_cli_errors(capsys):
@@ -493,3 +497,98 @@ def test_consistency_ensemble_matches_loop_reference():
         got, ref = consistency_ensemble(old, new, cfg), _ensemble_loop(old, new, cfg)
         for a, b in zip(got, ref):
             np.testing.assert_allclose(np.asarray(a, float).reshape(-1), np.asarray(b, float).reshape(-1))
+
+
+def _spy_calibrate(monkeypatch):
+    """Record the frame ids every ``ObjectMemory.calibrate`` call receives."""
+    seen = []
+    orig = simfuse.ObjectMemory.calibrate
+
+    def spy(self, frames, **kw):
+        frames = list(frames)
+        seen.append([f.frame_id for f in frames])
+        return orig(self, frames, **kw)
+
+    monkeypatch.setattr(simfuse.ObjectMemory, "calibrate", spy)
+    return seen
+
+
+def test_verified_repair_setup(monkeypatch, capsys):
+    """``--repair verified`` is RepairConfig.verified() with a strict calibration requirement, on a
+    memory calibrated from a seeded subset of the source-train scenes; ``paper`` is the old config."""
+    src = [ablation.car_only(s) for s in generate_scenes("vehicle", range(40, 45), world="hard", progress=False)]
+    memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src)), progress=False)
+    paper = repair_modes.prepare_repair("paper", "vehicle", "drone", memory, src)
+    assert paper.memory is memory and paper.config == simfuse.RepairConfig(
+        simulation=simfuse.simulation.simulation_preset("vehicle", "drone"))
+    assert set(paper.info) == {"mode", "gate", "config"} and paper.info["gate"] == "paper"
+    seen = _spy_calibrate(monkeypatch)
+    ver = repair_modes.prepare_repair("verified", "vehicle", "drone", memory, src, n_frames=3, seed=4)
+    cfg = ver.config
+    assert cfg.gate == "verified" and cfg.resample is not None
+    assert (cfg.simulation.cone, cfg.simulation.heading, cfg.simulation.box_dims) == ("box", "pseudo", "mean")
+    assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration"))
+    src_ids = [s.frame_id for s in src]
+    assert len(seen) == 1 and len(seen[0]) == 3 and set(seen[0]) <= set(src_ids)  # source frames only
+    assert ver.info["calibration_frames"] == seen[0] and ver.info["calibration_seconds"] > 0
+    assert ver.memory.calibration is not None and ver.memory.calibration.n_frames == 3
+    assert ver.info["calibration"] == ver.memory.calibration.to_dict()
+    assert memory.calibration is None  # the caller's memory is not calibrated in place
+    json.dumps(ver.info)  # JSON-able as written into the result
+    # seeded: the same subset again, a capped subset when n exceeds the scenes
+    assert [s.frame_id for s in repair_modes.calibration_frames(src, 3, 4)] == seen[0]
+    assert [s.frame_id for s in repair_modes.calibration_frames(src, 99, 4)] == src_ids
+    # the strict thresholds: the verified config refuses an uncalibrated memory instead of falling back
+    s = src[0]
+    with pytest.raises(ValueError, match="calibration"):
+        simfuse.repair_scan(s.points, s.boxes, np.ones(len(s.boxes), np.int64), np.full(len(s.boxes), 0.9), memory,
+                            origin=s.origin, config=cfg)
+    rep = simfuse.repair_scan(s.points, s.boxes, np.ones(len(s.boxes), np.int64), np.full(len(s.boxes), 0.9),
+                              ver.memory, origin=s.origin, config=cfg)
+    assert rep.boxes.shape == s.boxes.shape
+    with pytest.raises(ValueError, match="repair"):
+        repair_modes.repair_config("fast", "vehicle", "drone")
+    with pytest.raises(ValueError, match="repair"):
+        ablation.run_ablation("vehicle", "drone", tiny_config(), out_dir=Path("unused"), runs=[], repair="fast",
+                              log=lambda m: None)
+    with pytest.raises(SystemExit):
+        ablation.main(["--tiny", "--repair", "fast"])
+    assert "--repair" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # 3 test scans: < 40 GTs
+def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
+    """``--tiny --repair verified`` end to end (one TS + CMLR arm, one seed; a low ST3D band so the
+    tiny teacher's boxes reach the repair): the mode is in the JSON, the file name and the titles,
+    the memory was calibrated once on source-train scenes, the per-refresh table shows the accepted
+    share, and the source-only checkpoint keeps its mode-free name."""
+    seen = _spy_calibrate(monkeypatch)
+    threads = torch.get_num_threads()
+    try:
+        rc = ablation.main(["--source", "vehicle", "--target", "drone", "--tiny", "--arms", "st3d_ts_cmlr",
+                            "--repair", "verified", "--seeds", "0", "--st3d-band", "0.01", "0.02", "--threads", "1",
+                            "--out", str(tmp_path)])
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+    assert rc == 0
+    res = json.loads((tmp_path / "vehicle_drone_hard_tiny_verified.json").read_text())
+    assert not (tmp_path / "vehicle_drone_hard_tiny.json").exists()
+    run = tiny_config()
+    src_ids = {f"vehicle_{i:06d}" for i in range(run.scene_seed, run.scene_seed + run.n_source_train)}
+    assert res["repair"] == "verified" and res["repair_setup"]["gate"] == "verified"
+    assert res["repair_setup"]["config"]["verify"]["thresholds"] == "calibration"
+    assert len(seen) == 1 and set(seen[0]) <= src_ids and res["repair_setup"]["calibration_frames"] == seen[0]
+    assert len(seen[0]) == min(repair_modes.CALIBRATION_FRAMES, run.n_source_train)
+    assert res["repair_setup"]["calibration"]["n_frames"] == len(seen[0]) and res["timings_s"]["calibration"] > 0
+    assert res["rows"] == ["source_only", "st3d_ts_cmlr", "target_sup"]
+    hist = res["refresh"]["st3d_ts_cmlr"][0]
+    assert [h["epoch"] for h in hist] == [0, 1]
+    assert sum(h["n_pseudo"] for h in hist) > 0, "the low band should let the tiny teacher's boxes through"
+    for h in hist:
+        if h["n_pseudo"]:
+            assert 0.0 <= h["match_rate"] <= 1.0 and h["n_simulated"] == round(h["match_rate"] * h["n_pseudo"])
+    md = (tmp_path / "vehicle_drone_hard_tiny_verified.md").read_text()
+    assert "(repair: verified)" in md and "Simulated (% of pseudo)" in md
+    assert (tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt").exists()
+    assert not list((tmp_path / "ckpt").glob("*.tmp"))

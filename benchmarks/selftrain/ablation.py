@@ -2,7 +2,7 @@
 
     python -m benchmarks.selftrain.ablation --source vehicle --target drone [--small] [--out DIR]
         [--mode ablation|gap|sweep-cmlr] [--arms ...] [--drone-height LO HI] [--ap-protocol kitti|exact]
-        [--world hard|default] [--control] [--oracle]
+        [--world hard|default] [--control] [--oracle] [--repair paper|verified]
 
 1. Generate the scenes once (source train / source test / target train / target test, disjoint
    seeds) and build the Object Memory once from the source-train GT (``MemoryConfig()`` defaults,
@@ -20,6 +20,11 @@
      RPN and R-CNN regression losses (``unit_weights`` + ``weighted_loss``);
    - ``st3d_ts_cmlr``: both (simulated objects weight 1);
    - ``target_sup``: the ceiling, fine-tuned on target-train GT for the same epochs.
+
+   ``--repair`` picks the TS arms' repair (:mod:`benchmarks.selftrain.repair_modes`,
+   docs/decisions.md D-14.7): ``paper`` (default; the paper's gate with the pair's simulation
+   preset, as before) or ``verified`` (``RepairConfig.verified()`` on the memory calibrated from a
+   seeded subset of the source-train scenes only).
 3. Report AP_BEV / AP_3D at IoU 0.7 / 0.5 through ``simfuse.metrics.average_precision`` and
    recall by GT point support, mean and std over seeds, wall time per row, pseudo-label precision
    / recall per refresh, and the pseudo-label reliability table of the last refresh.
@@ -32,8 +37,9 @@ Modes: ``ablation`` (all rows), ``gap`` (source-only and target-supervised only,
 check of issue 14 item 3), ``sweep-cmlr`` (one arm, default ``st3d_ts_cmlr``, once per CMLR
 setting: a one-at-a-time design around ``CMLRConfig()``'s defaults, or ``--full-grid``).
 
-Writes ``<out>/<stem>.json`` and ``.md`` (tables) atomically; the source-only checkpoints go to
-``<out>/ckpt/``.
+Writes ``<out>/<stem>.json`` and ``.md`` (tables) atomically (``<stem>`` ends in ``_verified`` with
+``--repair verified`` when a TS arm runs); the source-only checkpoints go to ``<out>/ckpt/`` (they do
+not depend on the repair mode, so both modes share them).
 """
 
 from __future__ import annotations
@@ -56,13 +62,13 @@ import torch
 
 import simfuse
 from simfuse.metrics import average_precision
-from simfuse.simulation import simulation_preset
 from simfuse.synthetic import WORLD_PRESETS, generate_scenes, sensor_preset
 
 from .config import SIZES, RunConfig
 from .data import Sample
 from .model import BEVDetector
 from .refresh import ARMS, Arm, Refresher
+from .repair_modes import CALIBRATION_FRAMES, REPAIR_MODES, prepare_repair
 from .report import AP_KEYS, format_tables, gap_check, summarize
 from .train import evaluate, predict, train_epochs
 
@@ -133,7 +139,8 @@ def _cmlr_key(arm: str, c: simfuse.CMLRConfig) -> str:
 def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
                  ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", source_continue: bool = False,
-                 oracle: bool = False, log=print) -> Dict[str, Any]:
+                 oracle: bool = False, repair: str = "paper", calibration_frames: int = CALIBRATION_FRAMES,
+                 log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
     source, target: sensor preset names or ``SensorConfig`` s (the simulation preset is looked up
@@ -150,9 +157,14 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     oracle: also the row ``target_oracle`` — a model trained from scratch on target-train GT with
     the source-only recipe (same seed, epochs, learning rate), and ``result["gap_oracle"]``
     (oracle − source-only): the ceiling papers call "Oracle", not capped by six fine-tuning epochs
+    repair: the TS arms' repair, ``"paper"`` or ``"verified"`` (:mod:`benchmarks.selftrain.repair_modes`);
+    with ``"verified"`` the memory is calibrated on ``calibration_frames`` source-train scenes drawn
+    with ``run.scene_seed`` (``result["repair"]``, ``timings_s["calibration"]``; D-14.7)
     """
     if world not in WORLD_PRESETS:
         raise ValueError(f"world: expected one of {sorted(WORLD_PRESETS)}, got {world!r}")
+    if repair not in REPAIR_MODES:
+        raise ValueError(f"repair: expected one of {REPAIR_MODES}, got {repair!r}")
     if runs is None:
         runs = [(k, a, simfuse.CMLRConfig()) for k, a in ARMS.items()]
     src_name = source if isinstance(source, str) else source.name
@@ -175,10 +187,14 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     if any(a.ts for _, a, _ in runs):
         memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src_train)), mem_cfg, progress=False)
     t_memory = time.perf_counter() - t0
-    repair_cfg = simfuse.RepairConfig(simulation=simulation_preset(src_name, tgt_name))
     if memory is not None:
-        log(f"memory: {len(memory)} entries (delta_1 {mem_cfg.delta_1}, delta_n {mem_cfg.delta_n}) in {t_memory:.1f}s; "
-            f"simulation {repair_cfg.simulation}")
+        log(f"memory: {len(memory)} entries (delta_1 {mem_cfg.delta_1}, delta_n {mem_cfg.delta_n}) in {t_memory:.1f}s")
+    # the calibration draws its own seeded rng: the paper mode's runs are unchanged bit for bit
+    setup = prepare_repair(repair, src_name, tgt_name, memory, src_train, n_frames=calibration_frames,
+                           seed=run.scene_seed, log=log)
+    memory, repair_cfg = setup.memory, setup.config
+    if memory is not None:
+        log(f"repair {repair}: gate {repair_cfg.gate}, simulation {repair_cfg.simulation}")
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
     rows = (["source_only"] + [k for k, _, _ in runs] + (["target_sup"] if target_sup else [])
@@ -205,7 +221,9 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                      rng=np.random.default_rng(seed), log=log)
         timings["source_only"].append(time.perf_counter() - t0)
         ck = ckpt_dir / f"{src_name}_{tgt_name}_{world}_seed{seed}_source_only.pt"
-        tmp = ck.with_suffix(".pt.tmp")
+        # the same source-only checkpoint for every --repair; a per-process temporary name so that two
+        # runs sharing --out (e.g. paper and verified side by side) never write into each other's file
+        tmp = ck.with_name(f"{ck.name}.{os.getpid()}.tmp")
         torch.save({"state_dict": model.state_dict(), "detector": run.detector.__dict__, "seed": seed}, tmp)
         os.replace(tmp, ck)
         state = copy.deepcopy(model.state_dict())
@@ -275,10 +293,15 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         "memory": {"entries": len(memory) if memory is not None else None, "delta_1": mem_cfg.delta_1,
                    "delta_n": mem_cfg.delta_n, "k": mem_cfg.k},
         "simulation": dict(repair_cfg.simulation.__dict__),
+        # which repair the TS arms ran (None: no TS arm, the repair mode had no effect)
+        "repair": repair if memory is not None else None,
+        "repair_setup": setup.info if memory is not None else None,
         "per_seed": per_seed, "summary": summary, "refresh": refresh_log,
         "reliability_last_refresh": reliability, "source_only_on_source": source_on_source,
         "source_score_calibration": calibration,
-        "timings_s": {"scenes": t_scenes, "memory": t_memory, **timings, "total": time.perf_counter() - t_start},
+        "timings_s": {"scenes": t_scenes, "memory": t_memory,
+                      "calibration": (setup.info.get("calibration_seconds", 0.0) if memory is not None else 0.0),
+                      **timings, "total": time.perf_counter() - t_start},
     }
     if "target_sup" in summary:
         result["gap"] = gap_check(summary)
@@ -361,6 +384,10 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--oracle", action="store_true",
                    help="also the row target_oracle: trained from scratch on target GT with the source-only recipe, "
                         "and its gap to source-only (docs/decisions.md D-14.6)")
+    p.add_argument("--repair", choices=REPAIR_MODES, default="paper",
+                   help="the TS arms' repair: paper = method.md's gate with the pair's simulation preset (default, "
+                        "as before); verified = RepairConfig.verified() on the memory calibrated from source-train "
+                        "scenes only (issue 11; docs/decisions.md D-14.7)")
     p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
                    help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
                         "(issue 14's tables), exact = the protocol of issue 7's tables")
@@ -419,7 +446,7 @@ def main(argv: Sequence[str] = None) -> int:
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
                           world=a.world, source_continue=a.control,
-                          oracle=a.oracle, log=log)
+                          oracle=a.oracle, repair=a.repair, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
@@ -427,6 +454,10 @@ def main(argv: Sequence[str] = None) -> int:
             f"_{a.world}_{size_name}")
     if a.mode != "ablation":
         stem += f"_{a.mode}"
+    if result["repair"] == "verified":
+        stem += "_verified"
+    elif a.repair != "paper":
+        log(f"--repair {a.repair}: no Target Simulation arm ran, the repair mode had no effect")
     tables = format_tables(result)
     _atomic_write(out / f"{stem}.json", json.dumps(result, indent=1, default=float))
     _atomic_write(out / f"{stem}.md", tables)

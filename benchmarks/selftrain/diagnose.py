@@ -1,14 +1,16 @@
 """Why does (or doesn't) Target Simulation help? Per-component errors of pseudo vs repaired boxes.
 
     python -m benchmarks.selftrain.diagnose --source vehicle --target drone [--world hard] [--ckpt PATH] [--n 100]
+        [--repair paper|verified]
 
 Loads a source-only checkpoint written by :mod:`benchmarks.selftrain.ablation` (seed 0 by
 default), runs it as the teacher on the default target-train scans (score >= the run's
 ``pseudo_threshold``), repairs every scan with ``simfuse.repair_scan`` exactly as the ``ts`` arm's
-first refresh does, and compares every pseudo box before and after repair with its best-IoU GT:
+first refresh does (``--repair`` as the ablation's, docs/decisions.md D-14.7: the verified mode
+calibrates the memory on the same seeded source-train subset), and compares every pseudo box before and after repair with its best-IoU GT:
 3D / BEV IoU, BEV centre distance, |dz|, relative size error, yaw axis error (mod pi), overall
 and by GT point support. Also the memory match rate and the top-1 similarity quantiles.
-Prints a table and writes ``<out>/<source>_<target>_diagnose.json``.
+Prints a table and writes ``<out>/<source>_<target>_diagnose[_<frame>][_verified].json``.
 """
 
 from __future__ import annotations
@@ -23,12 +25,12 @@ import torch
 
 import simfuse
 from simfuse.metrics import match_to_gt, yaw_error
-from simfuse.simulation import simulation_preset
 from simfuse.synthetic import generate_scenes
 
 from .ablation import car_only
 from .config import DetectorConfig, default_config
 from .model import BEVDetector
+from .repair_modes import REPAIR_MODES, prepare_repair
 from .train import predict
 
 
@@ -53,6 +55,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="out/selftrain")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--frame", default=None, help="descriptor frame override (e.g. 'ray'); default: MemoryConfig()'s")
+    p.add_argument("--repair", choices=REPAIR_MODES, default="paper",
+                   help="the repair to diagnose (as ablation.py --repair; docs/decisions.md D-14.7)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.set_flush_denormal(True)
@@ -72,7 +76,7 @@ def main(argv=None) -> int:
         import dataclasses
         mem_cfg = dataclasses.replace(mem_cfg, descriptor=dataclasses.replace(mem_cfg.descriptor, frame=a.frame))
     memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src)), mem_cfg, progress=False)
-    cfg = simfuse.RepairConfig(simulation=simulation_preset(a.source, a.target))
+    memory, cfg, _ = prepare_repair(a.repair, a.source, a.target, memory, src, seed=run.scene_seed, log=print)
     dets = predict(model, [s.points for s in tgt], score_threshold=run.pseudo_threshold)
     rows = {"before": [], "after": []}
     support, sims, simulated = [], [], []
@@ -89,7 +93,7 @@ def main(argv=None) -> int:
     cat = {k: {f: np.concatenate([r[f] for r in v]) for f in v[0]} for k, v in rows.items()}
     sup, sim, simm = np.concatenate(support), np.concatenate(sims), np.concatenate(simulated)
     bins = {"0-15": (sup >= 0) & (sup <= 15), "16-30": (sup >= 16) & (sup <= 30), ">=31": sup >= 31, "all": sup >= -1}
-    res = {"n_pseudo": int(sup.size), "match_rate": float(simm.mean()),
+    res = {"repair": a.repair, "gate": cfg.gate, "n_pseudo": int(sup.size), "match_rate": float(simm.mean()),
            "similarity_quantiles": {q: float(np.quantile(sim[np.isfinite(sim)], q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
            "memory": {"delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n,
                       "frame": memory.config.descriptor.frame}, "bins": {}}
@@ -109,7 +113,8 @@ def main(argv=None) -> int:
             print(f"{name:>6} {int(mk.sum()):>5} | {fmt('iou3d')} | {fmt('ioubev')} | {fmt('centre')} | {fmt('dz')} | "
                   f"{fmt('size')} | {fmt('yaw_axis', 180 / np.pi):>13}")
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{a.source}_{a.target}_diagnose{'_' + a.frame if a.frame else ''}.json"
+    path = out / (f"{a.source}_{a.target}_diagnose{'_' + a.frame if a.frame else ''}"
+                  f"{'_verified' if a.repair == 'verified' else ''}.json")
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(res, indent=1, default=str))
     tmp.replace(path)

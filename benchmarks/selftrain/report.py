@@ -3,7 +3,9 @@
 - :func:`summarize` — mean / std (ddof 1) over seeds of every AP and recall cell, per row.
 - :func:`gap_check` — issue 14 item 3: is source-only clearly below target-supervised?
 - :func:`format_tables` — the AP table (with wall time per row), recall by point support,
-  pseudo-label precision / recall per refresh, and the gap check when both rows ran.
+  pseudo-label precision / recall per refresh (with the share of the positives that Target
+  Simulation accepted), and the gap check when both rows ran; every title names the TS arms'
+  repair mode when a TS arm ran (docs/decisions.md D-14.7).
 """
 
 from __future__ import annotations
@@ -77,12 +79,15 @@ def _refresh_rows(result: Dict[str, Any]) -> List[str]:
         for j in range(n_ref):
             recs = [h[j] for h in per_seed]
 
-            def m(key: str, nd: int = 1) -> str:
-                return _pm(_ms([r.get(key) for r in recs]), nd)
+            def m(key: str, nd: int = 1, scale: float = 1.0) -> str:
+                return _pm(_ms([None if r.get(key) is None else scale * r[key] for r in recs]), nd)
 
+            ts = bool(result.get("arms", {}).get(row, {}).get("ts"))
+            sim = (f"{m('match_rate', 1, 100.0)} | {m('mean_iou_before', 3)} → {m('mean_iou_after', 3)}" if ts
+                   else "– | –")
             lines.append(f"| {result['row_labels'][row]} | {recs[0]['epoch']} | {m('n_pseudo', 0)} | {m('n_ignored', 0)} | "
                          f"{m('precision@0.5')} / {m('precision@0.7')} | {m('recall@0.5')} / {m('recall@0.7')} | "
-                         f"{m('recall_with_ignored@0.5')} | {m('ignored_true@0.5')} |")
+                         f"{m('recall_with_ignored@0.5')} | {m('ignored_true@0.5')} | {sim} |")
     return lines
 
 
@@ -94,6 +99,8 @@ def format_tables(result: Dict[str, Any]) -> str:
     names = result["row_labels"]
     n_seeds = len(result["config"]["seeds"])
     tr = f"{result['source_label']}→{result['target_label']}"
+    if result.get("repair"):
+        tr += f" (repair: {result['repair']})"
     proto = result.get("ap_protocol") or "simfuse default"
     lines = [f"### {tr}: AP_BEV / AP_3D (%), AP protocol {proto}, mean±std over {n_seeds} seeds", "",
              "| Row | AP@0.7 (BEV / 3D) | AP@0.5 (BEV / 3D) | Wall (s per seed) |", "|---|---|---|--:|"]
@@ -116,7 +123,12 @@ def format_tables(result: Dict[str, Any]) -> str:
         lines += ["", f"### {tr}: pseudo labels per refresh (target train, vs its GT; % unless a count), "
                   f"mean±std over {n_seeds} seeds", "",
                   "| Row | Epoch | #pseudo | #ignored | Precision @0.5 / @0.7 | Recall @0.5 / @0.7 | "
-                  "Recall@0.5 incl. ignored | Ignored that are cars (@0.5) |", "|---|--:|--:|--:|---|---|---|---|"] + ref_lines
+                  "Recall@0.5 incl. ignored | Ignored that are cars (@0.5) | Simulated (% of pseudo) | "
+                  "Mean IoU before → after repair |", "|---|--:|--:|--:|---|---|---|---|---|---|"] + ref_lines
+        if any(a.get("ts") for a in result.get("arms", {}).values()):
+            lines += ["", "Simulated: the share of positives whose repair was accepted by the gate and replaced "
+                      "(weight 1 in the TS + CMLR row); the rest keep their pseudo box and, with CMLR, their "
+                      "score's weight."]
     for key, top, base in (("gap", "target-supervised", "source-only"),
                            ("gap_vs_source_cont", "target-supervised", "source-only + the same epochs on source GT"),
                            ("gap_oracle", "target oracle", "source-only")):
