@@ -516,27 +516,31 @@ def _spy_calibrate(monkeypatch):
 def test_verified_repair_setup(monkeypatch, capsys):
     """``--repair verified`` is RepairConfig.verified() with a strict calibration requirement, on a
     memory calibrated from a seeded subset of the source-train scenes; ``paper`` is the old config."""
-    src = [ablation.car_only(s) for s in generate_scenes("vehicle", range(40, 45), world="hard", progress=False)]
+    src = [ablation.car_only(s) for s in generate_scenes("vehicle", range(40, 48), world="hard", progress=False)]
     memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src)), progress=False)
     paper = repair_modes.prepare_repair("paper", "vehicle", "drone", memory, src)
     assert paper.memory is memory and paper.config == simfuse.RepairConfig(
         simulation=simfuse.simulation.simulation_preset("vehicle", "drone"))
     assert set(paper.info) == {"mode", "gate", "config"} and paper.info["gate"] == "paper"
     seen = _spy_calibrate(monkeypatch)
-    ver = repair_modes.prepare_repair("verified", "vehicle", "drone", memory, src, n_frames=3, seed=4)
+    ver = repair_modes.prepare_repair("verified", "vehicle", "drone", memory, src, n_frames=6, seed=4)
     cfg = ver.config
     assert cfg.gate == "verified" and cfg.resample is not None
     assert (cfg.simulation.cone, cfg.simulation.heading, cfg.simulation.box_dims) == ("box", "pseudo", "mean")
     assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration"))
     src_ids = [s.frame_id for s in src]
-    assert len(seen) == 1 and len(seen[0]) == 3 and set(seen[0]) <= set(src_ids)  # source frames only
+    assert len(seen) == 1 and len(seen[0]) == 6 and set(seen[0]) <= set(src_ids)  # source frames only
     assert ver.info["calibration_frames"] == seen[0] and ver.info["calibration_seconds"] > 0
-    assert ver.memory.calibration is not None and ver.memory.calibration.n_frames == 3
+    # 20 positives per bin at the default 12 frames, scaled down (floor 3) for the small sizes
+    assert ver.info["calibration_min_positives"] == 10 == repair_modes.calibration_min_positives(6)
+    assert repair_modes.calibration_min_positives(12) == 20 == repair_modes.calibration_min_positives(40)
+    assert repair_modes.calibration_min_positives(1) == 3
+    assert ver.memory.calibration is not None and ver.memory.calibration.n_frames == 6
     assert ver.info["calibration"] == ver.memory.calibration.to_dict()
     assert memory.calibration is None  # the caller's memory is not calibrated in place
     json.dumps(ver.info)  # JSON-able as written into the result
     # seeded: the same subset again, a capped subset when n exceeds the scenes
-    assert [s.frame_id for s in repair_modes.calibration_frames(src, 3, 4)] == seen[0]
+    assert [s.frame_id for s in repair_modes.calibration_frames(src, 6, 4)] == seen[0]
     assert [s.frame_id for s in repair_modes.calibration_frames(src, 99, 4)] == src_ids
     # the strict thresholds: the verified config refuses an uncalibrated memory instead of falling back
     s = src[0]

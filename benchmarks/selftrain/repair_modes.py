@@ -26,14 +26,17 @@ import simfuse
 from simfuse.memory import VerifyConfig
 from simfuse.simulation import simulation_preset
 
-__all__ = ["REPAIR_MODES", "CALIBRATION_FRAMES", "repair_config", "calibration_frames", "RepairSetup",
-           "prepare_repair"]
+__all__ = ["REPAIR_MODES", "CALIBRATION_FRAMES", "CALIBRATION_MIN_POSITIVES", "repair_config",
+           "calibration_frames", "calibration_min_positives", "RepairSetup", "prepare_repair"]
 
 REPAIR_MODES = ("paper", "verified")
 CALIBRATION_FRAMES = 12
 """Source-train scenes the verified mode calibrates on: the 12 calibration frames with which
 ``benchmarks/repair_quality.py`` measured ``RepairConfig.verified()`` (D-11.12, D-11.13); fewer
 when the run has fewer source-train scenes (``--small`` has 24, ``--tiny`` 6)."""
+CALIBRATION_MIN_POSITIVES = 20
+"""Positive queries a support bin needs to fit its own thresholds at :data:`CALIBRATION_FRAMES`
+frames: ``ObjectMemory.calibrate``'s default, the setting repair_quality measured with."""
 
 
 def repair_config(mode: str, source: str, target: str) -> simfuse.RepairConfig:
@@ -60,6 +63,14 @@ def calibration_frames(scenes: Sequence[Any], n: int, seed: int) -> List[Any]:
     return [scenes[i] for i in idx]
 
 
+def calibration_min_positives(n_frames: int) -> int:
+    """:data:`CALIBRATION_MIN_POSITIVES` scaled down with fewer calibration frames, at least 3
+    (repair_quality's leave-one-frame-out setting on the real frames): ``--tiny``'s 6 scenes give
+    ~50 positives over four bins, no bin reaches 20 and ``calibrate`` would refuse (measured:
+    11 / 6 / 14 / 16). Thresholds fitted on so few queries mean little; that size only tests the loop."""
+    return max(3, min(CALIBRATION_MIN_POSITIVES, round(CALIBRATION_MIN_POSITIVES * n_frames / CALIBRATION_FRAMES)))
+
+
 class RepairSetup(NamedTuple):
     """What the TS arms repair with."""
 
@@ -68,8 +79,8 @@ class RepairSetup(NamedTuple):
     config: simfuse.RepairConfig
     info: Dict[str, Any]
     """JSON-able: ``mode``, ``gate``, ``config`` (the whole RepairConfig), and in the verified mode
-    ``calibration`` (``GateCalibration.to_dict()``), ``calibration_frames`` (frame ids) and
-    ``calibration_seconds``."""
+    ``calibration`` (``GateCalibration.to_dict()``), ``calibration_frames`` (frame ids),
+    ``calibration_min_positives`` and ``calibration_seconds``."""
 
 
 def _jsonable(x: Any) -> Any:
@@ -94,11 +105,12 @@ def prepare_repair(mode: str, source: str, target: str, memory: Any, source_trai
         return RepairSetup(memory, cfg, info)
     frames = calibration_frames(source_train, n_frames, seed)
     t0 = time.perf_counter()
-    calibrated = memory.calibrate(frames, seed=seed, progress=False)
+    min_pos = calibration_min_positives(len(frames))
+    calibrated = memory.calibrate(frames, seed=seed, min_positives=min_pos, progress=False)
     dt = time.perf_counter() - t0
     cal = calibrated.calibration
     info.update(calibration=cal.to_dict(), calibration_frames=[str(f.frame_id) for f in frames],
-                calibration_seconds=dt)
+                calibration_min_positives=min_pos, calibration_seconds=dt)
     if log is not None:
         log(f"repair verified: memory calibrated on {len(frames)} source-train scenes in {dt:.1f}s "
             f"(positives / negatives per bin {list(cal.counts)}, inherited {list(cal.inherited)})")
