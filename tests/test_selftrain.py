@@ -594,5 +594,16 @@ def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
             assert 0.0 <= h["match_rate"] <= 1.0 and h["n_simulated"] == round(h["match_rate"] * h["n_pseudo"])
     md = (tmp_path / "vehicle_drone_hard_tiny_verified.md").read_text()
     assert "(repair: verified)" in md and "Simulated (% of pseudo)" in md
-    assert (tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt").exists()
-    assert not list((tmp_path / "ckpt").glob("*.tmp"))
+    ck = tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt"
+    assert ck.exists() and not list((tmp_path / "ckpt").glob("*.tmp"))
+    # diagnose.py repairs with the same mode (its own memory: the default size's source-train scenes)
+    from benchmarks.selftrain import diagnose
+    try:
+        assert diagnose.main(["--ckpt", str(ck), "--n", "3", "--repair", "verified", "--score-threshold", "0.01",
+                              "--threads", "1", "--out", str(tmp_path)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+    d = json.loads((tmp_path / "vehicle_drone_diagnose_verified.json").read_text())
+    assert d["repair"] == "verified" and d["gate"] == "verified" and d["n_pseudo"] > 0 and 0 <= d["match_rate"] <= 1
+    assert len(seen) == 2 and all(f.startswith("vehicle_") for f in seen[1])

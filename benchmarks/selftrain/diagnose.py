@@ -1,14 +1,15 @@
 """Why does (or doesn't) Target Simulation help? Per-component errors of pseudo vs repaired boxes.
 
     python -m benchmarks.selftrain.diagnose --source vehicle --target drone [--world hard] [--ckpt PATH] [--n 100]
-        [--repair paper|verified]
+        [--repair paper|verified] [--score-threshold T]
 
 Loads a source-only checkpoint written by :mod:`benchmarks.selftrain.ablation` (seed 0 by
 default), runs it as the teacher on the default target-train scans (score >= the run's
-``pseudo_threshold``), repairs every scan with ``simfuse.repair_scan`` exactly as the ``ts`` arm's
-first refresh does (``--repair`` as the ablation's, docs/decisions.md D-14.7: the verified mode
-calibrates the memory on the same seeded source-train subset), and compares every pseudo box before and after repair with its best-IoU GT:
-3D / BEV IoU, BEV centre distance, |dz|, relative size error, yaw axis error (mod pi), overall
+``pseudo_threshold``, or ``--score-threshold``; a teacher with no box above it is a clear error),
+repairs every scan with ``simfuse.repair_scan`` exactly as the ``ts`` arm's first refresh does
+(``--repair`` as the ablation's, docs/decisions.md D-14.7: the verified mode calibrates the memory
+on the same seeded source-train subset), and compares every pseudo box before and after repair
+with its best-IoU GT: 3D / BEV IoU, BEV centre distance, |dz|, relative size error, yaw axis error (mod pi), overall
 and by GT point support. Also the memory match rate and the top-1 similarity quantiles.
 Prints a table and writes ``<out>/<source>_<target>_diagnose[_<frame>][_verified].json``.
 """
@@ -55,6 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="out/selftrain")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--frame", default=None, help="descriptor frame override (e.g. 'ray'); default: MemoryConfig()'s")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="teacher score threshold (default: the run's pseudo_threshold)")
     p.add_argument("--repair", choices=REPAIR_MODES, default="paper",
                    help="the repair to diagnose (as ablation.py --repair; docs/decisions.md D-14.7)")
     a = p.parse_args(argv)
@@ -77,7 +80,8 @@ def main(argv=None) -> int:
         mem_cfg = dataclasses.replace(mem_cfg, descriptor=dataclasses.replace(mem_cfg.descriptor, frame=a.frame))
     memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src)), mem_cfg, progress=False)
     memory, cfg, _ = prepare_repair(a.repair, a.source, a.target, memory, src, seed=run.scene_seed, log=print)
-    dets = predict(model, [s.points for s in tgt], score_threshold=run.pseudo_threshold)
+    thr = run.pseudo_threshold if a.score_threshold is None else a.score_threshold
+    dets = predict(model, [s.points for s in tgt], score_threshold=thr)
     rows = {"before": [], "after": []}
     support, sims, simulated = [], [], []
     for s, d in zip(tgt, dets):
@@ -90,6 +94,9 @@ def main(argv=None) -> int:
         support.append(np.where(gi >= 0, s.num_points[np.maximum(gi, 0)], -1))
         sims.append(rep.similarity)
         simulated.append(rep.simulated)
+    if not rows["before"]:
+        p.error(f"the teacher {ck} has no box with score >= {thr:g} on the {len(tgt)} target scans: nothing to "
+                "diagnose (a weaker checkpoint needs a lower --score-threshold)")
     cat = {k: {f: np.concatenate([r[f] for r in v]) for f in v[0]} for k, v in rows.items()}
     sup, sim, simm = np.concatenate(support), np.concatenate(sims), np.concatenate(simulated)
     bins = {"0-15": (sup >= 0) & (sup <= 15), "16-30": (sup >= 16) & (sup <= 30), ">=31": sup >= 31, "all": sup >= -1}
