@@ -98,6 +98,17 @@ def _sq3(ax, ay, az, bx, by, bz):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
+def _keep_smallest(best, k, d):  # pragma: no cover - numba
+    """Insert ``d`` into ``best[:k]`` (ascending) if it is smaller than the largest kept value."""
+    if d < best[k - 1]:
+        m = k - 1
+        while m > 0 and best[m - 1] > d:
+            best[m] = best[m - 1]
+            m -= 1
+        best[m] = d
+
+
+@numba.njit(cache=True)
 def _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, i0, i1, out):  # pragma: no cover - numba
     """``_kth_distance_kernel`` for rows ``i0:i1`` (one chunk), grid already built."""
     best = np.empty(k)
@@ -118,13 +129,7 @@ def _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, i0, i1, out):  
                         c = (gx * ny + gy) * nz + gz
                         for t in range(start[c], start[c + 1]):
                             j = order[t]
-                            d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
-                            if d < best[k - 1]:
-                                m = k - 1
-                                while m > 0 and best[m - 1] > d:
-                                    best[m] = best[m - 1]
-                                    m -= 1
-                                best[m] = d
+                            _keep_smallest(best, k, _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2]))
             # every point not yet visited lies outside the searched cube of cells: at least the
             # distance from x[i] to the cube's nearest face that has grid cells beyond it
             reach = np.inf
@@ -161,13 +166,7 @@ def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
             for m in range(k):
                 best[m] = np.inf
             for j in range(p):
-                d = _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2])
-                if d < best[k - 1]:
-                    m = k - 1
-                    while m > 0 and best[m - 1] > d:
-                        best[m] = best[m - 1]
-                        m -= 1
-                    best[m] = d
+                _keep_smallest(best, k, _sq3(x[i, 0], x[i, 1], x[i, 2], x[j, 0], x[j, 1], x[j, 2]))
             out[i] = math.sqrt(best[k - 1])
         return out
     if h0 <= 0.0:
