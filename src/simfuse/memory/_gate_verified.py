@@ -158,6 +158,27 @@ def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarra
     return _Setup(idx, sim, k, labels, mboxes, points_in_boxes_mask(points, grown), state, None)
 
 
+def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: VerifyConfig):
+    """Box ``i``'s evidence, the same for both gate implementations: the grown region's points in
+    the box frame, which of them stand above the ground margin, the observed in-box non-ground
+    points, the in-box median (the box centre when empty) and the size-consistent candidate
+    columns. Fills ``support[i]``, ``cons_idx[i]`` and ``cons_sim[i]`` of ``st.state``."""
+    support, cons_idx, cons_sim = st.state[6], st.state[8], st.state[9]
+    area = points[st.region_mask[i]]
+    loc = to_box_frame(area, b)
+    inb = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2) & (np.abs(loc[:, 2]) <= b[5] / 2)
+    support[i] = int(inb.sum())
+    above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
+    obs = loc[inb & above]
+    tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
+    idx, sim = st.idx[i], st.sim[i]
+    ratio = np.abs(np.log(st.mboxes[np.maximum(idx, 0), 3:6] / b[3:6])).max(axis=1)
+    cons = np.nonzero((idx >= 0) & (ratio <= config.size_tol))[0]
+    cons_idx[i, :cons.size] = idx[cons]
+    cons_sim[i, :cons.size] = sim[cons]
+    return loc, above, obs, tmed, cons
+
+
 def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
                    rays: Any = None) -> VerifiedMatch:
@@ -178,25 +199,14 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty
-    idx, sim, k, labels, mboxes, region_mask = st.idx, st.sim, st.k, st.labels, st.mboxes, st.region_mask
+    idx, sim, k, labels, mboxes = st.idx, st.sim, st.k, st.labels, st.mboxes
     accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim = st.state
     morigins = np.asarray(memory.origins, np.float64)
     xyz_cache: dict = {}
     posed_best = [None] * nq
     for i in range(nq):
         b = boxes[i]
-        area = points[region_mask[i]]
-        loc = to_box_frame(area, b)
-        inb = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2) & (np.abs(loc[:, 2]) <= b[5] / 2)
-        support[i] = int(inb.sum())
-        above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
-        obs = loc[inb & above]
-        tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
-        ratio = np.abs(np.log(mboxes[np.maximum(idx[i], 0), 3:6] / b[3:6])).max(axis=1)
-        ok = (idx[i] >= 0) & (ratio <= config.size_tol)
-        cons = np.nonzero(ok)[0]
-        cons_idx[i, :cons.size] = idx[i, cons]
-        cons_sim[i, :cons.size] = sim[i, cons]
+        loc, above, obs, tmed, cons = _observe(i, st, points, b, config)
         if cons.size == 0:
             continue
         ents = idx[i, cons[:config.candidates]]
@@ -244,23 +254,12 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty
-    idx, sim, k, labels, mboxes, region_mask = st.idx, st.sim, st.k, st.labels, st.mboxes, st.region_mask
+    idx, sim, k, labels, mboxes = st.idx, st.sim, st.k, st.labels, st.mboxes
     accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim = st.state
     posed_best = [None] * nq
     for i in range(nq):
         b = boxes[i]
-        area = points[region_mask[i]]
-        loc = to_box_frame(area, b)
-        inb = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2) & (np.abs(loc[:, 2]) <= b[5] / 2)
-        support[i] = int(inb.sum())
-        above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
-        obs = loc[inb & above]
-        tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
-        ratio = np.abs(np.log(mboxes[np.maximum(idx[i], 0), 3:6] / b[3:6])).max(axis=1)
-        ok = (idx[i] >= 0) & (ratio <= config.size_tol)
-        cons = np.nonzero(ok)[0]
-        cons_idx[i, :cons.size] = idx[i, cons]
-        cons_sim[i, :cons.size] = sim[i, cons]
+        loc, above, obs, tmed, cons = _observe(i, st, points, b, config)
         best = None
         for c in cons[:config.candidates]:
             inst = memory.instance(int(idx[i, c]))

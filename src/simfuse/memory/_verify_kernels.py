@@ -146,6 +146,18 @@ def _pairwise_block(a, lo, n):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
+def _hand_down(st_left, st_state, top, v):  # pragma: no cover - numba
+    """Give a finished half's sum ``v`` to its parent frame ``top``: the left half is kept, the
+    right one added to it (``left + right``, numpy's order)."""
+    if st_state[top] == 0:
+        st_left[top] = v
+        st_state[top] = 1
+    else:
+        st_left[top] = st_left[top] + v
+        st_state[top] = 2
+
+
+@numba.njit(cache=True)
 def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
     """numpy's pairwise summation of ``a[lo:lo + n]`` (what ``ndarray.sum`` does along a contiguous
     row: blocks of <= 128 values with 8 running sums, halved above that, the halves a multiple of
@@ -170,12 +182,7 @@ def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
             if top < 0:
                 result = v
                 break
-            if st_state[top] == 0:
-                st_left[top] = v
-                st_state[top] = 1
-            else:
-                st_left[top] = st_left[top] + v
-                st_state[top] = 2
+            _hand_down(st_left, st_state, top, v)
             continue
         n2 = nn // 2
         n2 -= n2 % 8
@@ -191,12 +198,7 @@ def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
             if top < 0:
                 result = v
                 break
-            if st_state[top] == 0:
-                st_left[top] = v
-                st_state[top] = 1
-            else:
-                st_left[top] = st_left[top] + v
-                st_state[top] = 2
+            _hand_down(st_left, st_state, top, v)
     return result
 
 
