@@ -140,7 +140,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
                  ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", source_continue: bool = False,
                  oracle: bool = False, repair: str = "paper", calibration_frames: int = CALIBRATION_FRAMES,
-                 log=print) -> Dict[str, Any]:
+                 ckpt_tag: str = "", log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
     source, target: sensor preset names or ``SensorConfig`` s (the simulation preset is looked up
@@ -160,6 +160,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     repair: the TS arms' repair, ``"paper"`` or ``"verified"`` (:mod:`benchmarks.selftrain.repair_modes`);
     with ``"verified"`` the memory is calibrated on ``calibration_frames`` source-train scenes drawn
     with ``run.scene_seed`` (``result["repair"]``, ``timings_s["calibration"]``; D-14.7)
+    ckpt_tag: appended to the transfer in the checkpoint names (``main`` passes ``"-h3-5"`` for
+    ``--drone-height 3 5``), so that a drone of another mount height never overwrites them
     """
     if world not in WORLD_PRESETS:
         raise ValueError(f"world: expected one of {sorted(WORLD_PRESETS)}, got {world!r}")
@@ -220,7 +222,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         train_epochs(model, lambda e: src_samples, range(run.source_epochs), lr=run.lr, run=run,
                      rng=np.random.default_rng(seed), log=log)
         timings["source_only"].append(time.perf_counter() - t0)
-        ck = ckpt_dir / f"{src_name}_{tgt_name}_{world}_seed{seed}_source_only.pt"
+        ck = ckpt_dir / f"{src_name}_{tgt_name}{ckpt_tag}_{world}_seed{seed}_source_only.pt"
         # the same source-only checkpoint for every --repair; a per-process temporary name so that two
         # runs sharing --out (e.g. paper and verified side by side) never write into each other's file
         tmp = ck.with_name(f"{ck.name}.{os.getpid()}.tmp")
@@ -446,7 +448,7 @@ def main(argv: Sequence[str] = None) -> int:
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
                           world=a.world, source_continue=a.control,
-                          oracle=a.oracle, repair=a.repair, log=log)
+                          oracle=a.oracle, repair=a.repair, ckpt_tag=tag, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
