@@ -79,6 +79,31 @@ def test_settings_from_cfg(st3d_world):
         sp.settings_from_cfg({"MEMORY": str(st3d_world["root"] / "kitti")})
 
 
+def test_settings_repair_config_block():
+    from simfuse import RepairConfig, simulation_preset
+
+    base = {"ENABLED": True, "REPAIR": False}
+    assert sp.settings_from_cfg(base).repair_config == RepairConfig()
+    s = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"PRESET": ["vehicle", "drone"]}})
+    assert s.repair_config == RepairConfig(simulation=simulation_preset("vehicle", "drone"))
+    assert s.repair_config.simulation != RepairConfig().simulation                   # the preset is not the default
+    v = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "verified", "CLEAR_REPLACEMENT": True}})
+    assert v.repair_config.gate == "verified" and v.repair_config.clear_replacement is not None
+    assert v.repair_config.simulation == RepairConfig.verified().simulation
+    with pytest.raises(ValueError, match=r"REPAIR_CONFIG: unknown keys \['DELTA'\]"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"DELTA": 1}})
+    with pytest.raises(ValueError, match="REPAIR_CONFIG.GATE: expected 'paper' or 'verified', got 'strict'"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "strict"}})
+    with pytest.raises(ValueError, match="REPAIR_CONFIG.PRESET: only with GATE: paper"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "verified", "PRESET": ["vehicle", "drone"]}})
+    with pytest.raises(ValueError, match=r"REPAIR_CONFIG.PRESET: expected \[SOURCE, TARGET\]"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"PRESET": "vehicle"}})
+    with pytest.raises(TypeError, match="CLEAR_REPLACEMENT: expected True or False, got 'yes'"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"CLEAR_REPLACEMENT": "yes"}})
+    with pytest.raises(TypeError, match="REPAIR_CONFIG: expected a mapping"):
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": ["verified"]})
+
+
 def test_refresh_then_resume(st3d_world):
     w = st3d_world
     settings = sp.settings_from_cfg(_cfg(w))

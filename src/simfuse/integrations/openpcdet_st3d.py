@@ -12,6 +12,10 @@ names stay here, the core never sees them.
         REPAIR: True                    # False: CMLR weights only, no point replacement
         MEMORY_QUERY: {K: 8, DELTA_1: 0.8, DELTA_N: 0.6}   # query-time overrides (ObjectMemory.with_config)
         CMLR: {GAMMA: 1.0, OMEGA_MIN: 0.1, BETA: 0.5}     # simfuse.CMLRConfig (method.md §4)
+        REPAIR_CONFIG:                  # simfuse.RepairConfig; every key optional, defaults RepairConfig()
+            GATE: paper                 # paper: method.md §2.4 | verified: RepairConfig.verified() (issue 11)
+            PRESET: [vehicle, drone]    # paper gate only: simulation_preset(source, target)
+            CLEAR_REPLACEMENT: False    # True: Eq. 6 also clears raw non-ground points in the new box
         ON_MISMATCH: warn               # apply_edits: warn | raise | ignore
         PROGRESS: True                  # tqdm bar during the repair (rank 0)
 """
@@ -24,17 +28,19 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..cmlr import CMLRConfig
-from ..repair import RepairConfig
+from ..repair import ClearReplacement, RepairConfig
+from ..simulation import simulation_preset
 from ..repair.distributed import collective_call, dist_info
 from ..repair.edit_store import EditStore, EditStoreError
 from .openpcdet_labels import load_edit_store, repair_pseudo_labels
 
 __all__ = ["ST3DSettings", "settings_from_cfg", "refresh_edit_store", "resume_edit_store"]
 
-_KEYS = ("ENABLED", "MEMORY", "REPAIR", "MEMORY_QUERY", "CMLR", "ON_MISMATCH", "PROGRESS")
+_KEYS = ("ENABLED", "MEMORY", "REPAIR", "MEMORY_QUERY", "CMLR", "REPAIR_CONFIG", "ON_MISMATCH", "PROGRESS")
 _QUERY_KEYS = {"K": "k", "DELTA_1": "delta_1", "DELTA_N": "delta_n", "EF_SEARCH": "ef_search",
                "NUM_THREADS": "num_threads"}
 _CMLR_KEYS = {"GAMMA": "gamma", "OMEGA_MIN": "omega_min", "BETA": "beta"}
+_REPAIR_KEYS = {"GATE": "gate", "PRESET": "preset", "CLEAR_REPLACEMENT": "clear"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +91,31 @@ def _sub_mapping(cfg: Mapping, key: str, allowed: Mapping[str, str]) -> dict:
     return {allowed[k]: v for k, v in sub.items()}
 
 
+def _repair_config(cfg: Mapping) -> RepairConfig:
+    """``REPAIR_CONFIG`` -> :class:`RepairConfig` (module docstring); errors name the key."""
+    sub = _sub_mapping(cfg, "REPAIR_CONFIG", _REPAIR_KEYS)
+    gate = sub.get("gate", "paper")
+    if gate not in ("paper", "verified"):
+        raise ValueError(f"SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.GATE: expected 'paper' or 'verified', got {gate!r}")
+    clear = sub.get("clear", False)
+    if not isinstance(clear, bool):
+        raise TypeError(f"SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.CLEAR_REPLACEMENT: expected True or False, got {clear!r}")
+    kw: dict = {"clear_replacement": ClearReplacement()} if clear else {}
+    preset = sub.get("preset")
+    if preset is not None:
+        if isinstance(preset, str) or not isinstance(preset, Sequence) or len(preset) != 2 \
+                or not all(isinstance(v, str) for v in preset):
+            raise ValueError(f"SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.PRESET: expected [SOURCE, TARGET] platform names, "
+                             f"got {preset!r}")
+        if gate == "verified":
+            # the presets were measured for the paper's fixed cone without resampling (D11); the
+            # verified configuration brings its own simulation (docs/decisions.md D-14.7)
+            raise ValueError("SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.PRESET: only with GATE: paper; GATE: verified uses "
+                             "RepairConfig.verified()'s own simulation (docs/decisions.md D-14.7)")
+        kw["simulation"] = simulation_preset(str(preset[0]), str(preset[1]))
+    return RepairConfig.verified(**kw) if gate == "verified" else RepairConfig(**kw)
+
+
 def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
     """Read ``cfg.SELF_TRAIN.SIMFUSE`` (an EasyDict / dict; keys in the module docstring) and open
     the memory (``ObjectMemory.load(MEMORY, mmap=True)``). Raises ``ValueError``/``TypeError``
@@ -97,7 +128,7 @@ def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
     >>> settings_from_cfg({"MEMORY_DIR": "x"})
     Traceback (most recent call last):
         ...
-    ValueError: SELF_TRAIN.SIMFUSE: unknown keys ['MEMORY_DIR']; expected some of ['CMLR', 'ENABLED', 'MEMORY', 'MEMORY_QUERY', 'ON_MISMATCH', 'PROGRESS', 'REPAIR']
+    ValueError: SELF_TRAIN.SIMFUSE: unknown keys ['MEMORY_DIR']; expected some of ['CMLR', 'ENABLED', 'MEMORY', 'MEMORY_QUERY', 'ON_MISMATCH', 'PROGRESS', 'REPAIR', 'REPAIR_CONFIG']
     """
     if not isinstance(cfg, Mapping):
         raise TypeError(f"SELF_TRAIN.SIMFUSE: expected a mapping, got {type(cfg).__name__}")
@@ -116,7 +147,7 @@ def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
         memory = ObjectMemory.load(str(cfg["MEMORY"]), mmap=True)
         if query:
             memory = memory.with_config(**query)
-    return ST3DSettings(memory=memory, repair=repair, weights=weights,
+    return ST3DSettings(memory=memory, repair=repair, weights=weights, repair_config=_repair_config(cfg),
                         on_mismatch=str(cfg.get("ON_MISMATCH", "warn")), progress=bool(cfg.get("PROGRESS", True)))
 
 
