@@ -9,6 +9,7 @@ in this interpreter.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -22,6 +23,9 @@ import simfuse.integrations.openpcdet as sp
 from simfuse.cmlr import CMLRConfig
 from simfuse.io import instances_from_scenes, write_kitti_dataset
 from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.repair import RepairConfig
+from simfuse.repair.edit_store import EditStoreError
+from simfuse.simulation import SimulationConfig
 from simfuse.synthetic import emulate_teacher, generate_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,6 +135,14 @@ def test_refresh_then_resume(st3d_world):
                                out_dir=w["ps_dir"])
     assert new.meta["pseudo_labels_fingerprint"] == sp.pseudo_labels_fingerprint(changed) != \
         store.meta["pseudo_labels_fingerprint"]
+    # ... another REPAIR_CONFIG since: repaired again with the new settings, never the old store
+    strict = dataclasses.replace(settings, repair_config=RepairConfig(simulation=SimulationConfig(n_min=10_000)))
+    os.utime(w["ps_dir"] / "simfuse_e4.npz", (1, 1))
+    redo = sp.resume_edit_store(w["ps"], w["ps_dir"] / "ps_label_e4.pkl", w["load_points"], strict, out_dir=w["ps_dir"])
+    assert redo.meta["repair_config"] == strict.repair_config.fingerprint() != store.meta["repair_config"]
+    assert (w["ps_dir"] / "simfuse_e4.npz").stat().st_mtime != 1
+    with pytest.raises(EditStoreError, match="made with other repair settings"):
+        sp.load_edit_store(w["ps_dir"], 4, config=settings.repair_config)
     # INIT_PS (any other file name) is epoch 0, as ST3D dumps it as ps_label_e0.pkl
     init = sp.resume_edit_store(w["ps"], "/data/init_ps.pkl", w["load_points"], settings, out_dir=w["ps_dir"])
     assert init.refresh_id == "e0" and (w["ps_dir"] / "simfuse_e0.npz").is_file()

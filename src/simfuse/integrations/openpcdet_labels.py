@@ -220,13 +220,16 @@ def repair_pseudo_labels(
 
 
 def load_edit_store(ps_label_dir: Any, epoch: int, *, memory: Any = None, memory_id: Optional[str] = None,
-                    pseudo_labels: Optional[Mapping[str, Mapping[str, Any]]] = None) -> EditStore:
+                    pseudo_labels: Optional[Mapping[str, Mapping[str, Any]]] = None,
+                    config: Optional[RepairConfig] = None) -> EditStore:
     """Load ``simfuse_e{epoch}.npz`` from ``ps_label_dir`` (e.g. on resume).
 
     Checks (:class:`~simfuse.repair.edit_store.EditStoreError` naming the file): the refresh id is
-    ``f"e{epoch}"``; the memory (``memory`` or ``memory_id``) when given; and, given the records
+    ``f"e{epoch}"``; the memory (``memory`` or ``memory_id``) when given; given the records
     it will be applied to (``pseudo_labels``, e.g. ST3D's ``PSEUDO_LABELS`` after loading
-    ``ps_label_e{epoch}.pkl``), that it was made from exactly those records.
+    ``ps_label_e{epoch}.pkl``), that it was made from exactly those records; and given ``config``,
+    that it was made with exactly these repair settings (:meth:`RepairConfig.fingerprint`; a store
+    written before the settings were recorded fails this check).
 
     >>> import tempfile
     >>> from simfuse.repair import empty_edit
@@ -248,6 +251,14 @@ def load_edit_store(ps_label_dir: Any, epoch: int, *, memory: Any = None, memory
         if got != want:
             raise EditStoreError(f"edit store: {path} was made from other pseudo labels (fingerprint {got}, these "
                                  f"records {want}); re-run repair_pseudo_labels after every refresh")
+    if config is not None:
+        if not isinstance(config, RepairConfig):
+            raise TypeError(f"config: expected a RepairConfig or None, got {type(config).__name__}")
+        got, want = store.meta.get("repair_config"), config.fingerprint()
+        if got != want:
+            raise EditStoreError(f"edit store: {path} was made with other repair settings (fingerprint {got}, "
+                                 f"these settings {want})" if got else
+                                 f"edit store: {path} records no repair settings (written before they were recorded)")
     return store
 
 

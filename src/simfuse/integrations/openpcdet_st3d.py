@@ -211,8 +211,8 @@ def resume_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], ps_pkl: Any, loa
 
     ps_pkl: what it returned (``.../ps_label_e{E}.pkl``, or the ``INIT_PS`` path = epoch 0).
     Loads ``simfuse_e{E}.npz`` from ``out_dir`` if it was made from exactly these records by this
-    memory; otherwise (missing, another memory, labels changed, e.g. ``INIT_PS``) repairs them
-    again, as at a refresh. Every rank takes the same decision (a rank that cannot read the file
+    memory with these repair settings; otherwise (missing, another memory or ``REPAIR_CONFIG``,
+    labels changed, e.g. ``INIT_PS``) repairs them again, as at a refresh. Every rank takes the same decision (a rank that cannot read the file
     makes all of them repair). Returns ``None`` when ``settings.repair`` is False.
 
     >>> resume_edit_store({}, "ps_label_e4.pkl", lambda fid: None, ST3DSettings(None, repair=False), out_dir=".")
@@ -225,7 +225,8 @@ def resume_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], ps_pkl: Any, loa
 
     def try_load():
         try:
-            return load_edit_store(out_dir, epoch, memory=settings.memory, pseudo_labels=ps_dict)
+            return load_edit_store(out_dir, epoch, memory=settings.memory, pseudo_labels=ps_dict,
+                                   config=settings.repair_config)
         except EditStoreError:
             return None
 

@@ -18,6 +18,9 @@ vs KITTI 0-1) is the adapter's job: pass ``RepairConfig(feature_scale=...)``.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Optional, Tuple
 
@@ -90,6 +93,24 @@ class RepairConfig:
                   resample=Resample())
         kw.update(changes)
         return cls(**kw)
+
+    def fingerprint(self) -> str:
+        """16 hex digits naming every setting; the edit stores record it (``meta["repair_config"]``)
+        so a resume can tell a store made with other settings (``load_edit_store(config=...)``).
+
+        >>> RepairConfig().fingerprint() == RepairConfig.verified().fingerprint()
+        False
+        """
+        def plain(o: Any) -> Any:  # repr() would abbreviate long arrays; JSON floats round-trip exactly
+            if dataclasses.is_dataclass(o):
+                return {"type": type(o).__name__, **{f.name: plain(getattr(o, f.name)) for f in dataclasses.fields(o)}}
+            if isinstance(o, (tuple, list, np.ndarray)):
+                return [plain(v) for v in np.asarray(o, dtype=object).reshape(-1)] if isinstance(o, np.ndarray) \
+                    else [plain(v) for v in o]
+            return o.item() if isinstance(o, np.generic) else o
+
+        text = json.dumps(plain(self), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def __post_init__(self) -> None:
         if self.gate not in ("paper", "verified"):

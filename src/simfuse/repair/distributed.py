@@ -275,10 +275,11 @@ def repair_frames_distributed(
         payload["traceback"] = traceback.format_exc()
     gathered: List[Any] = [None] * world
     dist.all_gather_object(gathered, payload, group=group)
-    return _merge(gathered, items, keys, world, refresh_id)
+    return _merge(gathered, items, keys, world, refresh_id, config)
 
 
-def _merge(gathered: List[dict], items: Sequence[Any], keys: Sequence[str], world: int, refresh_id: str) -> FramesRepair:
+def _merge(gathered: List[dict], items: Sequence[Any], keys: Sequence[str], world: int, refresh_id: str,
+           config: RepairConfig) -> FramesRepair:
     failed = [g for g in gathered if g["error"] is not None]
     if failed:
         first = failed[0]
@@ -306,7 +307,7 @@ def _merge(gathered: List[dict], items: Sequence[Any], keys: Sequence[str], worl
         labels[k] = g["labels"][k]
     n_boxes = sum(int(lab.boxes.shape[0]) for lab in labels.values())
     n_sim = sum(int(lab.simulated.sum()) for lab in labels.values())
-    meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim}
+    meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim, "repair_config": config.fingerprint()}
     store = EditStore(edits, refresh_id=refresh_id, memory_id=mids.pop(), n_columns=cols[0] if cols else None,
                       meta=meta)
     return FramesRepair(store, labels)

@@ -188,7 +188,7 @@ def repair_frames(
     finally:
         if bar is not None:
             bar.close()
-    meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim}
+    meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim, "repair_config": config.fingerprint()}
     store = EditStore(edits, refresh_id=refresh_id, memory_id=memory_fingerprint(memory),
                       n_columns=n_cols, meta=meta)
     return FramesRepair(store, labels)
