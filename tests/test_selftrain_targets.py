@@ -76,3 +76,32 @@ def test_cli_writes_tables(tmp_path, capsys):
     with pytest.raises(SystemExit):
         T.main([str(tmp_path / "missing.json")])
     assert "cannot read" in capsys.readouterr().err
+
+
+def _sweep(values):
+    """values: {(gamma, omega_min, beta): [per-seed mean AP]} -> a sweep-cmlr result."""
+    per_seed, arms = {}, {}
+    for (g, o, b), aps in values.items():
+        k = f"st3d_cmlr[g={g:g},o={o:g},b={b:g}]"
+        per_seed[k] = [_seed((a, a, a, a)) for a in aps]
+        arms[k] = {"ts": False, "cmlr": {"gamma": g, "omega_min": o, "beta": b}}
+    return {"mode": "sweep-cmlr", "source_label": "A", "target_label": "B", "per_seed": per_seed, "arms": arms}
+
+
+def test_sweep_choice_rule():
+    c = T.SWEEP_CENTRE
+    # a consistent +2 on every seed: adopted
+    r = T.sweep_choice(_sweep({c: [10, 20, 30], (2.0, 0.1, 0.5): [12, 22, 32], (1.0, 0.1, 1.0): [9, 21, 29]}))
+    assert r["best"] == "st3d_cmlr[g=2,o=0.1,b=0.5]" and r["adopt"]
+    assert r["rows"]["st3d_cmlr[g=1,o=0.1,b=1]"]["mean4"]["values"] == [-1, 1, -1]
+    # a larger but noisy mean gain: kept (gain 1.33 < 2 s.e.)
+    r = T.sweep_choice(_sweep({c: [10, 20, 30], (4.0, 0.1, 0.5): [16, 18, 30]}))
+    assert r["best"] == "st3d_cmlr[g=4,o=0.1,b=0.5]" and not r["adopt"]
+    # nothing beats the centre: the centre is best and kept
+    r = T.sweep_choice(_sweep({c: [10, 20, 30], (0.5, 0.1, 0.5): [9, 19, 29]}))
+    assert r["best"] == r["default"] and not r["adopt"]
+    assert "keep the default" in T.format_sweep(r)
+    with pytest.raises(ValueError, match="no row with the centre"):
+        T.sweep_choice(_sweep({(2.0, 0.1, 0.5): [1, 2, 3]}))
+    with pytest.raises(ValueError, match="sweep-cmlr"):
+        T.sweep_choice({"mode": "ablation"})

@@ -1,6 +1,7 @@
 """Issue 14's targets, read off finished runs of :mod:`benchmarks.selftrain.ablation`.
 
     python -m benchmarks.selftrain.targets RESULT.json [RESULT_verified.json ...] [--md OUT.md]
+    python -m benchmarks.selftrain.targets SWEEP.json     # a --mode sweep-cmlr run: the CMLR choice
 
 Every file is one transfer's run (``--mode ablation``); a ``*_verified`` run's TS rows are added to
 its transfer as ``st3d_ts@verified`` / ``st3d_ts_cmlr@verified`` (its other rows are the same
@@ -16,6 +17,11 @@ Differences are **paired by seed**: every arm of a seed starts from the same sou
 with the same data order (benchmarks/selftrain/README.md), so the per-seed difference is the
 measured effect and its standard error is ``std(d, ddof=1) / sqrt(n)``. "Met" compares the mean
 with the target; a mean within two standard errors of zero is also flagged "within noise".
+
+For a ``--mode sweep-cmlr`` run (:func:`sweep_choice`) every CMLR setting is compared with the
+setting it was centred on (:data:`SWEEP_CENTRE`) by the same paired differences, on the mean of the four AP numbers
+per seed; the rule, fixed before the sweep ran (docs/decisions.md D-14.8): the best setting replaces
+the default only when its paired gain is positive and at least two standard errors.
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ import numpy as np
 
 from .report import AP_KEYS
 
-__all__ = ["TS_MIN_GAIN", "GAP_FRACTION", "SPARSE_BIN", "merge_runs", "paired", "targets", "format_targets", "main"]
+__all__ = ["TS_MIN_GAIN", "GAP_FRACTION", "SPARSE_BIN", "SWEEP_CENTRE", "merge_runs", "paired", "targets", "format_targets",
+           "sweep_choice", "format_sweep", "main"]
 
 TS_MIN_GAIN = 2.0
 """Target 1: AP_3D points by which ``+ TS`` should beat ``ST3D`` (issue 14)."""
@@ -173,10 +180,61 @@ def format_targets(merged: Dict[str, Dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+SWEEP_CENTRE = (1.0, 0.1, 0.5)
+"""(gamma, omega_min, beta) the issue-14 sweep varied one at a time around: ``CMLRConfig()``'s
+provisional defaults when it ran (docs/decisions.md D7, D-14.8)."""
+
+
+def sweep_choice(result: Dict[str, Any], centre: Sequence[float] = SWEEP_CENTRE) -> Dict[str, Any]:
+    """Every CMLR setting of a sweep against the ``centre`` setting (the defaults it ran with):
+    paired differences per AP key and of the per-seed mean of the four, and the setting the rule
+    picks (module docstring).
+
+    Returns ``{"default": row, "rows": {row: {"cmlr": {...}, "ap": {k: paired}, "mean4": paired}},
+    "best": row, "adopt": bool}``; ``ValueError`` when the run is not a sweep or lacks the centre."""
+    if result.get("mode") != "sweep-cmlr":
+        raise ValueError(f"sweep_choice: expected a --mode sweep-cmlr run, got mode {result.get('mode')!r}")
+    arms = {k: v for k, v in result["arms"].items() if isinstance(v, dict) and "cmlr" in v}
+    want = dict(zip(("gamma", "omega_min", "beta"), (float(v) for v in centre)))
+    default = [k for k, v in arms.items() if all(math.isclose(v["cmlr"][f], want[f]) for f in want)]
+    if not default:
+        raise ValueError(f"sweep_choice: no row with the centre setting {want} among {sorted(arms)}")
+    base = result["per_seed"][default[0]]
+    mean4 = lambda runs: [float(np.mean([s["ap"][k] for k in AP_KEYS])) for s in runs]  # noqa: E731
+    rows = {}
+    for k, v in arms.items():
+        runs = result["per_seed"][k]
+        rows[k] = {"cmlr": v["cmlr"], "ap": {a: paired(_ap(base, a), _ap(runs, a)) for a in AP_KEYS},
+                   "mean4": paired(mean4(base), mean4(runs)), "mean4_abs": float(np.mean(mean4(runs)))}
+    best = max(rows, key=lambda k: (rows[k]["mean4"]["mean"], k == default[0]))
+    g = rows[best]["mean4"]
+    adopt = bool(best != default[0] and g["mean"] > 0 and math.isfinite(g["se"]) and g["mean"] >= 2 * g["se"])
+    return {"default": default[0], "rows": rows, "best": best, "adopt": adopt}
+
+
+def format_sweep(choice: Dict[str, Any]) -> str:
+    """Markdown table of :func:`sweep_choice` and the rule's answer."""
+    lines = ["CMLR setting minus the sweep's centre (the defaults it ran with), paired per seed (AP points, mean ± s.e.; `~`: within two s.e. of 0).",
+             "", "| γ | ω_min | β | AP_BEV@0.7 | AP_3D@0.7 | AP_BEV@0.5 | AP_3D@0.5 | mean of 4 | mean of 4 (abs.) |",
+             "|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+    for k, r in choice["rows"].items():
+        c, a = r["cmlr"], r["ap"]
+        mark = " (default)" if k == choice["default"] else (" (best)" if k == choice["best"] else "")
+        lines.append(f"| {c['gamma']:g} | {c['omega_min']:g} | {c['beta']:g}{mark} | {_d(a['bev@0.7'])} | "
+                     f"{_d(a['3d@0.7'])} | {_d(a['bev@0.5'])} | {_d(a['3d@0.5'])} | {_d(r['mean4'])} | "
+                     f"{r['mean4_abs']:.2f} |")
+    b = choice["rows"][choice["best"]]["cmlr"]
+    lines += ["", f"Rule (D-14.8): best setting γ {b['gamma']:g}, ω_min {b['omega_min']:g}, β {b['beta']:g}; "
+              + ("**adopt it as the default**." if choice["adopt"] else "**keep the default** (no setting beats it by ≥ 2 s.e.).")]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.targets", description=__doc__.split("\n\n")[0])
     p.add_argument("results", nargs="+", type=Path, help="ablation result JSON files (--mode ablation)")
     p.add_argument("--md", type=Path, help="also write the tables to this file")
+    p.add_argument("--centre", type=float, nargs=3, default=SWEEP_CENTRE, metavar=("GAMMA", "OMEGA_MIN", "BETA"),
+                   help="the CMLR setting a sweep was centred on (default: %(default)s)")
     a = p.parse_args(argv)
     runs = []
     for f in a.results:
@@ -187,7 +245,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         r["_file"] = str(f)
         runs.append(r)
     try:
-        text = format_targets(merge_runs(runs))
+        sweeps = [r for r in runs if r.get("mode") == "sweep-cmlr"]
+        rest = [r for r in runs if r.get("mode") != "sweep-cmlr"]
+        text = "".join(f"### CMLR sweep: {r['source_label']} → {r['target_label']} ({r['_file']})\n\n"
+                       + format_sweep(sweep_choice(r, a.centre)) + "\n" for r in sweeps)
+        if rest:
+            text += format_targets(merge_runs(rest))
     except (ValueError, KeyError) as e:
         p.error(f"results: {e}")
     print(text)
