@@ -56,12 +56,15 @@ def faithful(base: RepairConfig, **changes) -> RepairConfig:
 
 def box_size_variants(base: RepairConfig, prefix: str = "verified_faithful", **changes) -> Dict[str, RepairConfig]:
     """The verified configuration with each replacement-size policy (``SimulationConfig.box_dims`` /
-    ``fit``, docs/decisions.md D-11.12), keyed ``<prefix>_dims_<policy>``."""
+    ``fit``, docs/decisions.md D-11.12) and the registration in that same box
+    (``VerifyConfig.footprint``, D-11.16), keyed ``<prefix>_dims_<policy>``."""
     ref = faithful(base, **changes)
     out = {}
     for dims, fit in (("source", "scale"), ("pseudo", "scale"), ("pseudo", "crop"), ("mean", "scale")):
         name = f"{prefix}_dims_{dims}" + ("_crop" if fit == "crop" else "")
-        out[name] = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=dims, fit=fit))
+        # the registration fits in the box the label will have (VerifyConfig.footprint, D-11.16)
+        out[name] = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=dims, fit=fit),
+                                        verify=dataclasses.replace(ref.verify, footprint=dims))
     return out
 
 

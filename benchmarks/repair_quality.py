@@ -34,7 +34,9 @@ GT box grown by 0.1 m, ``cchamf`` / ``cratio``: median Chamfer of the box's whol
 object and its non-ground points over the real object's), and the verified configuration with each
 replacement-size policy (``verified_faithful_dims_<source|pseudo|pseudo_crop|mean>``, D-11.12;
 column ``wbox``: wrong-size share of the label box itself) and with the per-bin logistic rule
-(``verified_logistic_dims_*``, D-11.13). The real frames
+(``verified_logistic_dims_*``, D-11.13), and with the BEV registration fitted in the source's
+footprint instead of the replacement box's (``*_footprint_source``: the configuration before
+D-11.16). The real frames
 (``../shared/data``: kitti_000008 and the openpcdet_kitti_mini cars) are repaired leave-one-frame-
 out from the other real KITTI cars, and from the synthetic nuscenes_hdl32 memory.
 
@@ -230,13 +232,15 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
         "verified_faithful": G.faithful(base),
         "verified_no_resample": G.faithful(base, resample=None),
         "verified_no_register": G.faithful(base, verify=VerifyConfig(register=False)),
+        "verified_faithful_footprint_source": G.faithful(base, verify=VerifyConfig(footprint="source")),
         "paper_preset+resample": dataclasses.replace(base, simulation=preset, resample=Resample()),
         "paper_preset+cone_box": dataclasses.replace(base, simulation=dataclasses.replace(preset, cone="box")),
         "paper_preset+clear": dataclasses.replace(base, simulation=preset, clear_replacement=ClearReplacement()),
         "verified_faithful+clear": G.faithful(base, clear_replacement=ClearReplacement()),
     }
     configs.update(G.box_size_variants(base))
-    configs.update(G.box_size_variants(base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic")))
+    configs.update(G.box_size_variants(base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic",
+                                                                                          footprint="mean")))
     out = {"calibration": cal_memory.calibration.to_dict(), "calibration_seconds": round(t_cal, 1),
            "target_tuned_thresholds": tuned, "configs": {}}
     cache: dict = {}
@@ -244,7 +248,7 @@ def gate_study(source: str, target: str, memory: ObjectMemory, base: RepairConfi
         if ONLY["configs"] is None or name in ONLY["configs"]:
             out["configs"][name] = G.summarise(G.evaluate(held, cal_memory, cfg, cache))
     if tuned is not None and (ONLY["configs"] is None or "verified_faithful_target_tuned" in ONLY["configs"]):
-        cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned))
+        cfg = G.faithful(base, verify=VerifyConfig(thresholds=tuned, footprint="mean"))
         out["configs"]["verified_faithful_target_tuned"] = G.summarise(G.evaluate(held, cal_memory, cfg))
     return out
 
@@ -261,11 +265,13 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
     syn_cfgs = {"paper_default": syn_base, "paper_preset": dataclasses.replace(syn_base, simulation=preset),
                 "verified_faithful": G.faithful(syn_base),
                 "verified_no_register": G.faithful(syn_base, verify=VerifyConfig(register=False)),
+                "verified_faithful_footprint_source": G.faithful(syn_base, verify=VerifyConfig(footprint="source")),
                 "paper_preset+clear": dataclasses.replace(syn_base, simulation=preset,
                                                           clear_replacement=ClearReplacement()),
                 "verified_faithful+clear": G.faithful(syn_base, clear_replacement=ClearReplacement()),
                 **G.box_size_variants(syn_base),
-                **G.box_size_variants(syn_base, prefix="verified_logistic", verify=VerifyConfig(rule="logistic"))}
+                **G.box_size_variants(syn_base, prefix="verified_logistic",
+                                      verify=VerifyConfig(rule="logistic", footprint="mean"))}
     syn_cfgs = _only(syn_cfgs)
     cache: dict = {}
     out["memories"]["synthetic_nuscenes_hdl32"] = {
@@ -276,7 +282,9 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
             "paper_default+clear": RepairConfig(clear_replacement=clear),
             **G.box_size_variants(RepairConfig(), prefix="verified_builtin"),
             "verified_builtin_dims_mean+clear": G.faithful(RepairConfig(), clear_replacement=clear),
-            "verified_builtin_logistic_dims_mean": G.faithful(RepairConfig(), verify=VerifyConfig(rule="logistic"))}
+            "verified_builtin_logistic_dims_mean": G.faithful(RepairConfig(), verify=VerifyConfig(rule="logistic",
+                                                                                       footprint="mean")),
+            "verified_builtin_footprint_source": G.faithful(RepairConfig(), verify=VerifyConfig(footprint="source"))}
     lofo = _only(lofo)
     want_cal = ONLY["configs"] is None or "verified_faithful" in ONLY["configs"]
     rows: Dict[str, list] = {"verified_faithful": [], **{k: [] for k in lofo}}
@@ -348,9 +356,10 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", nargs="+", default=None,
                     help="run only these gate-study configs (e.g. paper_preset paper_preset+clear verified_faithful "
                          "verified_faithful+clear verified_faithful_dims_source; the size-policy rows are "
-                         "<prefix>_dims_<source|pseudo|pseudo_crop|mean>, the real frames' leave-one-out rows "
+                         "<prefix>_dims_<source|pseudo|pseudo_crop|mean>, the registration in the source's footprint "
+                         "verified_faithful_footprint_source, the real frames' leave-one-out rows "
                          "paper_default[+clear], verified_builtin_dims_*, verified_builtin_dims_mean+clear, "
-                         "verified_builtin_logistic_dims_mean)")
+                         "verified_builtin_logistic_dims_mean, verified_builtin_footprint_source)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     WORLD["world"] = a.world

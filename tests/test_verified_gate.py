@@ -9,13 +9,16 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from simfuse._rays import scan_rays, slab
 from simfuse.descriptor import DescriptorConfig
 from simfuse.memory import (BUILTIN_THRESHOLDS, GateCalibration, MemoryConfig, ObjectMemory, SourceInstance,
                             VerifiedMatch, VerifyConfig)
-from simfuse.memory._verify import (coverage, coverage_naive, free_space, free_space_naive, from_box_frame,
-                                    pose_in_box_frame, register_bev, register_bev_naive, to_box_frame, view_flip)
+from simfuse.memory._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
+                                    from_box_frame, pose_in_box_frame, register_bev, register_bev_naive, to_box_frame,
+                                    view_flip)
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import SimulationConfig, simulate_target
 
@@ -71,6 +74,103 @@ def test_register_bev_recovers_a_shift():
     tx, ty = register_bev(seen + [0.4, -0.2, 0], car, np.array([4.2, 1.8, 1.5]), 0.6)
     assert abs(tx - 0.4) <= 0.051 and abs(ty + 0.2) <= 0.051
     assert register_bev(seen[:0], car, np.array([4.2, 1.8, 1.5]), 0.6) == (0.0, 0.0)
+
+
+def _faces(rng, size, faces, n):
+    """``n`` points on each named BEV face (``"+x"``, ``"-x"``, ``"+y"``, ``"-y"``) of a box of
+    ``size`` centred at the origin, above a 0.3 m ground band (what the registration sees)."""
+    size = np.asarray(size, float)
+    out = []
+    for f in faces:
+        ax, sign = (0 if f[1] == "x" else 1), (1.0 if f[0] == "+" else -1.0)
+        u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+        u[:, ax] = sign * size[ax] / 2
+        u[:, 2] = rng.uniform(-size[2] / 2 + 0.3, size[2] / 2, n)
+        out.append(u)
+    return np.vstack(out)
+
+
+def _flank_case(seed, truth):
+    """A 3.1 x 1.4 m car seen as an L (its -x end and +y side) at ``truth`` in the pseudo box
+    frame, and a 3.5 x 1.75 m source posed at the pseudo box as seen from its *other* flank (dense
+    -y side, a few +y points): the real KITTI failure of docs/decisions.md D-11.16."""
+    rng = np.random.default_rng(seed)
+    obj, src = np.array([3.1, 1.4, 1.45]), np.array([3.5, 1.75, 1.55])
+    seen = _faces(rng, obj, ["-x"], 150)
+    seen = np.vstack([seen, _faces(rng, obj, ["+y"], 250)]) + np.r_[truth, 0.0] + rng.normal(0, 0.02, (400, 3))
+    posed = np.vstack([_faces(rng, src, ["-x", "-y"], 200), _faces(rng, src, ["+y"], 20)])
+    return seen, posed, src, obj
+
+
+def test_footprint_dims_hand_values_and_errors():
+    src, ps = np.array([4.0, 2.0, 1.5]), np.array([3.0, 1.5, 1.6])
+    keep = (src.copy(), ps.copy())
+    assert np.allclose(footprint_dims(src, ps, "mean"), np.sqrt([12.0, 3.0, 2.4]))
+    assert footprint_dims(src, ps, "source").tolist() == src.tolist()
+    assert footprint_dims(src, ps, "pseudo").tolist() == ps.tolist()
+    assert footprint_dims(src, ps, "source") is not src  # a new array: the caller's is never handed back
+    assert np.array_equal(src, keep[0]) and np.array_equal(ps, keep[1])
+    with pytest.raises(ValueError, match="footprint"):
+        footprint_dims(src, ps, "gt")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0.3, 15.0), min_size=3, max_size=3), st.lists(st.floats(0.3, 15.0), min_size=3, max_size=3),
+       st.floats(0.1, 10.0))
+def test_footprint_mean_lies_between_its_parents_and_scales(a, b, k):
+    a, b = np.array(a), np.array(b)
+    m = footprint_dims(a, b, "mean")
+    assert np.all(m >= np.minimum(a, b) * (1 - 1e-12)) and np.all(m <= np.maximum(a, b) * (1 + 1e-12))
+    assert np.allclose(m, footprint_dims(b, a, "mean"))  # symmetric
+    assert np.allclose(footprint_dims(k * a, k * b, "mean"), k * m)  # a size, not a shape: scales with both
+    assert np.allclose(footprint_dims(a, a, "mean"), a)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_registration_in_the_kept_footprint_does_not_slide_into_the_source_slack(seed):
+    # the car sits exactly in the pseudo box: a shift must NOT be accepted. With the source's
+    # larger footprint every shift within its slack holds all observed points, and the one-sided
+    # distance term slides the box toward the posed source's dense flank.
+    seen, posed, src, obj = _flank_case(seed, (0.0, 0.0))
+    loose = np.array(register_bev(seen, posed, footprint_dims(src, obj, "source"), 0.6))
+    assert np.abs(loose).max() >= 0.1  # the failure: the box moves 10 cm or more off a correct box
+    for fp in ("mean", "pseudo"):
+        t = np.array(register_bev(seen, posed, footprint_dims(src, obj, fp), 0.6))
+        assert np.abs(t).max() <= 0.05 + 1e-9, fp
+        assert t == pytest.approx(register_bev_naive(seen, posed, footprint_dims(src, obj, fp), 0.6))
+
+
+@pytest.mark.parametrize("truth", [(0.3, -0.2), (-0.25, 0.15)])
+def test_registration_in_the_kept_footprint_recovers_a_real_offset(truth):
+    # the car is really off the pseudo box: the shift MUST be accepted, and the kept footprint
+    # recovers it better than the source's
+    seen, posed, src, obj = _flank_case(7, truth)
+    t = np.array(register_bev(seen, posed, footprint_dims(src, obj, "mean"), 0.6))
+    loose = np.array(register_bev(seen, posed, footprint_dims(src, obj, "source"), 0.6))
+    assert np.abs(t - truth).max() <= 0.051
+    assert np.abs(loose - truth).max() >= 0.1
+
+
+def test_registration_error_shrinks_with_the_footprint_slack():
+    # seeded random cars, the source 0-30 % larger per axis, seen from either end / flank, the
+    # source posed from the same or the other flank: the footprint of the object's size (pseudo =
+    # GT here) and the mean one land closer to the truth than the source's
+    errs = {"source": [], "mean": [], "pseudo": []}
+    for seed in range(40):
+        rng = np.random.default_rng(1000 + seed)
+        obj = np.array([rng.uniform(3.2, 4.8), rng.uniform(1.4, 1.9), 1.5])
+        src = obj * rng.uniform(1.0, 1.3, 3)
+        truth = rng.uniform(-0.3, 0.3, 2)
+        fx, fy = rng.choice(["-x", "+x"]), rng.choice(["-y", "+y"])
+        seen = np.vstack([_faces(rng, obj, [fx], 150), _faces(rng, obj, [fy], 250)]) + np.r_[truth, 0]
+        other = {"-x": "+x", "+x": "-x", "-y": "+y", "+y": "-y"}
+        gx, gy = (fx if rng.integers(2) else other[fx]), (fy if rng.integers(2) else other[fy])
+        posed = _faces(rng, src, [gx, gy], 200)
+        for k in errs:
+            t = np.array(register_bev(seen + rng.normal(0, 0.02, seen.shape), posed, footprint_dims(src, obj, k), 0.6))
+            errs[k].append(np.abs(t - truth).max())
+    mean = {k: float(np.mean(v)) for k, v in errs.items()}
+    assert mean["mean"] < 0.7 * mean["source"] and mean["pseudo"] < 0.5 * mean["source"], mean
 
 
 def _wall_scan(x_wall, ys, zs):
@@ -131,6 +231,9 @@ def test_verify_config_validation():
         VerifyConfig(bins=(30, 10))
     with pytest.raises(ValueError, match="config.thresholds"):
         VerifyConfig(thresholds="sometimes")
+    with pytest.raises(ValueError, match="config.footprint"):
+        VerifyConfig(footprint="gt")
+    assert VerifyConfig().footprint == "source" and RepairConfig.verified().verify.footprint == "mean"
     with pytest.raises(ValueError, match="4 .* triples"):
         VerifyConfig(thresholds=((0.1, 1.0, -1.0),))
     with pytest.raises(TypeError, match="config.thresholds"):
@@ -306,6 +409,31 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
         repair_scan(pts, pseudo[None], [1], [0.4], memory, query=memory.search(np.zeros((1, TINY.dim), np.float32)))
     with pytest.raises(ValueError, match="config.gate"):
         RepairConfig(gate="strict")
+
+
+@pytest.mark.parametrize("footprint", ["source", "mean", "pseudo"])
+def test_the_gate_registers_in_the_configured_footprint(monkeypatch, footprint):
+    from simfuse.memory import _gate_verified as GV
+
+    rng = np.random.default_rng(8)
+    memory = _memory(rng, [(4.2, 1.8, 1.5)])
+    car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.0])
+    pts = _scan(rng, [car])
+    pseudo = np.array([12.3, 2.1, -0.95, 3.9, 1.65, 1.4, 0.0])  # the teacher's box: off and smaller
+    cfg = VerifyConfig(thresholds=OPEN, footprint=footprint)
+    seen = {}
+    for name, real in (("fast", GV.register_bev), ("naive", GV._register_bev_numpy)):
+        def spy(region, posed, dims, search, _real=real, _name=name):
+            seen[_name] = np.array(dims)
+            return _real(region, posed, dims, search)
+        monkeypatch.setattr(GV, "register_bev" if name == "fast" else "_register_bev_numpy", spy)
+    fast = GV.verified_query(memory, pts, pseudo[None], np.zeros(3), cfg)
+    naive = GV.verified_query_naive(memory, pts, pseudo[None], np.zeros(3), cfg)
+    assert fast.accepted[0] and naive.accepted[0]
+    src = np.asarray(memory.boxes)[fast.index[0], 3:6]
+    want = {"source": src, "mean": np.sqrt(src * pseudo[3:6]), "pseudo": pseudo[3:6]}[footprint]
+    assert np.allclose(seen["fast"], want) and np.allclose(seen["naive"], want)
+    assert np.allclose(fast.shift, naive.shift)
 
 
 def test_repair_frames_with_the_verified_gate_equals_per_frame_repair():

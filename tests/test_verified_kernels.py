@@ -234,7 +234,8 @@ def drone_refresh():
 def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch, variant):
     memory, frames = drone_refresh
     if variant == "thresholds":
-        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+        # the shipped footprint (D-11.16); the logistic variant below keeps the source's
+        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
     else:  # the other options that ride on the kernels: the logistic rule and the replacement-box clearing
         cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
 

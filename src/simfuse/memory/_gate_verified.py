@@ -12,7 +12,7 @@ import numpy as np
 from . import _retrieval as _r
 from ._config import SearchResult
 from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
-from ._register import _register_bev_numpy, register_bev
+from ._register import _register_bev_numpy, footprint_dims, register_bev
 from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage_kdtree, _free_space, free_space,
                       from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
 from ._verify_kernels import _pose_cover_kernel
@@ -235,7 +235,8 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
-            shift[i] = register_bev(region, posed, mboxes[index[i], 3:6], config.search)
+            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], config.footprint)
+            shift[i] = register_bev(region, posed, dims, config.search)
     index = np.where(accepted, index, -1)
     return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
                          neighbours, cov, fs, support, shift, top1.astype(np.float32))
@@ -288,7 +289,8 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     if config.register:
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
-            shift[i] = _register_bev_numpy(region, posed, mboxes[index[i], 3:6], config.search)
+            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], config.footprint)
+            shift[i] = _register_bev_numpy(region, posed, dims, config.search)
     index = np.where(accepted, index, -1)
     return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
                          neighbours, cov, fs, support, shift, top1.astype(np.float32))

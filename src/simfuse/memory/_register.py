@@ -8,9 +8,32 @@ from typing import Tuple
 
 import numpy as np
 
-__all__ = ["register_bev", "register_bev_naive"]
+__all__ = ["register_bev", "register_bev_naive", "footprint_dims"]
 
 _STEP, _CAP, _LAMBDA, _COARSE, _FINE = 0.1, 0.5, 0.3, 0.2, 0.05
+
+
+def footprint_dims(source: np.ndarray, pseudo: np.ndarray, footprint: str) -> np.ndarray:
+    """The box size :func:`register_bev` fits in, by ``VerifyConfig.footprint``.
+
+    source: (3,) float — the retrieved source box's (dx, dy, dz); pseudo: (3,) float — the pseudo
+    box's; footprint: ``"source"``, ``"mean"`` (per axis ``sqrt(source * pseudo)``, the replacement
+    size of ``SimulationConfig(box_dims="mean")``) or ``"pseudo"``. Returns (3,) float64.
+
+    Why the label's size (docs/decisions.md D-11.16): the score's in-footprint term holds the box on
+    the object only as tightly as the footprint fits it; a source footprint larger than the object
+    leaves a slack in which the one-sided distance term slides the box toward the posed source's
+    dense side, which is the wrong side when the source was seen from the object's other flank.
+    """
+    s = np.asarray(source, np.float64)
+    p = np.asarray(pseudo, np.float64)
+    if footprint == "source":
+        return s.copy()
+    if footprint == "mean":
+        return np.sqrt(s * p)
+    if footprint == "pseudo":
+        return p.copy()
+    raise ValueError(f"footprint: expected 'source', 'mean' or 'pseudo', got {footprint!r}")
 
 
 def _grid(posed: np.ndarray, dims: np.ndarray, search: float):
@@ -48,7 +71,8 @@ def register_bev(region: np.ndarray, posed: np.ndarray, dims: np.ndarray, search
 
     region: (R, 3) float — observed non-ground points around the pseudo box, in its frame
     posed: (P, 3) float — the posed source points in the same frame (:func:`pose_in_box_frame`)
-    dims: (3,) float — the source box size (the replacement box's footprint)
+    dims: (3,) float — the footprint box size (:func:`footprint_dims`: the source's, or the
+    replacement box's when it differs)
     search: translations within ``+-search`` on both axes are tried
 
     The score of a shift t, minimised: the mean BEV distance (on a 0.1 m grid, capped at 0.5 m)

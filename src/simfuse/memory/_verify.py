@@ -24,8 +24,9 @@ false pseudo objects alike. This gate, in the spirit of spatial verification in 
    documented built-in fallback :data:`BUILTIN_THRESHOLDS`.
 6. **Class**: the §2.4 vote over the size-consistent candidates among the top ``K`` (``delta_n``).
 7. **Registration** (accepted rows): the BEV translation, within ``+-search`` metres, that best
-   fits the posed source footprint to the observed non-ground points around the box
-   (:func:`register_bev`); Target Simulation then poses the source at the shifted box.
+   fits the posed source to the observed non-ground points around the box, counted inside the
+   ``footprint`` box (:func:`register_bev`, :func:`footprint_dims`); Target Simulation then poses
+   the source at the shifted box.
 
 Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.2 lists the signals measured
 and what did not work).
@@ -42,7 +43,7 @@ import numpy as np
 from .._validation import check_int, check_positive
 
 __all__ = ["VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
-           "free_space", "free_space_naive", "register_bev", "register_bev_naive", "pose_in_box_frame",
+           "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims", "pose_in_box_frame",
            "to_box_frame", "from_box_frame"]
 
 #: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifyConfig().bins``, the
@@ -87,6 +88,15 @@ class VerifyConfig:
     search: float = 0.6
     """Metres: registration searches translations within ``+-search`` on both box axes (the
     emulated teacher's centre noise at difficulty 2 is ~0.5 m)."""
+    footprint: str = "source"
+    """The BEV footprint :func:`register_bev` fits in (counts the observed points inside):
+    ``"source"`` (the retrieved source's box, D-11.2), ``"mean"`` (per axis ``sqrt(d_source *
+    d_pseudo)``: the replacement box of ``SimulationConfig(box_dims="mean")``) or ``"pseudo"`` (the
+    teacher's box). Use the size the label will have: a footprint larger than the object leaves
+    the box free to slide within the slack toward where the posed source is dense, also the wrong
+    side of a mirrored view. ``RepairConfig.verified()`` sets ``"mean"``, matching its
+    ``box_dims="mean"``; measured in docs/decisions.md D-11.16. Not part of the calibration's
+    signature (calibration does not register)."""
     thresholds: Union[str, Tuple[Tuple[float, float], ...]] = "auto"
     """``"auto"``: the memory's calibration (:meth:`ObjectMemory.calibrate`) when it has one,
     else:data:`BUILTIN_THRESHOLDS` with a warning; ``"calibration"``: the memory's calibration
@@ -118,6 +128,8 @@ class VerifyConfig:
         object.__setattr__(self, "bins", bins)
         if not isinstance(self.register, bool):
             raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
+        if self.footprint not in ("source", "mean", "pseudo"):
+            raise ValueError(f"config.footprint: expected 'source', 'mean' or 'pseudo', got {self.footprint!r}")
         if self.rule not in ("thresholds", "logistic"):
             raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
         t = self.thresholds
@@ -353,4 +365,4 @@ def free_space_naive(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighb
     return (through / n if n else 1.0), n
 
 
-from ._register import register_bev, register_bev_naive  # noqa: E402  (the gate's last step, split out)
+from ._register import footprint_dims, register_bev, register_bev_naive  # noqa: E402  (the gate's last step, split out)

@@ -78,16 +78,19 @@ class RepairConfig:
         heading with the box-extent angular window and a replacement size halfway (in log space)
         between the source's and the pseudo box's (``SimulationConfig(heading="pseudo", cone="box",
         box_dims="mean")``: measured best of source / pseudo / mean on every transfer,
-        docs/decisions.md D-11.12) and resampling onto the target scan's rays
-        (``resample=Resample()``); any field can be overridden. Not the default: docs/decisions.md
-        D-11.6 says why.
+        docs/decisions.md D-11.12), the BEV registration fitted in that same box
+        (``VerifyConfig(footprint="mean")``, D-11.16) and resampling onto the target scan's rays
+        (``resample=Resample()``); any field can be overridden (an own ``verify=`` should keep
+        ``footprint`` equal to ``box_dims``). Not the default: docs/decisions.md D-11.6 says why.
 
         >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
         >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.simulation.box_dims, cfg.resample is not None
         ('verified', 'pseudo', 'box', 'mean', True)
+        >>> cfg.verify.footprint
+        'mean'
         """
         kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box", box_dims="mean"),
-                  resample=Resample())
+                  verify=VerifyConfig(footprint="mean"), resample=Resample())
         kw.update(changes)
         return cls(**kw)
 
