@@ -527,7 +527,9 @@ def test_verified_repair_setup(monkeypatch, capsys):
     cfg = ver.config
     assert cfg.gate == "verified" and cfg.resample is not None
     assert (cfg.simulation.cone, cfg.simulation.heading, cfg.simulation.box_dims) == ("box", "pseudo", "mean")
-    assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration"))
+    assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration",
+                                                                                   footprint="mean"))
+    assert cfg.verify.footprint == simfuse.RepairConfig.verified().verify.footprint  # the shipped registration
     src_ids = [s.frame_id for s in src]
     assert len(seen) == 1 and len(seen[0]) == 6 and set(seen[0]) <= set(src_ids)  # source frames only
     assert ver.info["calibration_frames"] == seen[0] and ver.info["calibration_seconds"] > 0

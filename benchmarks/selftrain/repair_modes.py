@@ -51,7 +51,8 @@ def repair_config(mode: str, source: str, target: str) -> simfuse.RepairConfig:
         raise ValueError(f"repair: expected one of {REPAIR_MODES}, got {mode!r}")
     if mode == "paper":
         return simfuse.RepairConfig(simulation=simulation_preset(source, target))
-    return simfuse.RepairConfig.verified(verify=VerifyConfig(thresholds="calibration"))
+    # an own VerifyConfig replaces verified()'s: keep its registration footprint (D-11.16)
+    return simfuse.RepairConfig.verified(verify=VerifyConfig(thresholds="calibration", footprint="mean"))
 
 
 def calibration_frames(scenes: Sequence[Any], n: int, seed: int) -> List[Any]:
