@@ -43,8 +43,8 @@ import numpy as np
 from .._validation import check_int, check_positive
 
 __all__ = ["VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
-           "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims", "pose_in_box_frame",
-           "to_box_frame", "from_box_frame"]
+           "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims",
+           "pose_in_box_frame", "to_box_frame", "from_box_frame"]
 
 #: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifyConfig().bins``, the
 #: fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them). They
