@@ -72,7 +72,8 @@ def test_cli_writes_tables(tmp_path, capsys):
     f.write_text(json.dumps(_run({"st3d": base, "st3d_ts": base, "st3d_ts_cmlr": base, "target_sup": base},
                                  seeds=(0, 1))))
     assert T.main([str(f), "--md", str(tmp_path / "t.md")]) == 0
-    assert "Target 1" in (tmp_path / "t.md").read_text()
+    text = (tmp_path / "t.md").read_text()
+    assert "Target 1" in text and "| A → B | st3d_ts | 1.0 ± 0.0 | 2.0 ± 0.0 |" in text
     with pytest.raises(SystemExit):
         T.main([str(tmp_path / "missing.json")])
     assert "cannot read" in capsys.readouterr().err

@@ -37,7 +37,7 @@ import numpy as np
 from .report import AP_KEYS
 
 __all__ = ["TS_MIN_GAIN", "GAP_FRACTION", "SPARSE_BIN", "SWEEP_CENTRE", "merge_runs", "paired", "targets", "format_targets",
-           "sweep_choice", "format_sweep", "main"]
+           "sweep_choice", "format_sweep", "format_summary", "main"]
 
 TS_MIN_GAIN = 2.0
 """Target 1: AP_3D points by which ``+ TS`` should beat ``ST3D`` (issue 14)."""
@@ -136,6 +136,24 @@ def _d(p: Dict[str, float]) -> str:
 
 def _yn(v: Optional[bool]) -> str:
     return "n/a" if v is None else ("**yes**" if v else "no")
+
+
+ROW_ORDER = ("source_only", "source_cont", "plain", "st3d", "st3d_cmlr", "st3d_ts", "st3d_ts_cmlr",
+             "st3d_ts@verified", "st3d_ts_cmlr@verified", "target_sup", "target_oracle")
+
+
+def format_summary(merged: Dict[str, Dict[str, Any]]) -> str:
+    """Markdown: every row of every transfer, AP mean ± std (ddof 1) over seeds and wall time."""
+    lines = ["| Transfer | Row | AP_BEV@0.7 | AP_3D@0.7 | AP_BEV@0.5 | AP_3D@0.5 |", "|---|---|--:|--:|--:|--:|"]
+    for key, t in merged.items():
+        ps = t["per_seed"]
+        for row in [r for r in ROW_ORDER if r in ps] + sorted(r for r in ps if r not in ROW_ORDER):
+            cells = []
+            for k in AP_KEYS:
+                v = np.asarray(_ap(ps[row], k))
+                cells.append(f"{v.mean():.1f} ± {v.std(ddof=1) if v.size > 1 else 0.0:.1f}")
+            lines.append(f"| {key} | {t['labels'][row]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def format_targets(merged: Dict[str, Dict[str, Any]]) -> str:
@@ -250,7 +268,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         text = "".join(f"### CMLR sweep: {r['source_label']} → {r['target_label']} ({r['_file']})\n\n"
                        + format_sweep(sweep_choice(r, a.centre)) + "\n" for r in sweeps)
         if rest:
-            text += format_targets(merge_runs(rest))
+            merged = merge_runs(rest)
+            text += format_summary(merged) + "\n" + format_targets(merged)
     except (ValueError, KeyError) as e:
         p.error(f"results: {e}")
     print(text)
