@@ -132,6 +132,31 @@ def test_repair_frames_bad_input(memory):
         repair_frames([f[0], g], memory, progress=False)
     with pytest.raises(TypeError, match="Frame"):
         repair_frames([tuple(f[0])], memory, progress=False)
+    with pytest.raises(ValueError, match=r"frames\['f001'\].labels"):
+        repair_frames([f[0], f[1]._replace(labels=f[1].labels[:1])], memory, progress=False)
+    with pytest.raises(ValueError, match="threads"):
+        repair_frames(f, memory, progress=False, threads=-1)
+    with pytest.raises(TypeError, match="threads"):
+        repair_frames(f, memory, progress=False, threads=1.5)
+    # a duplicate in a later chunk, while the workers still repair the first one
+    with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
+        repair_frames([f[0], f[1], f[0]], memory, progress=False, chunk_frames=2, threads=2)
+
+
+@pytest.mark.parametrize("threads", [0, 1, 2, 3])
+def test_repair_frames_same_for_any_thread_count(memory, threads):
+    """The workers repair a chunk while the next one is encoded; the result is the serial one, bit
+    for bit (docs/decisions.md D-11.14)."""
+    frames = _frames(7)
+    want = repair_frames(frames, memory, config=WIDE, chunk_frames=2, progress=False, threads=0)
+    got = repair_frames(iter(frames), memory, config=WIDE, chunk_frames=2, progress=False, threads=threads)
+    assert list(got.store) == [f.frame_id for f in frames] and got.store.meta == want.store.meta
+    assert want.store.meta["simulated"] > 0
+    for f in frames:
+        for name, x, y in zip(ScanEdit._fields, got.store[f.frame_id], want.store[f.frame_id]):
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        for x, y in zip(got.labels[f.frame_id], want.labels[f.frame_id]):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_store_header_without_ids_is_a_clear_error(tmp_path):

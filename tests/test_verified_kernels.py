@@ -311,3 +311,36 @@ def test_the_naive_gates_kdtree_coverage_equals_the_pairwise_reference():
         posed = rng.normal(0, 1, (int(rng.integers(0, 400)), 3))
         r = float(rng.uniform(0.05, 0.6))
         assert _coverage_kdtree(obs, posed, r) == coverage_naive(obs, posed, r) == coverage(obs, posed, r)
+
+
+@pytest.mark.parametrize("variant", ["thresholds", "logistic+clear"])
+def test_verified_refresh_is_the_same_for_any_thread_count(drone_refresh, variant):
+    """repair_frames' workers (docs/decisions.md D-11.14): chunks of 1 and 3 frames, so that a chunk
+    is repaired while the next is encoded, and 0 (all in the calling thread), 1, 2 and 4 workers give
+    the same edits and labels, bit for bit; the uncalibrated logistic rule warns once per refresh,
+    from the calling thread."""
+    import warnings
+
+    memory, frames = drone_refresh
+    if variant == "thresholds":
+        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+    else:
+        cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
+    runs = []
+    for threads, chunk in ((0, 64), (1, 1), (2, 1), (2, 3), (4, 3)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            runs.append(repair_frames(frames, memory, config=cfg, progress=False, threads=threads, chunk_frames=chunk))
+        fallback = [w for w in caught if "BUILTIN_LOGISTIC" in str(w.message)]
+        assert len(fallback) == (0 if variant == "thresholds" else 1)
+        assert all(w.filename == __file__ for w in fallback)  # names the caller of repair_frames
+    want = runs[0]
+    assert want.store.meta["simulated"] >= 5
+    for got in runs[1:]:
+        assert got.store.meta == want.store.meta
+        for f in frames:
+            for name in want.labels[f.frame_id]._fields:
+                assert np.array_equal(getattr(got.labels[f.frame_id], name), getattr(want.labels[f.frame_id], name)), name
+            ea, eb = got.store[f.frame_id], want.store[f.frame_id]
+            for name in ea._fields:
+                assert np.array_equal(getattr(ea, name), getattr(eb, name)), name

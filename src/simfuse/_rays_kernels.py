@@ -24,7 +24,7 @@ _CHUNK = 128  # rows (points, rays) per task: the loops are serial (numba's para
 # slower on this shared 2-core machine under load; measured, docs/decisions.md D-11.10)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grid_build(x, h0):  # pragma: no cover - numba
     """Bucket the rows of ``x`` (P, 3) by cell of side >= ``h0``. Returns ``(lo, h, nx, ny, nz,
     start, order)``: cell ``(i, j, k)`` (linear ``(i * ny + j) * nz + k``) holds the points
@@ -72,7 +72,7 @@ def _grid_build(x, h0):  # pragma: no cover - numba
     return lo, h, nx, ny, nz, count, order
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cell_of(v, lo, h, n):  # pragma: no cover - numba
     """Cell index of coordinate ``v`` on an axis of ``n`` cells; -2 or n + 1 when even its
     neighbouring cells lie outside the grid (then no grid point can be within one cell of it)."""
@@ -84,7 +84,7 @@ def _cell_of(v, lo, h, n):  # pragma: no cover - numba
     return int(f)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _sq3(ax, ay, az, bx, by, bz):  # pragma: no cover - numba
     """Squared distance summed x, y, z from 0, as scipy's cKDTree sums it for 3-d points."""
     s = 0.0
@@ -97,7 +97,7 @@ def _sq3(ax, ay, az, bx, by, bz):  # pragma: no cover - numba
     return s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _keep_smallest(best, k, d):  # pragma: no cover - numba
     """Insert ``d`` into ``best[:k]`` (ascending) if it is smaller than the largest kept value."""
     if d < best[k - 1]:
@@ -108,7 +108,7 @@ def _keep_smallest(best, k, d):  # pragma: no cover - numba
         best[m] = d
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, i0, i1, out):  # pragma: no cover - numba
     """``_kth_distance_kernel`` for rows ``i0:i1`` (one chunk), grid already built."""
     best = np.empty(k)
@@ -149,7 +149,7 @@ def _kth_rows(x, k, cap, lo, h, nx, ny, nz, start, order, slack, i0, i1, out):  
             r += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
     """(P,) distance from each row of ``x`` (P, 3) float64 to its ``k``-th nearest row (itself
     included, at distance 0): exact wherever it is below ``cap``; ``inf`` where it is at least
@@ -189,7 +189,7 @@ def _kth_distance_kernel(x, k, cap, h0=0.0):  # pragma: no cover - numba
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _depth_rows(pv, pd, dirs, tol2, b2, kq, lo, h, nx, ny, nz, start, order, r0, r1, t_out, j_out):  # pragma: no cover
     """``_surface_depth_kernel`` for rays ``r0:r1`` (one chunk), grid already built."""
     bd = np.empty(kq)
@@ -237,7 +237,7 @@ def _depth_rows(pv, pd, dirs, tol2, b2, kq, lo, h, nx, ny, nz, start, order, r0,
         j_out[r] = best_j
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _surface_depth_kernel(pv, pd, dirs, tol, bound, kq):  # pragma: no cover - numba
     """For each ray ``dirs[r]``: among the ``kq`` posed points nearest to it in direction
     (``|pd - dir| < bound``, the cKDTree query of the reference), the nearest along the ray within
@@ -260,7 +260,7 @@ def _surface_depth_kernel(pv, pd, dirs, tol, bound, kq):  # pragma: no cover - n
     return t_out, j_out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _slab_hit_kernel(dirs, w, ol, c, s, half):  # pragma: no cover - numba
     """(len(w),) bool: ray ``dirs[w[i]]`` meets the box at a depth >= 0 (the reference's
     :func:`simfuse._rays.slab`, with the origin ``ol`` and the directions in the box frame)."""
@@ -292,7 +292,7 @@ def _slab_hit_kernel(dirs, w, ol, c, s, half):  # pragma: no cover - numba
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ray_vectors_kernel(xyz, origin):  # pragma: no cover - numba
     """``(v (N, 3) float64, range (N,) float64)``: ``xyz - origin`` and its length, summed
     x, y, z from 0 as ``np.linalg.norm(v, axis=1)`` sums it."""
@@ -310,7 +310,7 @@ def _ray_vectors_kernel(xyz, origin):  # pragma: no cover - numba
     return v, rng
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ray_gather_kernel(v, rng, rows):  # pragma: no cover - numba
     """``(dirs (R, 3), ranges (R,))`` of ``rows``: ``v[rows] / rng[rows, None]``, ``rng[rows]``."""
     r = rows.shape[0]

@@ -137,7 +137,7 @@ def _in_box_tile(x, y, z, bx, by, bz, c, s, ax, ay, az, j, out, mask):  # pragma
             out[i] = j if inside else out[i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _points_in_boxes_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # pragma: no cover - numba
     """Index of the lowest-index box containing each point, -1 for none (box-major over tiles)."""
     n = x.shape[0]
@@ -153,7 +153,7 @@ def _points_in_boxes_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # pragm
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _points_in_boxes_mask_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # pragma: no cover
     """(M, N) in-box mask (box-major over tiles, branchless)."""
     n = x.shape[0]

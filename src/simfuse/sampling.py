@@ -95,7 +95,7 @@ def _fps_kernel(xs, ys, zs, n_samples, out_idx, min_d):
         out_idx[s] = last
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def _fps_packed_kernel(xs, ys, zs, offsets, n_samples, out, work, n_threads):
     """FPS of ``n_samples`` per packed crop into ``out: (B, n_samples) int64`` (local indices).
 
@@ -111,7 +111,7 @@ def _fps_packed_kernel(xs, ys, zs, offsets, n_samples, out, work, n_threads):
             _fps_kernel(xs[a:e], ys[a:e], zs[a:e], n_samples, out[b], work[a:e])
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def _fixed_size_kernel(xs, ys, zs, offsets, size, out, work, n_threads):
     """The method.md §2.1 resampler per packed crop into ``out: (B, size) int64``."""
     n_crops = offsets.shape[0] - 1

@@ -412,7 +412,7 @@ def _encode_one(xyz, embed_dim, n_stages, k, beta, dims, out):
             out[ch] = out[ch] * inv
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
+@numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def _encode_batch(points, embed_dim, n_stages, k, beta, dims, out):
     """``points: (B, n, 3) float32`` (centred) -> ``out: (B, D) float32``, parallel over objects."""
     for b in numba.prange(points.shape[0]):

@@ -18,7 +18,7 @@ from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage
 from ._verify_kernels import _pose_cover_kernel
 from ..boxes import points_in_boxes_mask
 
-__all__ = ["resolve_thresholds", "resolve_logistic", "verified_query", "verified_query_naive"]
+__all__ = ["resolve_thresholds", "resolve_logistic", "resolve_rule", "verified_query", "verified_query_naive"]
 
 
 def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
@@ -68,6 +68,17 @@ def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
                   "fitted on the synthetic world (simfuse.memory.BUILTIN_LOGISTIC); call "
                   "memory.calibrate(source_frames) to fit it to your source data", UserWarning, stacklevel=4)
     return np.asarray(BUILTIN_LOGISTIC, np.float64)
+
+
+def resolve_rule(memory: Any, config: VerifyConfig):
+    """``(thresholds, model)`` of :func:`verified_query` for ``config`` on ``memory``, resolved once
+    (:func:`resolve_logistic` for ``rule="logistic"``, else :func:`resolve_thresholds`; the other is
+    None), so that a caller repairing many scans (:func:`simfuse.repair_frames`, its worker threads)
+    warns or raises once, from its own thread. Call it from the function whose caller the fallback
+    warning should name (its stacklevel counts this helper)."""
+    if config.rule == "logistic":
+        return None, resolve_logistic(memory, config)
+    return resolve_thresholds(memory, config), None
 
 
 def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
@@ -181,7 +192,7 @@ def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: Veri
 
 def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
-                   rays: Any = None) -> VerifiedMatch:
+                   rays: Any = None, resolved: Any = None) -> VerifiedMatch:
     """The verified gate (module docstring of :mod:`simfuse.memory._verify`) for Q boxes of one scan.
 
     points: (N, 3+C) float32 — the scan (validated); boxes: (Q, 7) float64 (validated);
@@ -189,13 +200,18 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     least ``config.pool`` columns (else the boxes are encoded and searched here);
     thresholds: optional resolved ``(n_bins, 3)`` thresholds (else :func:`resolve_thresholds`;
     ignored with ``config.rule="logistic"``, whose model comes from :func:`resolve_logistic`);
-    rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed).
+    rays: optional :func:`simfuse._rays.scan_rays` of ``points`` (computed here when needed);
+    resolved: optional :func:`resolve_rule` result for ``memory`` and ``config`` (then neither
+    ``thresholds`` nor the memory's calibration is looked at again).
     """
     nq = boxes.shape[0]
-    # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
-    model = resolve_logistic(memory, config) if config.rule == "logistic" else None
-    thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
-                                          else np.asarray(thresholds, np.float64))
+    if resolved is not None:
+        thr, model = resolved
+    else:
+        # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
+        model = resolve_logistic(memory, config) if config.rule == "logistic" else None
+        thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
+                                              else np.asarray(thresholds, np.float64))
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty
@@ -243,14 +259,17 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
 
 def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
-                   rays: Any = None) -> VerifiedMatch:
+                   rays: Any = None, resolved: Any = None) -> VerifiedMatch:
     """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
     coverage, scipy distance transform), as before the numba kernels (docs/decisions.md D-11.10)."""
     nq = boxes.shape[0]
-    # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
-    model = resolve_logistic(memory, config) if config.rule == "logistic" else None
-    thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
-                                          else np.asarray(thresholds, np.float64))
+    if resolved is not None:
+        thr, model = resolved
+    else:
+        # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
+        model = resolve_logistic(memory, config) if config.rule == "logistic" else None
+        thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
+                                              else np.asarray(thresholds, np.float64))
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty

@@ -21,7 +21,7 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _wrap(a):  # pragma: no cover - numba
     """``simfuse.memory._verify._wrap``: numba's float ``%`` follows Python's (the sign of the
     divisor; tested against it), then -pi -> pi."""
@@ -29,7 +29,7 @@ def _wrap(a):  # pragma: no cover - numba
     return _PI if w == -_PI else w
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _coverage_count(obs, posed, radius):  # pragma: no cover - numba
     """Rows of ``obs`` (O, 3) within ``radius`` of a row of ``posed`` (P, 3): the posed points are
     gridded (cell >= radius), each observed point looks in its 27 neighbouring cells and stops at
@@ -65,13 +65,13 @@ def _coverage_count(obs, posed, radius):  # pragma: no cover - numba
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _coverage_kernel(obs, posed, radius):  # pragma: no cover - numba
     """Number of rows of ``obs`` (O, 3) within ``radius`` of a row of ``posed`` (P, 3)."""
     return _coverage_count(obs, posed, radius)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: no cover - numba
     """Pose candidates ``c`` (source xyz ``src[off[c]:off[c + 1]]``, boxes ``sbox``, origins
     ``sorig``) at ``box`` as :func:`~simfuse.memory._verify.view_flip` and
@@ -117,7 +117,7 @@ def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: 
     return cnt, flips, posed, done
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pairwise_block(a, lo, n):  # pragma: no cover - numba
     """numpy's pairwise summation of a block of ``n <= 128`` values (8 running sums)."""
     if n < 8:
@@ -145,7 +145,7 @@ def _pairwise_block(a, lo, n):  # pragma: no cover - numba
     return res
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _hand_down(st_left, st_state, top, v):  # pragma: no cover - numba
     """Give a finished half's sum ``v`` to its parent frame ``top``: the left half is kept, the
     right one added to it (``left + right``, numpy's order)."""
@@ -157,7 +157,7 @@ def _hand_down(st_left, st_state, top, v):  # pragma: no cover - numba
         st_state[top] = 2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
     """numpy's pairwise summation of ``a[lo:lo + n]`` (what ``ndarray.sum`` does along a contiguous
     row: blocks of <= 128 values with 8 running sums, halved above that, the halves a multiple of
@@ -202,7 +202,7 @@ def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
     return result
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _register_scores_kernel(rx, ry, occ, half, n0, n1, dims, shifts, step, cap, lam, dist):  # pragma: no cover
     """Score of each BEV shift (:func:`~simfuse.memory._verify.register_bev`): ``rx, ry`` the
     region points, ``occ`` the (n0, n1) occupancy grid of the posed points, ``dist`` a (n0, n1)

@@ -247,6 +247,11 @@ def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
     """
     pts = check_points(points, "points")
     _check_edit(edit, pts.shape[1])
+    return _apply_checked(pts, edit)
+
+
+def _apply_checked(pts: np.ndarray, edit: ScanEdit) -> np.ndarray:
+    """:func:`apply_edit` on a validated scan and a consistent edit (:func:`repair_scan`'s own)."""
     if edit.n_objects == 0:
         return pts
     keep = points_in_boxes(pts, edit.clear_boxes) < 0
@@ -317,6 +322,21 @@ def repair_scan(
     o_t = check_vector(origin, "origin")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    resolved = None
+    if config.gate == "verified" and (query is None or isinstance(query, SearchResult)):
+        from ..memory._gate_verified import resolve_rule
+
+        # here, so that a fallback warning names this function's caller (its stacklevel)
+        resolved = resolve_rule(memory, config.verify)
+    return _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
+
+
+def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.ndarray, memory: Any, o_t: np.ndarray,
+                    config: RepairConfig, query: Any, resolved: Any) -> RepairedScan:
+    """:func:`repair_scan` on validated inputs; ``resolved``: the verified gate's
+    :func:`~simfuse.memory._gate_verified.resolve_rule` (None: resolved by the gate). Touches no
+    shared state, so :func:`simfuse.repair_frames` runs it for several frames at once."""
+    m = bx.shape[0]
     scan = None  # (rays of the scan, the point row of each ray): sorted once, shared by gate and resampling
     if config.gate == "verified":
         if isinstance(query, SearchResult) or query is None:
@@ -325,7 +345,7 @@ def repair_scan(
             if config.resample is not None and m:
                 scan = scan_rays_indexed(pts, o_t)
             query = verified_query(memory, pts, bx, o_t, config.verify, search=query,
-                                   rays=None if scan is None else scan[0])
+                                   rays=None if scan is None else scan[0], resolved=resolved)
         elif not isinstance(query, VerifiedMatch):
             raise TypeError(f"query: with gate='verified' expected a SearchResult or VerifiedMatch, got "
                             f"{type(query).__name__} (a paper-gate QueryResult cannot be verified)")
@@ -397,7 +417,7 @@ def repair_scan(
     else:
         edit = empty_edit(pts.shape[1])
     index_out = np.where(accepted, top, -1)
-    return RepairedScan(apply_edit(pts, edit), out_boxes, out_labels, out_scores, simulated,
+    return RepairedScan(_apply_checked(pts, edit), out_boxes, out_labels, out_scores, simulated,
                         index_out, sim, edit)
 
 

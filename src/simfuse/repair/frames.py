@@ -2,20 +2,29 @@
 
 Frames are processed in chunks: every pseudo box of a chunk is cropped and encoded (the fused
 descriptor kernel runs on all cores), the memory is queried once for the whole chunk, then each
-frame's matches are simulated and its :class:`~simfuse.repair.ScanEdit` recorded. Only one chunk
-of scans is held in memory at a time, so ``frames`` may be a generator that loads scans from disk.
+frame's matches are simulated and its :class:`~simfuse.repair.ScanEdit` recorded. At most two chunks
+of scans are held in memory at a time (one being repaired, the next being encoded), so ``frames``
+may be a generator that loads scans from disk.
+
+The per-frame work after the query (the verified gate's posing and verification, Target
+Simulation, resampling, Eq. 6) runs on ``threads`` worker threads, one frame per task, while the
+calling thread encodes and queries the next chunk: the numba kernels release the GIL, and each
+frame's answer depends on that frame alone, so the result is the same, bit for bit, for any thread
+count (tested; docs/decisions.md D-11.14).
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional
 
 import numpy as np
 
-from .._validation import check_boxes, check_int, check_points, check_vector
+from .._validation import check_boxes, check_int, check_labels, check_points, check_scores, check_vector
 from ..descriptor import encode_crops
 from .edit_store import EditStore, memory_fingerprint
-from ._scan import RepairConfig, repair_scan
+from ._scan import RepairConfig, _repair_checked
 
 __all__ = ["Frame", "RepairedLabels", "FramesRepair", "repair_frames"]
 
@@ -94,6 +103,12 @@ def _chunks(frames: Iterable[Frame], size: int) -> Iterator[List[Frame]]:
         yield buf
 
 
+def _repair_one(job):
+    """One frame (a worker task): :func:`~simfuse.repair.repair_scan`'s body on the frame's
+    validated arrays, its slice of the chunk's query and the resolved gate rule."""
+    return _repair_checked(*job)
+
+
 def repair_frames(
     frames: Iterable[Frame],
     memory: Any,
@@ -103,6 +118,7 @@ def repair_frames(
     chunk_frames: int = 64,
     progress: bool = True,
     total: Optional[int] = None,
+    threads: Optional[int] = None,
 ) -> FramesRepair:
     """:func:`~simfuse.repair.repair_scan` over many frames, one memory query per chunk.
 
@@ -112,6 +128,12 @@ def repair_frames(
     refresh_id: recorded in the store's header (e.g. ``"e4"``)
     chunk_frames: frames encoded and queried together
     progress: show a tqdm bar (``total`` frames, when known)
+    threads: worker threads for the per-frame work after each chunk's query (the verified gate,
+        Target Simulation, resampling, Eq. 6; numba kernels that release the GIL); they repair a
+        chunk while the calling thread encodes and queries the next one. None (default):
+        ``os.cpu_count()``; 0: everything in the calling thread, one chunk after the other. The
+        result is the same for any value (tested bit for bit); the encoder and the index search
+        keep their own threads (numba's pool, ``MemoryConfig.num_threads``).
 
     The result equals calling :func:`repair_scan` frame by frame (tested).
 
@@ -134,10 +156,13 @@ def repair_frames(
     (1, 0, True)
     """
     chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
+    threads = (os.cpu_count() or 1) if threads is None else check_int(threads, "threads", minimum=0)
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    resolved: Any = None  # the verified gate's rule, resolved at the first chunk (warns or raises once)
     edits: Dict[str, Any] = {}
     labels: Dict[str, RepairedLabels] = {}
+    seen: set = set()
     n_cols: Optional[int] = None
     n_boxes = n_sim = 0
     bar = None
@@ -145,6 +170,23 @@ def repair_frames(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=total, desc="simfuse repair", unit="frame")
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="simfuse-repair") if threads else None
+    pending: list = []  # (frame id, number of boxes, result or future) of the chunk being repaired
+
+    def collect() -> None:
+        nonlocal n_boxes, n_sim
+        for fid, m, out in pending:  # frame order, whatever order the workers finished in
+            out = out.result() if pool is not None else out
+            edits[fid] = out.edit
+            labels[fid] = RepairedLabels(out.boxes, out.labels, out.scores, out.simulated,
+                                         out.memory_index, out.similarity)
+            n_boxes += m
+            n_sim += int(out.simulated.sum())
+        if bar is not None and pending:
+            bar.update(len(pending))
+            bar.set_postfix(boxes=n_boxes, simulated=n_sim)
+        pending.clear()
+
     try:
         for chunk in _chunks(frames, chunk_frames):
             prepared = []
@@ -152,40 +194,47 @@ def repair_frames(
                 if not isinstance(f, Frame):
                     raise TypeError(f"frames: expected Frame records, got {type(f).__name__}")
                 fid = str(f.frame_id)
-                if fid in edits or any(fid == p[0] for p in prepared):
+                if fid in seen:
                     raise ValueError(f"frames: duplicate frame id {fid!r}")
+                seen.add(fid)
                 pts = check_points(f.points, f"frames[{fid!r}].points")
                 bx = check_boxes(f.boxes, f"frames[{fid!r}].boxes")
+                m = bx.shape[0]
+                lab = check_labels(f.labels, f"frames[{fid!r}].labels", n=m)
+                sc = check_scores(f.scores, f"frames[{fid!r}].scores", n=m)
                 org = check_vector(f.origin, f"frames[{fid!r}].origin")
                 if n_cols is None:
                     n_cols = pts.shape[1]
                 elif pts.shape[1] != n_cols:
                     raise ValueError(f"frames[{fid!r}].points: {pts.shape[1]} columns, earlier frames have {n_cols}")
                 enc = encode_crops(pts, bx, origin=org, config=memory.config.descriptor)
-                prepared.append((fid, pts, bx, f.labels, f.scores, org, enc))
+                prepared.append((fid, pts, bx, lab, sc, org, enc))
             if not prepared:
                 continue
             z = np.concatenate([np.asarray(p[6].descriptors) for p in prepared], axis=0)
             valid = np.concatenate([np.asarray(p[6].valid, bool) for p in prepared])
             if config.gate == "verified":  # the verified gate poses candidates per scan (repair_scan)
                 q_all = memory.search(z, k=config.verify.pool, valid=valid, descriptor_config=memory.config.descriptor)
+                if resolved is None:
+                    from ..memory._gate_verified import resolve_rule
+
+                    # here, not in a worker or a helper: a fallback warning names repair_frames' caller
+                    resolved = resolve_rule(memory, config.verify)
             else:
                 q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
+            collect()  # the previous chunk, repaired meanwhile by the workers
             start = 0
             for fid, pts, bx, lab, sc, org, _ in prepared:
                 m = bx.shape[0]
-                q = type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all))
+                job = (pts, bx, lab, sc, memory, org, config,
+                       type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all)), resolved)
                 start += m
-                out = repair_scan(pts, bx, lab, sc, memory, origin=org, config=config, query=q)
-                edits[fid] = out.edit
-                labels[fid] = RepairedLabels(out.boxes, out.labels, out.scores, out.simulated,
-                                             out.memory_index, out.similarity)
-                n_boxes += m
-                n_sim += int(out.simulated.sum())
-            if bar is not None:
-                bar.update(len(prepared))
-                bar.set_postfix(boxes=n_boxes, simulated=n_sim)
+                # each frame's answer depends on that frame alone: the same edits for any thread count
+                pending.append((fid, m, pool.submit(_repair_one, job) if pool is not None else _repair_one(job)))
+        collect()
     finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
     meta = {"frames": len(edits), "boxes": n_boxes, "simulated": n_sim}
