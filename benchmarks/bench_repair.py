@@ -10,14 +10,16 @@
    query per frame instead of one per chunk). The verified configuration (issue 11,
    ``RepairConfig.verified()``) on the same frames, interleaved with the paper gate's runs, as a
    ratio to it; ``--naive`` adds its numpy/scipy reference path (the code before the numba kernels,
-   docs/decisions.md D-11.10), checked to give the same edits.
+   docs/decisions.md D-11.10), checked to give the same edits. Both gates run with
+   ``repair_frames``' worker threads (``--threads``, default all cores) and, interleaved, serial
+   (``threads=0``, as before the workers; docs/decisions.md D-11.14), checked to give the same edits.
 
 The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
 default 5,000), each replicated with a small seeded perturbation of its descriptor (renormalised)
 so that the index holds 100k distinct, realistically structured vectors; the replicas share
 their source points.
 
-    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--naive]
+    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--threads T] [--naive]
 """
 
 from __future__ import annotations
@@ -158,7 +160,7 @@ def _naive_verified_path():
     return ctx()
 
 
-def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool) -> None:
+def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads) -> None:
     scenes = generate_scenes("drone", list(range(700_000, 700_000 + n_frames)), progress=False)
     frames = []
     for i, s in enumerate(scenes):
@@ -169,47 +171,69 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool) -> None
     # issue 11: the verified gate with target-faithful replacement, same frames, same memory
     # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
     ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
-    repair_frames(frames[:2], mem, config=ver, progress=False)  # numba kernels loaded before timing
-    t_batch, t_ver, t_naive, c_batch, c_ver = [], [], [], [], []
-    for _ in range(repeats):  # interleaved, so that a change of load hits both alike
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = repair_frames(frames, mem, config=cfg, progress=False, chunk_frames=64)
-        t_batch.append(time.perf_counter() - t0)
-        c_batch.append(time.process_time() - c0)
-        t0, c0 = time.perf_counter(), time.process_time()
-        res_v = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
-        t_ver.append(time.perf_counter() - t0)
-        c_ver.append(time.process_time() - c0)
+    n_threads = os.cpu_count() if threads is None else threads
+    repair_frames(frames[:2], mem, config=ver, progress=False, threads=n_threads)  # numba kernels loaded
+    # each row: (label, config, threads); interleaved, so that a change of load hits all alike.
+    # threads=0 is repair_frames before its workers (docs/decisions.md D-11.14): everything in
+    # the calling thread, one chunk after the other
+    rows = [("paper", cfg, n_threads), ("verified", ver, n_threads), ("paper serial", cfg, 0),
+            ("verified serial", ver, 0)]
+    wall = {r[0]: [] for r in rows}
+    cpu = {r[0]: [] for r in rows}
+    t_naive, res = [], {}
+    for _ in range(repeats):
+        for name, c, th in rows:
+            t0, c0 = time.perf_counter(), time.process_time()
+            res[name] = repair_frames(frames, mem, config=c, progress=False, chunk_frames=64, threads=th)
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
         if naive:
             with _naive_verified_path():
                 t0 = time.perf_counter()
-                res_n = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64)
+                res_n = repair_frames(frames, mem, config=ver, progress=False, chunk_frames=64, threads=0)
                 t_naive.append(time.perf_counter() - t0)
-            same = all(np.array_equal(a, b) for f in frames for a, b in zip(res_v.store[f.frame_id], res_n.store[f.frame_id]))
+            same = all(np.array_equal(a, b) for f in frames for a, b in zip(res["verified"].store[f.frame_id],
+                                                                            res_n.store[f.frame_id]))
             assert same, "the verified refresh differs from its naive reference"
+        for a, b in (("verified", "verified serial"), ("paper", "paper serial")):
+            assert all(np.array_equal(x, y) for f in frames for x, y in zip(res[a].store[f.frame_id],
+                                                                            res[b].store[f.frame_id])), a
     t0 = time.perf_counter()
     for f in frames:
         repair_scan(f.points, f.boxes, f.labels, f.scores, mem, origin=f.origin, config=cfg)
     t_loop = time.perf_counter() - t0
-    t_batch, t_ver = float(np.median(t_batch)), float(np.median(t_ver))
+    w = {k: float(np.median(v)) for k, v in wall.items()}
+    c = {k: float(np.median(v)) for k, v in cpu.items()}
     n_boxes = sum(f.boxes.shape[0] for f in frames)
-    print(f"\nrefresh: {n_frames} drone frames, {n_boxes} pseudo boxes, {res.store.meta['simulated']} simulated "
-          f"(medians of {repeats} interleaved runs; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
-    print(f"  repair_frames (one query per 64 frames) {t_batch:7.2f} s  {n_frames / t_batch:7.1f} frames/s  "
-          f"-> 7,000 frames in {7000 / (n_frames / t_batch) / 60:.2f} min")
-    print(f"  repair_scan loop (baseline)             {t_loop:7.2f} s  {n_frames / t_loop:7.1f} frames/s  "
-          f"ratio {t_loop / t_batch:.2f}x")
-    print(f"  repair_frames, verified gate + resample {t_ver:7.2f} s  {n_frames / t_ver:7.1f} frames/s  "
-          f"-> 7,000 frames in {7000 / (n_frames / t_ver) / 60:.2f} min  ({res_v.store.meta['simulated']} simulated; "
-          f"{t_ver / t_batch:.2f}x the paper gate)")
-    cb, cv = float(np.median(c_batch)), float(np.median(c_ver))
-    print(f"  CPU time of the process (all threads; less sensitive to other load): paper {cb:.2f} s, verified "
-          f"{cv:.2f} s = {cv / cb:.2f}x; verified extra {1000 * (cv - cb) / n_frames:.1f} ms of CPU per frame")
+    print(f"\nrefresh: {n_frames} drone frames, {n_boxes} pseudo boxes, {res['paper'].store.meta['simulated']} simulated "
+          f"(medians of {repeats} interleaved runs; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
+          f"repair_frames(threads={n_threads}) unless marked serial = threads=0)")
+
+    def row(label, t, extra=""):
+        print(f"  {label:<44} {t:7.2f} s  {n_frames / t:7.1f} frames/s  -> 7,000 frames in "
+              f"{7000 / (n_frames / t) / 60:.2f} min{extra}")
+
+    row("repair_frames, paper gate", w["paper"])
+    row("repair_frames, paper gate, serial", w["paper serial"], f"  (the workers: {w['paper serial'] / w['paper']:.2f}x)")
+    print(f"  {'repair_scan loop (baseline)':<44} {t_loop:7.2f} s  {n_frames / t_loop:7.1f} frames/s  "
+          f"ratio {t_loop / w['paper']:.2f}x")
+    row("repair_frames, verified gate + resample", w["verified"],
+        f"  ({res['verified'].store.meta['simulated']} simulated; {w['verified'] / w['paper']:.2f}x the paper gate)")
+    row("the same, serial", w["verified serial"],
+        f"  ({w['verified serial'] / w['paper serial']:.2f}x the serial paper gate; the workers: "
+        f"{w['verified serial'] / w['verified']:.2f}x, identical edits)")
+    print(f"  CPU time of the process (all threads; less sensitive to other load): paper {c['paper']:.2f} s, verified "
+          f"{c['verified']:.2f} s = {c['verified'] / c['paper']:.2f}x; verified extra "
+          f"{1000 * (c['verified'] - c['paper']) / n_frames:.1f} ms of CPU per frame; serial: paper "
+          f"{c['paper serial']:.2f} s, verified {c['verified serial']:.2f} s")
+    print(f"  cores busy (CPU / wall): paper {c['paper'] / w['paper']:.2f}, verified {c['verified'] / w['verified']:.2f}; "
+          f"serial: paper {c['paper serial'] / w['paper serial']:.2f}, verified "
+          f"{c['verified serial'] / w['verified serial']:.2f}")
     if naive:
         t_n = float(np.median(t_naive))
-        print(f"  the same, numpy/scipy reference path    {t_n:7.2f} s  {n_frames / t_n:7.1f} frames/s  "
-              f"-> 7,000 frames in {7000 / (n_frames / t_n) / 60:.2f} min  ({t_n / t_batch:.2f}x the paper gate; "
-              f"the kernels are {t_n / t_ver:.2f}x faster, identical edits)")
+        row("the same, numpy/scipy reference path, serial", t_n,
+            f"  ({t_n / w['paper']:.2f}x the paper gate; the kernels are {t_n / w['verified serial']:.2f}x faster "
+            f"serial, identical edits)")
 
 
 def main(argv=None) -> int:
@@ -220,12 +244,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--refresh-repeats", type=int, default=3, help="interleaved timings of each refresh (median)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="repair_frames(threads=...) of the paper and verified rows (default: os.cpu_count()); "
+                         "the serial rows use threads=0")
     ap.add_argument("--naive", action="store_true",
                     help="also time the verified refresh on the numpy/scipy reference path (docs/decisions.md D-11.10)")
     a = ap.parse_args(argv)
     mem = build_memory(a.entries, a.real, a.seed)
     one_frame_split(mem, a.repeats)
-    refresh(mem, a.frames, a.refresh_repeats, a.naive)
+    refresh(mem, a.frames, a.refresh_repeats, a.naive, a.threads)
     return 0
 
 

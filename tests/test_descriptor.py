@@ -453,3 +453,30 @@ def test_polynomial_sincos_and_gelu():
     x = np.concatenate([np.linspace(-12, 12, 4001), rng.normal(0, 3, 2000)]).astype(np.float32)
     want = np.array([0.5 * t * (1 + math.erf(t / math.sqrt(2))) for t in x.astype(np.float64)])
     assert np.all(np.abs(gelu(x) - want) <= 1e-6 * np.maximum(1, np.abs(want)))
+
+
+@pytest.mark.parametrize("frame", ["ray", "box_center"])
+def test_encode_scans_equals_encode_crops_per_scan(frame):
+    """repair_frames encodes a chunk's scans in one call (docs/decisions.md D-11.14): every row is,
+    bit for bit, the row encode_crops gives for its own scan — dense, sparse (enlarged crop) and
+    empty boxes, a scan without boxes, different origins."""
+    from simfuse.descriptor import _encode_scans
+
+    cfg = DescriptorConfig(n_points=32, embed_dim=12, n_stages=2, k=4, sparse_threshold=6, frame=frame)
+    rng = np.random.default_rng(11)
+    scans = []
+    for s in range(5):
+        n_boxes = 0 if s == 2 else int(rng.integers(1, 5))
+        boxes = np.c_[rng.uniform(-8, 8, (n_boxes, 2)), rng.uniform(-1, 0, n_boxes), rng.uniform(1, 4, (n_boxes, 3)),
+                      rng.uniform(-3, 3, n_boxes)]
+        parts = [rng.uniform(-0.5, 0.5, (int(rng.choice([0, 4, 60, 300])), 3)) * b[3:6] + b[:3] for b in boxes]
+        parts.append(rng.uniform(-10, 10, (200, 3)))
+        xyz = np.concatenate(parts)
+        pts = np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+        scans.append((pts, boxes, rng.uniform(-2, 2, 3)))
+    got = _encode_scans(scans, cfg)
+    want = [encode_crops(p, b, origin=o, config=cfg) for p, b, o in scans]
+    for name in EncodedCrops._fields:
+        assert np.array_equal(getattr(got, name), np.concatenate([getattr(w, name) for w in want])), name
+    assert got.valid.sum() >= 5 and (~got.valid).sum() >= 1  # encoded and empty crops were both compared
+    assert _encode_scans([], cfg).descriptors.shape == (0, cfg.dim)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
@@ -338,14 +338,21 @@ def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
     >>> r.descriptors.shape, r.valid.tolist(), r.n_points.tolist()  # the second box is empty
     ((2, 48), [True, False], [40, 0])
     """
-    from ..boxes import enlarge_boxes, points_in_boxes_mask
-
     config = _check_config(config)
     _, restore = to_numpy(points, "points")
     pts = check_points(points, "points")
     bx = check_boxes(boxes, "boxes")
+    origins = _check_origin(origin, bx.shape[0], per_box=False)
+    res = _encode_selected(*_crop_selection(pts, bx, config), bx, origins, config, _device_of(points))
+    return _restore_crops(res, restore)
+
+
+def _crop_selection(pts: np.ndarray, bx: np.ndarray, config: DescriptorConfig):
+    """The crops of :func:`encode_crops` on a validated scan: ``(points (S, 3+C), rows (S,),
+    counts (M,))`` as :func:`_encode_selected` takes them."""
+    from ..boxes import enlarge_boxes, points_in_boxes_mask
+
     m = bx.shape[0]
-    origins = _check_origin(origin, m, per_box=False)
     # one scan for the boxes and their enlarged versions: (2M, N)
     both = points_in_boxes_mask(pts, np.concatenate([bx, enlarge_boxes(bx, config.sparse_margin)]))
     sparse = both[:m].sum(axis=1) < config.sparse_threshold
@@ -353,8 +360,27 @@ def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
     hit = np.flatnonzero(mask.any(axis=0))  # points in some crop (few)
     rows, cols = np.nonzero(mask[:, hit])  # grouped by box, scan order within each box
     counts = np.bincount(rows, minlength=m)
-    res = _encode_selected(pts[hit[cols]], rows, counts, bx, origins, config, _device_of(points))
-    return _restore_crops(res, restore)
+    return pts[hit[cols]], rows, counts
+
+
+def _encode_scans(scans: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]], config: DescriptorConfig) -> EncodedCrops:
+    """:func:`encode_crops` of several validated scans ``(points, boxes (M_s, 7), origin (3,))``
+    in one resampling and one encoder call (a row never depends on the other rows, so each row
+    is the one :func:`encode_crops` gives for its scan); rows in scan order, then box order.
+    numpy only (:func:`simfuse.repair_frames`' chunks)."""
+    parts, rows, counts, boxes, origins, base = [], [], [], [], [], 0
+    for pts, bx, org in scans:
+        sel, r, c = _crop_selection(pts, bx, config)
+        parts.append(sel[:, :3])
+        rows.append(r + base)
+        counts.append(c)
+        boxes.append(bx)
+        origins.append(np.tile(np.asarray(org, np.float64), (bx.shape[0], 1)))
+        base += bx.shape[0]
+    if not scans:
+        return EncodedCrops(np.zeros((0, config.dim), np.float32), np.zeros(0, bool), np.zeros(0, np.int64))
+    return _encode_selected(np.concatenate(parts), np.concatenate(rows).astype(np.int64),
+                            np.concatenate(counts), np.concatenate(boxes), np.concatenate(origins), config, None)
 
 
 def _in_own_box(xyz: np.ndarray, seg: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:

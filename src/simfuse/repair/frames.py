@@ -1,7 +1,7 @@
 """Repair the pseudo labels of many frames at one refresh (:func:`repair_frames`).
 
-Frames are processed in chunks: every pseudo box of a chunk is cropped and encoded (the fused
-descriptor kernel runs on all cores), the memory is queried once for the whole chunk, then each
+Frames are processed in chunks: every pseudo box of a chunk is cropped and encoded in one call
+(the fused descriptor kernel runs on all cores), the memory is queried once for the whole chunk, then each
 frame's matches are simulated and its :class:`~simfuse.repair.ScanEdit` recorded. At most two chunks
 of scans are held in memory at a time (one being repaired, the next being encoded), so ``frames``
 may be a generator that loads scans from disk.
@@ -22,7 +22,7 @@ from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional
 import numpy as np
 
 from .._validation import check_boxes, check_int, check_labels, check_points, check_scores, check_vector
-from ..descriptor import encode_crops
+from ..descriptor import _encode_scans
 from .edit_store import EditStore, memory_fingerprint
 from ._scan import RepairConfig, _repair_checked
 
@@ -207,12 +207,13 @@ def repair_frames(
                     n_cols = pts.shape[1]
                 elif pts.shape[1] != n_cols:
                     raise ValueError(f"frames[{fid!r}].points: {pts.shape[1]} columns, earlier frames have {n_cols}")
-                enc = encode_crops(pts, bx, origin=org, config=memory.config.descriptor)
-                prepared.append((fid, pts, bx, lab, sc, org, enc))
+                prepared.append((fid, pts, bx, lab, sc, org))
             if not prepared:
                 continue
-            z = np.concatenate([np.asarray(p[6].descriptors) for p in prepared], axis=0)
-            valid = np.concatenate([np.asarray(p[6].valid, bool) for p in prepared])
+            # the chunk's crops in one resampling and one encoder call (few parallel launches;
+            # each row is the one encode_crops gives for its scan)
+            enc = _encode_scans([(p[1], p[2], p[5]) for p in prepared], memory.config.descriptor)
+            z, valid = enc.descriptors, np.asarray(enc.valid, bool)
             if config.gate == "verified":  # the verified gate poses candidates per scan (repair_scan)
                 q_all = memory.search(z, k=config.verify.pool, valid=valid, descriptor_config=memory.config.descriptor)
                 if resolved is None:
@@ -224,7 +225,7 @@ def repair_frames(
                 q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
             collect()  # the previous chunk, repaired meanwhile by the workers
             start = 0
-            for fid, pts, bx, lab, sc, org, _ in prepared:
+            for fid, pts, bx, lab, sc, org in prepared:
                 m = bx.shape[0]
                 job = (pts, bx, lab, sc, memory, org, config,
                        type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all)), resolved)
