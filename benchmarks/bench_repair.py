@@ -11,7 +11,7 @@
    ``RepairConfig.verified()``) on the same frames, interleaved with the paper gate's runs, as a
    ratio to it; ``--naive`` adds its numpy/scipy reference path (the code before the numba kernels,
    docs/decisions.md D-11.10), checked to give the same edits. Both gates run with
-   ``repair_frames``' worker threads (``--threads``, default all cores) and, interleaved, serial
+   ``repair_frames``' worker threads (``--threads``, default 1 as ``repair_frames``) and, interleaved, serial
    (``threads=0``, as before the workers; docs/decisions.md D-11.14), checked to give the same edits.
 
 The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
@@ -19,7 +19,7 @@ default 5,000), each replicated with a small seeded perturbation of its descript
 so that the index holds 100k distinct, realistically structured vectors; the replicas share
 their source points.
 
-    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--threads T] [--naive]
+    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--threads T [T ...]] [--naive]
 """
 
 from __future__ import annotations
@@ -171,13 +171,13 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     # issue 11: the verified gate with target-faithful replacement, same frames, same memory
     # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
     ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
-    n_threads = os.cpu_count() if threads is None else threads
+    n_threads, more = threads[0], threads[1:]
     repair_frames(frames[:2], mem, config=ver, progress=False, threads=n_threads)  # numba kernels loaded
     # each row: (label, config, threads); interleaved, so that a change of load hits all alike.
-    # threads=0 is repair_frames before its workers (docs/decisions.md D-11.14): everything in
-    # the calling thread, one chunk after the other
+    # threads=0 is repair_frames without workers (docs/decisions.md D-11.14): everything in the
+    # calling thread, one chunk after the other
     rows = [("paper", cfg, n_threads), ("verified", ver, n_threads), ("paper serial", cfg, 0),
-            ("verified serial", ver, 0)]
+            ("verified serial", ver, 0)] + [(f"verified threads={t}", ver, t) for t in more]
     wall = {r[0]: [] for r in rows}
     cpu = {r[0]: [] for r in rows}
     t_naive, res = [], {}
@@ -195,7 +195,8 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
             same = all(np.array_equal(a, b) for f in frames for a, b in zip(res["verified"].store[f.frame_id],
                                                                             res_n.store[f.frame_id]))
             assert same, "the verified refresh differs from its naive reference"
-        for a, b in (("verified", "verified serial"), ("paper", "paper serial")):
+        for a, b in [("verified", "verified serial"), ("paper", "paper serial")] + [(f"verified threads={t}", "verified")
+                                                                                for t in more]:
             assert all(np.array_equal(x, y) for f in frames for x, y in zip(res[a].store[f.frame_id],
                                                                             res[b].store[f.frame_id])), a
     t0 = time.perf_counter()
@@ -222,6 +223,9 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     row("the same, serial", w["verified serial"],
         f"  ({w['verified serial'] / w['paper serial']:.2f}x the serial paper gate; the workers: "
         f"{w['verified serial'] / w['verified']:.2f}x, identical edits)")
+    for t in more:
+        k = f"verified threads={t}"
+        row(f"the same, threads={t}", w[k], f"  ({w[k] / w['paper']:.2f}x the paper gate; CPU {c[k]:.2f} s; identical edits)")
     print(f"  CPU time of the process (all threads; less sensitive to other load): paper {c['paper']:.2f} s, verified "
           f"{c['verified']:.2f} s = {c['verified'] / c['paper']:.2f}x; verified extra "
           f"{1000 * (c['verified'] - c['paper']) / n_frames:.1f} ms of CPU per frame; serial: paper "
@@ -244,9 +248,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--refresh-repeats", type=int, default=3, help="interleaved timings of each refresh (median)")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="repair_frames(threads=...) of the paper and verified rows (default: os.cpu_count()); "
-                         "the serial rows use threads=0")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1],
+                    help="repair_frames(threads=...) of the paper and verified rows (default 1, its default); "
+                         "further values add verified rows; the serial rows use threads=0")
     ap.add_argument("--naive", action="store_true",
                     help="also time the verified refresh on the numpy/scipy reference path (docs/decisions.md D-11.10)")
     a = ap.parse_args(argv)

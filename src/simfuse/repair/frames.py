@@ -15,7 +15,6 @@ count (tested; docs/decisions.md D-11.14).
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional
 
@@ -118,7 +117,7 @@ def repair_frames(
     chunk_frames: int = 64,
     progress: bool = True,
     total: Optional[int] = None,
-    threads: Optional[int] = None,
+    threads: int = 1,
 ) -> FramesRepair:
     """:func:`~simfuse.repair.repair_scan` over many frames, one memory query per chunk.
 
@@ -129,11 +128,12 @@ def repair_frames(
     chunk_frames: frames encoded and queried together
     progress: show a tqdm bar (``total`` frames, when known)
     threads: worker threads for the per-frame work after each chunk's query (the verified gate,
-        Target Simulation, resampling, Eq. 6; numba kernels that release the GIL); they repair a
-        chunk while the calling thread encodes and queries the next one. None (default):
-        ``os.cpu_count()``; 0: everything in the calling thread, one chunk after the other. The
-        result is the same for any value (tested bit for bit); the encoder and the index search
-        keep their own threads (numba's pool, ``MemoryConfig.num_threads``).
+        Target Simulation, resampling, Eq. 6: numba kernels that release the GIL, and Python that
+        does not); they repair a chunk while the calling thread encodes and queries the next one.
+        0: everything in the calling thread, one chunk after the other. Default 1: one worker
+        beside the encoder (on 2 cores 1 was at least as fast as 2 and faster than 0; measured in
+        docs/decisions.md D-11.14). The result is the same for any value (tested bit for bit); the
+        encoder and the index search keep their own threads (numba's, ``MemoryConfig.num_threads``).
 
     The result equals calling :func:`repair_scan` frame by frame (tested).
 
@@ -156,7 +156,7 @@ def repair_frames(
     (1, 0, True)
     """
     chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
-    threads = (os.cpu_count() or 1) if threads is None else check_int(threads, "threads", minimum=0)
+    threads = check_int(threads, "threads", minimum=0)
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
     resolved: Any = None  # the verified gate's rule, resolved at the first chunk (warns or raises once)
