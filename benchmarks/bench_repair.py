@@ -11,8 +11,9 @@
    ``RepairConfig.verified()``) on the same frames, interleaved with the paper gate's runs, as a
    ratio to it; ``--naive`` adds its numpy/scipy reference path (the code before the numba kernels,
    docs/decisions.md D-11.10), checked to give the same edits. Both gates run with
-   ``repair_frames``' worker threads (``--threads``, default 1 as ``repair_frames``) and, interleaved, serial
-   (``threads=0``, as before the workers; docs/decisions.md D-11.14), checked to give the same edits.
+   ``repair_frames``' worker threads (``--threads``, default 1) and, interleaved, serial
+   (``threads=0``; docs/decisions.md D-11.14), and serial with each frame's crops encoded on their
+   own (the code before D-11.14), all checked to give the same edits.
 
 The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
 default 5,000), each replicated with a small seeded perturbation of its descriptor (renormalised)
@@ -160,6 +161,31 @@ def _naive_verified_path():
     return ctx()
 
 
+def _per_frame_encoding():
+    """Context: ``repair_frames`` encoding each frame's crops on its own (``encode_crops`` per frame,
+    two parallel kernel launches per frame), as before the chunk was encoded in one call
+    (docs/decisions.md D-11.14); same descriptors, to time the change in the same run."""
+    import contextlib
+
+    import simfuse.repair.frames as fr
+    from simfuse.descriptor import EncodedCrops, encode_crops
+
+    def per_frame(scans, config):
+        parts = [encode_crops(p, b, origin=o, config=config) for p, b, o in scans]
+        return EncodedCrops(*(np.concatenate([getattr(x, n) for x in parts]) for n in EncodedCrops._fields))
+
+    @contextlib.contextmanager
+    def ctx():
+        saved = fr._encode_scans
+        fr._encode_scans = per_frame
+        try:
+            yield
+        finally:
+            fr._encode_scans = saved
+
+    return ctx()
+
+
 def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads) -> None:
     scenes = generate_scenes("drone", list(range(700_000, 700_000 + n_frames)), progress=False)
     frames = []
@@ -177,16 +203,20 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     # threads=0 is repair_frames without workers (docs/decisions.md D-11.14): everything in the
     # calling thread, one chunk after the other
     rows = [("paper", cfg, n_threads), ("verified", ver, n_threads), ("paper serial", cfg, 0),
-            ("verified serial", ver, 0)] + [(f"verified threads={t}", ver, t) for t in more]
+            ("verified serial", ver, 0)] + [(f"verified threads={t}", ver, t) for t in more] + \
+        [("paper before", cfg, 0), ("verified before", ver, 0)]
     wall = {r[0]: [] for r in rows}
     cpu = {r[0]: [] for r in rows}
     t_naive, res = [], {}
     for _ in range(repeats):
         for name, c, th in rows:
-            t0, c0 = time.perf_counter(), time.process_time()
-            res[name] = repair_frames(frames, mem, config=c, progress=False, chunk_frames=64, threads=th)
-            wall[name].append(time.perf_counter() - t0)
-            cpu[name].append(time.process_time() - c0)
+            import contextlib
+
+            with (_per_frame_encoding() if name.endswith("before") else contextlib.nullcontext()):
+                t0, c0 = time.perf_counter(), time.process_time()
+                res[name] = repair_frames(frames, mem, config=c, progress=False, chunk_frames=64, threads=th)
+                wall[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
         if naive:
             with _naive_verified_path():
                 t0 = time.perf_counter()
@@ -195,8 +225,8 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
             same = all(np.array_equal(a, b) for f in frames for a, b in zip(res["verified"].store[f.frame_id],
                                                                             res_n.store[f.frame_id]))
             assert same, "the verified refresh differs from its naive reference"
-        for a, b in [("verified", "verified serial"), ("paper", "paper serial")] + [(f"verified threads={t}", "verified")
-                                                                                for t in more]:
+        for a, b in [("verified", "verified serial"), ("paper", "paper serial"), ("paper before", "paper serial"),
+                     ("verified before", "verified serial")] + [(f"verified threads={t}", "verified") for t in more]:
             assert all(np.array_equal(x, y) for f in frames for x, y in zip(res[a].store[f.frame_id],
                                                                             res[b].store[f.frame_id])), a
     t0 = time.perf_counter()
@@ -233,6 +263,11 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     print(f"  cores busy (CPU / wall): paper {c['paper'] / w['paper']:.2f}, verified {c['verified'] / w['verified']:.2f}; "
           f"serial: paper {c['paper serial'] / w['paper serial']:.2f}, verified "
           f"{c['verified serial'] / w['verified serial']:.2f}")
+    print(f"  before D-11.14 (each frame's crops encoded on their own, serial): paper {w['paper before']:.2f} s "
+          f"(CPU {c['paper before']:.2f} s), verified {w['verified before']:.2f} s (CPU {c['verified before']:.2f} s) = "
+          f"{w['verified before'] / w['paper before']:.2f}x -> 7,000 frames in {7000 / (n_frames / w['verified before']) / 60:.2f} "
+          f"min; one encoder call per chunk: {w['verified before'] / w['verified serial']:.2f}x faster verified, "
+          f"{w['paper before'] / w['paper serial']:.2f}x paper (serial both), identical edits")
     if naive:
         t_n = float(np.median(t_naive))
         row("the same, numpy/scipy reference path, serial", t_n,
@@ -249,8 +284,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--refresh-repeats", type=int, default=3, help="interleaved timings of each refresh (median)")
     ap.add_argument("--threads", type=int, nargs="+", default=[1],
-                    help="repair_frames(threads=...) of the paper and verified rows (default 1, its default); "
-                         "further values add verified rows; the serial rows use threads=0")
+                    help="repair_frames(threads=...) of the paper and verified rows (default 1: one worker; "
+                         "repair_frames' default is 0, the serial rows); further values add verified rows")
     ap.add_argument("--naive", action="store_true",
                     help="also time the verified refresh on the numpy/scipy reference path (docs/decisions.md D-11.10)")
     a = ap.parse_args(argv)

@@ -3,12 +3,12 @@
 Frames are processed in chunks: every pseudo box of a chunk is cropped and encoded in one call
 (the fused descriptor kernel runs on all cores), the memory is queried once for the whole chunk, then each
 frame's matches are simulated and its :class:`~simfuse.repair.ScanEdit` recorded. At most two chunks
-of scans are held in memory at a time (one being repaired, the next being encoded), so ``frames``
+of scans are held in memory at a time (with workers: one being repaired, the next being encoded), so ``frames``
 may be a generator that loads scans from disk.
 
-The per-frame work after the query (the verified gate's posing and verification, Target
-Simulation, resampling, Eq. 6) runs on ``threads`` worker threads, one frame per task, while the
-calling thread encodes and queries the next chunk: the numba kernels release the GIL, and each
+With ``threads >= 1`` the per-frame work after the query (the verified gate's posing and
+verification, Target Simulation, resampling, Eq. 6) runs on worker threads, one frame per task,
+while the calling thread encodes and queries the next chunk: the numba kernels release the GIL, and each
 frame's answer depends on that frame alone, so the result is the same, bit for bit, for any thread
 count (tested; docs/decisions.md D-11.14).
 """
@@ -117,7 +117,7 @@ def repair_frames(
     chunk_frames: int = 64,
     progress: bool = True,
     total: Optional[int] = None,
-    threads: int = 1,
+    threads: int = 0,
 ) -> FramesRepair:
     """:func:`~simfuse.repair.repair_scan` over many frames, one memory query per chunk.
 
@@ -130,10 +130,11 @@ def repair_frames(
     threads: worker threads for the per-frame work after each chunk's query (the verified gate,
         Target Simulation, resampling, Eq. 6: numba kernels that release the GIL, and Python that
         does not); they repair a chunk while the calling thread encodes and queries the next one.
-        0: everything in the calling thread, one chunk after the other. Default 1: one worker
-        beside the encoder (on 2 cores 1 was at least as fast as 2 and faster than 0; measured in
-        docs/decisions.md D-11.14). The result is the same for any value (tested bit for bit); the
-        encoder and the index search keep their own threads (numba's, ``MemoryConfig.num_threads``).
+        Default 0: everything in the calling thread, one chunk after the other — on the shared
+        2-core machine 1 or 2 workers were measured 15-25 % *slower* for the verified gate (GIL
+        and core contention; docs/decisions.md D-11.14); try them where cores are free. The result
+        is the same for any value (tested bit for bit); the encoder and the index search keep their
+        own threads (numba's, ``MemoryConfig.num_threads``).
 
     The result equals calling :func:`repair_scan` frame by frame (tested).
 
