@@ -30,15 +30,18 @@ __all__ = ["CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",
            "DEFAULT_GAMMA", "DEFAULT_OMEGA_MIN", "DEFAULT_BETA"]
 
 DEFAULT_GAMMA = 1.0
-"""PROVISIONAL (no measurement yet; the paper gives no value). ``s**1``: the weight follows the
+"""Measured, kept (docs/decisions.md D-14.8: no swept value — 0.5, 2, 4 — beat it by two standard
+errors in the nuScenes → KITTI self-training sweep; the paper gives no value). ``s**1``: the weight follows the
 score linearly — there is no evidence yet for bending it either way."""
 DEFAULT_OMEGA_MIN = 0.1
-"""PROVISIONAL (no measurement yet). The floor only binds for scores below 0.1, i.e. it protects
+"""Measured, kept (D-14.8: 0.8, the one swept value that binds above ST3D's 0.6 threshold, cost
+1.0 AP on the mean of four, 3.1 AP_3D@0.7). The floor only binds for scores below 0.1, i.e. it protects
 low-score rows kept by a low ``SCORE_THRESH`` (Pi3DET's ``NEG_THRESH`` is 0.2) from losing all
 localisation supervision, as the paper intends, without touching ST3D's usual positives
 (score >= 0.5)."""
 DEFAULT_BETA = 0.5
-"""PROVISIONAL (no measurement yet). Halfway between unit weights (``beta = 0``) and the raw
+"""Measured, kept (D-14.8: 0.25 and 1.0 were within noise of it, +0.15 / +0.23 ± 0.25 / 0.55 AP on
+the mean of four). Halfway between unit weights (``beta = 0``) and the raw
 score weight (``beta = 1``): weights lie in ``[0.55, 1]``. Teacher scores are only moderately
 related to box quality (Spearman 0.65 between score and IoU for the emulated teacher,
 docs/decisions.md D4; the paper's own reliability study finds point support matters as much as
@@ -59,11 +62,11 @@ class CMLRConfig:
     """
 
     gamma: float = DEFAULT_GAMMA
-    """Score exponent, ``> 0``. PROVISIONAL default, see :data:`DEFAULT_GAMMA`."""
+    """Score exponent, ``> 0``. Default measured, see :data:`DEFAULT_GAMMA`."""
     omega_min: float = DEFAULT_OMEGA_MIN
-    """Weight floor before blending, in ``[0, 1]``. PROVISIONAL default, see :data:`DEFAULT_OMEGA_MIN`."""
+    """Weight floor before blending, in ``[0, 1]``. Default measured, see :data:`DEFAULT_OMEGA_MIN`."""
     beta: float = DEFAULT_BETA
-    """Blend with unit weight, in ``[0, 1]`` (0 switches CMLR off). PROVISIONAL default, see
+    """Blend with unit weight, in ``[0, 1]`` (0 switches CMLR off). Default measured, see
     :data:`DEFAULT_BETA`."""
 
     def __post_init__(self) -> None:
@@ -85,7 +88,7 @@ def cmlr_weights(scores: Any, *, simulated: Any = None, gamma: float = DEFAULT_G
     scores: (...) float — pseudo-label scores in [0, 1] (any shape, e.g. (M,) or padded (B, G))
     simulated: optional (...) bool, same shape — objects whose weight is 1: simulated
         replacements (their score is reset to 1.0) and source-domain ground truth
-    gamma: > 0; omega_min: in [0, 1]; beta: in [0, 1] (defaults are provisional, see the
+    gamma: > 0; omega_min: in [0, 1]; beta: in [0, 1] (defaults measured in D-14.8, see the
         module constants)
 
     returns weights of ``scores``' shape in ``[1 - beta + beta * omega_min, 1]``: float64 numpy
