@@ -106,3 +106,12 @@ def test_sweep_choice_rule():
         T.sweep_choice(_sweep({(2.0, 0.1, 0.5): [1, 2, 3]}))
     with pytest.raises(ValueError, match="sweep-cmlr"):
         T.sweep_choice({"mode": "ablation"})
+
+
+def test_format_vs_control_is_paired():
+    cont = [_seed((10, 10, 50, 50)), _seed((20, 20, 60, 60))]
+    st = [_seed((11, 12, 50, 49)), _seed((21, 22, 60, 59))]
+    m = T.merge_runs([_run({"source_cont": cont, "st3d": st, "target_sup": cont}, seeds=(0, 1))])
+    text = T.format_vs(m, "source_cont")
+    assert "| A → B | st3d | +1.00 ± 0.00 | +2.00 ± 0.00 | +0.00 ± 0.00 ~ | -1.00 ± 0.00 |" in text
+    assert "target_sup" not in text and T.format_vs(m, "plain").count("\n") == 2  # no such base row

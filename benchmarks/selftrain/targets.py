@@ -37,7 +37,7 @@ import numpy as np
 from .report import AP_KEYS
 
 __all__ = ["TS_MIN_GAIN", "GAP_FRACTION", "SPARSE_BIN", "SWEEP_CENTRE", "merge_runs", "paired", "targets", "format_targets",
-           "sweep_choice", "format_sweep", "format_summary", "main"]
+           "sweep_choice", "format_sweep", "format_summary", "format_vs", "main"]
 
 TS_MIN_GAIN = 2.0
 """Target 1: AP_3D points by which ``+ TS`` should beat ``ST3D`` (issue 14)."""
@@ -156,6 +156,21 @@ def format_summary(merged: Dict[str, Dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def format_vs(merged: Dict[str, Dict[str, Any]], base: str) -> str:
+    """Markdown: every self-training row minus ``base`` (``"source_cont"``: the equal-epochs
+    control, D-14.6; ``"st3d"``), paired by seed; transfers without ``base`` are left out."""
+    lines = ["| Transfer | Row | AP_BEV@0.7 | AP_3D@0.7 | AP_BEV@0.5 | AP_3D@0.5 |", "|---|---|--:|--:|--:|--:|"]
+    skip = {base, "source_only", "target_sup", "target_oracle", "source_cont"}
+    for key, t in merged.items():
+        ps = t["per_seed"]
+        if base not in ps:
+            continue
+        for row in [r for r in ROW_ORDER if r in ps and r not in skip]:
+            d = [_d(paired(_ap(ps[base], k), _ap(ps[row], k))) for k in AP_KEYS]
+            lines.append(f"| {key} | {t['labels'][row]} | " + " | ".join(d) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def format_targets(merged: Dict[str, Dict[str, Any]]) -> str:
     """Markdown: one table per target over every transfer and TS variant (paper / verified repair)."""
     rows: List[Tuple[str, str, Dict[str, Any]]] = []
@@ -269,7 +284,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                        + format_sweep(sweep_choice(r, a.centre)) + "\n" for r in sweeps)
         if rest:
             merged = merge_runs(rest)
-            text += format_summary(merged) + "\n" + format_targets(merged)
+            text += (format_summary(merged) + "\nSelf-training rows minus the equal-epochs control (paired by seed, "
+                     "AP points, mean ± s.e.):\n\n" + format_vs(merged, "source_cont") + "\n" + format_targets(merged))
     except (ValueError, KeyError) as e:
         p.error(f"results: {e}")
     print(text)
