@@ -34,7 +34,7 @@ Scenes come from the ``--world`` preset (default ``hard``) reduced to their car 
 ``--oracle`` a from-scratch target-GT row, each with its own gap check (D-14.6).
 
 Modes: ``ablation`` (all rows), ``gap`` (source-only and target-supervised only, plus the gap
-check of issue 14 item 3), ``sweep-cmlr`` (one arm, default ``st3d_ts_cmlr``, once per CMLR
+check of issue 14 item 3), ``sweep-cmlr`` (one arm, default ``st3d_cmlr``, once per CMLR
 setting: a one-at-a-time design around ``CMLRConfig()``'s defaults, or ``--full-grid``).
 
 Writes ``<out>/<stem>.json`` and ``.md`` (tables) atomically (``<stem>`` ends in ``_verified`` with
@@ -370,10 +370,13 @@ def main(argv: Sequence[str] = None) -> int:
     size.add_argument("--tiny", action="store_true", help="the smallest loop (< 60 s)")
     p.add_argument("--mode", choices=MODES, default="ablation")
     p.add_argument("--arms", nargs="+", choices=tuple(ARMS), help="self-training arms (default: all; ablation mode)")
-    p.add_argument("--sweep-arm", choices=tuple(k for k, a in ARMS.items() if a.cmlr), default="st3d_ts_cmlr")
+    # st3d_cmlr: with the paper gate 97-99 % of the TS arms' positives are simulated (weight 1), so a
+    # sweep there measures the gate, not CMLR (docs/decisions.md D-14.8)
+    p.add_argument("--sweep-arm", choices=tuple(k for k, a in ARMS.items() if a.cmlr), default="st3d_cmlr")
     p.add_argument("--gamma", type=float, nargs="+", default=[0.5, 2.0, 4.0], help="sweep values of gamma")
-    p.add_argument("--omega-min", type=float, nargs="+", default=[0.3, 0.6], help="sweep values of omega_min")
-    p.add_argument("--beta", type=float, nargs="+", default=[0.0, 0.25, 1.0], help="sweep values of beta")
+    # ST3D's positives score >= 0.6: a floor binds only above 0.6**gamma; beta 0 is the st3d row (D-14.8)
+    p.add_argument("--omega-min", type=float, nargs="+", default=[0.8], help="sweep values of omega_min")
+    p.add_argument("--beta", type=float, nargs="+", default=[0.25, 1.0], help="sweep values of beta")
     p.add_argument("--full-grid", action="store_true", help="sweep the full grid, not one parameter at a time")
     p.add_argument("--drone-height", type=float, nargs=2, metavar=("LO", "HI"),
                    help="override the drone preset's height_range (m), e.g. 3 5 (issue 14 item 3)")
