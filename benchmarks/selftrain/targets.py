@@ -134,6 +134,11 @@ def _d(p: Dict[str, float]) -> str:
     return f"{p['mean']:+.2f} ± {p['se']:.2f}{noise}"
 
 
+def _cells(c: Dict[str, Dict[str, float]]) -> str:
+    """The four AP columns of a table row, in :data:`AP_KEYS` order."""
+    return " | ".join(_d(c[k]) for k in AP_KEYS)
+
+
 def _yn(v: Optional[bool]) -> str:
     return "n/a" if v is None else ("**yes**" if v else "no")
 
@@ -166,8 +171,8 @@ def format_vs(merged: Dict[str, Dict[str, Any]], base: str) -> str:
         if base not in ps:
             continue
         for row in [r for r in ROW_ORDER if r in ps and r not in skip]:
-            d = [_d(paired(_ap(ps[base], k), _ap(ps[row], k))) for k in AP_KEYS]
-            lines.append(f"| {key} | {t['labels'][row]} | " + " | ".join(d) + " |")
+            d = {k: paired(_ap(ps[base], k), _ap(ps[row], k)) for k in AP_KEYS}
+            lines.append(f"| {key} | {t['labels'][row]} | {_cells(d)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -184,8 +189,7 @@ def format_targets(merged: Dict[str, Dict[str, Any]]) -> str:
     for key, v, r in rows:
         if "ts_vs_st3d" in r:
             c = r["ts_vs_st3d"]
-            lines.append(f"| {key} | {v} | {_d(c['bev@0.7'])} | {_d(c['3d@0.7'])} | {_d(c['bev@0.5'])} | "
-                         f"{_d(c['3d@0.5'])} | {_yn(r['t1_met'])} |")
+            lines.append(f"| {key} | {v} | {_cells(c)} | {_yn(r['t1_met'])} |")
     lines += ["", f"**Target 2** — recall of {SPARSE_BIN}-point target cars, + TS minus ST3D (points; target ≥ 0):", "",
               "| Transfer | Repair | #GT | R@0.5 | R@0.7 | Met |", "|---|---|--:|--:|--:|:-:|"]
     for key, v, r in rows:
@@ -197,8 +201,7 @@ def format_targets(merged: Dict[str, Dict[str, Any]]) -> str:
     for key, v, r in rows:
         if "cmlr_vs_ts" in r:
             c = r["cmlr_vs_ts"]
-            lines.append(f"| {key} | {v} | {_d(c['bev@0.7'])} | {_d(c['3d@0.7'])} | {_d(c['bev@0.5'])} | "
-                         f"{_d(c['3d@0.5'])} | {r['t3_wins']} / 4 |")
+            lines.append(f"| {key} | {v} | {_cells(c)} | {r['t3_wins']} / 4 |")
     lines += ["", "**Target 4** — share of the ST3D → target-supervised gap at 0.7 that + TS + CMLR closes (target ≥ 1/3):", "",
               "| Transfer | Repair | AP_3D@0.7 gap | gain | share | AP_BEV@0.7 gap | gain | share | Met (3D) |",
               "|---|---|--:|--:|--:|--:|--:|--:|:-:|"]
@@ -253,8 +256,7 @@ def format_sweep(choice: Dict[str, Any]) -> str:
     for k, r in choice["rows"].items():
         c, a = r["cmlr"], r["ap"]
         mark = " (default)" if k == choice["default"] else (" (best)" if k == choice["best"] else "")
-        lines.append(f"| {c['gamma']:g} | {c['omega_min']:g} | {c['beta']:g}{mark} | {_d(a['bev@0.7'])} | "
-                     f"{_d(a['3d@0.7'])} | {_d(a['bev@0.5'])} | {_d(a['3d@0.5'])} | {_d(r['mean4'])} | "
+        lines.append(f"| {c['gamma']:g} | {c['omega_min']:g} | {c['beta']:g}{mark} | {_cells(a)} | {_d(r['mean4'])} | "
                      f"{r['mean4_abs']:.2f} |")
     b = choice["rows"][choice["best"]]["cmlr"]
     lines += ["", f"Rule (D-14.8): best setting γ {b['gamma']:g}, ω_min {b['omega_min']:g}, β {b['beta']:g}; "
