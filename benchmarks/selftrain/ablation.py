@@ -214,14 +214,19 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         return evaluate(predict(model, scenes_pts, score_threshold=run.eval_score_threshold), scenes,
                         recall_score_threshold=run.recall_score_threshold, ap_options=ap_options)
 
+    def from_scratch(samples, seed):
+        """The source-only recipe on ``samples``; the model and its training seconds."""
+        torch.manual_seed(seed)
+        m = BEVDetector(run.detector)
+        t0 = time.perf_counter()
+        train_epochs(m, lambda e: samples, range(run.source_epochs), lr=run.lr, run=run,
+                     rng=np.random.default_rng(seed), log=log)
+        return m, time.perf_counter() - t0
+
     for seed in run.seeds:
         log(f"seed {seed}: source-only training ({run.source_epochs} epochs x {len(src_samples)} scans)")
-        torch.manual_seed(seed)
-        model = BEVDetector(run.detector)
-        t0 = time.perf_counter()
-        train_epochs(model, lambda e: src_samples, range(run.source_epochs), lr=run.lr, run=run,
-                     rng=np.random.default_rng(seed), log=log)
-        timings["source_only"].append(time.perf_counter() - t0)
+        model, sec = from_scratch(src_samples, seed)
+        timings["source_only"].append(sec)
         ck = ckpt_dir / f"{src_name}_{tgt_name}{ckpt_tag}_{world}_seed{seed}_source_only.pt"
         # the same source-only checkpoint for every --repair; a per-process temporary name so that two
         # runs sharing --out (e.g. paper and verified side by side) never write into each other's file
@@ -240,12 +245,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         log(f"  source-only on target test: {_fmt_ap(r['ap'])}")
         if oracle:
             log(f"  row target_oracle ({run.source_epochs} epochs x {len(tgt_gt_samples)} target scans, from scratch)")
-            torch.manual_seed(seed)
-            om = BEVDetector(run.detector)
-            t0 = time.perf_counter()
-            train_epochs(om, lambda e: tgt_gt_samples, range(run.source_epochs), lr=run.lr, run=run,
-                         rng=np.random.default_rng(seed), log=log)
-            timings["target_oracle"].append(time.perf_counter() - t0)
+            om, sec = from_scratch(tgt_gt_samples, seed)
+            timings["target_oracle"].append(sec)
             per_seed["target_oracle"].append(ev(om, tgt_test_pts, tgt_test))
             log(f"  target_oracle: {_fmt_ap(per_seed['target_oracle'][-1]['ap'])}")
             del om
