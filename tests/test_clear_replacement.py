@@ -62,7 +62,7 @@ def case():
 
 def _repair(case, **kw):
     return repair_scan(case["scan"], case["pseudo"], np.array([1]), np.array([0.5]), case["memory"],
-                       config=RepairConfig(simulation=KEEP_ALL, **kw))
+                       config=RepairConfig.paper(simulation=KEEP_ALL, **kw))
 
 
 # ------------------------------------------------------------------------------ repair_scan
@@ -97,7 +97,7 @@ def test_neighbour_inside_larger_replacement_box_is_removed_ground_and_outside_s
 
 
 def test_option_off_is_eq6_exactly(case):
-    assert RepairConfig().clear_replacement is None and RepairConfig.verified().clear_replacement is None
+    assert RepairConfig().clear_replacement is None and RepairConfig.paper().clear_replacement is None
     off = _repair(case)
     assert off.edit.clear_regions is None
     np.testing.assert_array_equal(off.points, eq6_literal(case["scan"], case["pseudo"], off.edit.points))
@@ -167,7 +167,7 @@ def test_cleared_points_no_longer_occlude_when_resampling():
     scan = np.vstack([plane(80, 16.0), blocker, np.c_[rng.uniform(8, 24, (400, 2)) * [1, 0.5], np.full(400, GROUND)]])
     scan = scan.astype(np.float32)
     run = lambda **kw: repair_scan(scan, pseudo, np.array([1]), np.array([0.5]), mem,  # noqa: E731
-                                   config=RepairConfig(simulation=KEEP_ALL, resample=Resample(), **kw))
+                                   config=RepairConfig.paper(simulation=KEEP_ALL, resample=Resample(), **kw))
     off, on = run(), run(clear_replacement=ClearReplacement())
     ray = blocker[0] / np.linalg.norm(blocker[0])
     hits = lambda pts: np.linalg.norm(np.cross(pts[:, :3], ray), axis=1) < 1e-3  # noqa: E731
@@ -385,7 +385,7 @@ def test_openpcdet_repair_pseudo_labels_carries_regions(case, tmp_path):
     gb = np.array([np.r_[case["pseudo"][0], 1, 0.5], [40.0, 0, -1.05, 4, 1.8, 1.5, 0, -1, 0.3]])
     ps = {"000001": {"gt_boxes": gb.astype(np.float32), "cls_scores": None, "iou_scores": gb[:, 8].copy(),
                      "memory_counter": np.zeros(2)}}
-    cfg = RepairConfig(simulation=KEEP_ALL, clear_replacement=ClearReplacement())
+    cfg = RepairConfig.paper(simulation=KEEP_ALL, clear_replacement=ClearReplacement())
     res = sp.repair_pseudo_labels(ps, lambda fid: case["scan"], case["memory"], epoch=0, out_dir=tmp_path,
                                   config=cfg, progress=False)
     store = sp.load_edit_store(tmp_path, 0, memory=case["memory"], pseudo_labels=ps)
@@ -406,7 +406,7 @@ def test_mmdet3d_transform_applies_regions(case, tmp_path):
     from simfuse.boxes import boxes_to_bottom_center
 
     preds = {7: (boxes_to_bottom_center(case["pseudo"]).astype(np.float32), np.float32([0.5]), np.zeros(1, np.int64))}
-    cfg = RepairConfig(simulation=KEEP_ALL, clear_replacement=ClearReplacement())
+    cfg = RepairConfig.paper(simulation=KEEP_ALL, clear_replacement=ClearReplacement())
     res = sm.repair_predictions(preds, lambda k: case["scan"], case["memory"], epoch=2, out_dir=tmp_path, config=cfg)
     e = res.store["7"]
     assert e.clear_regions is not None
@@ -419,7 +419,7 @@ def test_mmdet3d_transform_applies_regions(case, tmp_path):
     assert not (set(map(tuple, nb)) & set(map(tuple, kept_raw)))
     # the same refresh without the option: the transform keeps the neighbour (today's behaviour)
     res0 = sm.repair_predictions(preds, lambda k: case["scan"], case["memory"], epoch=3, out_dir=tmp_path,
-                                 config=RepairConfig(simulation=KEEP_ALL))
+                                 config=RepairConfig.paper(simulation=KEEP_ALL))
     out0 = sm.ApplySimFuseEdits(tmp_path)({"sample_idx": 7, "points": case["scan"].copy()})
     assert res0.store["7"].clear_regions is None
     assert out0["points"].shape[0] == out["points"].shape[0] + nb.shape[0]
@@ -431,7 +431,7 @@ def test_st3d_refresh_and_resume_carry_regions(case, tmp_path):
     gb = np.array([np.r_[case["pseudo"][0], 1, 0.5]], np.float32)
     ps = {"000001": {"gt_boxes": gb, "cls_scores": None, "iou_scores": gb[:, 8].copy(), "memory_counter": np.zeros(1)}}
     settings = ST3DSettings(case["memory"], progress=False,
-                            repair_config=RepairConfig(simulation=KEEP_ALL, clear_replacement=ClearReplacement()))
+                            repair_config=RepairConfig.paper(simulation=KEEP_ALL, clear_replacement=ClearReplacement()))
     store = refresh_edit_store(ps, lambda fid: case["scan"], settings, epoch=2, out_dir=tmp_path)
     assert store["000001"].clear_regions is not None
     calls = []

@@ -61,7 +61,7 @@ def memory_dir(files):
 def repaired(files, memory_dir):
     out = files["root"] / "repaired"
     rc = main(["repair", "--quiet", "--pseudo-labels", str(files["ps"]), "--points", str(files["velodyne"]),
-               "--memory", str(memory_dir), "--out", str(out), "--preset", "vehicle:drone"])
+               "--memory", str(memory_dir), "--out", str(out), "--gate", "paper", "--preset", "vehicle:drone"])
     assert rc == 0
     return out
 
@@ -158,7 +158,11 @@ def test_errors_are_one_line_exit_2(files, memory_dir, tmp_path, capsys):
          "--out", tmp_path],
         ["repair", "--pseudo-labels", files["ps"], "--points", tmp_path, "--memory", memory_dir, "--out", tmp_path],
         ["repair", "--pseudo-labels", files["ps"], "--points", files["velodyne"], "--memory", memory_dir,
-         "--out", tmp_path, "--preset", "vehicle-drone"],
+         "--out", tmp_path, "--gate", "paper", "--preset", "vehicle-drone"],
+        ["repair", "--pseudo-labels", files["ps"], "--points", files["velodyne"], "--memory", memory_dir,
+         "--out", tmp_path, "--preset", "vehicle:drone"],  # a preset needs --gate paper
+        ["repair", "--pseudo-labels", files["ps"], "--points", files["velodyne"], "--memory", memory_dir,
+         "--out", tmp_path, "--gate", "strict"],
         ["report", "--pseudo-labels", files["ps"], "--gt", files["gt_pkl"]],  # no --points
         ["report", "--pseudo-labels", files["ps"], "--gt", tmp_path],  # not a KITTI dataset
         ["report", "--pseudo-labels", files["ps"], "--gt", files["kitti"], "--edits", bad_pkl],
@@ -225,3 +229,14 @@ def test_report_gt_pi3det_infos_keyed_by_frame_id(tmp_path):
     gt = read_ground_truth(p)
     assert list(gt) == ["drone_seq3_000120"]
     assert np.asarray(gt["drone_seq3_000120"]).shape[0] == 1
+
+
+def test_repair_default_gate_is_verified(files, memory_dir, tmp_path):
+    from simfuse.repair import RepairConfig
+
+    out = tmp_path / "verified"
+    with pytest.warns(UserWarning, match="no gate calibration"):   # `memory build` does not calibrate
+        rc = main(["repair", "--quiet", "--pseudo-labels", str(files["ps"]), "--points", str(files["velodyne"]),
+                   "--memory", str(memory_dir), "--out", str(out)])
+    assert rc == 0
+    assert EditStore.load(out / "simfuse_e0.npz").meta["repair_config"] == RepairConfig().fingerprint()

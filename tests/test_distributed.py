@@ -20,11 +20,14 @@ from simfuse.repair.distributed import DistributedRepairError, dist_info, repair
 from simfuse.repair.edit_store import EditStore
 from simfuse.io import instances_from_scenes
 from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.repair import RepairConfig
 from simfuse.repair.frames import Frame, repair_frames
 
 from .helpers import hand_scene
 
 N_FRAMES = 7  # odd: the ranks get 4 and 3 frames
+# the paper gate: the memory below opens its delta thresholds, and test_memory_config_overrides closes one
+PAPER = RepairConfig.paper()
 
 
 def _pseudo_frame(seed: int) -> Frame:
@@ -79,7 +82,7 @@ def _worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     try:
         assert dist_info() == (rank, world)
-        res = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="e4", chunk_frames=2)
+        res = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="e4", chunk_frames=2, config=PAPER)
         res.store.save(os.path.join(out, f"store_rank{rank}.npz"))
         with open(os.path.join(out, f"labels_rank{rank}.pkl"), "wb") as f:
             pickle.dump(res.labels, f)
@@ -87,7 +90,7 @@ def _worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None
         for name, ids, load in (("load", _ids(), _failing_load_frame),
                                 ("ids", _ids() if rank == 0 else _ids()[::-1], _load_frame)):
             try:
-                repair_frames_distributed(ids, load, memory_dir, refresh_id="e4")
+                repair_frames_distributed(ids, load, memory_dir, refresh_id="e4", config=PAPER)
                 errors[name] = None
             except DistributedRepairError as exc:
                 errors[name] = str(exc)
@@ -106,7 +109,7 @@ def test_two_gloo_ranks_equal_single_process(tmp_path, memory_dir):
     print(f"two gloo ranks: {elapsed:.1f} s")
 
     single = repair_frames([_load_frame(f) for f in _ids()], ObjectMemory.load(memory_dir), refresh_id="e4",
-                           progress=False)
+                           progress=False, config=PAPER)
     assert sum(e.n_objects for e in single.store.values()) > 0          # the comparison is not vacuous
     for rank in (0, 1):
         store = EditStore.load(tmp_path / f"store_rank{rank}.npz", refresh_id="e4")
@@ -124,37 +127,38 @@ def test_two_gloo_ranks_equal_single_process(tmp_path, memory_dir):
 def test_without_process_group_equals_repair_frames(memory_dir):
     assert not dist.is_initialized() and dist_info() == (0, 1)
     mem = ObjectMemory.load(memory_dir)
-    want = repair_frames([_load_frame(f) for f in _ids()], mem, refresh_id="r", progress=False)
-    got = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="r")
+    want = repair_frames([_load_frame(f) for f in _ids()], mem, refresh_id="r", progress=False, config=PAPER)
+    got = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="r", config=PAPER)
     _assert_same_repair(got, want)
-    got2 = repair_frames_distributed([_load_frame(f) for f in _ids()], None, mem, refresh_id="r")
+    got2 = repair_frames_distributed([_load_frame(f) for f in _ids()], None, mem, refresh_id="r", config=PAPER)
     _assert_same_repair(got2, want)
 
 
 def test_memory_config_overrides(memory_dir):
-    strict = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir, memory_config={"delta_1": 1.0})
+    strict = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir, memory_config={"delta_1": 1.0},
+                                       config=PAPER)
     assert sum(e.n_objects for e in strict.store.values()) == 0          # no crop of another scene reaches cosine 1
-    loose = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir)
+    loose = repair_frames_distributed(_ids()[:2], _load_frame, memory_dir, config=PAPER)
     assert sum(e.n_objects for e in loose.store.values()) > 0
 
 
 def test_bad_input(memory_dir):
     with pytest.raises(ValueError, match="duplicate frame id 'f001'"):
-        repair_frames_distributed(["f000", "f001", "f001"], _load_frame, memory_dir)
+        repair_frames_distributed(["f000", "f001", "f001"], _load_frame, memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="load_frame: required"):
-        repair_frames_distributed(["f000"], None, memory_dir)
+        repair_frames_distributed(["f000"], None, memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="frames: expected a sequence"):
-        repair_frames_distributed(iter(["f000"]), _load_frame, memory_dir)
+        repair_frames_distributed(iter(["f000"]), _load_frame, memory_dir, config=PAPER)
     with pytest.raises(TypeError, match=r"frames\[1\]: expected Frame records or frame ids"):
-        repair_frames_distributed(["f000", 1.5], _load_frame, memory_dir)
+        repair_frames_distributed(["f000", 1.5], _load_frame, memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="memory: expected a memory directory"):
-        repair_frames_distributed(["f000"], _load_frame, 42)
+        repair_frames_distributed(["f000"], _load_frame, 42, config=PAPER)
     with pytest.raises(ValueError, match="returned frame id 'f000', expected 'f001'"):
-        repair_frames_distributed(["f001"], lambda fid: _load_frame("f000"), memory_dir)
+        repair_frames_distributed(["f001"], lambda fid: _load_frame("f000"), memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="expected a simfuse.Frame"):
-        repair_frames_distributed(["f001"], lambda fid: (1, 2), memory_dir)
+        repair_frames_distributed(["f001"], lambda fid: (1, 2), memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="memory_config"):
-        repair_frames_distributed(["f001"], _load_frame, memory_dir, memory_config=3)
+        repair_frames_distributed(["f001"], _load_frame, memory_dir, memory_config=3, config=PAPER)
 
 
 # ------------------------------------------------------------------------------ collective_call
@@ -247,12 +251,12 @@ def _st3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str) ->
             ps = dict(reversed(list(ps.items())))
         mem = ObjectMemory.load(memory_dir)
         res = sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=4,
-                                      out_dir=os.path.join(out, "ps_label"), progress=False)
+                                      out_dir=os.path.join(out, "ps_label"), progress=False, config=PAPER)
         with open(os.path.join(out, f"st3d_rank{rank}.pkl"), "wb") as f:
             pickle.dump({fid: tuple(res.store[fid]) for fid in res.store}, f)
         try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
             sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=8,
-                                    out_dir=os.path.join(out, "not_a_dir"), progress=False)
+                                    out_dir=os.path.join(out, "not_a_dir"), progress=False, config=PAPER)
             err = None
         except DistributedRepairError as exc:
             err = str(exc).split("\n")[0]
@@ -271,7 +275,7 @@ def test_st3d_repair_sharded_over_two_ranks(tmp_path, memory_dir):
     init = f"file://{tmp_path / 'rendezvous'}"
     _spawn_with_deadline(_st3d_worker, (2, init, str(memory_dir), str(tmp_path)), 300)
     single = sp.repair_pseudo_labels(_st3d_records(), lambda fid: _load_frame(fid).points,
-                                     ObjectMemory.load(memory_dir), epoch=4, progress=False)
+                                     ObjectMemory.load(memory_dir), epoch=4, progress=False, config=PAPER)
     assert sum(e.n_objects for e in single.store.values()) > 0
     saved = EditStore.load(tmp_path / "ps_label" / "simfuse_e4.npz", refresh_id="e4")
     assert saved.meta == single.store.meta
@@ -306,10 +310,11 @@ def _mmdet3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str)
     try:
         preds = _mmdet3d_predictions()
         load = lambda sid: _pseudo_frame(int(sid)).points  # noqa: E731
-        sm.repair_predictions(preds, load, memory_dir, epoch=2, out_dir=os.path.join(out, "ok"), progress=False)
+        sm.repair_predictions(preds, load, memory_dir, epoch=2, out_dir=os.path.join(out, "ok"), progress=False,
+                              config=PAPER)
         try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
             sm.repair_predictions(preds, load, memory_dir, epoch=4, out_dir=os.path.join(out, "not_a_dir"),
-                                  progress=False)
+                                  progress=False, config=PAPER)
             err = None
         except DistributedRepairError as exc:
             err = str(exc).split("\n")[0]

@@ -1,11 +1,11 @@
 """The real-sensor failure modes of issue 11 reproduce on the ``"hard"`` synthetic world with
-today's repair: the paper's gate (``MemoryConfig()``: delta_1 = 0.98, delta_n = 0.95) and the
-measured Target Simulation preset of the pair.
+the paper's repair: its gate (``RepairConfig.paper()``, ``MemoryConfig()``: delta_1 = 0.98,
+delta_n = 0.95) and the measured Target Simulation preset of the pair.
 
 These tests pin the *problem*, not a fix: each asserts that a failure is clearly present (well
 outside the issue's goals), with margins below the values measured on these seeds (in comments).
-A repair that fixes a failure under the default ``RepairConfig`` should turn the matching test
-into a check against a non-default, paper-faithful config rather than delete it.
+The default ``RepairConfig()`` (the verified configuration since docs/decisions.md D-11.18) fixes
+some of them; the tests therefore run on ``RepairConfig.paper()``, the paper-faithful config.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def _transfer(source: str, target: str, n_source: int, n_target: int) -> List[Di
     memory = ObjectMemory.build(instances_from_scenes(generate_scenes(source, range(n_source), world="hard",
                                                                       progress=False)),
                                 config=MemoryConfig(), progress=False)
-    config = RepairConfig(simulation=simulation_preset(source, target))
+    config = RepairConfig.paper(simulation=simulation_preset(source, target))
     rows = []
     for i, sc in enumerate(generate_scenes(target, range(300_000, 300_000 + n_target), world="hard", progress=False)):
         pl = emulate_teacher(sc, seed=i)

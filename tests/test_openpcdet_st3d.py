@@ -57,7 +57,8 @@ def st3d_world(tmp_path_factory):
 
 
 def _cfg(world, **extra):
-    return {"ENABLED": True, "MEMORY": str(world["root"] / "memory"),
+    # the paper gate: MEMORY_QUERY's deltas are its thresholds, and the hand world's memory is not calibrated
+    return {"ENABLED": True, "MEMORY": str(world["root"] / "memory"), "REPAIR_CONFIG": {"GATE": "paper"},
             "MEMORY_QUERY": {"DELTA_1": 0.9, "DELTA_N": 0.9}, "PROGRESS": False, **extra}
 
 
@@ -87,13 +88,19 @@ def test_settings_repair_config_block():
     from simfuse import RepairConfig, simulation_preset
 
     base = {"ENABLED": True, "REPAIR": False}
-    assert sp.settings_from_cfg(base).repair_config == RepairConfig()
-    s = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"PRESET": ["vehicle", "drone"]}})
-    assert s.repair_config == RepairConfig(simulation=simulation_preset("vehicle", "drone"))
-    assert s.repair_config.simulation != RepairConfig().simulation                   # the preset is not the default
+    assert sp.settings_from_cfg(base).repair_config == RepairConfig() == RepairConfig.verified()   # D-11.18
+    assert sp.ST3DSettings(memory=None, repair=False).repair_config == RepairConfig()
+    s = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "paper", "PRESET": ["vehicle", "drone"]}})
+    assert s.repair_config == RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))
+    assert s.repair_config.gate == "paper" and s.repair_config.resample is None
+    assert s.repair_config.simulation != RepairConfig.paper().simulation            # the preset is not the default
+    p = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "paper"}})
+    assert p.repair_config == RepairConfig.paper()
     v = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "verified", "CLEAR_REPLACEMENT": True}})
     assert v.repair_config.gate == "verified" and v.repair_config.clear_replacement is not None
     assert v.repair_config.simulation == RepairConfig.verified().simulation
+    with pytest.raises(ValueError, match="PRESET: only with GATE: paper"):           # the default gate is verified
+        sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"PRESET": ["vehicle", "drone"]}})
     with pytest.raises(ValueError, match=r"REPAIR_CONFIG: unknown keys \['DELTA'\]"):
         sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"DELTA": 1}})
     with pytest.raises(ValueError, match="REPAIR_CONFIG.GATE: expected 'paper' or 'verified', got 'strict'"):
@@ -116,7 +123,7 @@ def test_refresh_then_resume(st3d_world):
     assert (w["ps_dir"] / "simfuse_e4.npz").is_file() and store.refresh_id == "e4"
     assert sum(e.n_objects for e in store.values()) > 0                 # the comparison below is not vacuous
     want = sp.repair_pseudo_labels(w["ps"], w["load_points"], settings.memory, epoch=4, origin=(0.0, 0.0, 1.6),
-                                   progress=False).store
+                                   config=settings.repair_config, progress=False).store
     for fid in want:
         for a, b in zip(want[fid], store[fid]):
             np.testing.assert_array_equal(a, b)
@@ -136,7 +143,7 @@ def test_refresh_then_resume(st3d_world):
     assert new.meta["pseudo_labels_fingerprint"] == sp.pseudo_labels_fingerprint(changed) != \
         store.meta["pseudo_labels_fingerprint"]
     # ... another REPAIR_CONFIG since: repaired again with the new settings, never the old store
-    strict = dataclasses.replace(settings, repair_config=RepairConfig(simulation=SimulationConfig(n_min=10_000)))
+    strict = dataclasses.replace(settings, repair_config=RepairConfig.paper(simulation=SimulationConfig(n_min=10_000)))
     os.utime(w["ps_dir"] / "simfuse_e4.npz", (1, 1))
     redo = sp.resume_edit_store(w["ps"], w["ps_dir"] / "ps_label_e4.pkl", w["load_points"], strict, out_dir=w["ps_dir"])
     assert redo.meta["repair_config"] == strict.repair_config.fingerprint() != store.meta["repair_config"]

@@ -80,7 +80,7 @@ def test_store_round_trip_and_header_checks(memory, tmp_path):
 
 def test_store_empty_frames_and_missing(memory, tmp_path):
     strict = memory.with_config(delta_1=1.0, delta_n=1.0)
-    res = repair_frames(_frames(2), strict, refresh_id="e0", progress=False)
+    res = repair_frames(_frames(2), strict, config=WIDE, refresh_id="e0", progress=False)
     back = EditStore.load(res.store.save(tmp_path / "s.npz"))
     assert all(back[f].n_objects == 0 for f in back)
     with pytest.raises(KeyError):
@@ -126,21 +126,21 @@ def test_store_save_is_atomic(memory, tmp_path, monkeypatch):
 def test_repair_frames_bad_input(memory):
     f = _frames(2)
     with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
-        repair_frames([f[0], f[0]], memory, progress=False)
+        repair_frames([f[0], f[0]], memory, config=WIDE, progress=False)
     g = f[1]._replace(points=np.c_[f[1].points, f[1].points[:, 3]])
     with pytest.raises(ValueError, match=r"frames\['f001'\].points: 5 columns"):
-        repair_frames([f[0], g], memory, progress=False)
+        repair_frames([f[0], g], memory, config=WIDE, progress=False)
     with pytest.raises(TypeError, match="Frame"):
-        repair_frames([tuple(f[0])], memory, progress=False)
+        repair_frames([tuple(f[0])], memory, config=WIDE, progress=False)
     with pytest.raises(ValueError, match=r"frames\['f001'\].labels"):
-        repair_frames([f[0], f[1]._replace(labels=f[1].labels[:1])], memory, progress=False)
+        repair_frames([f[0], f[1]._replace(labels=f[1].labels[:1])], memory, config=WIDE, progress=False)
     with pytest.raises(ValueError, match="threads"):
-        repair_frames(f, memory, progress=False, threads=-1)
+        repair_frames(f, memory, config=WIDE, progress=False, threads=-1)
     with pytest.raises(TypeError, match="threads"):
-        repair_frames(f, memory, progress=False, threads=1.5)
+        repair_frames(f, memory, config=WIDE, progress=False, threads=1.5)
     # a duplicate in a later chunk, while the workers still repair the first one
     with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
-        repair_frames([f[0], f[1], f[0]], memory, progress=False, chunk_frames=2, threads=2)
+        repair_frames([f[0], f[1], f[0]], memory, config=WIDE, progress=False, chunk_frames=2, threads=2)
 
 
 @pytest.mark.parametrize("threads", [0, 1, 2, 3])

@@ -14,7 +14,8 @@ from simfuse.simulation import SimulationConfig, simulate_target
 
 from .helpers import box_points, eq6_literal, in_box_literal
 
-WIDE = RepairConfig(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
+# the paper repair (method.md §2.4 gate, §3 simulation) with a cone that keeps every point
+WIDE = RepairConfig.paper(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
 
 
 def _memory(n_features=1, n=12, seed=0, label=1):
@@ -195,10 +196,10 @@ def test_feature_column_policy(src_f, tgt_f):
     if tgt_f > src_f:
         assert np.all(ins[:, 3 + src_f:] == 0.0)  # missing target columns are zero
     scaled = repair_scan(scan, boxes, labels, scores, mem,
-                         config=RepairConfig(simulation=WIDE.simulation, feature_scale=(2.0,) * tgt_f))
+                         config=RepairConfig.paper(simulation=WIDE.simulation, feature_scale=(2.0,) * tgt_f))
     np.testing.assert_allclose(scaled.edit.points[:, 3:], ins[:, 3:] * 2.0)
     with pytest.raises(ValueError, match="feature_scale"):
-        repair_scan(scan, boxes, labels, scores, mem, config=RepairConfig(feature_scale=(1.0,) * (tgt_f + 1)))
+        repair_scan(scan, boxes, labels, scores, mem, config=RepairConfig.paper(feature_scale=(1.0,) * (tgt_f + 1)))
 
 
 @settings(max_examples=15, deadline=None)
@@ -218,11 +219,11 @@ def test_property_edit_reproduces_and_outside_untouched(memory, seed, mask):
 def test_bad_input(memory):
     scan, boxes, labels, scores = _scan(6)
     with pytest.raises(ValueError, match="scores"):
-        repair_scan(scan, boxes, labels, scores + 2, memory)
+        repair_scan(scan, boxes, labels, scores + 2, memory, config=WIDE)
     with pytest.raises(ValueError, match=r"labels: expected shape \(4,\)"):
-        repair_scan(scan, boxes, labels[:3], scores, memory)
+        repair_scan(scan, boxes, labels[:3], scores, memory, config=WIDE)
     with pytest.raises(ValueError, match="labels: expected class labels >= 1"):
-        repair_scan(scan, boxes, -labels, scores, memory)
+        repair_scan(scan, boxes, -labels, scores, memory, config=WIDE)
     with pytest.raises(TypeError, match="config"):
         repair_scan(scan, boxes, labels, scores, memory, config=SimulationConfig())
     out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)

@@ -397,8 +397,9 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.0])
     pts = _scan(rng, [car])
     pseudo = car + [0.35, 0.0, 0, 0, 0, 0, 0]  # the teacher's box is 35 cm off along the heading
+    # the verified gate with the source's size and no resampling: the shift alone moves the box
     cfg = RepairConfig(gate="verified", verify=VerifyConfig(thresholds=OPEN),
-                       simulation=SimulationConfig(heading="pseudo", cone="box"))
+                       simulation=SimulationConfig(heading="pseudo", cone="box"), resample=None)
     out = repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg)
     assert out.simulated.tolist() == [True] and out.scores.tolist() == [1.0]
     assert abs(out.boxes[0, 0] - car[0]) < abs(pseudo[0] - car[0]) - 0.15
@@ -406,7 +407,8 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
     with pytest.raises(TypeError, match="QueryResult"):
         repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg, query=memory.query(pts, pseudo[None]))
     with pytest.raises(TypeError, match="gate='paper'"):
-        repair_scan(pts, pseudo[None], [1], [0.4], memory, query=memory.search(np.zeros((1, TINY.dim), np.float32)))
+        repair_scan(pts, pseudo[None], [1], [0.4], memory, config=RepairConfig.paper(),
+                    query=memory.search(np.zeros((1, TINY.dim), np.float32)))
     with pytest.raises(ValueError, match="config.gate"):
         RepairConfig(gate="strict")
 

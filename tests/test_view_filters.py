@@ -43,7 +43,7 @@ def test_repair_with_filters_inserts_a_subset():
     scan, boxes, labels, scores = _scan(7)
     plain = repair_scan(scan, boxes, labels, scores, mem, config=WIDE)
     vis = repair_scan(scan, boxes, labels, scores, mem,
-                      config=RepairConfig(simulation=WIDE.simulation, visibility=Visibility()))
+                      config=RepairConfig.paper(simulation=WIDE.simulation, visibility=Visibility()))
     assert 0 < vis.edit.points.shape[0] < plain.edit.points.shape[0]
     assert {tuple(r) for r in vis.edit.points.tolist()} <= {tuple(r) for r in plain.edit.points.tolist()}
     with pytest.raises(TypeError, match="config.visibility"):

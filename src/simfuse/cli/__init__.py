@@ -64,7 +64,7 @@ _MEMORY_INSPECT_EXAMPLE = """example:
 _REPAIR_EXAMPLE = """example:
   simfuse repair --pseudo-labels output/ps_label/ps_label_e0.pkl \\
       --points data/drone/training/velodyne --memory memories/vehicle_car \\
-      --preset vehicle:drone --out output/ps_label
+      --gate paper --preset vehicle:drone --out output/ps_label
   (writes output/ps_label/repaired_ps_label_e0.pkl and output/ps_label/simfuse_e0.npz; ST3D keeps
   reading the raw ps_label_e0.pkl and applies simfuse_e0.npz at load time, examples/openpcdet/README.md)
 """
@@ -139,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = _sub(sub, "repair", "repair ST3D / OpenPCDet pseudo labels with an Object Memory", _REPAIR_EXAMPLE,
              "Repair an ST3D pseudo-label pkl (rows with label > 0) against an Object Memory: gated retrieval "
-             "(method.md §2.4) and Target Simulation (§3). Writes the repaired records and the edit store.")
+             "and Target Simulation (method.md §2.4, §3; the verified gate by default, docs/decisions.md "
+             "D-11.18). Writes the repaired records and the edit store.")
     r.add_argument("--pseudo-labels", required=True, type=Path, metavar="PKL", help="ST3D ps_label_e{E}.pkl")
     r.add_argument("--points", required=True, type=Path, metavar="DIR",
                    help="directory of {frame_id}.bin float32 scans, the frame the pseudo boxes were predicted in")
@@ -148,8 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--epoch", type=int, default=None, help="refresh epoch E (default: read from ps_label_e{E}.pkl)")
     r.add_argument("--out", required=True, type=Path, metavar="DIR",
                    help="output directory: repaired_ps_label_e{E}.pkl and simfuse_e{E}.npz")
+    r.add_argument("--gate", choices=("verified", "paper"), default="verified",
+                   help="verified (default): RepairConfig(), wants a calibrated memory (ObjectMemory.calibrate), "
+                        "else a warning and built-in thresholds; paper: RepairConfig.paper(), method.md §2.4")
     r.add_argument("--preset", default=None, metavar="SOURCE:TARGET",
-                   help="Target Simulation preset of a platform pair, e.g. vehicle:drone (default: SimulationConfig())")
+                   help="with --gate paper: Target Simulation preset of a platform pair, e.g. vehicle:drone "
+                        "(default: SimulationConfig())")
     r.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="sensor position in the scans' frame (ST3D SHIFT_COOR), default 0 0 0")
     r.add_argument("--chunk-frames", type=int, default=64, help="frames encoded and queried together (default 64)")
@@ -175,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = _sub(sub, "demo", "the whole method on the synthetic world, measured against GT", _DEMO_EXAMPLE,
              "Build a memory from SOURCE scenes, emulate teacher pseudo labels on TARGET scenes, repair them with "
-             "the documented presets and report against GT (report.json + PNG pictures in --out).")
+             "the library's defaults (verified gate on a memory calibrated from source scenes; --gate paper: "
+             "the paper's repair with the pair's preset) and report against GT (report.json + PNG pictures in --out).")
     d.add_argument("--source", default="vehicle", choices=sorted(PRESETS), help="source platform (default vehicle)")
     d.add_argument("--target", default="drone", choices=sorted(PRESETS), help="target platform (default drone)")
     from .demo import DEFAULT_FRAMES, DEFAULT_SOURCE_FRAMES
@@ -185,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"source scenes in the memory (default {DEFAULT_SOURCE_FRAMES})")
     d.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)")
+    d.add_argument("--gate", choices=("verified", "paper"), default="verified",
+                   help="verified (default): RepairConfig(); paper: RepairConfig.paper() with the pair's preset")
     return parser
 
 
@@ -301,7 +309,13 @@ def _cmd_repair(args: argparse.Namespace) -> int:
         raise _CliError(f"--out: would overwrite the input {args.pseudo_labels}")
     ps = _read_ps(args.pseudo_labels)
     load = points_loader(args.points, args.num_point_features)
-    config = RepairConfig(simulation=_preset(args.preset))
+    if args.gate == "paper":
+        config = RepairConfig.paper(simulation=_preset(args.preset))
+    elif args.preset is not None:  # the presets were measured for the paper gate's fixed cone (D11)
+        raise _CliError("--preset: only with --gate paper; the verified gate (the default, docs/decisions.md "
+                        "D-11.18) uses RepairConfig()'s own simulation")
+    else:
+        config = RepairConfig()
     memory = _load_memory(args.memory)
     res = repair_pseudo_labels(ps, load, memory, epoch=epoch, config=config, origin=tuple(args.origin),
                                chunk_frames=args.chunk_frames, progress=not args.quiet)
@@ -392,7 +406,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import format_summary, run_demo
 
     report = run_demo(args.source, args.target, frames=args.frames, source_frames=args.source_frames,
-                      seed=args.seed, out=args.out, progress=not args.quiet)
+                      seed=args.seed, out=args.out, gate=args.gate, progress=not args.quiet)
     print(format_summary(report))
     return 0
 

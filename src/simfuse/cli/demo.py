@@ -2,9 +2,12 @@
 
 :func:`run_demo` builds an Object Memory from ``source`` scenes (default ``vehicle``), emulates
 an early cross-platform teacher on ``target`` scenes (default ``drone``,
-:func:`simfuse.synthetic.emulate_teacher`), repairs its pseudo labels with the documented settings
-(:func:`simfuse.simulation.simulation_preset` for Target Simulation, ``MemoryConfig()`` for the
-gate, ``CMLRConfig()`` for the weights; :func:`simfuse.repair_frames`) and reports what changed:
+:func:`simfuse.synthetic.emulate_teacher`), repairs its pseudo labels with the library's defaults
+(``RepairConfig()``: the verified gate and target-faithful replacement, docs/decisions.md D-11.18;
+``MemoryConfig()``; ``CMLRConfig()`` for the weights; :func:`simfuse.repair_frames`) and reports
+what changed. The memory is calibrated (:meth:`simfuse.ObjectMemory.calibrate`) on a seeded subset
+of at most 12 of the *source* scenes, never a target scene; ``gate="paper"`` runs the paper's repair
+(``RepairConfig.paper(simulation=simulation_preset(source, target))``, no calibration) instead:
 
 - ``repair``: :class:`simfuse.metrics.RepairReport` — match rate, BEV/3D IoU and yaw error
   before/after, in-box points per object, box-point consistency (all / simulated / kept rows);
@@ -58,6 +61,7 @@ longest step, ~20 s on the 2-core development machine)."""
 
 _SEED_STRIDE = 100_000
 _SOURCE_OFFSET = 50_000
+_CALIBRATION_FRAMES = 12  # the calibration size benchmarks/repair_quality.py measured with (D-11.12)
 _N_EXAMPLES = 4
 
 
@@ -89,12 +93,13 @@ def _pick_examples(gains: np.ndarray, k: int) -> List[int]:
 
 def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DEFAULT_FRAMES,
              source_frames: int = DEFAULT_SOURCE_FRAMES, seed: int = 0, out: Any = "out/demo",
-             progress: bool = True) -> Dict[str, Any]:
+             gate: str = "verified", progress: bool = True) -> Dict[str, Any]:
     """Run the synthetic-world demo (module docstring) and write its files into ``out``.
 
     source, target: platform presets (:data:`simfuse.synthetic.PRESETS`)
     frames: target scenes (>= 1); source_frames: source scenes in the memory (>= 1)
     seed: non-negative int; out: output directory (created); progress: tqdm bars on stderr
+    gate: ``"verified"`` (default, ``RepairConfig()`` on a calibrated memory) or ``"paper"``
     Returns the report dict that ``report.json`` holds (JSON-able; ``None`` where undefined).
 
     >>> import tempfile
@@ -127,6 +132,8 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
     frames = check_int(frames, "frames", minimum=1)
     source_frames = check_int(source_frames, "source_frames", minimum=1)
     seed = check_int(seed, "seed", minimum=0)
+    if gate not in ("verified", "paper"):
+        raise ValueError(f"gate: expected 'verified' or 'paper', got {gate!r}")
     if max(frames, source_frames) > _SOURCE_OFFSET:
         raise ValueError(f"frames, source_frames: expected at most {_SOURCE_OFFSET}, got {frames}, {source_frames}")
     out = as_path(out, "out")
@@ -147,13 +154,27 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
 
     memory_config = MemoryConfig()
     instances = list(instances_from_scenes(src_scenes))
-    del src_scenes
     memory = ObjectMemory.build(instances, config=memory_config, progress=progress)
     del instances
     lap("memory")
+    calibration = None
+    if gate == "verified" and len(memory):
+        # source scenes only (the memory's own; a frame's entries never answer its queries)
+        rng = np.random.default_rng([seed, 1])
+        n_cal = min(_CALIBRATION_FRAMES, len(src_scenes))
+        cal_frames = [src_scenes[j] for j in np.sort(rng.choice(len(src_scenes), size=n_cal, replace=False))]
+        min_pos = max(3, min(20, round(20 * n_cal / _CALIBRATION_FRAMES)))
+        memory = memory.calibrate(cal_frames, seed=seed, min_positives=min_pos, progress=progress)
+        calibration = {"frames": n_cal, "min_positives": min_pos,
+                       "counts": [list(map(int, c)) for c in memory.calibration.counts]}
+        lap("calibration")
+    del src_scenes
 
-    sim_config = simulation_preset(source, target)
-    repair_config = RepairConfig(simulation=sim_config)
+    if gate == "verified":
+        repair_config = RepairConfig()
+    else:
+        repair_config = RepairConfig.paper(simulation=simulation_preset(source, target))
+    sim_config = repair_config.simulation
     teacher = []
     for i, sc in enumerate(tqdm(tgt_scenes, desc="teacher pseudo labels", unit="frame", disable=not progress)):
         teacher.append(emulate_teacher(sc, np.random.default_rng([seed, i])))
@@ -234,9 +255,13 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
     report = {
         "simfuse_version": __version__,
         "config": {"source": source, "target": target, "frames": frames, "source_frames": source_frames,
-                   "seed": seed,
+                   "seed": seed, "gate": repair_config.gate, "repair_config": repair_config.fingerprint(),
+                   "calibration": calibration,
                    "simulation": {"tau_az": sim_config.tau_az, "tau_el": sim_config.tau_el,
-                                  "n_min": sim_config.n_min, "phi_max": sim_config.phi_max},
+                                  "n_min": sim_config.n_min, "phi_max": sim_config.phi_max,
+                                  "heading": sim_config.heading, "cone": sim_config.cone,
+                                  "box_dims": sim_config.box_dims},
+                   "resample": repair_config.resample is not None,
                    "memory": {"k": memory_config.k, "delta_1": memory_config.delta_1,
                               "delta_n": memory_config.delta_n, "index": memory_config.index}},
         "memory": {"entries": len(memory), "skipped": int(memory.n_skipped)},

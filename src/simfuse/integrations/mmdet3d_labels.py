@@ -237,7 +237,8 @@ def repair_predictions(
     >>> preds = {7: (np.array([[10, 0, -0.75, 4, 2, 1.5, 0], [30, 0, -0.75, 4, 2, 1.5, 0]]),  # bottom centre
     ...              np.array([0.4, 0.05]), np.array([0, 0]))}
     >>> with tempfile.TemporaryDirectory() as d:
-    ...     res = repair_predictions(preds, lambda sid: obj, memory, epoch=0, out_dir=d, score_thr=0.1)
+    ...     res = repair_predictions(preds, lambda sid: obj, memory, epoch=0, out_dir=d, score_thr=0.1,
+    ...                              config=RepairConfig.paper())
     ...     files = sorted(os.listdir(d))
     >>> files
     ['simfuse_e0.npz', 'simfuse_e0_labels.npz', 'simfuse_latest.json']

@@ -147,7 +147,7 @@ def repair_pseudo_labels(
     >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
     >>> gb = np.float32([[*box, 1, 0.4], [30, 0, 0, 4, 2, 1.5, 0, -1, 0.2]])  # the ignored row is left alone
     >>> ps = {"000001": {"gt_boxes": gb, "cls_scores": None, "iou_scores": None, "memory_counter": np.zeros(2)}}
-    >>> res = repair_pseudo_labels(ps, lambda fid: obj, memory, epoch=4, progress=False)
+    >>> res = repair_pseudo_labels(ps, lambda fid: obj, memory, epoch=4, config=RepairConfig.paper(), progress=False)
     >>> res.pseudo_labels["000001"]["gt_boxes"][:, 7:].tolist()  # row 0 simulated: score 1.0
     [[1.0, 1.0], [-1.0, 0.20000000298023224]]
     >>> res.store.refresh_id, res.store["000001"].rows.tolist()

@@ -13,11 +13,16 @@ names stay here, the core never sees them.
         MEMORY_QUERY: {K: 8, DELTA_1: 0.8, DELTA_N: 0.6}   # query-time overrides (ObjectMemory.with_config)
         CMLR: {GAMMA: 1.0, OMEGA_MIN: 0.1, BETA: 0.5}     # simfuse.CMLRConfig (method.md §4)
         REPAIR_CONFIG:                  # simfuse.RepairConfig; every key optional, defaults RepairConfig()
-            GATE: paper                 # paper: method.md §2.4 | verified: RepairConfig.verified() (issue 11)
-            PRESET: [vehicle, drone]    # paper gate only: simulation_preset(source, target)
+            GATE: verified              # verified (default): RepairConfig() | paper: RepairConfig.paper(), method.md §2.4
+            PRESET: [vehicle, drone]    # GATE: paper only: RepairConfig.paper(simulation=simulation_preset(source, target))
             CLEAR_REPLACEMENT: False    # True: Eq. 6 also clears raw non-ground points in the new box
         ON_MISMATCH: warn               # apply_edits: warn | raise | ignore
         PROGRESS: True                  # tqdm bar during the repair (rank 0)
+
+``GATE`` defaults to ``verified`` since docs/decisions.md D-11.18 (it follows ``RepairConfig()``);
+the verified gate wants a calibrated memory (``ObjectMemory.calibrate`` before ``save``), else each
+refresh warns and uses built-in thresholds. ``GATE: paper`` (optionally with ``PRESET``) is the
+paper's repair as before D-11.18.
 """
 
 from __future__ import annotations
@@ -94,7 +99,7 @@ def _sub_mapping(cfg: Mapping, key: str, allowed: Mapping[str, str]) -> dict:
 def _repair_config(cfg: Mapping) -> RepairConfig:
     """``REPAIR_CONFIG`` -> :class:`RepairConfig` (module docstring); errors name the key."""
     sub = _sub_mapping(cfg, "REPAIR_CONFIG", _REPAIR_KEYS)
-    gate = sub.get("gate", "paper")
+    gate = sub.get("gate", "verified")  # follows RepairConfig() (docs/decisions.md D-11.18)
     if gate not in ("paper", "verified"):
         raise ValueError(f"SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.GATE: expected 'paper' or 'verified', got {gate!r}")
     clear = sub.get("clear", False)
@@ -110,10 +115,11 @@ def _repair_config(cfg: Mapping) -> RepairConfig:
         if gate == "verified":
             # the presets were measured for the paper's fixed cone without resampling (D11); the
             # verified configuration brings its own simulation (docs/decisions.md D-14.7)
-            raise ValueError("SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.PRESET: only with GATE: paper; GATE: verified uses "
-                             "RepairConfig.verified()'s own simulation (docs/decisions.md D-14.7)")
+            raise ValueError("SELF_TRAIN.SIMFUSE.REPAIR_CONFIG.PRESET: only with GATE: paper; GATE: verified (the "
+                             "default since docs/decisions.md D-11.18) uses RepairConfig()'s own simulation "
+                             "(D-14.7); add GATE: paper for the paper's repair with this preset")
         kw["simulation"] = simulation_preset(str(preset[0]), str(preset[1]))
-    return RepairConfig.verified(**kw) if gate == "verified" else RepairConfig(**kw)
+    return RepairConfig(**kw) if gate == "verified" else RepairConfig.paper(**kw)
 
 
 def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
@@ -185,7 +191,8 @@ def refresh_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], load_points: Ca
     >>> ps = {"000001": {"gt_boxes": np.float32([[*box, 1, 0.4]]), "cls_scores": None, "iou_scores": None,
     ...                  "memory_counter": np.zeros(1)}}
     >>> with tempfile.TemporaryDirectory() as d:
-    ...     store = refresh_edit_store(ps, lambda fid: obj, ST3DSettings(memory, progress=False), epoch=4, out_dir=d)
+    ...     settings = ST3DSettings(memory, repair_config=RepairConfig.paper(), progress=False)
+    ...     store = refresh_edit_store(ps, lambda fid: obj, settings, epoch=4, out_dir=d)
     >>> store.refresh_id, store["000001"].rows.tolist()
     ('e4', [0])
     """

@@ -41,13 +41,34 @@ __all__ = ["RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edi
 class RepairConfig:
     """Settings of :func:`repair_scan`. Frozen; validated on construction.
 
+    **Defaults** (docs/decisions.md D-11.18): the field defaults *are* the verified configuration
+    of issue 11 — ``gate="verified"``, ``SimulationConfig(heading="pseudo", cone="box",
+    box_dims="mean")``, ``VerifyConfig(footprint="mean")``, ``resample=Resample()`` — so
+    ``RepairConfig() == RepairConfig.verified()``. It beat the paper's repair on every AP of issue
+    14's self-training benchmark (D-11.18) and on box quality (D-11.12, D-11.16). It wants a
+    calibrated memory (:meth:`ObjectMemory.calibrate`): without one the query warns once and uses
+    built-in thresholds.
+
+    **The paper's behaviour** (method.md §2.4 gate, method.md §3 simulation ``SimulationConfig()``,
+    no resampling) is :meth:`paper`. Overriding single fields keeps the *other* defaults:
+    ``RepairConfig(gate="paper")`` is the paper's gate on the verified configuration's simulation and
+    resampling, not the paper's repair; ``RepairConfig(simulation=simulation_preset(s, t))`` keeps
+    the verified gate. Start from :meth:`paper` (``RepairConfig.paper(simulation=...)``) for
+    anything the paper's measurements were made with, e.g. :func:`simulation_preset`.
+
     >>> cfg = RepairConfig(feature_scale=[1 / 255])
-    >>> round(cfg.feature_scale[0], 6), cfg.simulation.phi_max, cfg.visibility is None
-    (0.003922, 0.0, True)
+    >>> round(cfg.feature_scale[0], 6), cfg.gate, cfg.simulation.cone, cfg.visibility is None
+    (0.003922, 'verified', 'box', True)
+    >>> RepairConfig.paper().gate, RepairConfig.paper().simulation == SimulationConfig()
+    ('paper', True)
     """
 
-    simulation: SimulationConfig = field(default_factory=SimulationConfig)
-    """Target Simulation parameters (method.md §3)."""
+    simulation: SimulationConfig = field(
+        default_factory=lambda: SimulationConfig(heading="pseudo", cone="box", box_dims="mean"))
+    """Target Simulation parameters (method.md §3). Default: the pseudo box's heading, the box-extent
+    angular window and a replacement size halfway (in log space) between the source's and the pseudo
+    box's — measured best of source / pseudo / mean on every transfer (docs/decisions.md D-11.12).
+    :meth:`paper` uses ``SimulationConfig()`` (method.md §3 as written)."""
     feature_scale: Optional[Tuple[float, ...]] = None
     """Optional per-feature-column multipliers applied to inserted points *after* the column
     policy (one value per target feature column), e.g. ``(1/255, 0.0)`` to bring nuScenes
@@ -58,18 +79,21 @@ class RepairConfig:
     visibility: Optional[Visibility] = None
     """Beyond the paper, off by default: drop inserted points the target sensor could not see
     (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
-    gate: str = "paper"
-    """Which gate accepts a pseudo object. ``"paper"``: method.md §2.4 (top-1 cosine >= ``delta_1``
-    and the vote, :meth:`ObjectMemory.query`). ``"verified"`` (beyond the paper, issue 11):
-    size-consistent candidates posed at the pseudo box, scored by how much of the observed object
-    they explain, per-support-bin thresholds from :meth:`ObjectMemory.calibrate`, and a BEV
-    registration of the accepted box (:mod:`simfuse.memory._verify`; docs/decisions.md D-11.2)."""
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
-    """Settings of the verified gate (used when ``gate="verified"``)."""
-    resample: Optional[Resample] = None
+    gate: str = "verified"
+    """Which gate accepts a pseudo object. ``"verified"`` (default; beyond the paper, issue 11,
+    docs/decisions.md D-11.18): size-consistent candidates posed at the pseudo box, scored by how much
+    of the observed object they explain, per-support-bin thresholds from :meth:`ObjectMemory.calibrate`,
+    and a BEV registration of the accepted box (:mod:`simfuse.memory._verify`; D-11.2). ``"paper"``
+    (:meth:`paper`): method.md §2.4 (top-1 cosine >= ``delta_1`` and the vote, :meth:`ObjectMemory.query`)."""
+    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(footprint="mean"))
+    """Settings of the verified gate (used when ``gate="verified"``). Default: the BEV registration
+    fitted in the replacement box (``footprint="mean"``, matching ``simulation.box_dims``; D-11.16);
+    an own ``verify=`` should keep ``footprint`` equal to ``simulation.box_dims``."""
+    resample: Optional[Resample] = field(default_factory=Resample)
     """Beyond the paper: put inserted points on the target scan's own rays
     (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
-    sensor would have recorded (docs/decisions.md D-11.4). None keeps the source's sampling."""
+    sensor would have recorded (docs/decisions.md D-11.4). Default ``Resample()`` (D-11.18); None
+    (:meth:`paper`) keeps the source's sampling."""
     clear_replacement: Optional[ClearReplacement] = None
     """Beyond the paper: also remove the raw *non-ground* points inside each replacement box, not
     only those inside the pseudo box (:mod:`simfuse.repair._clear`; docs/decisions.md D-11.8).
@@ -77,23 +101,39 @@ class RepairConfig:
 
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
-        """The issue-11 configuration: the verified gate (``gate="verified"``), the pseudo box's
-        heading with the box-extent angular window and a replacement size halfway (in log space)
-        between the source's and the pseudo box's (``SimulationConfig(heading="pseudo", cone="box",
-        box_dims="mean")``: measured best of source / pseudo / mean on every transfer,
-        docs/decisions.md D-11.12), the BEV registration fitted in that same box
-        (``VerifyConfig(footprint="mean")``, D-11.16) and resampling onto the target scan's rays
-        (``resample=Resample()``); any field can be overridden (an own ``verify=`` should keep
-        ``footprint`` equal to ``box_dims``). Not the default: docs/decisions.md D-11.6 says why.
+        """The issue-11 configuration — since docs/decisions.md D-11.18 the default, so
+        ``RepairConfig.verified(**changes) == RepairConfig(**changes)``; kept so code written
+        before D-11.18 says what it means. The verified gate, the pseudo box's heading with the
+        box-extent cone and the mean replacement size (D-11.12), the registration fitted in that
+        box (D-11.16) and resampling onto the target scan's rays (D-11.4); any field can be overridden.
 
         >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
         >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.simulation.box_dims, cfg.resample is not None
         ('verified', 'pseudo', 'box', 'mean', True)
-        >>> cfg.verify.footprint
-        'mean'
+        >>> cfg.verify.footprint, cfg == RepairConfig(feature_scale=(1 / 255,))
+        ('mean', True)
         """
         kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box", box_dims="mean"),
                   verify=VerifyConfig(footprint="mean"), resample=Resample())
+        kw.update(changes)
+        return cls(**kw)
+
+    @classmethod
+    def paper(cls, **changes: Any) -> "RepairConfig":
+        """The paper's repair, the library's default before docs/decisions.md D-11.18: the method.md
+        §2.4 gate (``gate="paper"``: top-1 cosine >= ``delta_1`` and the vote), method.md §3's
+        Target Simulation as written (``SimulationConfig()``), no resampling (``resample=None``),
+        ``VerifyConfig()`` (unused by this gate); any field can be overridden, e.g.
+        ``RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))`` (the measured
+        presets are for this gate and its fixed cone). Needs no calibration; ~2x cheaper per
+        refresh than the verified gate (D-11.14). Its fingerprint equals the old default's, so edit
+        stores written with the old ``RepairConfig()`` resume with ``RepairConfig.paper()``.
+
+        >>> cfg = RepairConfig.paper(feature_scale=(1 / 255,))
+        >>> cfg.gate, cfg.simulation == SimulationConfig(), cfg.resample, cfg.verify == VerifyConfig()
+        ('paper', True, None, True)
+        """
+        kw = dict(gate="paper", simulation=SimulationConfig(), verify=VerifyConfig(), resample=None)
         kw.update(changes)
         return cls(**kw)
 
@@ -101,7 +141,7 @@ class RepairConfig:
         """16 hex digits naming every setting; the edit stores record it (``meta["repair_config"]``)
         so a resume can tell a store made with other settings (``load_edit_store(config=...)``).
 
-        >>> RepairConfig().fingerprint() == RepairConfig.verified().fingerprint()
+        >>> RepairConfig().fingerprint() == RepairConfig.paper().fingerprint()
         False
         """
         def plain(o: Any) -> Any:  # repr() would abbreviate long arrays; JSON floats round-trip exactly
@@ -332,7 +372,8 @@ def repair_scan(
     >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
     >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
     >>> scan = np.vstack([obj, [[0, 10, 0], [-5, 0, 0]]]).astype(np.float32)
-    >>> r = repair_scan(scan, box[None], np.array([2]), np.array([0.4]), memory)
+    >>> r = repair_scan(scan, box[None], np.array([2]), np.array([0.4]), memory,
+    ...                 config=RepairConfig.paper())  # open paper gate; the default wants memory.calibrate
     >>> r.simulated.tolist(), r.labels.tolist(), r.scores.tolist(), r.points.shape
     ([True], [1], [1.0], (52, 3))
     >>> bool(np.array_equal(apply_edit(scan, r.edit), r.points))

@@ -230,7 +230,7 @@ def repair_frames_distributed(
     >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
     >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
     >>> load = lambda fid: Frame(fid, obj, box[None], np.array([2]), np.array([0.4]))
-    >>> out = repair_frames_distributed(["a", "b"], load, memory, refresh_id="e2")
+    >>> out = repair_frames_distributed(["a", "b"], load, memory, refresh_id="e2", config=RepairConfig.paper())
     >>> list(out.store), out.store.refresh_id, out.labels["b"].simulated.tolist()
     (['a', 'b'], 'e2', [True])
     """

@@ -150,7 +150,7 @@ def repair_frames(
     >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
     >>> frames = [Frame("a", obj, box[None], np.array([2]), np.array([0.4])),
     ...           Frame("b", obj[:5] - 20, box[None], np.array([1]), np.array([0.9]))]
-    >>> out = repair_frames(frames, memory, refresh_id="e4", progress=False)
+    >>> out = repair_frames(frames, memory, config=RepairConfig.paper(), refresh_id="e4", progress=False)
     >>> out.labels["a"].simulated.tolist(), out.labels["b"].simulated.tolist()
     ([True], [False])
     >>> out.store["a"].n_objects, out.store["b"].n_objects, out.store.memory_id == memory_fingerprint(memory)
