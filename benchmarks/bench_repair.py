@@ -68,8 +68,11 @@ def build_memory(n_entries: int, n_real: int, seed: int) -> ObjectMemory:
 
 
 def _paper_repair_config(sim_cfg) -> RepairConfig:
-    """The paper's gate (method.md §2.4) whatever RepairConfig's default gate is: the split below
-    rebuilds that pipeline stage by stage."""
+    """The paper's repair (method.md §2.4 gate, ``RepairConfig.paper``; the default before
+    docs/decisions.md D-11.18) with the preset: the split below rebuilds that pipeline stage by
+    stage. Older simfuse (no ``paper()``) had it as the default, or only the gate field to set."""
+    if hasattr(RepairConfig, "paper"):
+        return RepairConfig.paper(simulation=sim_cfg)
     extra = {"gate": "paper"} if "gate" in {f.name for f in dataclasses.fields(RepairConfig)} else {}
     return RepairConfig(simulation=sim_cfg, **extra)
 

@@ -110,9 +110,10 @@ def source_memory(source: str, n_frames: int, seed: int, progress: bool, memory_
         instances = list(instances_from_scenes(scenes))
         scale = None
     memory = ObjectMemory.build(instances, config=memory_config, progress=progress)
+    # the paper's repair is the base: the preset grid and the "paper" rows (docs/decisions.md D-11.18)
     if with_scenes:
-        return memory, RepairConfig(feature_scale=scale), scenes
-    return memory, RepairConfig(feature_scale=scale)
+        return memory, RepairConfig.paper(feature_scale=scale), scenes
+    return memory, RepairConfig.paper(feature_scale=scale)
 
 
 def target_frames(target: str, n_frames: int, seed: int, progress: bool, offset: int = 200_000) -> List[Tuple[Scene, object]]:
@@ -155,7 +156,7 @@ def evaluate(frames, memory, base: RepairConfig, sims: Dict[str, SimulationConfi
     queries = [memory.query(s.points, p.boxes, origin=s.origin) if p.boxes.shape[0] else None for s, p in frames]
     out: Dict[str, dict] = {}
     for name, sim in sims.items():
-        cfg = RepairConfig(simulation=sim, feature_scale=base.feature_scale, beam_pattern=base.beam_pattern,
+        cfg = RepairConfig.paper(simulation=sim, feature_scale=base.feature_scale, beam_pattern=base.beam_pattern,
                            visibility=base.visibility)
         acc = RepairAccumulator()
         fid: List[float] = []
@@ -197,10 +198,10 @@ def run_pair(source: str, target: str, n_src: int, n_tgt: int, seed: int, quick:
     scored = {k: v for k, v in res.items() if k != "default" and v["fidelity_chamfer_median_m"] is not None}
     best = min(scored, key=lambda k: scored[k]["fidelity_chamfer_median_m"]) if scored else "default"
     held_res = evaluate(held, memory, base, {"default": sims["default"], best: sims[best]})
-    vis = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
+    vis = RepairConfig.paper(simulation=sims[best], feature_scale=base.feature_scale, visibility=Visibility())
     extra = evaluate(held, memory, vis, {f"{best}+visibility": sims[best]})
     sensor = sensor_preset(target)
-    bp = RepairConfig(simulation=sims[best], feature_scale=base.feature_scale,
+    bp = RepairConfig.paper(simulation=sims[best], feature_scale=base.feature_scale,
                       beam_pattern=BeamPattern(elevations=tuple(np.asarray(sensor.beam_elevations))))
     extra_bp = evaluate(held, memory, bp, {f"{best}+beam_pattern": sims[best]})
     t1 = time.perf_counter()
@@ -278,8 +279,8 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
         "entries": len(syn),
         "configs": {k: G.summarise(G.evaluate(frames, syn, c, cache)) for k, c in syn_cfgs.items()}}
     clear = ClearReplacement()
-    lofo = {"paper_default": RepairConfig(),
-            "paper_default+clear": RepairConfig(clear_replacement=clear),
+    lofo = {"paper_default": RepairConfig.paper(),
+            "paper_default+clear": RepairConfig.paper(clear_replacement=clear),
             **G.box_size_variants(RepairConfig(), prefix="verified_builtin"),
             "verified_builtin_dims_mean+clear": G.faithful(RepairConfig(), clear_replacement=clear),
             "verified_builtin_logistic_dims_mean": G.faithful(RepairConfig(), verify=VerifyConfig(rule="logistic",
@@ -298,7 +299,7 @@ def run_real(shared: Path, n_src: int, seed: int, progress: bool, memory_config:
             cal = mem.calibrate(others, progress=False, min_positives=3) if want_cal else None
         except ValueError:
             cal = None
-        base = RepairConfig()
+        base = RepairConfig.paper()
         if cal is not None and want_cal:
             rows["verified_faithful"] += G.evaluate([(scene, pl)], cal, G.faithful(base))
         import warnings

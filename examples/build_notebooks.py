@@ -39,9 +39,12 @@ from simfuse.simulation import simulation_preset
 print("simfuse", simfuse.__version__)"""),
     ("md", """## 1. Source scenes -> Object Memory
 Every platform sees the same world for the same scene seed, so the source scenes use other seeds
-than the target scenes (the memory must not contain the target's own cars)."""),
+than the target scenes (the memory must not contain the target's own cars). The default repair's
+verified gate takes its thresholds from the memory's calibration, fitted on labelled *source*
+scenes only (`ObjectMemory.calibrate`; without it the gate warns and uses built-in thresholds)."""),
     ("code", """source_scenes = generate_scenes("vehicle", range(50_000, 50_008), progress=False)
 memory = simfuse.ObjectMemory.build(instances_from_scenes(source_scenes), progress=False)
+memory = memory.calibrate(source_scenes, seed=0, progress=False)
 memory"""),
     ("md", "## 2. Target scenes and a teacher's pseudo labels"),
     ("code", """target_scenes = generate_scenes("drone", range(3), progress=False)
@@ -51,7 +54,8 @@ print(scene)
 print(f"{len(scene.boxes)} GT cars, {len(pseudo.boxes)} pseudo boxes "
       f"({int((pseudo.gt_index < 0).sum())} false positives), scores {pseudo.scores.min():.2f}..{pseudo.scores.max():.2f}")"""),
     ("md", "## 3. Repair one scan (gated retrieval + Target Simulation)"),
-    ("code", """config = simfuse.RepairConfig(simulation=simulation_preset("vehicle", "drone"))
+    ("code", """config = simfuse.RepairConfig()  # the verified gate; the paper's repair:
+# config = simfuse.RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))
 out = simfuse.repair_scan(scene.points, pseudo.boxes, pseudo.labels, pseudo.scores, memory,
                           origin=scene.origin, config=config)
 print(f"simulated {out.simulated.sum()} of {len(out.simulated)} pseudo boxes; "

@@ -4,6 +4,7 @@ metrics are well formed — not that any arm wins."""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import math
@@ -95,7 +96,7 @@ def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
     run = tiny_config()
     samples, refreshers = {}, {}
     for key, arm in refresh.ARMS.items():
-        r = refresh.Refresher(arm, target, memory, run, simfuse.RepairConfig(), log=lambda m: None)
+        r = refresh.Refresher(arm, target, memory, run, simfuse.RepairConfig.paper(), log=lambda m: None)
         samples[key] = r(None, 0)
         refreshers[key] = r
         h = r.history[0]
@@ -184,7 +185,7 @@ def test_small_ablation_end_to_end(tmp_path):
     # one torch thread: on shared cores two threads spin against each other (measured under load ~15:
     # 56 s CPU / 401 s wall with one thread, ~6 min CPU / ~19 min wall with two)
     cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
-           "--threads", "1", "--out", str(tmp_path)]
+           "--threads", "1", "--repair", "paper", "--out", str(tmp_path)]
     # the timeout only guards against a hang
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -221,7 +222,7 @@ def test_small_ablation_end_to_end(tmp_path):
     for name in ("Wall (s per seed)", "pseudo labels per refresh", "gap check", "ST3D + TS + CMLR"):
         assert name in md
     assert (tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt").exists()
-    # the default repair is the paper's gate with the pair's preset (D-14.7), named in the titles
+    # --repair paper: the paper's gate with the pair's preset (D-14.7), named in the titles, no suffix
     assert res["repair"] == "paper" and res["repair_setup"]["gate"] == "paper"
     assert "calibration" not in res["repair_setup"] and res["timings_s"]["calibration"] == 0.0
     assert "(repair: paper)" in md and "Simulated (% of pseudo)" in md
@@ -519,8 +520,9 @@ def test_verified_repair_setup(monkeypatch, capsys):
     src = [ablation.car_only(s) for s in generate_scenes("vehicle", range(40, 48), world="hard", progress=False)]
     memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src)), progress=False)
     paper = repair_modes.prepare_repair("paper", "vehicle", "drone", memory, src)
-    assert paper.memory is memory and paper.config == simfuse.RepairConfig(
+    assert paper.memory is memory and paper.config == simfuse.RepairConfig.paper(
         simulation=simfuse.simulation.simulation_preset("vehicle", "drone"))
+    assert paper.config.gate == "paper" and paper.config.resample is None
     assert set(paper.info) == {"mode", "gate", "config"} and paper.info["gate"] == "paper"
     seen = _spy_calibrate(monkeypatch)
     ver = repair_modes.prepare_repair("verified", "vehicle", "drone", memory, src, n_frames=6, seed=4)
@@ -530,6 +532,9 @@ def test_verified_repair_setup(monkeypatch, capsys):
     assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration",
                                                                                    footprint="mean"))
     assert cfg.verify.footprint == simfuse.RepairConfig.verified().verify.footprint  # the shipped registration
+    # the default follows RepairConfig() (D-11.18): verified, in the ablation and the diagnosis
+    assert dataclasses.replace(cfg, verify=simfuse.RepairConfig().verify) == simfuse.RepairConfig()
+    assert inspect.signature(ablation.run_ablation).parameters["repair"].default == "verified"
     src_ids = [s.frame_id for s in src]
     assert len(seen) == 1 and len(seen[0]) == 6 and set(seen[0]) <= set(src_ids)  # source frames only
     assert ver.info["calibration_frames"] == seen[0] and ver.info["calibration_seconds"] > 0

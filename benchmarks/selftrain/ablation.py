@@ -22,9 +22,9 @@
    - ``target_sup``: the ceiling, fine-tuned on target-train GT for the same epochs.
 
    ``--repair`` picks the TS arms' repair (:mod:`benchmarks.selftrain.repair_modes`,
-   docs/decisions.md D-14.7): ``paper`` (default; the paper's gate with the pair's simulation
-   preset, as before) or ``verified`` (``RepairConfig.verified()`` on the memory calibrated from a
-   seeded subset of the source-train scenes only).
+   docs/decisions.md D-14.7): ``verified`` (default since D-11.18, following ``RepairConfig()``:
+   ``RepairConfig.verified()`` on the memory calibrated from a seeded subset of the source-train
+   scenes only) or ``paper`` (the paper's gate with the pair's simulation preset, the default before).
 3. Report AP_BEV / AP_3D at IoU 0.7 / 0.5 through ``simfuse.metrics.average_precision`` and
    recall by GT point support, mean and std over seeds, wall time per row, pseudo-label precision
    / recall per refresh, and the pseudo-label reliability table of the last refresh.
@@ -139,7 +139,7 @@ def _cmlr_key(arm: str, c: simfuse.CMLRConfig) -> str:
 def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                  runs: Optional[Sequence[Tuple[str, Arm, simfuse.CMLRConfig]]] = None, target_sup: bool = True,
                  ap_options: Optional[Dict[str, Any]] = None, world: str = "hard", source_continue: bool = False,
-                 oracle: bool = False, repair: str = "paper", calibration_frames: int = CALIBRATION_FRAMES,
+                 oracle: bool = False, repair: str = "verified", calibration_frames: int = CALIBRATION_FRAMES,
                  ckpt_tag: str = "", log=print) -> Dict[str, Any]:
     """Everything of the module docstring; returns the JSON-able result.
 
@@ -386,10 +386,10 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--oracle", action="store_true",
                    help="also the row target_oracle: trained from scratch on target GT with the source-only recipe, "
                         "and its gap to source-only (docs/decisions.md D-14.6)")
-    p.add_argument("--repair", choices=REPAIR_MODES, default="paper",
-                   help="the TS arms' repair: paper = method.md's gate with the pair's simulation preset (default, "
-                        "as before); verified = RepairConfig.verified() on the memory calibrated from source-train "
-                        "scenes only (issue 11; docs/decisions.md D-14.7)")
+    p.add_argument("--repair", choices=REPAIR_MODES, default=None,
+                   help="the TS arms' repair: verified (default since docs/decisions.md D-11.18, = RepairConfig()) "
+                        "= RepairConfig.verified() on the memory calibrated from source-train scenes only (issue 11, "
+                        "D-14.7); paper = RepairConfig.paper() with the pair's simulation preset (the default before)")
     p.add_argument("--ap-protocol", choices=("kitti", "exact"), default="kitti",
                    help="passed as average_precision(protocol=...): kitti = the official tool's numbers "
                         "(issue 14's tables), exact = the protocol of issue 7's tables")
@@ -448,7 +448,7 @@ def main(argv: Sequence[str] = None) -> int:
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
                           world=a.world, source_continue=a.control,
-                          oracle=a.oracle, repair=a.repair, ckpt_tag=tag, log=log)
+                          oracle=a.oracle, repair=a.repair or "verified", ckpt_tag=tag, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
@@ -458,7 +458,7 @@ def main(argv: Sequence[str] = None) -> int:
         stem += f"_{a.mode}"
     if result["repair"] == "verified":
         stem += "_verified"
-    elif a.repair != "paper":
+    elif result["repair"] is None and a.repair is not None:  # asked for explicitly
         log(f"--repair {a.repair}: no Target Simulation arm ran, the repair mode had no effect")
     tables = format_tables(result)
     _atomic_write(out / f"{stem}.json", json.dumps(result, indent=1, default=float))

@@ -58,8 +58,9 @@ def main(argv=None) -> int:
     p.add_argument("--frame", default=None, help="descriptor frame override (e.g. 'ray'); default: MemoryConfig()'s")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="teacher score threshold (default: the run's pseudo_threshold)")
-    p.add_argument("--repair", choices=REPAIR_MODES, default="paper",
-                   help="the repair to diagnose (as ablation.py --repair; docs/decisions.md D-14.7)")
+    p.add_argument("--repair", choices=REPAIR_MODES, default="verified",
+                   help="the repair to diagnose (as ablation.py --repair, default verified since docs/decisions.md "
+                        "D-11.18; D-14.7)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.set_flush_denormal(True)

@@ -1,9 +1,10 @@
 """Which repair the Target Simulation arms run (issue 14 item 2, docs/decisions.md D-14.7).
 
-- ``"paper"`` (the command's default): ``RepairConfig(simulation=simulation_preset(source,
-  target))`` — method.md §2.4's gate with the pair's measured simulation preset, exactly what the
-  benchmark ran before ``--repair`` existed.
-- ``"verified"``: issue 11's configuration, ``RepairConfig.verified()`` (verified gate, pseudo
+- ``"paper"``: ``RepairConfig.paper(simulation=simulation_preset(source, target))`` — method.md
+  §2.4's gate with the pair's measured simulation preset, exactly what the benchmark ran before
+  ``--repair`` existed (its default until docs/decisions.md D-11.18).
+- ``"verified"`` (the command's default since D-11.18, following ``RepairConfig()``): issue 11's
+  configuration, ``RepairConfig.verified()`` = ``RepairConfig()`` (verified gate, pseudo
   heading, box-extent cone, geometric-mean box size, resampling onto the target scan), built the
   way ``benchmarks/repair_quality.py`` builds its ``verified_faithful`` row (D-11.12, D-11.13),
   with ``VerifyConfig(thresholds="calibration")`` so that an uncalibrated memory is an error, not
@@ -50,7 +51,7 @@ def repair_config(mode: str, source: str, target: str) -> simfuse.RepairConfig:
     if mode not in REPAIR_MODES:
         raise ValueError(f"repair: expected one of {REPAIR_MODES}, got {mode!r}")
     if mode == "paper":
-        return simfuse.RepairConfig(simulation=simulation_preset(source, target))
+        return simfuse.RepairConfig.paper(simulation=simulation_preset(source, target))
     # an own VerifyConfig replaces verified()'s: keep its registration footprint (D-11.16)
     return simfuse.RepairConfig.verified(verify=VerifyConfig(thresholds="calibration", footprint="mean"))
 

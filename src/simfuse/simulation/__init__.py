@@ -176,6 +176,11 @@ def simulation_preset(source: str, target: str) -> SimulationConfig:
     """The measured :class:`SimulationConfig` for a platform pair (``SimulationConfig()`` for a
     pair that has not been measured).
 
+    Use with the paper's repair, ``RepairConfig.paper(simulation=simulation_preset(s, t))``: the
+    presets were measured for the paper's gate and fixed cone without resampling
+    (``benchmarks/repair_quality.py``, docs/decisions.md D11). The default ``RepairConfig()``
+    (verified gate, box cone, resampling; D-11.18) brings its own simulation and needs no preset.
+
     >>> simulation_preset("vehicle", "drone").phi_max >= 0.0
     True
     """
