@@ -95,8 +95,9 @@ def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
     monkeypatch.setattr(refresh, "predict", stub_predict)
     run = tiny_config()
     samples, refreshers = {}, {}
+    paper = simfuse.RepairConfig.paper()  # an uncalibrated two-scene memory: the paper gate
     for key, arm in refresh.ARMS.items():
-        r = refresh.Refresher(arm, target, memory, run, simfuse.RepairConfig.paper(), log=lambda m: None)
+        r = refresh.Refresher(arm, target, memory, run, paper, log=lambda m: None)
         samples[key] = r(None, 0)
         refreshers[key] = r
         h = r.history[0]
@@ -130,7 +131,7 @@ def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
         np.testing.assert_allclose(s_cm.weights, simfuse.cmlr_weights(np.r_[sc[pos], sc[~pos]]))
         assert s_cm.weights.min() < 1.0
         rep = simfuse.repair_scan(scn.points, scn.boxes[pos], np.ones(pos.sum(), np.int64), sc[pos], memory,
-                                  origin=scn.origin)
+                                  origin=scn.origin, config=paper)
         np.testing.assert_array_equal(load_points(s_ts), rep.points)
         np.testing.assert_array_equal(s_ts.boxes[:pos.sum()], rep.boxes)
         np.testing.assert_array_equal(s_ts.boxes[pos.sum():], scn.boxes[~pos])  # ignored boxes are not repaired
