@@ -31,11 +31,14 @@ from simfuse.cmlr import CMLRConfig  # noqa: E402
 from simfuse.repair.edit_store import EditStoreError  # noqa: E402
 from simfuse.io import instances_from_scenes  # noqa: E402
 from simfuse.memory import MemoryConfig, ObjectMemory  # noqa: E402
-from simfuse.repair import apply_edit  # noqa: E402
+from simfuse.repair import RepairConfig, apply_edit  # noqa: E402
 
 from .helpers import hand_scene  # noqa: E402
 
 SAMPLES = [0, 1, 2, 3]
+
+# the paper gate: the memory below sets its delta thresholds and is not calibrated (D-11.18)
+PAPER = RepairConfig.paper()
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -105,7 +108,7 @@ def test_conversion_errors(world):
 def refreshed(world):
     out = world["root"] / "refresh_unit"
     res = sm.repair_predictions(world["teacher"], _load_points_from(world["scans"]), world["memory_dir"], epoch=4,
-                                out_dir=out, score_thr=0.1)
+                                out_dir=out, score_thr=0.1, config=PAPER)
     return out, res
 
 
@@ -225,20 +228,20 @@ def test_repair_predictions_bad_input_writes_nothing(world, tmp_path):
     b, s, lab = bad[2]
     bad[2] = (b, s, lab.astype(np.float64) + 0.5)
     with pytest.raises(TypeError, match=r"predictions\[2\] labels_3d: expected integer values"):
-        sm.repair_predictions(bad, lp, world["memory_dir"], epoch=0, out_dir=tmp_path)
+        sm.repair_predictions(bad, lp, world["memory_dir"], epoch=0, out_dir=tmp_path, config=PAPER)
     def broken(i):
         if i == 2:
             raise OSError("disk gone")
         return lp(i)
     with pytest.raises(OSError, match="disk gone"):
-        sm.repair_predictions(world["teacher"], broken, world["memory_dir"], epoch=0, out_dir=tmp_path)
+        sm.repair_predictions(world["teacher"], broken, world["memory_dir"], epoch=0, out_dir=tmp_path, config=PAPER)
     assert list(tmp_path.iterdir()) == []                                          # nothing half-written
-    empty = sm.repair_predictions({}, lp, world["memory_dir"], epoch=0, out_dir=tmp_path / "empty")
+    empty = sm.repair_predictions({}, lp, world["memory_dir"], epoch=0, out_dir=tmp_path / "empty", config=PAPER)
     assert len(empty.store) == 0 and sm.load_refresh(tmp_path / "empty").labels == {}
     with pytest.raises(ValueError, match="score_thr: 1 per-class thresholds, predicted class 1"):
         t = dict(world["teacher"])
         t[0] = (t[0][0], t[0][1], np.array([0, 1, 0]))
-        sm.repair_predictions(t, lp, world["memory_dir"], epoch=0, score_thr=[0.2])
+        sm.repair_predictions(t, lp, world["memory_dir"], epoch=0, score_thr=[0.2], config=PAPER)
 
 
 # ------------------------------------------------------------------------------ loss recipe
@@ -362,7 +365,7 @@ def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
     out = tmp_path / "simfuse"
     lp = _load_points_from(world["scans"])
     # a stale refresh of an earlier run in the same directory must not be applied at epoch 0
-    sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=5, out_dir=out)
+    sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=5, out_dir=out, config=PAPER)
     train = TargetDataset(world["scans"], world["teacher"], [dict(type="ApplySimFuseEdits", refresh_dir=str(out),
                                                                    before_refresh="empty")])
     train_loader = torch.utils.data.DataLoader(train, batch_size=2, shuffle=False, num_workers=1,
@@ -376,7 +379,7 @@ def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
                     default_hooks=dict(checkpoint=None),
                     custom_hooks=[dict(type="SimFuseRefreshHook", memory_dir=str(world["memory_dir"]), load_points=lp,
                                        out_dir=str(out), dataloader=target_loader, refresh_epochs=[1],
-                                       score_thr=0.1)],
+                                       score_thr=0.1, repair_config=PAPER)],
                     log_level="WARNING")
     runner.train()
     hook = next(h for h in runner.hooks if isinstance(h, sm.SimFuseRefreshHook))

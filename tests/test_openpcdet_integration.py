@@ -20,10 +20,13 @@ from simfuse.cmlr import CMLRConfig, cmlr_weights
 from simfuse.repair.edit_store import EditStoreError
 from simfuse.io import instances_from_scenes, write_kitti_dataset
 from simfuse.memory import MemoryConfig, ObjectMemory
-from simfuse.repair import ScanEdit, apply_edit
+from simfuse.repair import RepairConfig, ScanEdit, apply_edit
 from simfuse.synthetic import emulate_teacher, generate_scene
 
 SCORE_THRESH, NEG_THRESH = 0.45, 0.1
+
+# the paper gate: the memory below sets its delta thresholds and is not calibrated (D-11.18)
+PAPER = RepairConfig.paper()
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -66,7 +69,7 @@ def _data_dict(world, ps, fid):
 def refreshed(world):
     ps = sp.read_pseudo_labels(world["ps_dir"] / "ps_label_e0.pkl")
     res = sp.repair_pseudo_labels(ps, world["load_points"], world["memory"], epoch=0, out_dir=world["ps_dir"],
-                                  progress=False)
+                                  progress=False, config=PAPER)
     return ps, res
 
 
@@ -292,12 +295,13 @@ def test_repair_failure_writes_nothing(world, tmp_path):
         return world["load_points"](fid)
 
     with pytest.raises(OSError, match="disk gone"):
-        sp.repair_pseudo_labels(ps, flaky, world["memory"], epoch=4, out_dir=tmp_path, progress=False)
+        sp.repair_pseudo_labels(ps, flaky, world["memory"], epoch=4, out_dir=tmp_path, progress=False, config=PAPER)
     assert list(tmp_path.iterdir()) == []
     bad = dict(ps)
     bad["000001"] = {k: v for k, v in ps["000001"].items() if k != "gt_boxes"}
     with pytest.raises(ValueError, match="missing keys"):
-        sp.repair_pseudo_labels(bad, world["load_points"], world["memory"], epoch=4, out_dir=tmp_path, progress=False)
+        sp.repair_pseudo_labels(bad, world["load_points"], world["memory"], epoch=4, out_dir=tmp_path, progress=False,
+                                config=PAPER)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -260,7 +260,9 @@ class SimFuseRefreshHook(Hook):
         (``UPDATE_PSEUDO_LABEL: [0]``, ``UPDATE_PSEUDO_LABEL_INTERVAL: 4`` -> 0, 4, 8, ...)
     score_thr: drop predictions below it (float or one per 0-based class) before repair
     origin: (3,) sensor position, or a callable / import path ``sample_idx -> (3,)``
-    repair_config: :class:`~simfuse.repair.RepairConfig` (default ``RepairConfig()``)
+    repair_config: :class:`~simfuse.repair.RepairConfig` (default ``RepairConfig()``, the verified
+        gate: calibrate the memory, ``ObjectMemory.calibrate``; ``RepairConfig.paper()`` is the
+        paper's repair; docs/decisions.md D-11.18)
     memory_config: dict of query-time memory settings (``delta_1``, ``delta_n``, ``k``, ...) or
         a :class:`~simfuse.memory.MemoryConfig`
     reset_train_loader: after a refresh, make a persistent-worker train loader restart its workers
