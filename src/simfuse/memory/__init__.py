@@ -436,7 +436,7 @@ class ObjectMemory:
         points: (N, 3+C) float32 — the target scan; boxes: (Q, 7) float (method.md §1);
         origin: (3,) float — the sensor position (default zeros).
         """
-        from ._gate_verified import verified_query
+        from ._gate_verified import resolve_rule, verified_query
 
         cfg = VerifyConfig() if config is None else config
         if not isinstance(cfg, VerifyConfig):
@@ -444,7 +444,8 @@ class ObjectMemory:
         pts = check_points(points, "points")
         bx = check_boxes(boxes, "boxes")
         org = np.zeros(3) if origin is None else check_vector(origin, "origin", 3)
-        return verified_query(self, pts, bx, org, cfg)
+        # resolved here, so that a fallback warning names this method's caller (its stacklevel)
+        return verified_query(self, pts, bx, org, cfg, resolved=resolve_rule(self, cfg))
 
     # ---------------------------------------------------------------------------------- storage
     def save(self, path: Any, *, overwrite: bool = True) -> None:

@@ -81,6 +81,17 @@ def resolve_rule(memory: Any, config: VerifyConfig):
     return resolve_thresholds(memory, config), None
 
 
+def _rule(memory: Any, config: VerifyConfig, thresholds: Optional[np.ndarray], resolved: Any):
+    """``(thresholds, model)`` of one :func:`verified_query` call: ``resolved`` when given, else the
+    explicit ``thresholds`` (threshold rule), else :func:`resolve_rule`. Public entry points resolve
+    first (``resolved``), so that a fallback warning names their caller."""
+    if resolved is not None:
+        return resolved
+    if thresholds is not None and config.rule != "logistic":
+        return np.asarray(thresholds, np.float64), None
+    return resolve_rule(memory, config)
+
+
 def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
     """``(xyz (S, 3) float64, offsets (C+1,) int64)``: the stored points of memory ``entries``,
     one after another (the same points :meth:`ObjectMemory.instance` returns, as float64)."""
@@ -205,13 +216,7 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     ``thresholds`` nor the memory's calibration is looked at again).
     """
     nq = boxes.shape[0]
-    if resolved is not None:
-        thr, model = resolved
-    else:
-        # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
-        model = resolve_logistic(memory, config) if config.rule == "logistic" else None
-        thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
-                                              else np.asarray(thresholds, np.float64))
+    thr, model = _rule(memory, config, thresholds, resolved)
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty
@@ -264,13 +269,7 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
     coverage, scipy distance transform), as before the numba kernels (docs/decisions.md D-11.10)."""
     nq = boxes.shape[0]
-    if resolved is not None:
-        thr, model = resolved
-    else:
-        # resolved here, not in a helper, so that their fallback warnings point at the caller (stacklevel)
-        model = resolve_logistic(memory, config) if config.rule == "logistic" else None
-        thr = None if model is not None else (resolve_thresholds(memory, config) if thresholds is None
-                                              else np.asarray(thresholds, np.float64))
+    thr, model = _rule(memory, config, thresholds, resolved)
     st = _setup(memory, points, boxes, origin, config, search)
     if st.empty is not None:
         return st.empty
