@@ -147,10 +147,11 @@ class RepairConfig:
         def plain(o: Any) -> Any:  # repr() would abbreviate long arrays; JSON floats round-trip exactly
             if dataclasses.is_dataclass(o):
                 return {"type": type(o).__name__, **{f.name: plain(getattr(o, f.name)) for f in dataclasses.fields(o)}}
-            if isinstance(o, (tuple, list, np.ndarray)):
-                return [plain(v) for v in np.asarray(o, dtype=object).reshape(-1)] if isinstance(o, np.ndarray) \
-                    else [plain(v) for v in o]
-            return o.item() if isinstance(o, np.generic) else o
+            if isinstance(o, (np.ndarray, np.generic)):
+                return plain(o.tolist())
+            if isinstance(o, (tuple, list)):
+                return [plain(v) for v in o]
+            return o
 
         text = json.dumps(plain(self), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
