@@ -13,14 +13,16 @@
    docs/decisions.md D-11.10), checked to give the same edits. Both gates run with
    ``repair_frames``' worker threads (``--threads``, default 1) and, interleaved, serial
    (``threads=0``; docs/decisions.md D-11.14), and serial with each frame's crops encoded on their
-   own (the code before D-11.14), all checked to give the same edits.
+   own (the code before D-11.14), and with ``--processes`` worker processes (default 2;
+   D-11.20), all checked to give the same edits.
 
 The 100k entries are real descriptors and points of synthetic vehicle cars (``--real`` entries,
 default 5,000), each replicated with a small seeded perturbation of its descriptor (renormalised)
 so that the index holds 100k distinct, realistically structured vectors; the replicas share
 their source points.
 
-    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--threads T [T ...]] [--naive]
+    python benchmarks/bench_repair.py [--entries 100000] [--real 5000] [--frames 300] [--threads T [T ...]]
+        [--processes [P ...]] [--naive]
 """
 
 from __future__ import annotations
@@ -189,7 +191,7 @@ def _per_frame_encoding():
     return ctx()
 
 
-def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads) -> None:
+def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads, processes=()) -> None:
     scenes = generate_scenes("drone", list(range(700_000, 700_000 + n_frames)), progress=False)
     frames = []
     for i, s in enumerate(scenes):
@@ -207,7 +209,8 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     # calling thread, one chunk after the other
     rows = [("paper", cfg, n_threads), ("verified", ver, n_threads), ("paper serial", cfg, 0),
             ("verified serial", ver, 0)] + [(f"verified threads={t}", ver, t) for t in more] + \
-        [("paper before", cfg, 0), ("verified before", ver, 0)]
+        [("paper before", cfg, 0), ("verified before", ver, 0)] + \
+        [(f"{g} processes={p}", c_, 0) for p in processes for g, c_ in (("paper", cfg), ("verified", ver))]
     wall = {r[0]: [] for r in rows}
     cpu = {r[0]: [] for r in rows}
     t_naive, res = [], {}
@@ -216,8 +219,10 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
             import contextlib
 
             with (_per_frame_encoding() if name.endswith("before") else contextlib.nullcontext()):
+                # worker processes (D-11.20): their CPU is not this process's; wall is what counts
+                kw = {"processes": int(name.rsplit("=", 1)[1])} if " processes=" in name else {}
                 t0, c0 = time.perf_counter(), time.process_time()
-                res[name] = repair_frames(frames, mem, config=c, progress=False, chunk_frames=64, threads=th)
+                res[name] = repair_frames(frames, mem, config=c, progress=False, chunk_frames=64, threads=th, **kw)
                 wall[name].append(time.perf_counter() - t0)
                 cpu[name].append(time.process_time() - c0)
         if naive:
@@ -229,7 +234,8 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
                                                                             res_n.store[f.frame_id]))
             assert same, "the verified refresh differs from its naive reference"
         for a, b in [("verified", "verified serial"), ("paper", "paper serial"), ("paper before", "paper serial"),
-                     ("verified before", "verified serial")] + [(f"verified threads={t}", "verified") for t in more]:
+                     ("verified before", "verified serial")] + [(f"verified threads={t}", "verified") for t in more] + \
+                    [(f"{g} processes={p}", f"{g} serial") for p in processes for g in ("paper", "verified")]:
             assert all(np.array_equal(x, y) for f in frames for x, y in zip(res[a].store[f.frame_id],
                                                                             res[b].store[f.frame_id])), a
     t0 = time.perf_counter()
@@ -271,6 +277,11 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
           f"{w['verified before'] / w['paper before']:.2f}x -> 7,000 frames in {7000 / (n_frames / w['verified before']) / 60:.2f} "
           f"min; one encoder call per chunk: {w['verified before'] / w['verified serial']:.2f}x faster verified, "
           f"{w['paper before'] / w['paper serial']:.2f}x paper (serial both), identical edits")
+    for p in processes:
+        for g in ("paper", "verified"):
+            k = f"{g} processes={p}"
+            row(f"{g}, processes={p}", w[k], f"  ({w[f'{g} serial'] / w[k]:.2f}x faster than serial; "
+                f"{w[k] / w['paper serial']:.2f}x the serial paper gate; identical edits)")
     if naive:
         t_n = float(np.median(t_naive))
         row("the same, numpy/scipy reference path, serial", t_n,
@@ -289,12 +300,15 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, nargs="+", default=[1],
                     help="repair_frames(threads=...) of the paper and verified rows (default 1: one worker; "
                          "repair_frames' default is 0, the serial rows); further values add verified rows")
+    ap.add_argument("--processes", type=int, nargs="*", default=[2],
+                    help="repair_frames(processes=...) rows of both gates (worker processes, docs/decisions.md "
+                         "D-11.20; default 2, the machine's cores; none: --processes with no value)")
     ap.add_argument("--naive", action="store_true",
                     help="also time the verified refresh on the numpy/scipy reference path (docs/decisions.md D-11.10)")
     a = ap.parse_args(argv)
     mem = build_memory(a.entries, a.real, a.seed)
     one_frame_split(mem, a.repeats)
-    refresh(mem, a.frames, a.refresh_repeats, a.naive, a.threads)
+    refresh(mem, a.frames, a.refresh_repeats, a.naive, a.threads, a.processes)
     return 0
 
 

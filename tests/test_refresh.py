@@ -141,15 +141,33 @@ def test_repair_frames_bad_input(memory):
     # a duplicate in a later chunk, while the workers still repair the first one
     with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
         repair_frames([f[0], f[1], f[0]], memory, config=WIDE, progress=False, chunk_frames=2, threads=2)
+    with pytest.raises(ValueError, match="duplicate frame id 'f000'"):
+        repair_frames([f[0], f[1], f[0]], memory, config=WIDE, progress=False, chunk_frames=2, processes=2)
+    with pytest.raises(ValueError, match="processes"):
+        repair_frames(f, memory, config=WIDE, progress=False, processes=-1)
+    with pytest.raises(ValueError, match=r"threads, processes: at most one may be > 0, got threads=1, processes=2"):
+        repair_frames(f, memory, config=WIDE, progress=False, threads=1, processes=2)
 
 
-@pytest.mark.parametrize("threads", [0, 1, 2, 3])
-def test_repair_frames_same_for_any_thread_count(memory, threads):
-    """The workers repair a chunk while the next one is encoded; the result is the serial one, bit
-    for bit (docs/decisions.md D-11.14)."""
+def test_a_worker_process_that_dies_is_an_error_not_a_hang(memory, monkeypatch):
+    import os
+
+    import simfuse.repair.frames as fr
+
+    # patched before the fork, so the workers inherit it: each dies at its first frame
+    monkeypatch.setattr(fr, "_repair_checked", lambda *a: os._exit(3))
+    with pytest.raises(RuntimeError, match=r"processes: a worker process died while repairing frame 'f000'"):
+        repair_frames(_frames(3), memory, config=WIDE, progress=False, processes=2)
+
+
+@pytest.mark.parametrize("threads, processes", [(0, 0), (1, 0), (2, 0), (3, 0), (0, 1), (0, 3)])
+def test_repair_frames_same_for_any_thread_count(memory, threads, processes):
+    """The workers (threads or processes) repair a chunk while the next one is encoded; the result
+    is the serial one, bit for bit (docs/decisions.md D-11.14, D-11.20)."""
     frames = _frames(7)
     want = repair_frames(frames, memory, config=WIDE, chunk_frames=2, progress=False, threads=0)
-    got = repair_frames(iter(frames), memory, config=WIDE, chunk_frames=2, progress=False, threads=threads)
+    got = repair_frames(iter(frames), memory, config=WIDE, chunk_frames=2, progress=False, threads=threads,
+                        processes=processes)
     assert list(got.store) == [f.frame_id for f in frames] and got.store.meta == want.store.meta
     assert want.store.meta["simulated"] > 0
     for f in frames:

@@ -316,9 +316,9 @@ def test_the_naive_gates_kdtree_coverage_equals_the_pairwise_reference():
 
 @pytest.mark.parametrize("variant", ["thresholds", "logistic+clear"])
 def test_verified_refresh_is_the_same_for_any_thread_count(drone_refresh, variant):
-    """repair_frames' workers (docs/decisions.md D-11.14): chunks of 1 and 3 frames, so that a chunk
-    is repaired while the next is encoded, and 0 (all in the calling thread), 1, 2 and 4 workers give
-    the same edits and labels, bit for bit; the uncalibrated logistic rule warns once per refresh,
+    """repair_frames' workers (docs/decisions.md D-11.14, D-11.20): chunks of 1 and 3 frames, so that
+    a chunk is repaired while the next is encoded, and 0 (all in the calling thread), 1, 2 and 4
+    worker threads or 1 and 2 worker processes give the same edits and labels, bit for bit; the uncalibrated logistic rule warns once per refresh,
     from the calling thread."""
     import warnings
 
@@ -328,10 +328,13 @@ def test_verified_refresh_is_the_same_for_any_thread_count(drone_refresh, varian
     else:
         cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
     runs = []
-    for threads, chunk in ((0, 64), (1, 1), (2, 1), (2, 3), (4, 3)):
+    # (threads, processes, chunk): the worker processes are forked after this process ran numba's
+    # parallel kernels, so a parallel region on their path would abort them (D-11.20)
+    for threads, processes, chunk in ((0, 0, 64), (1, 0, 1), (2, 0, 1), (2, 0, 3), (4, 0, 3), (0, 1, 1), (0, 2, 3)):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            runs.append(repair_frames(frames, memory, config=cfg, progress=False, threads=threads, chunk_frames=chunk))
+            runs.append(repair_frames(frames, memory, config=cfg, progress=False, threads=threads,
+                                      processes=processes, chunk_frames=chunk))
         fallback = [w for w in caught if "BUILTIN_LOGISTIC" in str(w.message)]
         assert len(fallback) == (0 if variant == "thresholds" else 1)
         assert all(w.filename == __file__ for w in fallback)  # names the caller of repair_frames

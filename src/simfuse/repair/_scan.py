@@ -394,14 +394,29 @@ def repair_scan(
 
         # here, so that a fallback warning names this function's caller (its stacklevel)
         resolved = resolve_rule(memory, config.verify)
-    return _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
+    out = _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
+    return RepairedScan(_apply_checked(pts, out.edit), *out)
+
+
+class _Repaired(NamedTuple):
+    """:class:`RepairedScan` without the repaired points (what :func:`simfuse.repair_frames` keeps:
+    the edit store replays them at load time)."""
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    simulated: np.ndarray
+    memory_index: np.ndarray
+    similarity: np.ndarray
+    edit: ScanEdit
 
 
 def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.ndarray, memory: Any, o_t: np.ndarray,
-                    config: RepairConfig, query: Any, resolved: Any) -> RepairedScan:
-    """:func:`repair_scan` on validated inputs; ``resolved``: the verified gate's
-    :func:`~simfuse.memory._gate_verified.resolve_rule` (None: resolved by the gate). Touches no
-    shared state, so :func:`simfuse.repair_frames` runs it for several frames at once."""
+                    config: RepairConfig, query: Any, resolved: Any) -> _Repaired:
+    """:func:`repair_scan` on validated inputs, without replaying the edit on the scan; ``resolved``:
+    the verified gate's :func:`~simfuse.memory._gate_verified.resolve_rule` (None: resolved by the
+    gate). Touches no shared state, so :func:`simfuse.repair_frames` runs it for several frames at
+    once (threads or processes)."""
     m = bx.shape[0]
     scan = None  # (rays of the scan, the point row of each ray): sorted once, shared by gate and resampling
     if config.gate == "verified":
@@ -482,9 +497,7 @@ def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.nda
                         else None)
     else:
         edit = empty_edit(pts.shape[1])
-    index_out = np.where(accepted, top, -1)
-    return RepairedScan(_apply_checked(pts, edit), out_boxes, out_labels, out_scores, simulated,
-                        index_out, sim, edit)
+    return _Repaired(out_boxes, out_labels, out_scores, simulated, np.where(accepted, top, -1), sim, edit)
 
 
 def check_edit_arrays(edit: ScanEdit, name: str = "edit") -> ScanEdit:

@@ -10,7 +10,8 @@ With ``threads >= 1`` the per-frame work after the query (the verified gate's po
 verification, Target Simulation, resampling, Eq. 6) runs on worker threads, one frame per task,
 while the calling thread encodes and queries the next chunk: the numba kernels release the GIL, and each
 frame's answer depends on that frame alone, so the result is the same, bit for bit, for any thread
-count (tested; docs/decisions.md D-11.14).
+count (tested; docs/decisions.md D-11.14). With ``processes >= 1`` forked worker processes do
+that per-frame work instead, so its Python runs in parallel too (D-11.20); same result, bit for bit.
 """
 
 from __future__ import annotations
@@ -103,9 +104,48 @@ def _chunks(frames: Iterable[Frame], size: int) -> Iterator[List[Frame]]:
 
 
 def _repair_one(job):
-    """One frame (a worker task): :func:`~simfuse.repair.repair_scan`'s body on the frame's
+    """One frame (a worker thread's task): :func:`~simfuse.repair.repair_scan`'s body on the frame's
     validated arrays, its slice of the chunk's query and the resolved gate rule."""
     return _repair_checked(*job)
+
+
+_PROCESS_MEMORY: Any = None  # in a worker process: the memory, inherited at fork (never pickled)
+
+
+def _init_process(memory: Any) -> None:
+    global _PROCESS_MEMORY
+    _PROCESS_MEMORY = memory
+
+
+def _repair_in_process(job):
+    """One frame in a worker process: ``job`` without the memory (the worker has its own copy)."""
+    pts, bx, lab, sc, org, config, query, resolved = job
+    return _repair_checked(pts, bx, lab, sc, _PROCESS_MEMORY, org, config, query, resolved)
+
+
+def _result(future: Any, fid: str) -> Any:
+    """A worker's answer; a worker process that died (killed, out of memory, a native crash) is an
+    error naming the frame, not a hang."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        return future.result()
+    except BrokenProcessPool as e:
+        raise RuntimeError(f"processes: a worker process died while repairing frame {fid!r} or one beside it "
+                           f"({e}); run with processes=0 to see the error in this process") from e
+
+
+def _process_pool(processes: int, memory: Any):
+    """N forked worker processes holding ``memory`` (copy-on-write, not pickled). Fork, not spawn: a
+    spawned worker would import simfuse again and receive the whole memory through a pipe."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if "fork" not in mp.get_all_start_methods():
+        raise ValueError(f"processes: worker processes need the 'fork' start method, which this platform "
+                         f"lacks ({mp.get_all_start_methods()}); use processes=0 or threads")
+    return ProcessPoolExecutor(processes, mp_context=mp.get_context("fork"), initializer=_init_process,
+                               initargs=(memory,))
 
 
 def repair_frames(
@@ -118,6 +158,7 @@ def repair_frames(
     progress: bool = True,
     total: Optional[int] = None,
     threads: int = 0,
+    processes: int = 0,
 ) -> FramesRepair:
     """:func:`~simfuse.repair.repair_scan` over many frames, one memory query per chunk.
 
@@ -135,6 +176,15 @@ def repair_frames(
         and core contention; docs/decisions.md D-11.14); try them where cores are free. The result
         is the same for any value (tested bit for bit); the encoder and the index search keep their
         own threads (numba's, ``MemoryConfig.num_threads``).
+    processes: worker *processes* for the same per-frame work (instead of ``threads``; at most one
+        of the two may be > 0). They are forked at the start of the refresh and hold the memory
+        copy-on-write; each frame's scan goes to a worker and its edit comes back. Unlike threads
+        they run the per-box Python in parallel, which pays for the verified gate and not for the
+        paper's (its per-frame work is too small for the cost of sending the scans; measured in
+        docs/decisions.md D-11.20, ``benchmarks/bench_repair.py --processes 2``). Default 0.
+        Needs the ``fork`` start method (Linux; raises elsewhere). The workers run only numpy and
+        serial numba kernels (numba's GNU OpenMP layer aborts a forked child that starts a parallel
+        region: tested). The result is the same for any value (tested bit for bit).
 
     The result equals calling :func:`repair_scan` frame by frame (tested).
 
@@ -158,6 +208,9 @@ def repair_frames(
     """
     chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
     threads = check_int(threads, "threads", minimum=0)
+    processes = check_int(processes, "processes", minimum=0)
+    if threads and processes:
+        raise ValueError(f"threads, processes: at most one may be > 0, got threads={threads}, processes={processes}")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
     resolved: Any = None  # the verified gate's rule, resolved at the first chunk (warns or raises once)
@@ -171,13 +224,14 @@ def repair_frames(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=total, desc="simfuse repair", unit="frame")
-    pool = ThreadPoolExecutor(threads, thread_name_prefix="simfuse-repair") if threads else None
+    pool = (ThreadPoolExecutor(threads, thread_name_prefix="simfuse-repair") if threads
+            else _process_pool(processes, memory) if processes else None)
     pending: list = []  # (frame id, number of boxes, result or future) of the chunk being repaired
 
     def collect() -> None:
         nonlocal n_boxes, n_sim
         for fid, m, out in pending:  # frame order, whatever order the workers finished in
-            out = out.result() if pool is not None else out
+            out = _result(out, fid) if pool is not None else out
             edits[fid] = out.edit
             labels[fid] = RepairedLabels(out.boxes, out.labels, out.scores, out.simulated,
                                          out.memory_index, out.similarity)
@@ -228,11 +282,15 @@ def repair_frames(
             start = 0
             for fid, pts, bx, lab, sc, org in prepared:
                 m = bx.shape[0]
-                job = (pts, bx, lab, sc, memory, org, config,
-                       type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all)), resolved)
+                q = type(q_all)(*(np.asarray(a)[start:start + m] for a in q_all))
                 start += m
-                # each frame's answer depends on that frame alone: the same edits for any thread count
-                pending.append((fid, m, pool.submit(_repair_one, job) if pool is not None else _repair_one(job)))
+                # each frame's answer depends on that frame alone: the same edits for any worker count
+                if processes:
+                    out = pool.submit(_repair_in_process, (pts, bx, lab, sc, org, config, q, resolved))
+                else:
+                    job = (pts, bx, lab, sc, memory, org, config, q, resolved)
+                    out = pool.submit(_repair_one, job) if pool is not None else _repair_one(job)
+                pending.append((fid, m, out))
         collect()
     finally:
         if pool is not None:
