@@ -64,3 +64,20 @@ def assert_same_ap(a, b):
             assert math.isnan(a.ap[k]), k
         else:
             assert abs(a.ap[k] - b.ap[k]) <= 1e-9, (k, a.ap[k], b.ap[k])
+
+
+def spy_process_pools(monkeypatch):
+    """The ``processes`` of every worker pool :func:`simfuse.repair_frames` forks from now on (a
+    list that grows): an entry point's ``processes=N`` test checks N reached the repair, not only
+    that the result is unchanged (which it would be if the argument were dropped)."""
+    import simfuse.repair.frames as fr
+
+    seen = []
+    real = fr._process_pool
+
+    def spy(processes, memory):
+        seen.append(processes)
+        return real(processes, memory)
+
+    monkeypatch.setattr(fr, "_process_pool", spy)
+    return seen

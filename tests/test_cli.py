@@ -240,3 +240,29 @@ def test_repair_default_gate_is_verified(files, memory_dir, tmp_path):
                    "--memory", str(memory_dir), "--out", str(out)])
     assert rc == 0
     assert EditStore.load(out / "simfuse_e0.npz").meta["repair_config"] == RepairConfig().fingerprint()
+
+
+def test_repair_processes_same_output(files, memory_dir, repaired, tmp_path, monkeypatch, capsys):
+    """``--processes 2`` forks two repair workers (seen by the spy) and writes the same records and
+    store as the serial run of the ``repaired`` fixture, bit for bit."""
+    from .helpers import spy_process_pools
+
+    pools = spy_process_pools(monkeypatch)
+    out = tmp_path / "p2"
+    rc, _, err = _run(["repair", "--quiet", "--pseudo-labels", files["ps"], "--points", files["velodyne"],
+                       "--memory", memory_dir, "--out", out, "--gate", "paper", "--preset", "vehicle:drone",
+                       "--processes", "2"], capsys)
+    assert rc == 0, err
+    assert pools == [2]
+    want, got = EditStore.load(repaired / "simfuse_e0.npz"), EditStore.load(out / "simfuse_e0.npz")
+    assert list(got) == list(want) and got.meta == want.meta and sum(e.n_objects for e in want.values()) > 0
+    for fid in want:
+        for x, y in zip(got[fid], want[fid]):
+            np.testing.assert_array_equal(x, y)
+    a, b = read_pseudo_labels(repaired / "repaired_ps_label_e0.pkl"), read_pseudo_labels(out / "repaired_ps_label_e0.pkl")
+    for fid in a:
+        np.testing.assert_array_equal(a[fid]["gt_boxes"], b[fid]["gt_boxes"])
+    rc, _, err = _run(["--quiet", "repair", "--pseudo-labels", files["ps"], "--points", files["velodyne"],
+                       "--memory", memory_dir, "--out", tmp_path / "bad", "--processes", "-1"], capsys)
+    _one_line_error(rc, err)
+    assert "--processes: expected an int >= 0, got -1" in err and not (tmp_path / "bad").exists()

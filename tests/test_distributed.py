@@ -77,6 +77,15 @@ def _assert_same_repair(a, b):
             np.testing.assert_array_equal(x, y)
 
 
+def _spy_pools() -> list:
+    """In a spawned rank (no monkeypatch there): the ``processes`` of every pool repair_frames forks."""
+    import simfuse.repair.frames as fr
+
+    seen, real = [], fr._process_pool
+    fr._process_pool = lambda n, memory: (seen.append(n), real(n, memory))[1]
+    return seen
+
+
 # ------------------------------------------------------------------------------ two gloo ranks
 def _worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None:
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
@@ -86,6 +95,11 @@ def _worker(rank: int, world: int, init: str, memory_dir: str, out: str) -> None
         res.store.save(os.path.join(out, f"store_rank{rank}.npz"))
         with open(os.path.join(out, f"labels_rank{rank}.pkl"), "wb") as f:
             pickle.dump(res.labels, f)
+        pools = _spy_pools()  # each rank forks its own two workers for its shard
+        res2 = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="e4", chunk_frames=2,
+                                         config=PAPER, processes=2)
+        with open(os.path.join(out, f"processes_rank{rank}.pkl"), "wb") as f:
+            pickle.dump((pools, dict(res2.store.items()), res2.store.meta, res2.labels), f)
         errors = {}
         for name, ids, load in (("load", _ids(), _failing_load_frame),
                                 ("ids", _ids() if rank == 0 else _ids()[::-1], _load_frame)):
@@ -121,6 +135,11 @@ def test_two_gloo_ranks_equal_single_process(tmp_path, memory_dir):
         # a failure on rank 1 is raised on both ranks, naming rank 1 and its error
         assert "rank 1 failed" in errors["load"] and "scan file unreadable" in errors["load"]
         assert "different frame lists" in errors["ids"]
+        with open(tmp_path / f"processes_rank{rank}.pkl", "rb") as f:
+            pools, edits, meta, labels = pickle.load(f)
+        assert pools == [2]
+        _assert_same_repair(type(single)(EditStore(edits, refresh_id="e4", memory_id=single.store.memory_id,
+                                                   n_columns=single.store.n_columns, meta=meta), labels), single)
 
 
 # ------------------------------------------------------------------------------ one process
@@ -132,6 +151,18 @@ def test_without_process_group_equals_repair_frames(memory_dir):
     _assert_same_repair(got, want)
     got2 = repair_frames_distributed([_load_frame(f) for f in _ids()], None, mem, refresh_id="r", config=PAPER)
     _assert_same_repair(got2, want)
+
+
+def test_processes_without_process_group(memory_dir, monkeypatch):
+    """``processes=2`` reaches repair_frames (the spy sees the pool) and changes nothing, bit for bit."""
+    from .helpers import spy_process_pools
+
+    want = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="r", config=PAPER, chunk_frames=2)
+    pools = spy_process_pools(monkeypatch)
+    got = repair_frames_distributed(_ids(), _load_frame, memory_dir, refresh_id="r", config=PAPER, chunk_frames=2,
+                                    processes=2)
+    assert pools == [2] and sum(e.n_objects for e in want.store.values()) > 0
+    _assert_same_repair(got, want)
 
 
 def test_memory_config_overrides(memory_dir):
@@ -159,6 +190,10 @@ def test_bad_input(memory_dir):
         repair_frames_distributed(["f001"], lambda fid: (1, 2), memory_dir, config=PAPER)
     with pytest.raises(TypeError, match="memory_config"):
         repair_frames_distributed(["f001"], _load_frame, memory_dir, memory_config=3, config=PAPER)
+    with pytest.raises(ValueError, match=r"processes: expected an int >= 0, got -1"):
+        repair_frames_distributed(["f001"], _load_frame, memory_dir, config=PAPER, processes=-1)
+    with pytest.raises(TypeError, match=r"processes: expected an int"):
+        repair_frames_distributed(["f001"], _load_frame, memory_dir, config=PAPER, processes=2.0)
 
 
 # ------------------------------------------------------------------------------ collective_call
@@ -254,6 +289,11 @@ def _st3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str) ->
                                       out_dir=os.path.join(out, "ps_label"), progress=False, config=PAPER)
         with open(os.path.join(out, f"st3d_rank{rank}.pkl"), "wb") as f:
             pickle.dump({fid: tuple(res.store[fid]) for fid in res.store}, f)
+        pools = _spy_pools()
+        res2 = sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=4, progress=False,
+                                       config=PAPER, processes=2)
+        with open(os.path.join(out, f"st3d_p2_rank{rank}.pkl"), "wb") as f:
+            pickle.dump((pools, {fid: tuple(res2.store[fid]) for fid in res2.store}, res2.store.meta), f)
         try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
             sp.repair_pseudo_labels(ps, lambda fid: _load_frame(fid).points, mem, epoch=8,
                                     out_dir=os.path.join(out, "not_a_dir"), progress=False, config=PAPER)
@@ -286,6 +326,11 @@ def test_st3d_repair_sharded_over_two_ranks(tmp_path, memory_dir):
             for a, b, c in zip(single.store[fid], got[fid], saved[fid]):
                 np.testing.assert_array_equal(a, b)
                 np.testing.assert_array_equal(a, c)
+        pools, got2, meta2 = pickle.load(open(tmp_path / f"st3d_p2_rank{rank}.pkl", "rb"))
+        assert pools == [2] and meta2 == single.store.meta and sorted(got2) == sorted(single.store)
+        for fid in single.store:  # processes=2 on every rank: the same store, bit for bit
+            for a, b in zip(single.store[fid], got2[fid]):
+                np.testing.assert_array_equal(a, b)
     errs = [pickle.load(open(tmp_path / f"st3d_err_rank{r}.pkl", "rb")) for r in (0, 1)]
     assert errs[0] == errs[1] and errs[0].startswith("repair_pseudo_labels: saving ") and "rank 0 failed" in errs[0]
 
@@ -312,6 +357,11 @@ def _mmdet3d_worker(rank: int, world: int, init: str, memory_dir: str, out: str)
         load = lambda sid: _pseudo_frame(int(sid)).points  # noqa: E731
         sm.repair_predictions(preds, load, memory_dir, epoch=2, out_dir=os.path.join(out, "ok"), progress=False,
                               config=PAPER)
+        pools = _spy_pools()
+        sm.repair_predictions(preds, load, memory_dir, epoch=2, out_dir=os.path.join(out, "ok_p2"), progress=False,
+                              config=PAPER, processes=2)
+        with open(os.path.join(out, f"mm_pools_rank{rank}.pkl"), "wb") as f:
+            pickle.dump(pools, f)
         try:  # rank 0 cannot save (out_dir is a file): both ranks raise, nobody waits at a barrier
             sm.repair_predictions(preds, load, memory_dir, epoch=4, out_dir=os.path.join(out, "not_a_dir"),
                                   progress=False, config=PAPER)
@@ -333,5 +383,17 @@ def test_mmdet3d_refresh_every_rank_raises_when_rank0_cannot_save(tmp_path, memo
     init = f"file://{tmp_path / 'rendezvous'}"
     _spawn_with_deadline(_mmdet3d_worker, (2, init, str(memory_dir), str(tmp_path)), 300)
     assert sm.find_refreshes(tmp_path / "ok") == [2]  # the healthy refresh was published once
+    # processes=2 on every rank: the same published refresh, bit for bit
+    assert [pickle.load(open(tmp_path / f"mm_pools_rank{r}.pkl", "rb")) for r in (0, 1)] == [[2], [2]]
+    want, got = (EditStore.load(tmp_path / d / "simfuse_e2.npz") for d in ("ok", "ok_p2"))
+    assert list(got) == list(want) and got.meta == want.meta and sum(e.n_objects for e in want.values()) > 0
+    for fid in want:
+        for a, b in zip(want[fid], got[fid]):
+            np.testing.assert_array_equal(a, b)
+    (ha, a), (hb, b) = (sm.load_pseudo_labels(tmp_path / d / "simfuse_e2_labels.npz") for d in ("ok", "ok_p2"))
+    assert ha == hb and list(a) == list(b)
+    for sid in a:
+        for x, y in zip(a[sid], b[sid]):
+            np.testing.assert_array_equal(x, y)
     errs = [pickle.load(open(tmp_path / f"mm_err_rank{r}.pkl", "rb")) for r in (0, 1)]
     assert errs[0] == errs[1] and errs[0].startswith("repair_predictions: saving the refresh: rank 0 failed"), errs

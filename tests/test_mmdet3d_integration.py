@@ -427,6 +427,47 @@ def test_hook_schedule_and_arguments(world, tmp_path):
     assert sm.resolve_callable("os.path.join", "x") is os.path.join
 
 
+def test_processes_pass_through_same_refresh(world, refreshed, tmp_path, monkeypatch):
+    """``repair_predictions(processes=2)`` and ``SimFuseRefreshHook(processes=2)`` fork two repair
+    workers (seen by the spy) and publish the refresh of the serial ``refreshed`` run, bit for bit;
+    bad values name the argument."""
+    from types import SimpleNamespace as NS
+
+    from .helpers import spy_process_pools
+
+    _, want = refreshed
+    lp = _load_points_from(world["scans"])
+
+    def same(got):
+        assert list(got.store) == list(want.store) and got.store.meta == want.store.meta
+        assert sum(e.n_objects for e in want.store.values()) > 0
+        for sid in want.store:
+            for x, y in zip(got.store[sid], want.store[sid]):
+                np.testing.assert_array_equal(x, y)
+            for x, y in zip(got.pseudo_labels[sid], want.pseudo_labels[sid]):
+                np.testing.assert_array_equal(x, y)
+
+    pools = spy_process_pools(monkeypatch)
+    same(sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=4, out_dir=tmp_path / "fn",
+                               score_thr=0.1, config=PAPER, processes=2))
+    assert pools == [2]
+    hook = sm.SimFuseRefreshHook(str(world["memory_dir"]), lp, str(tmp_path / "hook"),
+                                 predict=lambda runner: world["teacher"], refresh_epochs=[4], score_thr=0.1,
+                                 repair_config=PAPER, reset_train_loader=False, processes=2)
+    assert hook.processes == 2
+    hook.before_train_epoch(NS(epoch=4, logger=NS(info=lambda msg: None)))
+    assert pools == [2, 2] and hook.refreshed == [(4, "e4")]
+    same(hook.last_refresh)
+    with pytest.raises(ValueError, match=r"processes: expected an int >= 0, got -1"):
+        sm.repair_predictions(world["teacher"], lp, world["memory_dir"], epoch=0, out_dir=tmp_path / "bad",
+                              config=PAPER, processes=-1)
+    with pytest.raises(ValueError, match=r"processes: expected an int >= 0, got -1"):
+        sm.SimFuseRefreshHook(str(world["memory_dir"]), lp, str(tmp_path), predict=lambda r: {}, processes=-1)
+    with pytest.raises(TypeError, match=r"processes: expected an int"):
+        sm.SimFuseRefreshHook(str(world["memory_dir"]), lp, str(tmp_path), predict=lambda r: {}, processes=1.0)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_import_pulls_in_no_detection_framework():
     code = ("import sys, importlib, simfuse, simfuse.repair.distributed; "
             "assert 'mmengine' not in sys.modules, 'the core imported mmengine'; "

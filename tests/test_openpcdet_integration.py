@@ -501,3 +501,29 @@ def test_read_pseudo_labels_names_a_non_pickle(tmp_path):
     bad.write_bytes(b"garbage\n")
     with pytest.raises(ValueError, match="ps_label_e0.pkl: not a readable pseudo-label pickle"):
         read_pseudo_labels(bad)
+
+
+def test_repair_with_processes_equals_serial(world, refreshed, tmp_path, monkeypatch):
+    """``processes=2`` reaches repair_frames (two forked workers, seen by the spy) and gives the
+    records and store of the serial ``refreshed`` run, bit for bit; a bad value names the argument
+    and writes nothing."""
+    from .helpers import spy_process_pools
+
+    ps, want = refreshed
+    pools = spy_process_pools(monkeypatch)
+    got = sp.repair_pseudo_labels(ps, world["load_points"], world["memory"], epoch=0, out_dir=tmp_path,
+                                  progress=False, config=PAPER, processes=2)
+    assert pools == [2]
+    assert list(got.store) == list(want.store) and got.store.meta == want.store.meta
+    assert sum(e.n_objects for e in want.store.values()) > 0
+    for fid in want.store:
+        for x, y in zip(got.store[fid], want.store[fid]):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(got.pseudo_labels[fid]["gt_boxes"], want.pseudo_labels[fid]["gt_boxes"])
+    with pytest.raises(ValueError, match=r"processes: expected an int >= 0, got -1"):
+        sp.repair_pseudo_labels(ps, world["load_points"], world["memory"], epoch=4, out_dir=tmp_path,
+                                progress=False, config=PAPER, processes=-1)
+    with pytest.raises(TypeError, match=r"processes: expected an int"):
+        sp.repair_pseudo_labels(ps, world["load_points"], world["memory"], epoch=4, out_dir=tmp_path,
+                                progress=False, config=PAPER, processes="2")
+    assert not (tmp_path / "simfuse_e4.npz").exists()

@@ -84,6 +84,40 @@ def test_settings_from_cfg(st3d_world):
         sp.settings_from_cfg({"MEMORY": str(st3d_world["root"] / "kitti")})
 
 
+def test_settings_processes_key():
+    """``PROCESSES`` (default 0) reaches ST3DSettings; bad values name the yaml key (before the memory
+    is opened: MEMORY points nowhere here)."""
+    assert sp.settings_from_cfg({"REPAIR": False}).processes == 0
+    assert sp.settings_from_cfg({"REPAIR": False, "PROCESSES": 3}).processes == 3
+    with pytest.raises(ValueError, match=r"SELF_TRAIN.SIMFUSE.PROCESSES: expected an int >= 0, got -1"):
+        sp.settings_from_cfg({"MEMORY": "/nowhere", "PROCESSES": -1})
+    for bad in (1.5, True, "2"):
+        with pytest.raises(TypeError, match=r"SELF_TRAIN.SIMFUSE.PROCESSES: expected an int"):
+            sp.settings_from_cfg({"MEMORY": "/nowhere", "PROCESSES": bad})
+    with pytest.raises(ValueError, match="processes"):
+        sp.ST3DSettings(None, repair=False, processes=-2)
+
+
+def test_refresh_with_processes_equals_serial(st3d_world, tmp_path, monkeypatch):
+    """``PROCESSES: 2`` forks two workers at the refresh (seen by the spy) and gives the store of
+    ``PROCESSES: 0``, bit for bit."""
+    from .helpers import spy_process_pools
+
+    w = st3d_world
+    serial = sp.refresh_edit_store(w["ps"], w["load_points"], sp.settings_from_cfg(_cfg(w)), epoch=4,
+                                   out_dir=tmp_path / "p0", origin=[0.0, 0.0, 1.6])
+    pools = spy_process_pools(monkeypatch)
+    settings = sp.settings_from_cfg(_cfg(w, PROCESSES=2))
+    assert settings.processes == 2
+    got = sp.refresh_edit_store(w["ps"], w["load_points"], settings, epoch=4, out_dir=tmp_path / "p2",
+                                origin=[0.0, 0.0, 1.6])
+    assert pools == [2]
+    assert list(got) == list(serial) and got.meta == serial.meta and sum(e.n_objects for e in got.values()) > 0
+    for fid in serial:
+        for a, b in zip(got[fid], serial[fid]):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_settings_repair_config_block():
     from simfuse import RepairConfig, simulation_preset
 

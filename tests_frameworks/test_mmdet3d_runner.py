@@ -54,7 +54,9 @@ def test_example_config_self_trains_with_the_real_runner(kitti_source, kitti_tar
     cfg.default_hooks.checkpoint = None
     hook_cfg = cfg.custom_hooks[0]
     assert hook_cfg.type == "SimFuseRefreshHook"
-    hook_cfg.update(refresh_interval=1, score_thr=0.0)      # refreshes at epochs 0 and 1
+    # refreshes at epochs 0 and 1; two forked repair workers inside the real runner (its torch threads,
+    # persistent loader workers) must give a normal refresh, not a hang or a crash
+    hook_cfg.update(refresh_interval=1, score_thr=0.0, processes=2)
     hook_cfg.dataloader.update(num_workers=0)
     cfg.custom_hooks.append(dict(type="RecordTrainBatches"))
     RecordTrainBatches.records = []
@@ -63,7 +65,7 @@ def test_example_config_self_trains_with_the_real_runner(kitti_source, kitti_tar
     runner.train()
 
     hook = next(h for h in runner.hooks if isinstance(h, sm.SimFuseRefreshHook))
-    assert hook.refreshed == [(0, "e0"), (1, "e1")]
+    assert hook.processes == 2 and hook.refreshed == [(0, "e0"), (1, "e1")]
     assert json.loads((simfuse_dir / sm.POINTER_NAME).read_text())["refresh_id"] == "e1"
     states = {e: sm.load_refresh(simfuse_dir, e) for e in (0, 1)}
     n_target = len(runner.train_dataloader.dataset)

@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="sensor position in the scans' frame (ST3D SHIFT_COOR), default 0 0 0")
     r.add_argument("--chunk-frames", type=int, default=64, help="frames encoded and queried together (default 64)")
+    r.add_argument("--processes", type=int, default=0, metavar="N",
+                   help="forked worker processes for the per-frame repair work (default 0: none); pays for the "
+                        "verified gate on multi-core machines, Linux only; the same output for any N")
 
     p = _sub(sub, "report", "reliability table (paper Fig. 5) and repair metrics of pseudo labels vs GT",
              _REPORT_EXAMPLE,
@@ -300,6 +303,8 @@ def _cmd_repair(args: argparse.Namespace) -> int:
     from ..integrations.openpcdet import repair_pseudo_labels, store_path, write_pseudo_labels
     from ..repair import RepairConfig
 
+    if args.processes < 0:
+        raise _CliError(f"--processes: expected an int >= 0, got {args.processes}")
     epoch = args.epoch if args.epoch is not None else epoch_from_name(args.pseudo_labels)
     if epoch is None:
         raise _CliError(f"--epoch: required, the file name {args.pseudo_labels.name!r} is not ps_label_e{{E}}.pkl")
@@ -318,7 +323,7 @@ def _cmd_repair(args: argparse.Namespace) -> int:
         config = RepairConfig()
     memory = _load_memory(args.memory)
     res = repair_pseudo_labels(ps, load, memory, epoch=epoch, config=config, origin=tuple(args.origin),
-                               chunk_frames=args.chunk_frames, progress=not args.quiet)
+                               chunk_frames=args.chunk_frames, progress=not args.quiet, processes=args.processes)
     args.out.mkdir(parents=True, exist_ok=True)
     store = res.store.save(store_path(args.out, epoch))
     write_pseudo_labels(res.pseudo_labels, out_pkl)

@@ -267,6 +267,9 @@ class SimFuseRefreshHook(Hook):
         a :class:`~simfuse.memory.MemoryConfig`
     reset_train_loader: after a refresh, make a persistent-worker train loader restart its workers
         (:func:`reset_dataloader_workers`)
+    processes: forked worker processes per rank for the per-frame repair work at each refresh
+        (:func:`simfuse.repair_frames`; pays for the verified gate on multi-core Linux machines;
+        default 0, the repair in the training process; the result is the same for any value)
 
     ``before_train`` checks that the train dataset keeps samples without labels
     (:func:`check_keeps_empty_samples`) and lists the same scans as the target loader's
@@ -289,7 +292,7 @@ class SimFuseRefreshHook(Hook):
                  refresh_epochs: Sequence[int] = (0,), refresh_interval: Optional[int] = None,
                  score_thr: Union[float, Sequence[float]] = 0.0, origin: Any = (0.0, 0.0, 0.0),
                  repair_config: Optional[RepairConfig] = None, memory_config: Any = None, chunk_frames: int = 64,
-                 progress: bool = False, reset_train_loader: bool = True) -> None:
+                 progress: bool = False, reset_train_loader: bool = True, processes: int = 0) -> None:
         if not isinstance(memory_dir, (str, os.PathLike)) or not os.path.isdir(memory_dir):
             raise ValueError(f"memory_dir: expected an existing memory directory (ObjectMemory.save), got "
                              f"{memory_dir!r}")
@@ -326,6 +329,7 @@ class SimFuseRefreshHook(Hook):
         self.chunk_frames = check_int(chunk_frames, "chunk_frames", minimum=1)
         self.progress = bool(progress)
         self.reset_train_loader = bool(reset_train_loader)
+        self.processes = check_int(processes, "processes", minimum=0)
         self.refreshed: List[Tuple[int, str]] = []
         self.last_refresh = None
         self._loader = None
@@ -374,7 +378,7 @@ class SimFuseRefreshHook(Hook):
         res = repair_predictions(preds, self.load_points, self.memory_dir, epoch=epoch, out_dir=self.out_dir,
                                  config=self.repair_config, memory_config=self.memory_config,
                                  score_thr=self.score_thr, origin=self.origin, chunk_frames=self.chunk_frames,
-                                 progress=self.progress)
+                                 progress=self.progress, processes=self.processes)
         self.last_refresh = res
         self.refreshed.append((epoch, res.store.refresh_id))
         m = res.store.meta

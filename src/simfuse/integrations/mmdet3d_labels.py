@@ -202,6 +202,7 @@ def repair_predictions(
     chunk_frames: int = 64,
     progress: bool = False,
     group: Any = None,
+    processes: int = 0,
 ) -> Mmdet3dRefresh:
     """Repair one refresh's mmdet3d predictions (method.md §2.4, §3), sharded over the ranks of a
     ``torch.distributed`` group when one is initialised (:mod:`simfuse.repair.distributed`).
@@ -218,8 +219,10 @@ def repair_predictions(
         the pointer (all atomic, only after every sample was repaired; on failure nothing is
         published); other ranks wait for it, and a failure on rank 0 raises the same
         :class:`~simfuse.repair.distributed.DistributedRepairError` on every rank
-    config, memory_config, chunk_frames, progress, group: as
-        :func:`simfuse.repair.distributed.repair_frames_distributed`
+    config, memory_config, chunk_frames, progress, group, processes: as
+        :func:`simfuse.repair.distributed.repair_frames_distributed` (``processes``: forked worker
+        processes per rank for the per-frame repair work; pays for the verified gate on multi-core
+        Linux machines; default 0; the result is the same for any value)
     score_thr: boxes below it (a float, or one per 0-based class) are dropped from the pseudo labels
     origin: (3,) sensor position, or a callable ``sample_idx -> (3,)``
 
@@ -254,6 +257,7 @@ def repair_predictions(
     if not callable(load_points):
         raise TypeError(f"load_points: expected a callable sample_idx -> points, got {type(load_points).__name__}")
     epoch = check_int(epoch, "epoch", minimum=0)
+    processes = check_int(processes, "processes", minimum=0)
     thr = _thresholds(score_thr)
     keys = sorted(predictions, key=_sort_key)
     if len({str(k) for k in keys}) != len(keys):
@@ -275,7 +279,7 @@ def repair_predictions(
 
     res = repair_frames_distributed(active, load_frame, memory, config=config, refresh_id=f"e{epoch}",
                                     memory_config=memory_config, chunk_frames=chunk_frames, progress=progress,
-                                    group=group)
+                                    group=group, processes=processes)
     n_cols = res.store.n_columns
     edits: Dict[str, ScanEdit] = {}
     out: Dict[str, PseudoLabels] = {}

@@ -109,6 +109,7 @@ def repair_pseudo_labels(
     chunk_frames: int = 64,
     progress: bool = True,
     group: Any = None,
+    processes: int = 0,
 ) -> PseudoLabelRepair:
     """Repair ST3D pseudo labels after a refresh (method.md §2.4, §3; integration notes §1.7).
 
@@ -132,6 +133,9 @@ def repair_pseudo_labels(
         whole result, rank 0 saves the store, and a failure on any rank — repair or save — is
         raised on every rank as the same
         :class:`~simfuse.repair.distributed.DistributedRepairError` (nobody is left waiting).
+    processes: forked worker processes (per rank) for the per-frame repair work, as
+        :func:`simfuse.repair_frames` (pays for the verified gate on multi-core Linux machines;
+        ST3D's ``SELF_TRAIN.SIMFUSE.PROCESSES``). Default 0; the result is the same for any value.
 
     Only rows with label > 0 are eligible; ignored (negative) rows are never repaired.
 
@@ -155,6 +159,7 @@ def repair_pseudo_labels(
     """
     check_pseudo_labels(ps_dict)
     epoch = check_int(epoch, "epoch", minimum=0)
+    processes = check_int(processes, "processes", minimum=0)
     if not callable(load_points):
         raise TypeError(f"load_points: expected a callable frame_id -> points, got {type(load_points).__name__}")
     eligible: Dict[str, np.ndarray] = {}
@@ -175,7 +180,7 @@ def repair_pseudo_labels(
     _, world = dist_info(group)
     if world == 1:
         res = repair_frames(frames(), memory, config=config, refresh_id=f"e{epoch}", chunk_frames=chunk_frames,
-                            progress=progress, total=n_active)
+                            progress=progress, total=n_active, processes=processes)
     else:  # sorted: ST3D's all_gather leaves the records in a different dict order on each rank
         active = sorted(fid for fid, rows in eligible.items() if rows.size)
 
@@ -186,7 +191,8 @@ def repair_pseudo_labels(
             return Frame(fid, load_points(fid), gb[:, :7], np.round(gb[:, 7]).astype(np.int64), gb[:, 8], org)
 
         res = repair_frames_distributed(active, load_frame, memory, config=config, refresh_id=f"e{epoch}",
-                                        chunk_frames=chunk_frames, progress=progress, group=group)
+                                        chunk_frames=chunk_frames, progress=progress, group=group,
+                                        processes=processes)
     n_cols = res.store.n_columns
     edits: Dict[str, ScanEdit] = {}
     out: Dict[str, dict] = {}

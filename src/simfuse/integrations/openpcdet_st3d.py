@@ -18,11 +18,14 @@ names stay here, the core never sees them.
             CLEAR_REPLACEMENT: False    # True: Eq. 6 also clears raw non-ground points in the new box
         ON_MISMATCH: warn               # apply_edits: warn | raise | ignore
         PROGRESS: True                  # tqdm bar during the repair (rank 0)
+        PROCESSES: 0                    # forked worker processes per rank for the repair (simfuse.repair_frames)
 
 ``GATE`` defaults to ``verified`` since docs/decisions.md D-11.18 (it follows ``RepairConfig()``);
 the verified gate wants a calibrated memory (``ObjectMemory.calibrate`` before ``save``), else each
 refresh warns and uses built-in thresholds. ``GATE: paper`` (optionally with ``PRESET``) is the
-paper's repair as before D-11.18.
+paper's repair as before D-11.18. ``PROCESSES`` (int >= 0, default 0: the repair in the
+training process) forks that many workers on every rank at each refresh for the per-frame repair
+work; it pays for the verified gate on multi-core Linux machines and changes no result (D-12.8).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import re
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
+from .._validation import check_int
 from ..cmlr import CMLRConfig
 from ..repair import ClearReplacement, RepairConfig
 from ..simulation import simulation_preset
@@ -41,7 +45,7 @@ from .openpcdet_labels import load_edit_store, repair_pseudo_labels
 
 __all__ = ["ST3DSettings", "settings_from_cfg", "refresh_edit_store", "resume_edit_store"]
 
-_KEYS = ("ENABLED", "MEMORY", "REPAIR", "MEMORY_QUERY", "CMLR", "REPAIR_CONFIG", "ON_MISMATCH", "PROGRESS")
+_KEYS = ("ENABLED", "MEMORY", "REPAIR", "MEMORY_QUERY", "CMLR", "REPAIR_CONFIG", "ON_MISMATCH", "PROGRESS", "PROCESSES")
 _QUERY_KEYS = {"K": "k", "DELTA_1": "delta_1", "DELTA_N": "delta_n", "EF_SEARCH": "ef_search",
                "NUM_THREADS": "num_threads"}
 _CMLR_KEYS = {"GAMMA": "gamma", "OMEGA_MIN": "omega_min", "BETA": "beta"}
@@ -69,6 +73,9 @@ class ST3DSettings:
     """:func:`~simfuse.integrations.openpcdet.apply_edits` ``on_mismatch``."""
     progress: bool = True
     """tqdm bar during the refresh (rank 0)."""
+    processes: int = 0
+    """Forked worker processes per rank for the per-frame repair work (:func:`simfuse.repair_frames`
+    ``processes``); 0: in the training process."""
 
     def __post_init__(self) -> None:
         if self.on_mismatch not in ("warn", "raise", "ignore"):
@@ -79,6 +86,7 @@ class ST3DSettings:
             raise TypeError(f"weights: expected a CMLRConfig, got {type(self.weights).__name__}")
         if not isinstance(self.repair_config, RepairConfig):
             raise TypeError(f"repair_config: expected a RepairConfig, got {type(self.repair_config).__name__}")
+        check_int(self.processes, "processes", minimum=0)
 
     def __repr__(self) -> str:
         mem = "None" if self.memory is None else f"ObjectMemory({len(self.memory)} entries)"
@@ -134,7 +142,7 @@ def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
     >>> settings_from_cfg({"MEMORY_DIR": "x"})
     Traceback (most recent call last):
         ...
-    ValueError: SELF_TRAIN.SIMFUSE: unknown keys ['MEMORY_DIR']; expected some of ['CMLR', 'ENABLED', 'MEMORY', 'MEMORY_QUERY', 'ON_MISMATCH', 'PROGRESS', 'REPAIR', 'REPAIR_CONFIG']
+    ValueError: SELF_TRAIN.SIMFUSE: unknown keys ['MEMORY_DIR']; expected some of ['CMLR', 'ENABLED', 'MEMORY', 'MEMORY_QUERY', 'ON_MISMATCH', 'PROCESSES', 'PROGRESS', 'REPAIR', 'REPAIR_CONFIG']
     """
     if not isinstance(cfg, Mapping):
         raise TypeError(f"SELF_TRAIN.SIMFUSE: expected a mapping, got {type(cfg).__name__}")
@@ -144,6 +152,7 @@ def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
     repair = bool(cfg.get("REPAIR", True))
     weights = CMLRConfig(**_sub_mapping(cfg, "CMLR", _CMLR_KEYS))
     query = _sub_mapping(cfg, "MEMORY_QUERY", _QUERY_KEYS)
+    processes = check_int(cfg.get("PROCESSES", 0), "SELF_TRAIN.SIMFUSE.PROCESSES", minimum=0)
     memory = None
     if repair:
         if not cfg.get("MEMORY"):
@@ -154,7 +163,8 @@ def settings_from_cfg(cfg: Mapping[str, Any]) -> ST3DSettings:
         if query:
             memory = memory.with_config(**query)
     return ST3DSettings(memory=memory, repair=repair, weights=weights, repair_config=_repair_config(cfg),
-                        on_mismatch=str(cfg.get("ON_MISMATCH", "warn")), progress=bool(cfg.get("PROGRESS", True)))
+                        on_mismatch=str(cfg.get("ON_MISMATCH", "warn")), progress=bool(cfg.get("PROGRESS", True)),
+                        processes=processes)
 
 
 def _origin(shift: Optional[Sequence[float]]):
@@ -202,7 +212,7 @@ def refresh_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], load_points: Ca
         return None
     res = repair_pseudo_labels(ps_dict, load_points, settings.memory, epoch=epoch, out_dir=out_dir,
                                config=settings.repair_config, origin=_origin(origin),
-                               progress=settings.progress, group=group)
+                               progress=settings.progress, group=group, processes=settings.processes)
     return res.store
 
 

@@ -32,6 +32,7 @@ import sys
 import traceback
 from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
+from .._validation import check_int
 from .edit_store import EditStore
 from .frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from ._scan import RepairConfig
@@ -194,6 +195,7 @@ def repair_frames_distributed(
     chunk_frames: int = 64,
     progress: bool = False,
     group: Any = None,
+    processes: int = 0,
 ) -> FramesRepair:
     """:func:`simfuse.repair_frames` sharded over the ranks of ``group`` (module docstring).
 
@@ -211,6 +213,9 @@ def repair_frames_distributed(
     config, refresh_id, chunk_frames: as :func:`simfuse.repair_frames`
     progress: tqdm bar on rank 0 only (its shard)
     group: the ``torch.distributed`` process group (default: the default group)
+    processes: forked worker processes per rank for the per-frame work (as
+        :func:`simfuse.repair_frames`: pays for the verified gate; each rank forks its own, so a
+        machine runs ranks x processes of them). Default 0. The result is the same for any value.
 
     returns a :class:`~simfuse.repair.frames.FramesRepair` on **every** rank: the store holds every
     frame in the order of ``frames``; ``labels`` likewise. Equal to ``repair_frames`` over all
@@ -253,12 +258,15 @@ def repair_frames_distributed(
         raise TypeError(f"load_frame: expected a callable frame_id -> Frame or None, got {type(load_frame).__name__}")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
+    # here, not in repair_frames: a bad value must raise on every rank before the collective
+    processes = check_int(processes, "processes", minimum=0)
     rank, world = dist_info(group)
 
     if world == 1:
         mem = _open_memory(memory, memory_config)
         return repair_frames(_shard_frames(items, range(len(items)), load_frame), mem, config=config,
-                             refresh_id=refresh_id, chunk_frames=chunk_frames, progress=progress, total=len(items))
+                             refresh_id=refresh_id, chunk_frames=chunk_frames, progress=progress, total=len(items),
+                             processes=processes)
 
     import torch.distributed as dist
 
@@ -267,7 +275,8 @@ def repair_frames_distributed(
     try:
         mem = _open_memory(memory, memory_config)
         res = repair_frames(_shard_frames(items, positions, load_frame), mem, config=config, refresh_id=refresh_id,
-                            chunk_frames=chunk_frames, progress=progress and rank == 0, total=len(positions))
+                            chunk_frames=chunk_frames, progress=progress and rank == 0, total=len(positions),
+                            processes=processes)
         payload.update(memory_id=res.store.memory_id, n_columns=res.store.n_columns if len(res.store) else None,
                        edits=dict(res.store.items()), labels=res.labels)
     except Exception as exc:  # reported to every rank through the gather below
