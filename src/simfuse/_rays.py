@@ -12,6 +12,8 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from ._median import median
+
 __all__ = ["ScanRays", "scan_rays", "scan_rays_indexed", "scan_rays_naive", "slab", "rays_in_box", "rays_in_box_naive",
            "surface_tolerance", "surface_tolerance_naive", "surface_depth", "surface_depth_naive"]
 
@@ -62,7 +64,7 @@ def scan_rays_indexed(points: np.ndarray, origin: np.ndarray) -> Tuple[ScanRays,
         xyz = xyz.astype(np.float64)
     v, rng = _ray_vectors_kernel(xyz, o)
     ok = np.nonzero(rng > 1e-9)[0]
-    vk = v[ok]
+    vk = v if ok.size == v.shape[0] else v[ok]  # no copy of the whole scan when every point is a ray
     az = np.arctan2(vk[:, 1], vk[:, 0])
     order = np.argsort(az, kind="stable")
     src = ok[order].astype(np.int64)
@@ -106,20 +108,19 @@ def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
 
 def window(rays: ScanRays, box: np.ndarray) -> np.ndarray:
     """Indices of the rays whose azimuth lies within the box's azimuth extent (seen from the origin)."""
-    c, s = np.cos(box[6]), np.sin(box[6])
     hx, hy = box[3] / 2.0, box[4] / 2.0
+    reach = np.hypot(hx, hy)
+    if abs(box[0] - rays.origin[0]) <= reach and abs(box[1] - rays.origin[1]) <= reach:
+        return np.arange(rays.azimuth.size)  # the origin is (nearly) inside the footprint
+    c, s = np.cos(box[6]), np.sin(box[6])
     corners = np.array([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]])
     xy = box[:2] + corners @ np.array([[c, s], [-s, c]]) - rays.origin[:2]
-    if np.all(np.abs(box[:2] - rays.origin[:2]) <= np.hypot(hx, hy)):
-        return np.arange(rays.azimuth.size)  # the origin is (nearly) inside the footprint
     centre = np.arctan2(box[1] - rays.origin[1], box[0] - rays.origin[0])
     rel = np.mod(np.arctan2(xy[:, 1], xy[:, 0]) - centre + np.pi, 2 * np.pi) - np.pi
     lo, hi = centre + rel.min() - 1e-6, centre + rel.max() + 1e-6
-    out = []
-    for a, b in ((lo, hi), (lo - 2 * np.pi, hi - 2 * np.pi), (lo + 2 * np.pi, hi + 2 * np.pi)):
-        i0, i1 = np.searchsorted(rays.azimuth, [a, b])
-        if i1 > i0:
-            out.append(np.arange(i0, i1))
+    # the window and its two 2 pi images, searched in one call
+    ends = rays.azimuth.searchsorted([lo, hi, lo - 2 * np.pi, hi - 2 * np.pi, lo + 2 * np.pi, hi + 2 * np.pi])
+    out = [np.arange(ends[j], ends[j + 1]) for j in (0, 2, 4) if ends[j + 1] > ends[j]]
     return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
@@ -142,7 +143,7 @@ def surface_tolerance(xyz: np.ndarray, neighbours: int, lo: float, hi: float) ->
 
     k = min(int(neighbours) + 1, xyz.shape[0])
     d = _kth_distance_kernel(np.ascontiguousarray(np.asarray(xyz, np.float64)[:, :3]), k, 3.0 * float(hi))
-    return float(np.clip(np.median(d), lo, hi))
+    return float(min(max(median(d), lo), hi))  # np.clip of one value (lo <= hi), without its dispatch
 
 
 def surface_tolerance_naive(xyz: np.ndarray, neighbours: int, lo: float, hi: float) -> float:
@@ -185,7 +186,7 @@ def rays_in_box_naive(rays: ScanRays, box: np.ndarray) -> np.ndarray:
 
 def _direction_search(points: np.ndarray, origin: np.ndarray, tol: float, k: int):
     pv = np.asarray(points, np.float64)[:, :3] - origin
-    pr = np.linalg.norm(pv, axis=1)
+    pr = np.sqrt(np.add.reduce(pv * pv, axis=1))  # np.linalg.norm(pv, axis=1)'s own steps, without its checks
     pd = pv / np.maximum(pr, 1e-9)[:, None]
     kq = min(int(k), points.shape[0])
     ang = np.arcsin(min(1.0, tol / max(float(pr.min()), tol)))

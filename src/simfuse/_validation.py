@@ -75,6 +75,21 @@ def _shape_str(shape: Sequence[Optional[int]]) -> str:
     return "(" + parts[0] + ",)" if len(parts) == 1 else "(" + ", ".join(parts) + ")"
 
 
+_KINDS: dict = {}
+
+
+def _dtype_kinds(dt: np.dtype) -> Tuple[bool, bool, bool]:
+    """``(numeric or bool, floating, integer or bool)`` of a dtype: the ``np.issubdtype`` answers,
+    looked up once per dtype (check_array runs thousands of times per refresh, on a few dtypes)."""
+    kinds = _KINDS.get(dt)
+    if kinds is None:
+        is_bool = dt == np.bool_
+        kinds = (dt != object and bool(np.issubdtype(dt, np.number) or is_bool), bool(np.issubdtype(dt, np.floating)),
+                 bool(np.issubdtype(dt, np.integer) or is_bool))
+        _KINDS[dt] = kinds
+    return kinds
+
+
 def check_array(
     x: Any,
     name: str,
@@ -93,7 +108,8 @@ def check_array(
     float) values only.
     """
     arr, _ = to_numpy(x, name)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+    numeric, floating, integer = _dtype_kinds(arr.dtype)
+    if not numeric:
         raise TypeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     if shape is not None:
         if min_last is None:
@@ -109,13 +125,13 @@ def check_array(
             elif s is not None and arr.shape[i] != s:
                 raise ValueError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
     if kind == "int":
-        if np.issubdtype(arr.dtype, np.floating):
+        if floating:
             if arr.size and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
                 raise TypeError(f"{name}: expected integer values, got non-integral {arr.dtype} values")
-        elif not (np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_):
+        elif not integer:
             raise TypeError(f"{name}: expected an integer array, got dtype {arr.dtype}")
     out = np.array(arr, dtype=dtype, order="C", copy=True)
-    if finite and kind == "float" and out.size and not np.all(np.isfinite(out)):
+    if finite and kind == "float" and out.size and not np.isfinite(out).all():
         bad = int(np.size(out) - np.count_nonzero(np.isfinite(out)))
         raise ValueError(f"{name}: expected finite values, got {bad} NaN/inf entries")
     return out

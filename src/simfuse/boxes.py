@@ -81,7 +81,11 @@ def box_corners(boxes: Any) -> Any:
     ((1, 8, 3), [2.0, -1.0, 0.0], [-2.0, 1.0, 2.0])
     """
     _, restore = to_numpy(boxes, "boxes")
-    b = check_boxes(boxes, "boxes")
+    return restore(_box_corners(check_boxes(boxes, "boxes")))
+
+
+def _box_corners(b: np.ndarray) -> np.ndarray:
+    """:func:`box_corners` of validated C-contiguous (M, 7) float64 boxes (numpy out)."""
     local = _CORNER_SIGNS[None, :, :] * (0.5 * b[:, None, 3:6])  # (M, 8, 3)
     c = np.cos(b[:, 6])[:, None]
     s = np.sin(b[:, 6])[:, None]
@@ -89,7 +93,7 @@ def box_corners(boxes: Any) -> Any:
     out[:, :, 0] = local[:, :, 0] * c - local[:, :, 1] * s + b[:, None, 0]
     out[:, :, 1] = local[:, :, 0] * s + local[:, :, 1] * c + b[:, None, 1]
     out[:, :, 2] = local[:, :, 2] + b[:, None, 2]
-    return restore(out)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -104,6 +108,11 @@ def _in_box_inputs(points: Any, boxes: Any):
     x = np.ascontiguousarray(p[:, 0])
     y = np.ascontiguousarray(p[:, 1])
     z = np.ascontiguousarray(p[:, 2])
+    return restore, (x, y, z), _box_columns(b)
+
+
+def _box_columns(b: np.ndarray):
+    """``(cx, cy, cz, cos, sin, hx, hy, hz)`` of C-contiguous (M, 7) float64 boxes."""
     cx = np.ascontiguousarray(b[:, 0])
     cy = np.ascontiguousarray(b[:, 1])
     cz = np.ascontiguousarray(b[:, 2])
@@ -112,7 +121,23 @@ def _in_box_inputs(points: Any, boxes: Any):
     hz = 0.5 * b[:, 5]
     cos = np.cos(b[:, 6])
     sin = np.sin(b[:, 6])
-    return restore, (x, y, z), (cx, cy, cz, cos, sin, hx, hy, hz)
+    return cx, cy, cz, cos, sin, hx, hy, hz
+
+
+def _points_in_boxes_mask_checked(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """:func:`points_in_boxes_mask` for internal callers that hold validated arrays (points:
+    (N, 3+C) float32 or float64, finite; boxes: (M, 7) float64, finite, sizes > 0): the same
+    kernel on the same float64 values, without validating (and copying) the whole scan again."""
+    return _points_in_boxes_mask_kernel(*_point_columns(points), *_box_columns(np.ascontiguousarray(boxes, np.float64)))
+
+
+def _points_in_boxes_checked(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """:func:`points_in_boxes` (numpy out) on validated arrays, as :func:`_points_in_boxes_mask_checked`."""
+    return _points_in_boxes_kernel(*_point_columns(points), *_box_columns(np.ascontiguousarray(boxes, np.float64)))
+
+
+def _point_columns(points: np.ndarray):
+    return [np.ascontiguousarray(points[:, i], np.float64) for i in range(3)]
 
 
 # Points are processed in tiles of this many (3 x 2048 float64 = 48 kB, cache-resident while all

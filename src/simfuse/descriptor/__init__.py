@@ -350,11 +350,11 @@ def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
 def _crop_selection(pts: np.ndarray, bx: np.ndarray, config: DescriptorConfig):
     """The crops of :func:`encode_crops` on a validated scan: ``(points (S, 3+C), rows (S,),
     counts (M,))`` as :func:`_encode_selected` takes them."""
-    from ..boxes import enlarge_boxes, points_in_boxes_mask
+    from ..boxes import _points_in_boxes_mask_checked, enlarge_boxes
 
     m = bx.shape[0]
-    # one scan for the boxes and their enlarged versions: (2M, N)
-    both = points_in_boxes_mask(pts, np.concatenate([bx, enlarge_boxes(bx, config.sparse_margin)]))
+    # one scan for the boxes and their enlarged versions: (2M, N); the scan is validated already
+    both = _points_in_boxes_mask_checked(pts, np.concatenate([bx, enlarge_boxes(bx, config.sparse_margin)]))
     sparse = both[:m].sum(axis=1) < config.sparse_threshold
     mask = np.where(sparse[:, None], both[m:], both[:m])  # (M, N)
     hit = np.flatnonzero(mask.any(axis=0))  # points in some crop (few)

@@ -16,7 +16,8 @@ from ._register import _register_bev_numpy, footprint_dims, register_bev
 from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage_kdtree, _free_space, free_space,
                       from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
 from ._verify_kernels import _pose_cover_kernel
-from ..boxes import points_in_boxes_mask
+from .._median import median
+from ..boxes import _points_in_boxes_mask_checked
 
 __all__ = ["resolve_thresholds", "resolve_logistic", "resolve_rule", "verified_query", "verified_query_naive"]
 
@@ -177,7 +178,7 @@ def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarra
         return _Setup(idx, sim, k, labels, mboxes, None, state, empty)
     grown = boxes.copy()
     grown[:, 3:5] += 2.0 * (config.search + 0.5)
-    return _Setup(idx, sim, k, labels, mboxes, points_in_boxes_mask(points, grown), state, None)
+    return _Setup(idx, sim, k, labels, mboxes, _points_in_boxes_mask_checked(points, grown), state, None)
 
 
 def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: VerifyConfig):
@@ -192,7 +193,7 @@ def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: Veri
     support[i] = int(inb.sum())
     above = (loc[:, 2] > -b[5] / 2 + config.ground_margin) & (loc[:, 2] <= b[5] / 2)
     obs = loc[inb & above]
-    tmed = np.median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
+    tmed = median(area[inb, :3].astype(np.float64), axis=0) if support[i] else b[:3]
     idx, sim = st.idx[i], st.sim[i]
     ratio = np.abs(np.log(st.mboxes[np.maximum(idx, 0), 3:6] / b[3:6])).max(axis=1)
     cons = np.nonzero((idx >= 0) & (ratio <= config.size_tol))[0]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Tuple
 
@@ -44,12 +45,22 @@ def _grid(posed: np.ndarray, dims: np.ndarray, search: float):
     return half, n, ix, iy
 
 
-def _shifts(search: float) -> Tuple[np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=16)
+def _shift_grids(search: float) -> Tuple[np.ndarray, np.ndarray]:
     g = np.arange(-search, search + 1e-9, _COARSE)
     coarse = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     f = np.arange(-2, 3) * _FINE
     fine = np.stack(np.meshgrid(f, f, indexing="ij"), -1).reshape(-1, 2)
     return coarse, fine
+
+
+def _shifts(search: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The coarse and fine shift grids for ``search``. Built once per value (a refresh asks for
+    the same grids for every accepted box; meshgrid and stack cost more than the kernel's small
+    cases) and handed out as copies: a shared read-only array would make numba compile the
+    kernel a second time, and a shared writable one could be changed by a caller."""
+    coarse, fine = _shift_grids(float(search))
+    return coarse.copy(), fine.copy()
 
 
 def _scores(region: np.ndarray, dist: np.ndarray, half: np.ndarray, n: np.ndarray, dims: np.ndarray,

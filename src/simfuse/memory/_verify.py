@@ -219,15 +219,23 @@ def to_box_frame(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
     """
     c, s = math.cos(float(box[6])), math.sin(float(box[6]))
     d = np.asarray(xyz, np.float64)[:, :3] - np.asarray(box[:3], np.float64)
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+    out = np.empty((d.shape[0], 3))  # filled column by column: what np.stack built, without its overhead
+    out[:, 0] = c * d[:, 0] + s * d[:, 1]
+    out[:, 1] = -s * d[:, 0] + c * d[:, 1]
+    out[:, 2] = d[:, 2]
+    return out
 
 
 def from_box_frame(local: np.ndarray, box: np.ndarray) -> np.ndarray:
     """Inverse of :func:`to_box_frame`. local: (P, 3) float. Returns (P, 3) float64."""
     c, s = math.cos(float(box[6])), math.sin(float(box[6]))
     loc = np.asarray(local, np.float64)
-    return np.stack([c * loc[:, 0] - s * loc[:, 1], s * loc[:, 0] + c * loc[:, 1], loc[:, 2]], axis=1) + \
-        np.asarray(box[:3], np.float64)
+    out = np.empty((loc.shape[0], 3))
+    out[:, 0] = c * loc[:, 0] - s * loc[:, 1]
+    out[:, 1] = s * loc[:, 0] + c * loc[:, 1]
+    out[:, 2] = loc[:, 2]
+    out += np.asarray(box[:3], np.float64)
+    return out
 
 
 def _wrap(a: float) -> float:

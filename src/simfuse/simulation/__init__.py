@@ -11,14 +11,16 @@ Conventions: angles in radians (method.md §1); azimuth ``atan2(v_y, v_x)``, ele
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .._median import median
 from .._validation import check_box, check_int, check_points, check_positive, check_vector
-from ..boxes import points_in_boxes_mask
+from ..boxes import _box_corners, _points_in_boxes_mask_checked, box_corners
 from ._resample import Resample, ScanRays, resample_to_scan, scan_rays
 
 __all__ = [
@@ -51,6 +53,14 @@ def wrap_angle(a: Any) -> Any:
     a = np.asarray(a, dtype=np.float64)
     w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
     return np.where(w == -np.pi, np.pi, w)
+
+
+def _wrap1(a: float) -> float:
+    """``float(wrap_angle(a))`` of one finite angle in Python floats, for the per-object scalars of
+    :func:`simulate_target`: the same IEEE operations (Python's float ``%`` is ``np.mod``: fmod,
+    then the divisor's sign), without numpy's per-call overhead (tests/test_python_fast_paths.py)."""
+    w = (float(a) + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
 
 
 def azimuth(v: Any) -> Any:
@@ -240,9 +250,12 @@ def box_angular_extent(box: np.ndarray, centre: np.ndarray, origin: np.ndarray) 
     >>> [round(float(np.rad2deg(e)), 2) for e in ext]
     [6.34, 6.3]
     """
-    from ..boxes import box_corners
+    return _box_angular_extent(np.asarray(box_corners(np.asarray(box, np.float64)[None]))[0], box, centre, origin)
 
-    corners = np.asarray(box_corners(np.asarray(box, np.float64)[None]))[0]
+
+def _box_angular_extent(corners: np.ndarray, box: np.ndarray, centre: np.ndarray,
+                        origin: np.ndarray) -> Tuple[float, float]:
+    """:func:`box_angular_extent` given the (8, 3) corners of ``box``."""
     rel = corners - origin
     c_ray = np.asarray(centre, np.float64) - origin
     loc = np.abs(np.asarray(origin[:2]) - box[:2])
@@ -273,13 +286,13 @@ def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, targe
     >>> round(d_yaw, 6), d_pitch  # the target ray is 90 degrees anticlockwise of the source ray
     (1.570796, 0.0)
     """
-    mu_s = np.median(source_points[:, :3].astype(np.float64), axis=0)
+    mu_s = median(source_points[:, :3].astype(np.float64), axis=0)
     if target_points is None or target_points.shape[0] == 0:
         mu_t = target_box[:3].astype(np.float64)
     else:
-        mu_t = np.median(target_points[:, :3].astype(np.float64), axis=0)
+        mu_t = median(target_points[:, :3].astype(np.float64), axis=0)
     v_s, v_t = mu_s - source_origin, mu_t - target_origin
-    d_yaw = float(wrap_angle(azimuth(v_t) - azimuth(v_s)))
+    d_yaw = _wrap1(azimuth(v_t) - azimuth(v_s))
     d_pitch = float(np.clip(elevation(v_t) - elevation(v_s), -phi_max, phi_max))
     return d_yaw, d_pitch
 
@@ -329,12 +342,19 @@ def simulate_target(
     tgt = None if target_points is None else check_points(target_points, "target_points")
     if not isinstance(config, SimulationConfig):
         raise TypeError(f"config: expected a SimulationConfig, got {type(config).__name__}")
+    return _simulate(b_t, pts_s, b_s, o_s, o_t, tgt, config)
 
+
+def _simulate(b_t: np.ndarray, pts_s: np.ndarray, b_s: np.ndarray, o_s: np.ndarray, o_t: np.ndarray,
+              tgt: Optional[np.ndarray], config: SimulationConfig) -> SimulatedObject:
+    """:func:`simulate_target` on validated inputs, for internal callers that hold them: ``b_t``,
+    ``b_s`` (7,) float64 boxes (finite, sizes > 0); ``pts_s`` (P, 3+C) float32, P >= 1, finite;
+    ``o_s``, ``o_t`` (3,) float64; ``tgt`` None or (Q, 3+C') float32, finite. Reads its inputs only."""
     d_yaw, d_pitch = viewpoint_angles(pts_s, o_s, tgt, b_t, o_t, config.phi_max)
     if config.heading == "pseudo":
-        turn = float(wrap_angle(b_t[6] - b_s[6]))
-        flip = float(wrap_angle(turn + np.pi))
-        d_yaw = turn if abs(float(wrap_angle(turn - d_yaw))) <= abs(float(wrap_angle(flip - d_yaw))) else flip
+        turn = _wrap1(b_t[6] - b_s[6])
+        flip = _wrap1(turn + np.pi)
+        d_yaw = turn if abs(_wrap1(turn - d_yaw)) <= abs(_wrap1(flip - d_yaw)) else flip
     x, y, z, h = b_t[0], b_t[1], b_t[2], b_t[5]
     c_s, yaw_s = b_s[:3], b_s[6]
     if config.box_dims == "source":
@@ -354,7 +374,7 @@ def simulate_target(
     # Step 6: replacement box.
     # With heading="pseudo" the label keeps the teacher's heading exactly, also when the points were
     # turned by the flipped angle (a box is the same solid under yaw + pi).
-    yaw_new = float(wrap_angle(b_t[6])) if config.heading == "pseudo" else float(wrap_angle(yaw_s + d_yaw))
+    yaw_new = _wrap1(b_t[6]) if config.heading == "pseudo" else _wrap1(yaw_s + d_yaw)
     new_box = np.array([x, y, c[2], dims[0], dims[1], dims[2], yaw_new])
     # Step 7: angular filter around the centre ray seen from the target origin.
     rays = aligned[:, :3].astype(np.float64) - o_t
@@ -363,14 +383,14 @@ def simulate_target(
     el = np.abs(elevation(rays) - elevation(c_ray))
     tau_az, tau_el = config.tau_az, config.tau_el
     if config.cone == "box":
-        ext_az, ext_el = box_angular_extent(new_box, c, o_t)
+        ext_az, ext_el = _box_angular_extent(_box_corners(new_box[None, :])[0], new_box, c, o_t)
         tau_az, tau_el = max(tau_az, ext_az + _D), max(tau_el, ext_el + _D)
     keep = (az <= tau_az) & (el <= tau_el)
     filtered = int(keep.sum()) >= config.n_min
     kept = aligned[keep] if filtered else aligned
     # Step 8: crop to the replacement box, on the float32 points we return, so that every returned
     # point passes the in-box test; a source point lying on a face may round just outside and go.
-    inside = points_in_boxes_mask(kept, new_box[None, :])[0]
+    inside = _points_in_boxes_mask_checked(kept, new_box[None, :])[0]  # both built from validated input
     return SimulatedObject(
         points=np.ascontiguousarray(kept[inside]),
         box=new_box,
