@@ -229,3 +229,17 @@ def test_bad_input(memory):
     out = repair_scan(scan, boxes, labels, scores, memory, config=WIDE)
     with pytest.raises(ValueError, match="columns"):
         apply_edit(np.c_[scan, scan[:, 3]], out.edit)
+
+
+def test_apply_edit_rejects_clear_boxes_it_cannot_replay():
+    """The replay tests points against the edit's clear boxes without validating them again inside
+    (D-11.19), so apply_edit checks them first: NaN or a non-positive size is an error naming the
+    field, not a silently unchanged scan."""
+    from simfuse.repair import ScanEdit
+
+    scan = np.float32([[10, 0, 0], [0, 10, 0]])
+    box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    for bad, msg in ((np.array([[np.nan, 0, 0, 4, 2, 1.5, 0]]), "finite"), (box * [1, 1, 1, 0, 1, 1, 1], "positive sizes")):
+        edit = ScanEdit(np.array([0]), bad, box, np.array([1]), np.array([0]), np.float32([[11, 0, 0]]), np.array([0, 1]))
+        with pytest.raises(ValueError, match=rf"edit.clear_boxes: expected {msg}"):
+            apply_edit(scan, edit)

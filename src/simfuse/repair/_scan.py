@@ -27,10 +27,10 @@ from typing import Any, NamedTuple, Optional, Tuple
 import numpy as np
 
 from .._validation import (check_array, check_boxes, check_labels, check_points, check_scores, check_vector)
-from ..boxes import points_in_boxes, points_in_boxes_mask
+from ..boxes import _points_in_boxes_checked, _points_in_boxes_mask_checked
 from ..memory import SearchResult, VerifiedMatch, VerifyConfig
 from .._rays import scan_rays_indexed
-from ..simulation import Resample, SimulationConfig, resample_to_scan, simulate_target
+from ..simulation import Resample, SimulationConfig, _simulate, resample_to_scan
 from ..simulation.view_filters import BeamPattern, Visibility, beam_pattern_mask, visibility_mask
 from ._clear import ClearReplacement, check_regions, clear_mask, clear_regions
 
@@ -292,6 +292,8 @@ def _check_edit(edit: Any, n_columns: int) -> None:
         raise ValueError("edit: inconsistent ScanEdit (rows, clear_boxes, offsets and points disagree)")
     if edit.clear_regions is not None and np.shape(edit.clear_regions) != (e, 8):
         raise ValueError(f"edit.clear_regions: expected shape ({e}, 8) or None, got {np.shape(edit.clear_regions)}")
+    if e:  # finite boxes with positive sizes: the replay's in-box test does not check them again
+        check_boxes(edit.clear_boxes, "edit.clear_boxes")
 
 
 def apply_edit(points: Any, edit: ScanEdit) -> np.ndarray:
@@ -319,7 +321,7 @@ def _apply_checked(pts: np.ndarray, edit: ScanEdit) -> np.ndarray:
     """:func:`apply_edit` on a validated scan and a consistent edit (:func:`repair_scan`'s own)."""
     if edit.n_objects == 0:
         return pts
-    keep = points_in_boxes(pts, edit.clear_boxes) < 0
+    keep = _points_in_boxes_checked(pts, edit.clear_boxes) < 0
     if edit.clear_regions is not None:
         keep &= ~clear_mask(pts, edit.clear_regions)
     return np.concatenate([pts[keep], edit.points], axis=0)
@@ -446,7 +448,7 @@ def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.nda
     rows = np.nonzero(accepted)[0]
     inserted, new_boxes, kept_rows, kept_regions = [], [], [], []
     if rows.size:
-        crops = points_in_boxes_mask(pts, bx[rows])
+        crops = _points_in_boxes_mask_checked(pts, bx[rows])
         shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
         sims = []
         for r, row in enumerate(rows):
@@ -458,8 +460,10 @@ def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.nda
                 b_sim = b_sim.copy()
                 b_sim[0] += c * shift[row, 0] - s_ * shift[row, 1]
                 b_sim[1] += s_ * shift[row, 0] + c * shift[row, 1]
-            sims.append(simulate_target(b_sim, inst, (inst.origin, o_t), target_points=pts[crops[r]],
-                                        config=config.simulation))
+            # simulate_target without re-validating: the scan and boxes are checked above, a memory
+            # entry at build (finite float32 points, at least one; D-11.19)
+            sims.append(_simulate(b_sim, np.asarray(inst.points, np.float32), np.asarray(inst.box, np.float64),
+                                  np.asarray(inst.origin, np.float64), o_t, pts[crops[r]], config.simulation))
         regions = (clear_regions(pts, np.array([o.box for o in sims]), config.clear_replacement)
                    if config.clear_replacement is not None else None)
         rays = None
