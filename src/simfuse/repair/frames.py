@@ -180,8 +180,10 @@ def repair_frames(
         of the two may be > 0). They are forked at the start of the refresh and hold the memory
         copy-on-write; each frame's scan goes to a worker and its edit comes back. Unlike threads
         they run the per-box Python in parallel, which pays for the verified gate and not for the
-        paper's (its per-frame work is too small for the cost of sending the scans; measured in
-        docs/decisions.md D-11.20, ``benchmarks/bench_repair.py --processes 2``). Default 0.
+        paper's (its per-frame work is too small for the cost of sending the scans): on the 2-core
+        machine ``processes=2`` took the verified refresh of 7,000 frames x 5 boxes from 2.6 min to
+        1.8-1.9 min, the paper gate's from 0.97 to 1.04 min (docs/decisions.md D-11.20,
+        ``benchmarks/bench_repair.py --processes 2``). Default 0.
         Needs the ``fork`` start method (Linux; raises elsewhere). The workers run only numpy and
         serial numba kernels (numba's GNU OpenMP layer aborts a forked child that starts a parallel
         region: tested). The result is the same for any value (tested bit for bit).
