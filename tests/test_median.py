@@ -41,8 +41,9 @@ def test_hand_made():
               [1e308, 1e308], [-1e308, 1e308, 1.0], [np.inf, 1.0], [-np.inf, np.inf], [np.inf, np.inf, 1.0],
               [5e-324, 5e-324], [0.1, 0.2], [3.0, 1.0, 2.0, 10.0]):
         a = np.array(v, np.float64)
-        _same(median(a), np.median(a))
-        _same(median(a[:, None].repeat(3, 1), axis=0), np.median(a[:, None].repeat(3, 1), axis=0))
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e308 + 1e308 and inf - inf warn in both, as intended
+            _same(median(a), np.median(a))
+            _same(median(a[:, None].repeat(3, 1), axis=0), np.median(a[:, None].repeat(3, 1), axis=0))
     assert float(median(np.array([3.0, 1.0, 2.0, 10.0]))) == 2.5
 
 
