@@ -4,6 +4,7 @@
 
     simfuse memory build    gt database (OpenPCDet / MMDetection3D) -> Object Memory directory
     simfuse memory inspect  summary of a saved memory (classes, points, similarity quantiles)
+    simfuse memory calibrate  fit the verified gate's thresholds from labelled source frames
     simfuse repair          ST3D ps_label_e{E}.pkl + scans -> repaired pkl + simfuse_e{E}.npz edit store
     simfuse report          paper Fig. 5 reliability table and repair metrics of a pseudo-label pkl vs GT
     simfuse demo            the whole method on the synthetic world, report.json + pictures
@@ -52,6 +53,8 @@ _MAIN_EXAMPLE = """examples:
 """
 _MEMORY_EXAMPLE = """example:
   simfuse memory build --dbinfos data/kitti/kitti_dbinfos_train.pkl --classes Car --out memories/kitti_car
+  simfuse memory calibrate memories/kitti_car --infos data/kitti/kitti_infos_train.pkl \\
+      --points data/kitti/training/velodyne --classes Car
   simfuse memory inspect memories/kitti_car
 """
 _MEMORY_BUILD_EXAMPLE = """example:
@@ -60,6 +63,12 @@ _MEMORY_BUILD_EXAMPLE = """example:
 """
 _MEMORY_INSPECT_EXAMPLE = """example:
   simfuse memory inspect memories/kitti_car
+"""
+_MEMORY_CALIBRATE_EXAMPLE = """example:
+  simfuse memory calibrate memories/kitti_car --infos data/kitti/kitti_infos_train.pkl \\
+      --points data/kitti/training/velodyne --classes Car --max-frames 2000
+  (stores the thresholds in memories/kitti_car/manifest.json; `simfuse repair` and ST3D's
+  REPAIR_CONFIG GATE: verified then use them instead of the built-in ones)
 """
 _REPAIR_EXAMPLE = """example:
   simfuse repair --pseudo-labels output/ps_label/ps_label_e0.pkl \\
@@ -113,8 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    mem = sub.add_parser("memory", help="build or inspect an Object Memory", epilog=_MEMORY_EXAMPLE,
-                         description="Build or inspect an Object Memory (method.md §2).",
+    mem = sub.add_parser("memory", help="build, calibrate or inspect an Object Memory", epilog=_MEMORY_EXAMPLE,
+                         description="Build, calibrate or inspect an Object Memory (method.md §2).",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     _quiet(mem)
     mem_sub = mem.add_subparsers(dest="memory_command", metavar="ACTION")
@@ -137,6 +146,29 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
     i.add_argument("--study-queries", type=int, default=500, help="entries used for the leave-one-out similarity quantiles")
 
+    c = _sub(mem_sub, "calibrate", "fit the verified gate's thresholds from labelled source frames",
+             _MEMORY_CALIBRATE_EXAMPLE,
+             "Calibrate a saved Object Memory for the verified gate (ObjectMemory.calibrate, docs/decisions.md "
+             "D-11.18): queries made from the GT boxes of labelled SOURCE frames (whole scans, not gt-database "
+             "crops) fit its thresholds per support bin; no target labels. Saves the memory with the "
+             "calibration atomically (default: in place).")
+    c.add_argument("directory", type=Path, help="a directory written by `simfuse memory build`")
+    c.add_argument("--infos", required=True, type=Path, metavar="PKL",
+                   help="OpenPCDet KITTI infos of the source frames (e.g. kitti_infos_train.pkl)")
+    c.add_argument("--points", required=True, type=Path, metavar="DIR", help="directory of the {frame_id}.bin scans")
+    # required: a memory stores class ids, not the names `memory build --classes` mapped to them
+    c.add_argument("--classes", required=True, nargs="+", metavar="NAME",
+                   help="GT class names whose boxes are positives, as given to `memory build --classes` "
+                        "(the memory does not record names)")
+    c.add_argument("--num-point-features", type=int, default=4, help="columns per point in the .bin files (default 4)")
+    c.add_argument("--max-frames", type=int, default=None, metavar="N", help="use the first N frames (default: all)")
+    c.add_argument("--per-frame", type=int, default=8, help="GT objects queried per frame (default 8)")
+    c.add_argument("--min-positives", type=int, default=20,
+                   help="positive queries a support bin needs to fit its own thresholds (default 20)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the query jitter (default 0)")
+    c.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="write the calibrated memory here (default: replace DIRECTORY, atomically)")
+
     r = _sub(sub, "repair", "repair ST3D / OpenPCDet pseudo labels with an Object Memory", _REPAIR_EXAMPLE,
              "Repair an ST3D pseudo-label pkl (rows with label > 0) against an Object Memory: gated retrieval "
              "and Target Simulation (method.md §2.4, §3; the verified gate by default, docs/decisions.md "
@@ -150,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, type=Path, metavar="DIR",
                    help="output directory: repaired_ps_label_e{E}.pkl and simfuse_e{E}.npz")
     r.add_argument("--gate", choices=("verified", "paper"), default="verified",
-                   help="verified (default): RepairConfig(), wants a calibrated memory (ObjectMemory.calibrate), "
+                   help="verified (default): RepairConfig(), wants a calibrated memory (`simfuse memory calibrate`), "
                         "else a warning and built-in thresholds; paper: RepairConfig.paper(), method.md §2.4")
     r.add_argument("--preset", default=None, metavar="SOURCE:TARGET",
                    help="with --gate paper: Target Simulation preset of a platform pair, e.g. vehicle:drone "
@@ -217,6 +249,12 @@ def _cmd_memory_build(args: argparse.Namespace) -> int:
                                 path=args.out)
     print(f"simfuse: wrote {len(memory)} entries to {args.out} (skipped {memory.n_skipped} unencodable)")
     return 0
+
+
+def _cmd_memory_calibrate(args: argparse.Namespace) -> int:
+    from ._calibrate import run
+
+    return run(args)
 
 
 def _histogram_lines(counts: np.ndarray) -> List[str]:
@@ -419,6 +457,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 _COMMANDS = {
     ("memory", "build"): _cmd_memory_build,
     ("memory", "inspect"): _cmd_memory_inspect,
+    ("memory", "calibrate"): _cmd_memory_calibrate,
     ("repair", None): _cmd_repair,
     ("report", None): _cmd_report,
     ("demo", None): _cmd_demo,
