@@ -27,7 +27,7 @@ FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 #: Modules whose every public function / class has a docstring example (enforced below).
 FULLY_DOCUMENTED = (
-    "simfuse.cli", "simfuse.cli.demo", "simfuse.cli._plots", "simfuse.cli._io",
+    "simfuse.cli", "simfuse.cli.demo", "simfuse.cli._plots", "simfuse.cli._io", "simfuse.cli._parser",
     "simfuse.boxes", "simfuse._iou", "simfuse.sampling", "simfuse.descriptor",
     "simfuse.memory", "simfuse.memory._config", "simfuse.simulation", "simfuse.repair", "simfuse.repair._scan",
     "simfuse.repair.frames", "simfuse.repair.edit_store", "simfuse.simulation.view_filters", "simfuse.cmlr",
