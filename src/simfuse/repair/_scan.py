@@ -396,25 +396,36 @@ def repair_scan(
 
         # here, so that a fallback warning names this function's caller (its stacklevel)
         resolved = resolve_rule(memory, config.verify)
-    out = _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
-    return RepairedScan(_apply_checked(pts, out.edit), *out)
+    out, edit = _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
+    return RepairedScan(_apply_checked(pts, edit), *out, edit)
 
 
-class _Repaired(NamedTuple):
-    """:class:`RepairedScan` without the repaired points (what :func:`simfuse.repair_frames` keeps:
-    the edit store replays them at load time)."""
+class RepairedLabels(NamedTuple):
+    """The repaired pseudo labels of one frame (M boxes); the points are in the edit store.
+
+    >>> import numpy as np
+    >>> r = RepairedLabels(np.zeros((1, 7)), np.array([1]), np.array([1.0]), np.array([True]), np.array([0]),
+    ...                    np.float32([0.99]))
+    >>> r.simulated.tolist(), r.memory_index.tolist()
+    ([True], [0])
+    """
 
     boxes: np.ndarray
+    """(M, 7) float64."""
     labels: np.ndarray
+    """(M,) int64."""
     scores: np.ndarray
+    """(M,) float64 (1.0 where simulated)."""
     simulated: np.ndarray
+    """(M,) bool."""
     memory_index: np.ndarray
+    """(M,) int64 (-1 where not accepted)."""
     similarity: np.ndarray
-    edit: ScanEdit
+    """(M,) float32."""
 
 
 def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.ndarray, memory: Any, o_t: np.ndarray,
-                    config: RepairConfig, query: Any, resolved: Any) -> _Repaired:
+                    config: RepairConfig, query: Any, resolved: Any) -> Tuple[RepairedLabels, ScanEdit]:
     """:func:`repair_scan` on validated inputs, without replaying the edit on the scan; ``resolved``:
     the verified gate's :func:`~simfuse.memory._gate_verified.resolve_rule` (None: resolved by the
     gate). Touches no shared state, so :func:`simfuse.repair_frames` runs it for several frames at
@@ -501,7 +512,7 @@ def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.nda
                         else None)
     else:
         edit = empty_edit(pts.shape[1])
-    return _Repaired(out_boxes, out_labels, out_scores, simulated, np.where(accepted, top, -1), sim, edit)
+    return RepairedLabels(out_boxes, out_labels, out_scores, simulated, np.where(accepted, top, -1), sim), edit
 
 
 def check_edit_arrays(edit: ScanEdit, name: str = "edit") -> ScanEdit:

@@ -24,7 +24,7 @@ import numpy as np
 from .._validation import check_boxes, check_int, check_labels, check_points, check_scores, check_vector
 from ..descriptor import _encode_scans
 from .edit_store import EditStore, memory_fingerprint
-from ._scan import RepairConfig, _repair_checked
+from ._scan import RepairConfig, RepairedLabels, _repair_checked
 
 __all__ = ["Frame", "RepairedLabels", "FramesRepair", "repair_frames"]
 
@@ -51,30 +51,6 @@ class Frame(NamedTuple):
     """(M,) float — teacher scores in [0, 1]."""
     origin: Any = (0.0, 0.0, 0.0)
     """(3,) float — the sensor position in the frame of ``points``."""
-
-
-class RepairedLabels(NamedTuple):
-    """The repaired pseudo labels of one frame (M boxes); the points are in the edit store.
-
-    >>> import numpy as np
-    >>> r = RepairedLabels(np.zeros((1, 7)), np.array([1]), np.array([1.0]), np.array([True]), np.array([0]),
-    ...                    np.float32([0.99]))
-    >>> r.simulated.tolist(), r.memory_index.tolist()
-    ([True], [0])
-    """
-
-    boxes: np.ndarray
-    """(M, 7) float64."""
-    labels: np.ndarray
-    """(M,) int64."""
-    scores: np.ndarray
-    """(M,) float64 (1.0 where simulated)."""
-    simulated: np.ndarray
-    """(M,) bool."""
-    memory_index: np.ndarray
-    """(M,) int64 (-1 where not accepted)."""
-    similarity: np.ndarray
-    """(M,) float32."""
 
 
 class FramesRepair(NamedTuple):
@@ -233,12 +209,10 @@ def repair_frames(
     def collect() -> None:
         nonlocal n_boxes, n_sim
         for fid, m, out in pending:  # frame order, whatever order the workers finished in
-            out = _result(out, fid) if pool is not None else out
-            edits[fid] = out.edit
-            labels[fid] = RepairedLabels(out.boxes, out.labels, out.scores, out.simulated,
-                                         out.memory_index, out.similarity)
+            lab, edits[fid] = _result(out, fid) if pool is not None else out
+            labels[fid] = lab
             n_boxes += m
-            n_sim += int(out.simulated.sum())
+            n_sim += int(lab.simulated.sum())
         if bar is not None and pending:
             bar.update(len(pending))
             bar.set_postfix(boxes=n_boxes, simulated=n_sim)
