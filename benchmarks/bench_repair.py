@@ -200,8 +200,11 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
         frames.append(Frame(s.frame_id, s.points, pl.boxes[:k], pl.labels[:k], pl.scores[:k], s.origin))
     cfg = _paper_repair_config(simulation_preset("vehicle", "drone"))
     # issue 11: the verified gate with target-faithful replacement, same frames, same memory
-    # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py)
-    ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+    # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py;
+    # footprint="mean" as RepairConfig()'s own VerifyConfig, so that this is the default repair)
+    ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
+    assert ver == RepairConfig(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
+    assert dataclasses.replace(ver, verify=RepairConfig().verify) == RepairConfig()
     n_threads, more = threads[0], threads[1:]
     repair_frames(frames[:2], mem, config=ver, progress=False, threads=n_threads)  # numba kernels loaded
     # each row: (label, config, threads); interleaved, so that a change of load hits all alike.

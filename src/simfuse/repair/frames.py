@@ -157,8 +157,8 @@ def repair_frames(
         copy-on-write; each frame's scan goes to a worker and its edit comes back. Unlike threads
         they run the per-box Python in parallel, which pays for the verified gate and not for the
         paper's (its per-frame work is too small for the cost of sending the scans): on the 2-core
-        machine ``processes=2`` took the verified refresh of 7,000 frames x 5 boxes from 2.6 min to
-        1.8-1.9 min, the paper gate's from 0.97 to 1.04 min (docs/decisions.md D-11.20,
+        machine ``processes=2`` took the verified refresh of 7,000 frames x 5 boxes from 2.6-2.7 min
+        to 1.8-2.0 min, the paper gate's from 1.0 to 1.04-1.14 min (docs/decisions.md D-11.20,
         ``benchmarks/bench_repair.py --processes 2``). Default 0.
         Needs the ``fork`` start method (Linux; raises elsewhere). The workers run only numpy and
         serial numba kernels (numba's GNU OpenMP layer aborts a forked child that starts a parallel
