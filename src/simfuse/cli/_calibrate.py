@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence
+from typing import Callable, Dict, Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 
 __all__ = ["run", "source_frames"]
+
 
 class _Frames:
     """An iterable with a length (tqdm's total) over frames made one at a time."""
@@ -66,9 +67,9 @@ def source_frames(objects: Dict[str, object], points: Path, classes: Sequence[st
     return _Frames(frames, n)
 
 
-def _check_inputs(objects: Dict[str, object], args: argparse.Namespace) -> List[str]:
+def _check_inputs(objects: Dict[str, object], args: argparse.Namespace) -> None:
     """Fail before any work on what can be checked up front: no frames, no box of --classes, a
-    missing scan among the frames the calibration will read. Returns the frame ids it will read."""
+    missing scan among the frames the calibration will read."""
     if not objects:
         raise ValueError(f"--infos: {args.infos} holds no frames")
     fids = list(objects)[: args.max_frames] if args.max_frames is not None else list(objects)
@@ -82,7 +83,6 @@ def _check_inputs(objects: Dict[str, object], args: argparse.Namespace) -> List[
         path = points / f"{fid}.bin"
         if not path.is_file():
             raise ValueError(f"--points: no scan {path} for frame {fid!r} of {args.infos}")
-    return fids
 
 
 def _summary(cal: object, out: Path, memory_dir: Path, in_place: bool) -> str:
