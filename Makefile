@@ -8,7 +8,7 @@ PIP    := $(PY) -m pip
 TORCH_PIN := torch==2.13.0
 STAMP  := $(VENV)/.simfuse-installed
 
-.PHONY: demo test bench clean venv test-frameworks
+.PHONY: demo test test-slow test-all bench clean venv test-frameworks
 
 venv: $(STAMP)
 
@@ -22,7 +22,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m simfuse demo --out out/demo
 
+# Two tiers (D-27.2): `make test`, the suite every change runs (minutes), and `make test-slow`, the
+# end-to-end runs marked `slow` (self-training, notebooks, multi-process ranks, world statistics).
+# .ci/run runs both, so CI drops nothing; `make test-all` is the two in one pytest run.
 test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+test-all: $(STAMP)
 	$(PY) -m pytest -q
 
 # ---- the real-framework tier (issue 12): MMDetection3D 1.4.0, mmdet 3.3.0, mmengine 0.10.7, mmcv 2.1.0 --

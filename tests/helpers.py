@@ -6,7 +6,13 @@ import math
 
 import numpy as np
 
+from simfuse._rays import slab
 from simfuse.boxes import points_in_boxes_mask
+from simfuse.descriptor import DescriptorConfig
+from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
+from simfuse.memory._verify import from_box_frame
+from simfuse.repair import RepairConfig
+from simfuse.simulation import SimulationConfig
 from simfuse.synthetic import Scene
 
 
@@ -81,3 +87,108 @@ def spy_process_pools(monkeypatch):
 
     monkeypatch.setattr(fr, "_process_pool", spy)
     return seen
+
+
+# ------------------------------------------------------------------ the repair tests' memory and scans
+# (test_repair, test_refresh, test_repair_defaults, test_view_filters: uniform points in car boxes)
+
+#: the paper repair (method.md §2.4 gate, §3 simulation) with a cone that keeps every point
+WIDE = RepairConfig.paper(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
+
+
+def open_memory(n_features=1, n=12, seed=0, label=1):
+    """An exact-index memory of ``n`` seeded cars (150 uniform points each, class ``label``) whose
+    paper gate accepts every encodable crop (delta_1 = delta_n = -1): for tests about the
+    replacement, not the gate."""
+    rng = np.random.default_rng(seed)
+    inst = []
+    for j in range(n):
+        box = np.r_[rng.uniform(5, 30), rng.uniform(-10, 10), -0.9, rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9),
+                    rng.uniform(1.4, 1.7), rng.uniform(-np.pi, np.pi)]
+        inst.append(SourceInstance(points=box_points(rng, box, 150, n_features), box=box, label=label,
+                                   origin=np.zeros(3), frame_id=f"s{j}", box_index=0))
+    mem = ObjectMemory.build(inst, config=MemoryConfig(index="exact"), progress=False)
+    # accept every encodable crop: these tests are about the replacement, not the gate
+    return mem.with_config(delta_1=-1.0, delta_n=-1.0)
+
+
+def car_scan(seed, n_boxes=4, n_features=1, overlap=False):
+    """``(scan, boxes, labels, scores)``: ``n_boxes`` seeded 4.3 x 1.8 x 1.5 m cars 6 m apart (8-80
+    uniform points each; ``overlap`` moves box 1 onto box 0) over 800 ground points at z = -1.7."""
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for j in range(n_boxes):
+        boxes.append(np.r_[6.0 + 6 * j, rng.uniform(-4, 4), -0.9, 4.3, 1.8, 1.5, rng.uniform(-np.pi, np.pi)])
+    boxes = np.asarray(boxes)
+    if overlap and n_boxes >= 2:
+        boxes[1, :2] = boxes[0, :2] + [1.0, 0.5]
+    pts = [box_points(rng, b, int(rng.integers(8, 80)), n_features) for b in boxes]
+    ground = np.c_[rng.uniform(-30, 40, (800, 2)), np.full(800, -1.7), rng.uniform(0, 1, (800, n_features))]
+    scan = np.vstack(pts + [ground.astype(np.float32)])
+    return scan, boxes, np.ones(n_boxes, np.int64), rng.uniform(0.2, 0.9, n_boxes)
+
+
+# ------------------------------------------------------------- the verified gate's car surfaces and frames
+# (test_verified_gate, test_verified_logistic, test_calibrate_refusal, test_clear_replacement,
+# test_simulation_box_dims: points on the sides and roof of a car, a ground grid a car shadows)
+
+#: a tiny descriptor (48 dims) for fast gate tests
+TINY = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
+#: verified-gate thresholds that accept anything with coverage > 0
+OPEN = ((-1.0, 1.0, -1.0),) * 4
+
+
+def car_surface(rng, centre, yaw, size=(4.2, 1.8, 1.5), n=300):
+    """Points on the four sides and the roof of a box (a crude car surface)."""
+    size = np.asarray(size, float)
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    face = rng.integers(0, 5, n)
+    u[face == 0, 0] = size[0] / 2
+    u[face == 1, 0] = -size[0] / 2
+    u[face == 2, 1] = size[1] / 2
+    u[face == 3, 1] = -size[1] / 2
+    u[face == 4, 2] = size[2] / 2
+    return from_box_frame(u, np.r_[centre, size, yaw]).astype(np.float32)
+
+
+def surface_memory(rng, sizes, n_frames=4, label=1):
+    """A TINY-descriptor exact-index memory of ``n_frames`` x ``len(sizes)`` car surfaces drawn from ``rng``."""
+    inst = []
+    for f in range(n_frames):
+        for k, size in enumerate(sizes):
+            box = np.r_[rng.uniform(8, 20), rng.uniform(-6, 6), -0.9, size, rng.uniform(-np.pi, np.pi)]
+            inst.append(SourceInstance(car_surface(rng, box[:3], box[6], size=size), box, label, np.zeros(3), f"f{f}", k))
+    # the tiny test descriptor gives cosines ~0.93 between different cars: lower the voter floor
+    return ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+
+
+def surface_scan(rng, boxes, clutter=()):
+    """Car surfaces, clutter and a ground grid without the ground a car hides from the origin (a
+    real scan never sees through a car; the free-space check relies on it)."""
+    parts = [car_surface(rng, b[:3], b[6], size=b[3:6]) for b in boxes]
+    gx, gy = np.meshgrid(np.linspace(0, 30, 90), np.linspace(-12, 12, 70))
+    ground = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.65)]
+    rng_g = np.linalg.norm(ground, axis=1)
+    dirs = ground / rng_g[:, None]
+    for b in boxes:
+        hit, t_in = slab(dirs, np.zeros(3), np.asarray(b, float))
+        ground, dirs, rng_g = ground[~(hit & (t_in < rng_g))], dirs[~(hit & (t_in < rng_g))], rng_g[~(hit & (t_in < rng_g))]
+    return np.concatenate(parts + [ground.astype(np.float32)] + list(clutter)).astype(np.float32)
+
+
+class SurfaceFrame:
+    """A calibration frame (``points``, ``boxes``, ``origin`` at 0, ``frame_id``)."""
+
+    def __init__(self, points, boxes, frame_id):
+        self.points, self.boxes, self.origin, self.frame_id = points, boxes, np.zeros(3), frame_id
+
+
+def surface_frames(rng, n, sizes=((4.2, 1.8, 1.5),)):
+    """``n`` frames of four car surfaces each (sizes cycled) and a bush of clutter, drawn from ``rng``."""
+    out = []
+    for f in range(n):
+        boxes = np.array([np.r_[8 + 5 * k, rng.uniform(-6, 6), -0.9, sizes[k % len(sizes)], rng.uniform(-3, 3)]
+                          for k in range(4)])
+        bush = (rng.normal(0, 0.4, (80, 3)) + [rng.uniform(5, 25), rng.choice([-10, 10]), -1.0]).astype(np.float32)
+        out.append(SurfaceFrame(surface_scan(rng, boxes, [bush]), boxes, f"f{f}"))
+    return out

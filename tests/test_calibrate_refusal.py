@@ -14,7 +14,8 @@ from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.memory._calibrate import RESOLUTION, positives_needed
 from simfuse.memory._verify import to_box_frame
 
-from .test_verified_gate import TINY, _frames
+from .helpers import TINY
+from .helpers import surface_frames as _frames
 
 OPEN = (-1.0, 1.0, -1.0)
 

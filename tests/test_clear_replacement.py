@@ -110,7 +110,9 @@ def test_verified_mean_size_clears_the_replacement_box_actually_inserted():
     its registered pose: not the source-size box, not the pseudo box."""
     from simfuse.memory import VerifyConfig
 
-    from .test_verified_gate import OPEN, _memory, _scan
+    from .helpers import OPEN
+    from .helpers import surface_memory as _memory
+    from .helpers import surface_scan as _scan
 
     rng = np.random.default_rng(11)
     src = np.array([4.8, 2.0, 1.7])

@@ -102,6 +102,7 @@ def test_bad_arguments():
         run_demo(frames=1, source_frames=1, seed=1.5, progress=False)
 
 
+@pytest.mark.slow
 def test_cli_demo_prints_paths(tmp_path, capsys):
     rc = main(["--quiet", "demo", "--frames", "1", "--source-frames", "1", "--seed", "3", "--target", "quadruped",
                "--out", str(tmp_path)])

@@ -32,7 +32,7 @@ FULLY_DOCUMENTED = (
     "simfuse.memory", "simfuse.memory._config", "simfuse.simulation", "simfuse.repair", "simfuse.repair._scan",
     "simfuse.repair.frames", "simfuse.repair.edit_store", "simfuse.simulation.view_filters", "simfuse.cmlr",
     "simfuse.metrics", "simfuse.metrics._ap", "simfuse.metrics._consistency", "simfuse.metrics._recall", "simfuse.metrics._reliability",
-    "simfuse.repair.distributed",
+    "simfuse.repair.distributed", "simfuse.memory.examples",
     "simfuse.synthetic", "simfuse.synthetic.world", "simfuse.synthetic.sensors", "simfuse.synthetic.scene",
     "simfuse.synthetic.teacher", "simfuse.synthetic.raycast",
     "simfuse.io", "simfuse.io.kitti", "simfuse.io.kitti_eval", "simfuse.io.openpcdet", "simfuse.io.mmdet3d", "simfuse.io.gt_database",

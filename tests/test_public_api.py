@@ -75,6 +75,7 @@ MODULES = {
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
                        "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
+    "simfuse.memory.examples": {"TinyMemory", "tiny_memory"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "ProvenanceWarning", "memory_fingerprint",
                                   "FORMAT_VERSION"},
     "simfuse.synthetic": {"Scene", "SensorConfig", "PRESETS", "sensor_preset", "WorldConfig", "WORLD_PRESETS",

@@ -10,7 +10,9 @@ from simfuse.repair.frames import Frame, repair_frames
 from simfuse.repair import ScanEdit, apply_edit, repair_scan
 
 from .helpers import eq6_literal
-from .test_repair import WIDE, _memory, _scan
+from .helpers import WIDE
+from .helpers import car_scan as _scan
+from .helpers import open_memory as _memory
 
 
 @pytest.fixture(scope="module")

@@ -8,46 +8,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from simfuse.boxes import points_in_boxes, points_in_boxes_mask
-from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.repair import RepairConfig, apply_edit, repair_scan
 from simfuse.simulation import SimulationConfig, simulate_target
 
-from .helpers import box_points, eq6_literal, in_box_literal
-
-# the paper repair (method.md §2.4 gate, §3 simulation) with a cone that keeps every point
-WIDE = RepairConfig.paper(simulation=SimulationConfig(tau_az=np.pi, tau_el=np.pi, n_min=0))
-
-
-def _memory(n_features=1, n=12, seed=0, label=1):
-    rng = np.random.default_rng(seed)
-    inst = []
-    for j in range(n):
-        box = np.r_[rng.uniform(5, 30), rng.uniform(-10, 10), -0.9, rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9),
-                    rng.uniform(1.4, 1.7), rng.uniform(-np.pi, np.pi)]
-        inst.append(SourceInstance(points=box_points(rng, box, 150, n_features), box=box, label=label,
-                                   origin=np.zeros(3), frame_id=f"s{j}", box_index=0))
-    mem = ObjectMemory.build(inst, config=MemoryConfig(index="exact"), progress=False)
-    # accept every encodable crop: these tests are about the replacement, not the gate
-    return mem.with_config(delta_1=-1.0, delta_n=-1.0)
-
+from .helpers import WIDE, eq6_literal, in_box_literal
+from .helpers import car_scan as _scan
+from .helpers import open_memory as _memory
 
 @pytest.fixture(scope="module")
 def memory():
     return _memory()
-
-
-def _scan(seed, n_boxes=4, n_features=1, overlap=False):
-    rng = np.random.default_rng(seed)
-    boxes = []
-    for j in range(n_boxes):
-        boxes.append(np.r_[6.0 + 6 * j, rng.uniform(-4, 4), -0.9, 4.3, 1.8, 1.5, rng.uniform(-np.pi, np.pi)])
-    boxes = np.asarray(boxes)
-    if overlap and n_boxes >= 2:
-        boxes[1, :2] = boxes[0, :2] + [1.0, 0.5]
-    pts = [box_points(rng, b, int(rng.integers(8, 80)), n_features) for b in boxes]
-    ground = np.c_[rng.uniform(-30, 40, (800, 2)), np.full(800, -1.7), rng.uniform(0, 1, (800, n_features))]
-    scan = np.vstack(pts + [ground.astype(np.float32)])
-    return scan, boxes, np.ones(n_boxes, np.int64), rng.uniform(0.2, 0.9, n_boxes)
 
 
 def _rows_as_set(a):

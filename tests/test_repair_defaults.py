@@ -13,7 +13,9 @@ from simfuse.memory import VerifyConfig
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import Resample, SimulationConfig, simulation_preset
 
-from .test_repair import WIDE, _memory, _scan
+from .helpers import WIDE
+from .helpers import car_scan as _scan
+from .helpers import open_memory as _memory
 
 # the paper's default as it stood before D-11.18, field by field (fingerprint a4e24ef978695f45)
 OLD_DEFAULT = dict(simulation=SimulationConfig(), feature_scale=None, beam_pattern=None, visibility=None,

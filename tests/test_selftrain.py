@@ -282,6 +282,7 @@ def test_gap_check():
         report.gap_check({"source_only": row([1, 2, 3, 4])})
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # 2 test scans: < 40 GTs
 def test_sweep_and_gap_modes_in_process(tmp_path):
     """The two other modes at the smallest size: the sweep's rows are keyed by their CMLR
@@ -568,6 +569,7 @@ def test_verified_repair_setup(monkeypatch, capsys):
     assert "--repair" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # 3 test scans: < 40 GTs
 def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
     """``--tiny --repair verified`` end to end (one TS + CMLR arm, one seed; a low ST3D band so the
@@ -617,6 +619,7 @@ def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
     assert len(seen) == 2 and all(f.startswith("vehicle_") for f in seen[1])
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # tiny test sets: < 40 GTs
 def test_testbed_tiny_end_to_end(tmp_path):
     """``python -m benchmarks.selftrain.testbed --tiny`` (issue 22): both transfers, every baseline

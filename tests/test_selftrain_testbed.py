@@ -136,6 +136,7 @@ def test_cache_key_covers_every_training_field():
         source.SourceSpec("oracle")
 
 
+@pytest.mark.slow
 def test_cached_source_reuses_and_retrains(tmp_path, monkeypatch):
     """The second identical call loads the file without training; a changed learning rate, changed
     scenes or a file whose stored key was altered train again; the curve and best epoch come back."""

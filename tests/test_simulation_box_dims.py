@@ -133,7 +133,9 @@ def test_repair_scan_replacement_boxes_follow_the_policy():
     from simfuse.memory import VerifyConfig
     from simfuse.repair import RepairConfig, repair_scan
 
-    from .test_verified_gate import OPEN, _memory, _scan
+    from .helpers import OPEN
+    from .helpers import surface_memory as _memory
+    from .helpers import surface_scan as _scan
 
     rng = np.random.default_rng(6)
     memory = _memory(rng, [(4.4, 1.9, 1.6)])

@@ -12,8 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simfuse._rays import scan_rays, slab
-from simfuse.descriptor import DescriptorConfig
+from simfuse._rays import scan_rays
 from simfuse.memory import (BUILTIN_THRESHOLDS, GateCalibration, MemoryConfig, ObjectMemory, SourceInstance,
                             VerifiedMatch, VerifyConfig)
 from simfuse.memory._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
@@ -22,21 +21,12 @@ from simfuse.memory._verify import (coverage, coverage_naive, footprint_dims, fr
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import SimulationConfig, simulate_target
 
-TINY = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-OPEN = ((-1.0, 1.0, -1.0),) * 4  # thresholds that accept anything with coverage > 0
-
-
-def _car(rng, centre, yaw, size=(4.2, 1.8, 1.5), n=300):
-    """Points on the four sides and the roof of a box (a crude car surface)."""
-    size = np.asarray(size, float)
-    u = rng.uniform(-0.5, 0.5, (n, 3)) * size
-    face = rng.integers(0, 5, n)
-    u[face == 0, 0] = size[0] / 2
-    u[face == 1, 0] = -size[0] / 2
-    u[face == 2, 1] = size[1] / 2
-    u[face == 3, 1] = -size[1] / 2
-    u[face == 4, 2] = size[2] / 2
-    return from_box_frame(u, np.r_[centre, size, yaw]).astype(np.float32)
+from .helpers import OPEN, TINY
+from .helpers import SurfaceFrame as _Frame
+from .helpers import car_surface as _car
+from .helpers import surface_frames as _frames
+from .helpers import surface_memory as _memory
+from .helpers import surface_scan as _scan
 
 
 # --------------------------------------------------------------------------------- references
@@ -244,30 +234,6 @@ def test_verify_config_validation():
 
 
 # ------------------------------------------------------------------------------- end to end
-def _memory(rng, sizes, n_frames=4, label=1):
-    inst = []
-    for f in range(n_frames):
-        for k, size in enumerate(sizes):
-            box = np.r_[rng.uniform(8, 20), rng.uniform(-6, 6), -0.9, size, rng.uniform(-np.pi, np.pi)]
-            inst.append(SourceInstance(_car(rng, box[:3], box[6], size=size), box, label, np.zeros(3), f"f{f}", k))
-    # the tiny test descriptor gives cosines ~0.93 between different cars: lower the voter floor
-    return ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
-
-
-def _scan(rng, boxes, clutter=()):
-    """Car surfaces, clutter and a ground grid without the ground a car hides from the origin (a
-    real scan never sees through a car; the free-space check relies on it)."""
-    parts = [_car(rng, b[:3], b[6], size=b[3:6]) for b in boxes]
-    gx, gy = np.meshgrid(np.linspace(0, 30, 90), np.linspace(-12, 12, 70))
-    ground = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.65)]
-    rng_g = np.linalg.norm(ground, axis=1)
-    dirs = ground / rng_g[:, None]
-    for b in boxes:
-        hit, t_in = slab(dirs, np.zeros(3), np.asarray(b, float))
-        ground, dirs, rng_g = ground[~(hit & (t_in < rng_g))], dirs[~(hit & (t_in < rng_g))], rng_g[~(hit & (t_in < rng_g))]
-    return np.concatenate(parts + [ground.astype(np.float32)] + list(clutter)).astype(np.float32)
-
-
 def test_verified_gate_accepts_a_matching_object_and_rejects_wrong_sizes():
     rng = np.random.default_rng(0)
     memory = _memory(rng, [(4.2, 1.8, 1.5)])
@@ -332,21 +298,6 @@ def test_verified_gate_bad_input_and_fallbacks():
     assert res.accepted.tolist() == [False] and res.index.tolist() == [-1]
     with pytest.raises(ValueError, match="empty memory"):
         empty.calibrate([], progress=False)
-
-
-class _Frame:
-    def __init__(self, points, boxes, frame_id):
-        self.points, self.boxes, self.origin, self.frame_id = points, boxes, np.zeros(3), frame_id
-
-
-def _frames(rng, n, sizes=((4.2, 1.8, 1.5),)):
-    out = []
-    for f in range(n):
-        boxes = np.array([np.r_[8 + 5 * k, rng.uniform(-6, 6), -0.9, sizes[k % len(sizes)], rng.uniform(-3, 3)]
-                          for k in range(4)])
-        bush = (rng.normal(0, 0.4, (80, 3)) + [rng.uniform(5, 25), rng.choice([-10, 10]), -1.0]).astype(np.float32)
-        out.append(_Frame(_scan(rng, boxes, [bush]), boxes, f"f{f}"))
-    return out
 
 
 def test_calibrate_fits_stores_and_checks(tmp_path):

@@ -16,7 +16,8 @@ from simfuse.memory._logistic import (best_threshold, features, fit_bin_logistic
 from simfuse.memory._verify import to_box_frame
 from simfuse.repair import RepairConfig, repair_scan
 
-from .test_verified_gate import OPEN, TINY, _frames
+from .helpers import OPEN, TINY
+from .helpers import surface_frames as _frames
 
 
 def _data(seed, n=300, d=5):

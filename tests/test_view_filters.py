@@ -9,7 +9,9 @@ from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation.view_filters import (BeamPattern, Visibility, beam_pattern_mask, beam_pattern_mask_naive,
                                   visibility_mask, visibility_mask_naive)
 
-from .test_repair import WIDE, _memory, _scan
+from .helpers import WIDE
+from .helpers import car_scan as _scan
+from .helpers import open_memory as _memory
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -230,13 +230,8 @@ def repair_predictions(
 
     >>> import os, tempfile
     >>> import numpy as np
-    >>> from simfuse.descriptor import DescriptorConfig
-    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
-    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
-    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
-    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> from simfuse.memory.examples import tiny_memory
+    >>> memory, box, obj = tiny_memory()  # one 50-point car box in a 48-dim memory
     >>> preds = {7: (np.array([[10, 0, -0.75, 4, 2, 1.5, 0], [30, 0, -0.75, 4, 2, 1.5, 0]]),  # bottom centre
     ...              np.array([0.4, 0.05]), np.array([0, 0]))}
     >>> with tempfile.TemporaryDirectory() as d:

@@ -142,13 +142,8 @@ def repair_pseudo_labels(
     Example (a one-entry memory with a tiny descriptor; the frame shows the same object again):
 
     >>> import numpy as np
-    >>> from simfuse.descriptor import DescriptorConfig
-    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
-    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
-    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
-    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> from simfuse.memory.examples import tiny_memory
+    >>> memory, box, obj = tiny_memory()  # one 50-point car box in a 48-dim memory
     >>> gb = np.float32([[*box, 1, 0.4], [30, 0, 0, 4, 2, 1.5, 0, -1, 0.2]])  # the ignored row is left alone
     >>> ps = {"000001": {"gt_boxes": gb, "cls_scores": None, "iou_scores": None, "memory_counter": np.zeros(2)}}
     >>> res = repair_pseudo_labels(ps, lambda fid: obj, memory, epoch=4, config=RepairConfig.paper(), progress=False)

@@ -60,13 +60,8 @@ def refresh_edit_store(ps_dict: Mapping[str, Mapping[str, Any]], load_points: Ca
 
     >>> import tempfile
     >>> import numpy as np
-    >>> from simfuse.descriptor import DescriptorConfig
-    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
-    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
-    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)],
-    ...                             MemoryConfig(descriptor=tiny, index="exact"), progress=False)
+    >>> from simfuse.memory.examples import tiny_memory
+    >>> memory, box, obj = tiny_memory()  # one 50-point car box in a 48-dim memory
     >>> ps = {"000001": {"gt_boxes": np.float32([[*box, 1, 0.4]]), "cls_scores": None, "iou_scores": None,
     ...                  "memory_counter": np.zeros(1)}}
     >>> with tempfile.TemporaryDirectory() as d:

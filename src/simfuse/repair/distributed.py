@@ -227,13 +227,8 @@ def repair_frames_distributed(
     Example (no process group: runs in-process; a one-entry memory with a tiny descriptor):
 
     >>> import numpy as np
-    >>> from simfuse.descriptor import DescriptorConfig
-    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
-    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
-    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
-    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> from simfuse.memory.examples import tiny_memory
+    >>> memory, box, obj = tiny_memory()  # one 50-point car box in a 48-dim memory
     >>> load = lambda fid: Frame(fid, obj, box[None], np.array([2]), np.array([0.4]))
     >>> out = repair_frames_distributed(["a", "b"], load, memory, refresh_id="e2", config=RepairConfig.paper())
     >>> list(out.store), out.store.refresh_id, out.labels["b"].simulated.tolist()

@@ -92,14 +92,8 @@ def memory_fingerprint(memory: Any) -> str:
     boxes and a strided sample of at most 1,024 descriptor rows — cheap for a memory-mapped 340k-entry memory, and unchanged by
     save/load.
 
-    >>> import numpy as np
-    >>> from simfuse.descriptor import DescriptorConfig
-    >>> from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-    >>> tiny = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
-    >>> cfg = MemoryConfig(descriptor=tiny, index="exact")
-    >>> box = np.array([10.0, 0, 0, 4, 2, 1.5, 0])
-    >>> obj = (np.random.default_rng(0).uniform(-0.5, 0.5, (50, 3)) * box[3:6] + box[:3]).astype(np.float32)
-    >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
+    >>> from simfuse.memory.examples import tiny_memory
+    >>> memory = tiny_memory().memory  # one 50-point car box in a 48-dim memory
     >>> fp = memory_fingerprint(memory)
     >>> len(fp), fp == memory_fingerprint(memory.with_config(k=1))  # query-time settings do not count
     (16, True)
