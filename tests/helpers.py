@@ -192,3 +192,36 @@ def surface_frames(rng, n, sizes=((4.2, 1.8, 1.5),)):
         bush = (rng.normal(0, 0.4, (80, 3)) + [rng.uniform(5, 25), rng.choice([-10, 10]), -1.0]).astype(np.float32)
         out.append(SurfaceFrame(surface_scan(rng, boxes, [bush]), boxes, f"f{f}"))
     return out
+
+
+# --------------------------------------------------------------- the mmdet3d adapter's world (no mmengine)
+#: the target samples of the mmdet3d tests
+MMDET3D_SAMPLES = [0, 1, 2, 3]
+
+
+def mmdet3d_world(root):
+    """``{"root", "memory_dir", "scans", "teacher"}`` under ``root``: a memory of six hand scenes
+    (gate open: accepts every encodable box), four target scans as ``<i>.npy`` and, per sample,
+    the teacher's ``(bottom-centre boxes, scores, 0-based labels)`` — one box of sample 3 scores 0.05."""
+    from simfuse.boxes import boxes_to_bottom_center
+    from simfuse.io import instances_from_scenes
+
+    mem_dir = root / "memory"
+    src = [hand_scene(s, n_boxes=4) for s in range(6)]
+    mem = ObjectMemory.build(instances_from_scenes(src), config=MemoryConfig(index="exact"), progress=False)
+    mem.with_config(delta_1=-1.0, delta_n=-1.0).save(mem_dir)   # accepts every encodable box
+    scans, teacher = root / "scans", {}
+    scans.mkdir()
+    for i in MMDET3D_SAMPLES:
+        scene = hand_scene(200 + i, n_boxes=3)
+        np.save(scans / f"{i}.npy", scene.points)
+        rng = np.random.default_rng(i)
+        boxes = scene.boxes.copy()
+        boxes[:, :2] += rng.normal(0, 0.1, (3, 2))
+        boxes[:, 3:6] *= 1.1
+        teacher[i] = (boxes_to_bottom_center(boxes).astype(np.float32),        # what mmdet3d predicts
+                      rng.uniform(0.3, 0.9, 3).astype(np.float32), np.zeros(3, np.int64))
+    # one low-score box, to be dropped by score_thr
+    b, s, lab = teacher[3]
+    teacher[3] = (b, np.r_[s[:2], np.float32(0.05)], lab)
+    return {"root": root, "memory_dir": mem_dir, "scans": scans, "teacher": teacher}

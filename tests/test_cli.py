@@ -13,34 +13,12 @@ import pytest
 
 from simfuse.cli import build_parser, main
 from simfuse.repair.edit_store import EditStore
-from simfuse.integrations.openpcdet import read_pseudo_labels, write_pseudo_labels
-from simfuse.io import write_kitti_dataset, write_openpcdet_gt_database
-from simfuse.synthetic import emulate_teacher, generate_scene
-
-NEG = 0.2  # rows below this score get a negative (ignore) label, as ST3D's NEG_THRESH does
+from simfuse.integrations.openpcdet import read_pseudo_labels
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
-    """A vehicle OpenPCDet gt database, a drone KITTI dataset, ST3D ps_label_e0.pkl, a GT pkl."""
-    root = tmp_path_factory.mktemp("cli")
-    source = [generate_scene("vehicle", s) for s in range(100, 105)]
-    dbinfos = write_openpcdet_gt_database(source, root / "src")
-    target = [generate_scene("drone", s) for s in range(3)]
-    write_kitti_dataset(target, root / "tgt")
-    ps = {}
-    for i, sc in enumerate(target):
-        gb = emulate_teacher(sc, seed=i).as_st3d_gt_boxes()
-        gb[gb[:, 8] < NEG, 7] *= -1
-        ps[f"{i:06d}"] = {"gt_boxes": gb, "cls_scores": None, "iou_scores": gb[:, 8].copy(),
-                          "memory_counter": np.zeros(gb.shape[0])}
-    (root / "ps").mkdir()
-    write_pseudo_labels(ps, root / "ps" / "ps_label_e0.pkl")
-    with open(root / "gt.pkl", "wb") as f:
-        pickle.dump({f"{i:06d}": sc.boxes for i, sc in enumerate(target)}, f)
-    return {"root": root, "dbinfos": dbinfos, "ps": root / "ps" / "ps_label_e0.pkl", "ps_dict": ps,
-            "kitti": root / "tgt", "velodyne": root / "tgt" / "training" / "velodyne", "gt_pkl": root / "gt.pkl",
-            "n_source_boxes": sum(int((s.num_points > 0).sum()) for s in source)}
+def files(cli_files):
+    return cli_files
 
 
 def _run(argv, capsys):
@@ -50,11 +28,8 @@ def _run(argv, capsys):
 
 
 @pytest.fixture(scope="module")
-def memory_dir(files):
-    out = files["root"] / "mem"
-    assert main(["--quiet", "memory", "build", "--dbinfos", str(files["dbinfos"]), "--classes", "Car",
-                 "--out", str(out)]) == 0
-    return out
+def memory_dir(cli_memory_dir):
+    return cli_memory_dir
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,16 @@ import pytest
 from simfuse.cli import main
 from simfuse.integrations.openpcdet import write_pseudo_labels
 
-from .test_cli import files, memory_dir  # noqa: F401  (module-scoped fixtures)
+
+@pytest.fixture(scope="module")
+def files(cli_files):
+    return cli_files
+
+
+@pytest.fixture(scope="module")
+def memory_dir(cli_memory_dir):
+    return cli_memory_dir
+
 
 SHARED = Path(os.environ.get("SIMFUSE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 KITTI_MINI = SHARED / "data" / "openpcdet_kitti_mini"

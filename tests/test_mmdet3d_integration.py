@@ -22,55 +22,21 @@ import torch
 pytest.importorskip("mmengine", reason="the mmdet3d adapter needs mmengine (test extra)")
 
 from mmengine.dataset import Compose, pseudo_collate  # noqa: E402
-from mmengine.model import BaseModel  # noqa: E402
 from mmengine.runner import Runner  # noqa: E402
-from mmengine.structures import BaseDataElement, InstanceData  # noqa: E402
 
 import simfuse.integrations.mmdet3d as sm  # noqa: E402
 from simfuse.boxes import boxes_from_bottom_center, boxes_to_bottom_center  # noqa: E402
 from simfuse.cmlr import CMLRConfig  # noqa: E402
 from simfuse.repair.edit_store import EditStoreError  # noqa: E402
-from simfuse.io import instances_from_scenes  # noqa: E402
-from simfuse.memory import MemoryConfig, ObjectMemory  # noqa: E402
-from simfuse.repair import RepairConfig, apply_edit  # noqa: E402
+from simfuse.repair import apply_edit  # noqa: E402
 
-from .helpers import hand_scene  # noqa: E402
-
-SAMPLES = [0, 1, 2, 3]
-
-# the paper gate: the memory below sets its delta thresholds and is not calibrated (D-11.18)
-PAPER = RepairConfig.paper()
+from .helpers_mmdet3d import PAPER, SAMPLES, TargetDataset, TinyDetector, _load_points_from  # noqa: E402
 
 
 # ------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("mm3d")
-    mem_dir = root / "memory"
-    src = [hand_scene(s, n_boxes=4) for s in range(6)]
-    mem = ObjectMemory.build(instances_from_scenes(src), config=MemoryConfig(index="exact"), progress=False)
-    mem.with_config(delta_1=-1.0, delta_n=-1.0).save(mem_dir)   # accepts every encodable box
-    scans, teacher = root / "scans", {}
-    scans.mkdir()
-    for i in SAMPLES:
-        scene = hand_scene(200 + i, n_boxes=3)
-        np.save(scans / f"{i}.npy", scene.points)
-        rng = np.random.default_rng(i)
-        boxes = scene.boxes.copy()
-        boxes[:, :2] += rng.normal(0, 0.1, (3, 2))
-        boxes[:, 3:6] *= 1.1
-        teacher[i] = (boxes_to_bottom_center(boxes).astype(np.float32),        # what mmdet3d predicts
-                      rng.uniform(0.3, 0.9, 3).astype(np.float32), np.zeros(3, np.int64))
-    # one low-score box, to be dropped by score_thr
-    b, s, lab = teacher[3]
-    teacher[3] = (b, np.r_[s[:2], np.float32(0.05)], lab)
-    return {"root": root, "memory_dir": mem_dir, "scans": scans, "teacher": teacher}
-
-
-def _load_points_from(scans):
-    def load_points(sample_idx):                                      # LoadPointsFromFile
-        return np.load(os.path.join(scans, f"{sample_idx}.npy"))
-    return load_points
+def world(mmdet3d_world):
+    return mmdet3d_world
 
 
 # ------------------------------------------------------------------------------ conversions
@@ -311,63 +277,6 @@ def test_anchor_bbox_weights_and_avg_factor():
 
 
 # ------------------------------------------------------------------------------ hook + Runner
-class TargetDataset(torch.utils.data.Dataset):
-    """Target samples as an mmdet3d Det3DDataset + Pack3DDetInputs would deliver them."""
-
-    metainfo = {"classes": ("Car",)}
-
-    def __init__(self, scans, teacher, pipeline=None):
-        self.scans, self.teacher = str(scans), teacher
-        self.pipeline = Compose(pipeline) if pipeline else None
-
-    def __len__(self):
-        return len(SAMPLES)
-
-    def __getitem__(self, i):
-        sid = SAMPLES[i]
-        b, s, lab = self.teacher[sid]
-        results = {"sample_idx": sid, "points": np.load(os.path.join(self.scans, f"{sid}.npy")),
-                   "gt_bboxes_3d": b.copy(), "gt_labels_3d": lab.copy()}       # epoch-0 (offline) labels
-        if self.pipeline is not None:
-            results = self.pipeline(results)
-        ds = BaseDataElement(metainfo={"sample_idx": sid, "pid": os.getpid(),
-                                       "refresh": results.get(sm.REFRESH_ID_KEY)})
-        ds.gt_instances_3d = InstanceData(bboxes_3d=torch.as_tensor(results["gt_bboxes_3d"]),
-                                          labels_3d=torch.as_tensor(results["gt_labels_3d"]),
-                                          weights_3d=torch.as_tensor(results.get(sm.GT_WEIGHTS_KEY,
-                                                                                 np.ones(b.shape[0], np.float32))))
-        ds.teacher = InstanceData(bboxes_3d=torch.as_tensor(b), scores_3d=torch.as_tensor(s),
-                                  labels_3d=torch.as_tensor(lab))
-        return {"inputs": torch.as_tensor(results["points"]), "data_samples": ds}
-
-
-class TinyDetector(BaseModel):
-    """A few parameters; 'loss' records what the pipeline delivered, 'predict' emits the teacher."""
-
-    def __init__(self):
-        super().__init__()
-        self.w = torch.nn.Parameter(torch.zeros(4))
-        self.records = []
-
-    def forward(self, inputs, data_samples=None, mode="tensor"):
-        if mode == "loss":
-            loss = 0
-            for pts, ds in zip(inputs, data_samples):
-                self.records.append({**ds.metainfo, "points": pts.numpy().copy(),
-                                     "boxes": ds.gt_instances_3d.bboxes_3d.numpy().copy(),
-                                     "labels": ds.gt_instances_3d.labels_3d.numpy().copy(),
-                                     "weights": ds.gt_instances_3d.weights_3d.numpy().copy()})
-                loss = loss + ((pts.mean(0) * self.w).sum() * ds.gt_instances_3d.weights_3d.sum()) ** 2
-            return {"loss": loss}
-        if mode == "predict":
-            return [BaseDataElement(metainfo={"sample_idx": ds.metainfo["sample_idx"]},
-                                    pred_instances_3d=InstanceData(bboxes_3d=ds.teacher.bboxes_3d,
-                                                                   scores_3d=ds.teacher.scores_3d,
-                                                                   labels_3d=ds.teacher.labels_3d))
-                    for ds in data_samples]
-        return self.w
-
-
 @pytest.mark.slow
 def test_hook_refreshes_on_schedule_with_real_runner(world, tmp_path):
     out = tmp_path / "simfuse"

@@ -21,8 +21,12 @@ from mmengine.runner import Runner  # noqa: E402
 import simfuse.integrations.mmdet3d as sm  # noqa: E402
 from simfuse.integrations import mmdet3d_checks as checks  # noqa: E402
 
-from .test_mmdet3d_integration import PAPER, SAMPLES, TargetDataset, TinyDetector, _load_points_from  # noqa: E402
-from .test_mmdet3d_integration import world  # noqa: E402,F401  (the module-scoped fixture)
+from .helpers_mmdet3d import PAPER, SAMPLES, TargetDataset, TinyDetector, _load_points_from  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def world(mmdet3d_world):
+    return mmdet3d_world
 
 
 class FakeAugment:
