@@ -11,6 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("world", ["default", "hard"])
 def test_synthetic_world_example(tmp_path, world):
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "synthetic_world.py"), "--out", str(tmp_path),

@@ -15,9 +15,10 @@ from .helpers import WIDE, eq6_literal, in_box_literal
 from .helpers import car_scan as _scan
 from .helpers import open_memory as _memory
 
+
 @pytest.fixture(scope="module")
-def memory():
-    return _memory()
+def memory(open_memory):
+    return open_memory  # conftest.py: helpers.open_memory(), built once per session
 
 
 def _rows_as_set(a):
