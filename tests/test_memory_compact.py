@@ -308,6 +308,7 @@ def test_writer_streams_a_generator_like_a_list(tmp_path):
     assert not (tmp_path / "d" / "nuscenes_dbinfos_10sweeps_withvelo.pkl").exists()
 
 
+@pytest.mark.slow
 def test_cli_builds_a_compact_memory_from_a_nuscenes_database(tmp_path, capsys):
     from simfuse.cli import main
     from simfuse.io import write_openpcdet_gt_database
