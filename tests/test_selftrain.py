@@ -79,6 +79,7 @@ def test_nms_drops_duplicates():
     assert nms_bev(b, np.array([0.5, 0.9, 0.3]), 0.1).tolist() == [1, 2]
 
 
+@pytest.mark.slow
 def test_refresh_repairs_and_weights_every_arm(scenes, monkeypatch):
     """Every arm's refresh with a stub teacher (GT boxes, scores 0.3 ... 0.95): ST3D arms ignore the
     band [0.25, 0.6) and keep a memory across refreshes, TS arms store edits applied at load time
@@ -516,6 +517,7 @@ def _spy_calibrate(monkeypatch):
     return seen
 
 
+@pytest.mark.slow
 def test_verified_repair_setup(monkeypatch, capsys):
     """``--repair verified`` is RepairConfig.verified() with a strict calibration requirement, on a
     memory calibrated from a seeded subset of the source-train scenes; ``paper`` is the old config."""
