@@ -1,6 +1,6 @@
 """The SimFuse3D component ablation on the synthetic world, one command (issues 7 and 14):
 
-    python -m benchmarks.selftrain.ablation --source vehicle --target drone [--small] [--out DIR]
+    python -m experiments.selftrain.ablation --source vehicle --target drone [--small] [--out DIR]
         [--mode ablation|gap|sweep-cmlr] [--arms ...] [--drone-height LO HI] [--ap-protocol kitti|exact]
         [--world hard|default] [--control] [--oracle] [--repair paper|verified]
 
@@ -9,10 +9,10 @@
    read at run time and written to the JSON).
 2. Per training seed: train source-only on source GT (checkpoint saved); evaluate it on the target
    test scans. From that same checkpoint, with the same data-order seed, run the self-training
-   arms (:data:`benchmarks.selftrain.refresh.ARMS`):
+   arms (:data:`experiments.selftrain.refresh.ARMS`):
    - ``plain``: issue 7's loop — at each of ``refresh_epochs`` the *current* model predicts on the
      raw target-train scans; score >= ``pseudo_threshold`` are labels, the rest background;
-   - ``st3d``: ST3D's loop (benchmarks/selftrain/st3d.py) — ignore band, consistency memory
+   - ``st3d``: ST3D's loop (experiments/selftrain/st3d.py) — ignore band, consistency memory
      ensemble with memory voting, ST3D's refresh schedule;
    - ``st3d_ts``: ST3D plus ``simfuse.repair_scan`` of the positive pseudo boxes at each refresh;
      the ScanEdit is kept per frame and applied when the scan is loaded (``simfuse.apply_edit``);
@@ -21,7 +21,7 @@
    - ``st3d_ts_cmlr``: both (simulated objects weight 1);
    - ``target_sup``: the ceiling, fine-tuned on target-train GT for the same epochs.
 
-   ``--repair`` picks the TS arms' repair (:mod:`benchmarks.selftrain.repair_modes`,
+   ``--repair`` picks the TS arms' repair (:mod:`experiments.selftrain.repair_modes`,
    docs/decisions.md D-14.7): ``verified`` (default since D-11.18, following ``RepairConfig()``:
    ``RepairConfig.verified()`` on the memory calibrated from a seeded subset of the source-train
    scenes only) or ``paper`` (the paper's gate with the pair's simulation preset, the default before).
@@ -209,11 +209,11 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     oracle: also the row ``target_oracle`` — a model trained from scratch on target-train GT with
     the source-only recipe (same seed, epochs, learning rate), and ``result["gap_oracle"]``
     (oracle − source-only): the ceiling papers call "Oracle", not capped by six fine-tuning epochs
-    repair: the TS arms' repair, ``"paper"`` or ``"verified"`` (:mod:`benchmarks.selftrain.repair_modes`);
+    repair: the TS arms' repair, ``"paper"`` or ``"verified"`` (:mod:`experiments.selftrain.repair_modes`);
     with ``"verified"`` the memory is calibrated on ``calibration_frames`` source-train scenes drawn
     with ``run.scene_seed`` (``result["repair"]``, ``timings_s["calibration"]``; D-14.7)
     baselines: rows of other source models evaluated on the target, a subset of ``("sn", "ros")``
-    (:mod:`benchmarks.selftrain.source`); ``"sn"`` (and the ``st3d_sn`` arm) needs ``size_res``,
+    (:mod:`experiments.selftrain.source`); ``"sn"`` (and the ``st3d_sn`` arm) needs ``size_res``,
     the (l, w, h) metres that SN adds to every source box (``objscale.size_residual``)
     cache_dir: where source models are cached by their full key (``source.cached_source``; None:
     no cache, train every time)
@@ -473,7 +473,7 @@ def _ap_options(protocol: Optional[str]) -> Dict[str, Any]:
 
 
 def main(argv: Sequence[str] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.ablation", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.selftrain.ablation", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--source", default="vehicle", help="sensor preset (simfuse.synthetic.PRESETS)")
     p.add_argument("--target", default="drone", help="sensor preset (simfuse.synthetic.PRESETS)")

@@ -4,7 +4,7 @@ Two frozen, validated dataclasses:
 
 - :class:`DetectorConfig` — the BEV grid, the network widths and the second stage.
 - :class:`RunConfig` — scene counts, epochs, the plain loop's refresh schedule, the ST3D arms'
-  settings (:class:`~benchmarks.selftrain.st3d.ST3DConfig`), seeds, evaluation.
+  settings (:class:`~experiments.selftrain.st3d.ST3DConfig`), seeds, evaluation.
 
 Three sizes: :func:`default_config` (the measured run, sized to fit ~30 min per transfer on two
 cores), :func:`small_config` (``--small``, < 3 min) and :func:`tiny_config` (the test, < 60 s).
@@ -30,7 +30,7 @@ def _pos(name: str, v: float, allow_zero: bool = False) -> None:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """The BEV detector of :mod:`benchmarks.selftrain.model`."""
+    """The BEV detector of :mod:`experiments.selftrain.model`."""
 
     grid_range: float = 28.8
     """Half-width of the square BEV grid (m), centred on the sensor. Ours: the world puts car
@@ -138,7 +138,7 @@ class RunConfig:
     labels, everything else is background (ST3D's ``SCORE_THRESH`` is 0.6 for its IoU-scored
     PV-RCNN; ours is a heat-map x quality score, see model.py)."""
     st3d: ST3DConfig = field(default_factory=ST3DConfig)
-    """The ST3D arms' ignore band, memory ensemble and refresh schedule (benchmarks/selftrain/st3d.py;
+    """The ST3D arms' ignore band, memory ensemble and refresh schedule (experiments/selftrain/st3d.py;
     defaults from ST3D's Waymo -> KITTI configs)."""
     batch_size: int = 4
     lr: float = 2e-3

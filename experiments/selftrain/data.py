@@ -42,7 +42,7 @@ class Sample(NamedTuple):
     frame_id: the scene's id
     ignored: optional (M,) bool — ST3D ignore boxes (score inside the ignore band): the dense head
         learns them neither as objects nor as background; the second stage does not match RoIs to
-        them (benchmarks/selftrain/st3d.py). None = no box ignored.
+        them (experiments/selftrain/st3d.py). None = no box ignored.
     """
 
     points: np.ndarray

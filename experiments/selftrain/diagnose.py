@@ -1,9 +1,9 @@
 """Why does (or doesn't) Target Simulation help? Per-component errors of pseudo vs repaired boxes.
 
-    python -m benchmarks.selftrain.diagnose --source vehicle --target drone [--world hard] [--ckpt PATH] [--n 100]
+    python -m experiments.selftrain.diagnose --source vehicle --target drone [--world hard] [--ckpt PATH] [--n 100]
         [--repair paper|verified] [--score-threshold T]
 
-Loads a source-only checkpoint written by :mod:`benchmarks.selftrain.ablation` (seed 0 by
+Loads a source-only checkpoint written by :mod:`experiments.selftrain.ablation` (seed 0 by
 default), runs it as the teacher on the default target-train scans (score >= the run's
 ``pseudo_threshold``, or ``--score-threshold``; a teacher with no box above it is a clear error),
 repairs every scan with ``simfuse.repair_scan`` exactly as the ``ts`` arm's first refresh does
@@ -46,7 +46,7 @@ def _errors(boxes: np.ndarray, gt: np.ndarray) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.diagnose", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.selftrain.diagnose", description=__doc__.split("\n\n")[0])
     p.add_argument("--source", default="vehicle")
     p.add_argument("--target", default="drone")
     p.add_argument("--world", choices=("default", "hard"), default="hard",

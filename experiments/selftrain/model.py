@@ -1,8 +1,8 @@
 """A small two-stage BEV detector in plain torch, sized for two CPU cores.
 
-Architecture (defaults of :class:`~benchmarks.selftrain.config.DetectorConfig`):
+Architecture (defaults of :class:`~experiments.selftrain.config.DetectorConfig`):
 
-1. **Pillar encoder** (:func:`~benchmarks.selftrain.data.pillar_features`): 144 x 144 pillars of
+1. **Pillar encoder** (:func:`~experiments.selftrain.data.pillar_features`): 144 x 144 pillars of
    0.4 m over +-28.8 m, 7 hand-made features per pillar (no learned point net: the cheapest
    encoder that still sees height, density and intensity).
 2. **2D backbone**: conv3x3(7->w) @144, conv3x3 s2 (w->2w) + conv3x3 @72, conv3x3 s2 (2w->2w) +

@@ -2,7 +2,7 @@
 
 - :class:`Arm` — what one self-training arm does at a refresh: today's plain loop (one score
   threshold, no memory) or ST3D's (ignore band, consistency memory ensemble, ST3D's schedule,
-  :mod:`benchmarks.selftrain.st3d`), with or without Target Simulation (``simfuse.repair_scan``)
+  :mod:`experiments.selftrain.st3d`), with or without Target Simulation (``simfuse.repair_scan``)
   and CMLR (``simfuse.cmlr_weights``).
 - :data:`ARMS` — the arms of the ablation, by key.
 - :class:`Refresher` — one arm's refresh: teacher = the current model; keeps the per-frame
@@ -48,7 +48,7 @@ class Arm:
     ts: bool = False
     cmlr: bool = False
     init: str = "source"
-    """The source model the arm starts from (``benchmarks.selftrain.source.SOURCE_KINDS``):
+    """The source model the arm starts from (``experiments.selftrain.source.SOURCE_KINDS``):
     ``"source"`` (plain source-only), ``"sn"`` (ST3D w/ SN) or ``"ros"`` (ST3D's own ROS
     pre-training; issue 22)."""
 

@@ -6,7 +6,7 @@
 - ``"verified"`` (the command's default since D-11.18, following ``RepairConfig()``): issue 11's
   configuration, ``RepairConfig.verified()`` = ``RepairConfig()`` (verified gate, pseudo
   heading, box-extent cone, geometric-mean box size, resampling onto the target scan), built the
-  way ``benchmarks/repair_quality.py`` builds its ``verified_faithful`` row (D-11.12, D-11.13),
+  way ``studies/repair_quality/repair_quality.py`` builds its ``verified_faithful`` row (D-11.12, D-11.13),
   with ``VerifyConfig(thresholds="calibration")`` so that an uncalibrated memory is an error, not
   a silent fallback to the built-in thresholds. The memory is calibrated by
   ``ObjectMemory.calibrate`` on a seeded subset of the *source-train* scenes — source labels only,
@@ -33,7 +33,7 @@ __all__ = ["REPAIR_MODES", "CALIBRATION_FRAMES", "CALIBRATION_MIN_POSITIVES", "r
 REPAIR_MODES = ("paper", "verified")
 CALIBRATION_FRAMES = 12
 """Source-train scenes the verified mode calibrates on: the 12 calibration frames with which
-``benchmarks/repair_quality.py`` measured ``RepairConfig.verified()`` (D-11.12, D-11.13); fewer
+``studies/repair_quality/repair_quality.py`` measured ``RepairConfig.verified()`` (D-11.12, D-11.13); fewer
 when the run has fewer source-train scenes (``--small`` has 24, ``--tiny`` 6)."""
 CALIBRATION_MIN_POSITIVES = 20
 """Positive queries a support bin needs to fit its own thresholds at :data:`CALIBRATION_FRAMES`

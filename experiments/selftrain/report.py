@@ -1,4 +1,4 @@
-"""Summaries and Markdown tables of a self-training run (:mod:`benchmarks.selftrain.ablation`).
+"""Summaries and Markdown tables of a self-training run (:mod:`experiments.selftrain.ablation`).
 
 - :func:`summarize` — mean / std (ddof 1) over seeds of every AP and recall cell, per row.
 - :func:`gap_check` — issue 14 item 3: is source-only clearly below target-supervised?

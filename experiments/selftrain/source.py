@@ -2,7 +2,7 @@
 
 - :data:`SOURCE_KINDS` — ``"source"`` (plain source-only), ``"sn"`` (statistical normalisation of
   the source boxes and points to the target's mean car size, once per scan) and ``"ros"`` (random
-  object scaling at every load): :mod:`benchmarks.selftrain.objscale`.
+  object scaling at every load): :mod:`experiments.selftrain.objscale`.
 - :func:`train_source` — the source recipe (AdamW, cosine over ``RunConfig.source_epochs``) with a
   held-out *source* evaluation every ``RunConfig.source_val_every`` epochs (the convergence curve);
   the returned weights are those of the epoch with the best held-out source AP_3D@0.7 (early

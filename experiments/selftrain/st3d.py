@@ -21,7 +21,7 @@ objects nor as background and regresses no box to them; the second stage matches
 boxes only (ST3D's ``ProposalTargetLayer`` with ``SAMPLE_ROI_BY_EACH_CLASS: True``, set in both its
 Waymo -> KITTI configs, matches a RoI only to boxes of its own class, and an ignored box's class is
 negative), so a RoI on an ignored box is background for the quality / IoU target there. See
-:mod:`benchmarks.selftrain.train`.
+:mod:`experiments.selftrain.train`.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""Issue 14's targets, read off finished runs of :mod:`benchmarks.selftrain.ablation`.
+"""Issue 14's targets, read off finished runs of :mod:`experiments.selftrain.ablation`.
 
-    python -m benchmarks.selftrain.targets RESULT.json [RESULT_verified.json ...] [--md OUT.md]
-    python -m benchmarks.selftrain.targets SWEEP.json     # a --mode sweep-cmlr run: the CMLR choice
+    python -m experiments.selftrain.targets RESULT.json [RESULT_verified.json ...] [--md OUT.md]
+    python -m experiments.selftrain.targets SWEEP.json     # a --mode sweep-cmlr run: the CMLR choice
 
 Every file is one transfer's run (``--mode ablation``); a ``*_verified`` run's TS rows are added to
 its transfer as ``st3d_ts@verified`` / ``st3d_ts_cmlr@verified`` (its other rows are the same
@@ -14,7 +14,7 @@ seeded checkpoints and are only checked to agree). The targets (issue 14, "The t
    target-supervised.
 
 Differences are **paired by seed**: every arm of a seed starts from the same source-only checkpoint
-with the same data order (benchmarks/selftrain/README.md), so the per-seed difference is the
+with the same data order (experiments/selftrain/README.md), so the per-seed difference is the
 measured effect and its standard error is ``std(d, ddof=1) / sqrt(n)``. "Met" compares the mean
 with the target; a mean within two standard errors of zero is also flagged "within noise".
 
@@ -265,7 +265,7 @@ def format_sweep(choice: Dict[str, Any]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.targets", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.selftrain.targets", description=__doc__.split("\n\n")[0])
     p.add_argument("results", nargs="+", type=Path, help="ablation result JSON files (--mode ablation)")
     p.add_argument("--md", type=Path, help="also write the tables to this file")
     p.add_argument("--centre", type=float, nargs=3, default=SWEEP_CENTRE, metavar=("GAMMA", "OMEGA_MIN", "BETA"),

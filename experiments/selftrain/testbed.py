@@ -1,9 +1,9 @@
 """The testbed acceptance of issue 22, one command: does the synthetic testbed reproduce the field's
 baseline behaviour *before* any Target Simulation number is read?
 
-    python -m benchmarks.selftrain.testbed [--tiny] [--seeds 0 1 2] [--transfers nusc_kitti vehicle_drone]
-        [--out benchmarks/selftrain/results] [--cache out/selftrain/cache] [--threads 1]
-    python -m benchmarks.selftrain.testbed --from RUN.json [RUN2.json ...]   # the table of finished runs
+    python -m experiments.selftrain.testbed [--tiny] [--seeds 0 1 2] [--transfers nusc_kitti vehicle_drone]
+        [--out experiments/selftrain/results] [--cache out/selftrain/cache] [--threads 1]
+    python -m experiments.selftrain.testbed --from RUN.json [RUN2.json ...]   # the table of finished runs
 
 Transfers (:data:`TRANSFERS`), both on the ``"field"`` world (cars out to >= 70 m; the detector sees
 +-51.2 m, :func:`testbed_config`):
@@ -16,7 +16,7 @@ Transfers (:data:`TRANSFERS`), both on the ``"field"`` world (cars out to >= 70 
 
 Every source model (plain, SN, ROS) is trained to the best held-out *source* AP_3D@0.7 over a
 cosine schedule (the convergence curve is in the JSON) and cached by its full key
-(:mod:`benchmarks.selftrain.source`). The acceptance (:func:`acceptance`, targets from the issue),
+(:mod:`experiments.selftrain.source`). The acceptance (:func:`acceptance`, targets from the issue),
 paired by seed, mean ± standard error of the per-seed differences:
 
 1. nuScenes -> KITTI: SN − source-only at AP_3D@0.7 > 0;
@@ -337,7 +337,7 @@ def _positive_int(flag: str):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.selftrain.testbed", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.selftrain.testbed", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="the smallest run (the test; numbers mean nothing)")
     p.add_argument("--seeds", type=int, nargs="+", help="training seeds (default: the size's)")
@@ -346,7 +346,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="override the source models' epochs (default: testbed_config()'s, D-22.10; keyed in the cache)")
     p.add_argument("--n-source-train", type=int, help="override the labelled source scans")
     p.add_argument("--n-target-train", type=int, help="override the unlabelled target scans")
-    p.add_argument("--out", default="benchmarks/selftrain/results")
+    p.add_argument("--out", default="experiments/selftrain/results")
     p.add_argument("--cache", default="out/selftrain/cache", help="source-model cache ('none': off)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--from", dest="from_json", nargs="+", metavar="JSON",
@@ -408,7 +408,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         p.error(f"--skip: expected rows of {sorted(known)}, got {sorted(set(a.skip) - known)}")
     rep = run_testbed(a.transfers, run, out_dir=Path(a.out) if a.tiny else Path("out/selftrain"), cache_dir=cache,
                       skip=a.skip, log=log)
-    rep.update(command=["python", "-m", "benchmarks.selftrain.testbed"] + list(argv if argv is not None else sys.argv[1:]),
+    rep.update(command=["python", "-m", "experiments.selftrain.testbed"] + list(argv if argv is not None else sys.argv[1:]),
                started_utc=started.isoformat(timespec="seconds"), total_s=time.perf_counter() - t0,
                size="tiny" if a.tiny else "testbed")
     tag = "" if list(a.transfers) == list(TRANSFERS) else "_" + "+".join(a.transfers)

@@ -1,4 +1,4 @@
-"""Training, inference and evaluation of the BEV detector (:mod:`benchmarks.selftrain.model`).
+"""Training, inference and evaluation of the BEV detector (:mod:`experiments.selftrain.model`).
 
 Losses (per batch):
 
@@ -16,7 +16,7 @@ usual means over positives (method.md §4), so the arms differ only in the weigh
 Ignored pseudo boxes (ST3D's ignore band, ``Sample.ignored``) carve their window out of
 ``L_heat`` and get no ``L_rpn`` slot; the second stage matches RoIs to positive boxes only, so a
 RoI on an ignored box is background for ``L_quality`` — as in ST3D's configs, whose RoI sampler
-matches by class and an ignored box's class is negative (benchmarks/selftrain/st3d.py).
+matches by class and an ignored box's class is negative (experiments/selftrain/st3d.py).
 """
 
 from __future__ import annotations

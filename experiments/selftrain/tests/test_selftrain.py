@@ -1,4 +1,4 @@
-"""The self-training ablation benchmark (benchmarks/selftrain, issue 7): its pieces, the refresh of
+"""The self-training ablation benchmark (experiments/selftrain, issue 7): its pieces, the refresh of
 every arm, and one end-to-end run of the loop at the test size. Asserts that the loop runs and the
 metrics are well formed — not that any arm wins."""
 
@@ -16,22 +16,22 @@ import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]  # the repository root, above experiments/selftrain/tests
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import simfuse  # noqa: E402
 from simfuse.synthetic import generate_scenes, sensor_preset  # noqa: E402
 
-from benchmarks.selftrain import ablation, refresh, repair_modes, report  # noqa: E402
-from benchmarks.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
-from benchmarks.selftrain.data import (Sample, augment, heatmap_targets, load_points,  # noqa: E402
+from experiments.selftrain import ablation, refresh, repair_modes, report  # noqa: E402
+from experiments.selftrain.config import DetectorConfig, RunConfig, small_config, tiny_config  # noqa: E402
+from experiments.selftrain.data import (Sample, augment, heatmap_targets, load_points,  # noqa: E402
                                        pillar_features, pillar_features_naive)
-from benchmarks.selftrain.st3d import (PseudoLabelSet, ST3DConfig, band_split, consistency_ensemble,  # noqa: E402
+from experiments.selftrain.st3d import (PseudoLabelSet, ST3DConfig, band_split, consistency_ensemble,  # noqa: E402
                                        ensemble_or_replace, refresh_schedule)
-from benchmarks.selftrain.model import (BEVDetector, Detections, decode_residual, encode_residual,  # noqa: E402
+from experiments.selftrain.model import (BEVDetector, Detections, decode_residual, encode_residual,  # noqa: E402
                                         focal_loss, nms_bev)
-from benchmarks.selftrain.train import train_epochs  # noqa: E402
+from experiments.selftrain.train import train_epochs  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +185,7 @@ def test_small_ablation_end_to_end(tmp_path):
     issue 14, which added one row and costs ~10 % more CPU time: 56 vs 51 s, measured side by side)."""
     # one torch thread: on shared cores two threads spin against each other (measured under load ~15:
     # 56 s CPU / 401 s wall with one thread, ~6 min CPU / ~19 min wall with two)
-    cmd = [sys.executable, "-m", "benchmarks.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
+    cmd = [sys.executable, "-m", "experiments.selftrain.ablation", "--source", "vehicle", "--target", "drone", "--small",
            "--threads", "1", "--repair", "paper", "--out", str(tmp_path)]
     # the timeout only guards against a hang
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
@@ -395,7 +395,7 @@ def _ensemble_loop(old, new, cfg):
 def test_second_stage_ignores_ignored_boxes(scenes, monkeypatch):
     """RoIs are matched only to positive boxes (ST3D's class-wise RoI sampler), and the RoI
     weights come from the positive box each RoI is assigned to."""
-    from benchmarks.selftrain import train as train_mod
+    from experiments.selftrain import train as train_mod
 
     s = scenes[0]
     ign = np.zeros(s.boxes.shape[0], bool)
@@ -605,7 +605,7 @@ def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
     ck = tmp_path / "ckpt" / "vehicle_drone_hard_seed0_source_only.pt"
     assert ck.exists() and not list((tmp_path / "ckpt").glob("*.tmp"))
     # diagnose.py repairs with the same mode (its own memory: the default size's source-train scenes)
-    from benchmarks.selftrain import diagnose
+    from experiments.selftrain import diagnose
     try:
         assert diagnose.main(["--ckpt", str(ck), "--n", "3", "--repair", "verified", "--score-threshold", "0.01",
                               "--threads", "1", "--out", str(tmp_path)]) == 0
@@ -619,10 +619,10 @@ def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
 
 @pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # tiny test sets: < 40 GTs
 def test_testbed_tiny_end_to_end(tmp_path):
-    """``python -m benchmarks.selftrain.testbed --tiny`` (issue 22): both transfers, every baseline
+    """``python -m experiments.selftrain.testbed --tiny`` (issue 22): both transfers, every baseline
     row and arm, the convergence curve per source model, the acceptance checks; a second run finds
     every source model in the cache, writes new files beside the first and gives the same numbers."""
-    from benchmarks.selftrain import testbed
+    from experiments.selftrain import testbed
 
     threads = torch.get_num_threads()
     argv = ["--tiny", "--out", str(tmp_path / "res"), "--cache", str(tmp_path / "cache")]

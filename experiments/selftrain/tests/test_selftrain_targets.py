@@ -1,4 +1,4 @@
-"""benchmarks.selftrain.targets: issue 14's targets from hand-made run results."""
+"""experiments.selftrain.targets: issue 14's targets from hand-made run results."""
 
 import json
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.selftrain import targets as T
+from experiments.selftrain import targets as T
 
 KEYS = ("bev@0.7", "3d@0.7", "bev@0.5", "3d@0.5")
 

@@ -1,4 +1,4 @@
-"""The testbed pieces of issue 22 (benchmarks/selftrain): SN and ROS on hand-made boxes, the
+"""The testbed pieces of issue 22 (experiments/selftrain): SN and ROS on hand-made boxes, the
 source-model cache key and its reuse, the GT range filter and the acceptance arithmetic. The
 ``--tiny`` end-to-end run of the testbed command is in tests/test_selftrain.py."""
 
@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]  # the repository root, above experiments/selftrain/tests
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import simfuse  # noqa: E402
 from simfuse.synthetic import generate_scenes  # noqa: E402
 
-from benchmarks.selftrain import ablation, objscale, source, testbed  # noqa: E402
-from benchmarks.selftrain.config import DetectorConfig, RunConfig, tiny_config  # noqa: E402
+from experiments.selftrain import ablation, objscale, source, testbed  # noqa: E402
+from experiments.selftrain.config import DetectorConfig, RunConfig, tiny_config  # noqa: E402
 
 BOX = np.array([[10.0, 0.0, 0.75, 4.0, 2.0, 1.5, 0.0]])
 
