@@ -39,8 +39,8 @@ from simfuse.boxes import points_in_boxes_mask
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
 from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
-from simfuse.repair.frames import Frame, repair_frames
-from simfuse.repair import RepairConfig, ScanEdit, adapt_features, apply_edit, empty_edit, repair_scan
+from simfuse.repair import (Frame, RepairConfig, ScanEdit, adapt_features, apply_edit, empty_edit, repair_frames,
+                            repair_scan)
 from simfuse.simulation import simulate_target, simulation_preset
 from simfuse.synthetic import emulate_teacher, generate_scenes
 

@@ -3,7 +3,7 @@ point-support distributions of the cars a KITTI annotator could label — cars i
 front 90° with at least one LiDAR point — in the 30 real frames of ``../shared/data/kitti_tiny30``
 and in ``kitti_hdl64`` scans of field-world variants (KITTI-sized cars, ``car_sizes("kitti")``).
 
-    python benchmarks/field_world_calibration.py [--scenes 48] [--variants "car_distance_power=0.0;..."]
+    python studies/field_world_calibration/field_world_calibration.py [--scenes 48] [--variants "car_distance_power=0.0;..."]
 
 Needs the real frames (``SIMFUSE_SHARED`` or ``../shared``); non-commercial KITTI data, read only.
 """
@@ -21,7 +21,7 @@ from simfuse.boxes import points_in_boxes
 from simfuse.io import read_kitti_labels
 from simfuse.synthetic import car_sizes, generate_scenes, world_preset
 
-SHARED = Path(os.environ.get("SIMFUSE_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+SHARED = Path(os.environ.get("SIMFUSE_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
 BANDS = ((0, 10), (10, 20), (20, 30), (30, 40), (40, 50), (50, 60), (60, 75))
 
 

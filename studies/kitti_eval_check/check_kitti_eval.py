@@ -11,7 +11,7 @@ and truncation. Prints the number of compared values and the largest absolute di
 table.
 
     git -C OpenPCDet show HEAD:pcdet/datasets/kitti/kitti_object_eval_python/eval.py > /tmp/eval.py
-    .venv/bin/python benchmarks/check_kitti_eval.py /tmp/eval.py [--seeds 20]
+    .venv/bin/python studies/kitti_eval_check/check_kitti_eval.py /tmp/eval.py [--seeds 20]
 """
 
 from __future__ import annotations

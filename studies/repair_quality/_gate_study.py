@@ -1,4 +1,4 @@
-"""The acceptance and replacement study of benchmarks/repair_quality.py (issue 11 item 4).
+"""The acceptance and replacement study of studies/repair_quality/repair_quality.py (issue 11 item 4).
 
 Per pseudo object (teacher emulator on synthetic or real frames) and configuration: accepted or
 not, by category (well-localised IoU_3D >= 0.5 / poorly localised / false positive), whether the
@@ -230,7 +230,7 @@ def target_tuned_thresholds(frames: Sequence, memory: ObjectMemory, config: Veri
 # ------------------------------------------------------------------------------- real frames
 def shared_dir(here: Path) -> Optional[Path]:
     """``../shared`` beside the checkout (a worktree under /work/wt/<name> looks two levels up)."""
-    for p in (here.parents[1].parent / "shared", here.parents[1].parent.parent / "shared"):
+    for p in (here.parents[2].parent / "shared", here.parents[2].parent.parent / "shared"):
         if (p / "data").is_dir():
             return p
     return None

@@ -13,7 +13,7 @@ on the held-out objects, accept rates well / poor / FP of
 - the share of well-localised objects that have a verified candidate at all (the ceiling);
 - which clutter kinds the accepted false positives sit on.
 
-    python benchmarks/acceptance_study.py --pairs vehicle:drone --source-frames 60 --frames 60
+    python studies/repair_quality/acceptance_study.py --pairs vehicle:drone --source-frames 60 --frames 60
 """
 
 from __future__ import annotations
@@ -34,10 +34,9 @@ from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
 from simfuse.memory import _calibrate as C
 from simfuse.memory._gate_verified import verified_query
 from simfuse.memory._logistic import features, fit_bin_logistic, fit_logistic, logistic_scores
-from simfuse.synthetic import emulate_teacher, generate_scenes
-from simfuse.synthetic._layout import CLUTTER_KINDS
+from simfuse.synthetic import CLUTTER_KINDS, emulate_teacher, generate_scenes
 
-import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
+import _gate_study as G  # studies/repair_quality/_gate_study.py (scripts run from this folder)
 
 
 def _memory(source: str, n: int):

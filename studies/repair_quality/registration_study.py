@@ -19,8 +19,8 @@ choose, the *held-out* frames, seeds 300,000+, and the real frames report):
   y only, the full best, each plus ``m`` per moved axis);
 - ``lambda<l>``: ``mean`` with the in-footprint weight ``l`` instead of 0.3.
 
-    cd benchmarks && SIMFUSE_SHARED=/work/shared python registration_study.py            # ~10 min loaded
-    cd benchmarks && python registration_study.py --pairs vehicle:drone --frames 5        # a quick look
+    cd studies/repair_quality && SIMFUSE_SHARED=/work/shared python registration_study.py            # ~10 min loaded
+    cd studies/repair_quality && python registration_study.py --pairs vehicle:drone --frames 5        # a quick look
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from simfuse.memory import _gate_verified as GV
 from simfuse.memory import _register as R
 from simfuse.repair import RepairConfig, repair_scan
 
-import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
+import _gate_study as G  # studies/repair_quality/_gate_study.py (scripts run from this folder)
 import repair_quality as RQ
 
 

@@ -11,9 +11,9 @@ pseudo box belongs to (synthetic: the GT car's points in the target scan). The l
 Chamfer wins; the repair report (match rate, IoU/yaw before/after, points per object,
 box-point consistency) is printed for the winner and for the provisional default.
 
-    python benchmarks/repair_quality.py                      # all pairs + the real KITTI frames
-    python benchmarks/repair_quality.py --pairs vehicle:drone --frames 20 --quick
-    python benchmarks/repair_quality.py --pairs vehicle:drone --gate-only --configs paper_preset \
+    python studies/repair_quality/repair_quality.py                      # all pairs + the real KITTI frames
+    python studies/repair_quality/repair_quality.py --pairs vehicle:drone --frames 20 --quick
+    python studies/repair_quality/repair_quality.py --pairs vehicle:drone --gate-only --configs paper_preset \
         paper_preset+clear verified_faithful verified_faithful+clear   # the D-11.8 comparison only
 
 Held-out reporting (issue 16): the preset grid and the target-tuned reference thresholds are
@@ -69,11 +69,11 @@ from simfuse.simulation import SIMULATION_PRESETS, Resample, SimulationConfig
 from simfuse.synthetic import Scene, emulate_teacher, generate_scenes, sensor_preset
 from simfuse.simulation.view_filters import BeamPattern, Visibility
 
-import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
+import _gate_study as G  # studies/repair_quality/_gate_study.py (scripts run from this folder)
 
 WORLD = {"world": "default"}  # --world: the synthetic world preset (simfuse.synthetic.WORLD_PRESETS)
 ONLY = {"configs": None}  # --configs: run only these gate-study configs (None: all)
-SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[1].parent / "shared"
+SHARED = G.shared_dir(Path(__file__).resolve()) or Path(__file__).resolve().parents[2].parent / "shared"
 DEG = np.pi / 180.0
 GRID = {
     "tau_az": [5 * DEG, 10 * DEG, 20 * DEG, 180 * DEG],

@@ -14,7 +14,7 @@ it, and the recommended defaults: ``delta_1`` = that threshold floored to 0.01, 
 5 % quantile of the K-th leave-one-out neighbour's similarity (a voter must be as similar as the
 source's own neighbours usually are), capped at ``delta_1``.
 
-    python benchmarks/similarity_study.py --source vehicle --target drone --out out/similarity_study.json
+    python studies/similarity/similarity_study.py --source vehicle --target drone --out out/similarity_study.json
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 Every preset sees the same layouts (the layout depends only on the seed and the world), so the
 GT cars and their distances are identical across rows; only the points differ.
 
-    python benchmarks/synthetic_platform_stats.py [--world field] [--scenes 24] [--first-seed 2000]
+    python studies/synthetic_platform_stats/synthetic_platform_stats.py [--world field] [--scenes 24] [--first-seed 2000]
         [--presets "vehicle;drone_pi3det;quadruped_pi3det;drone_pi3det:height_range=(3.0,5.0)"]
 
 A preset may carry SensorConfig overrides after a colon (Python keyword syntax, angles in
