@@ -119,7 +119,7 @@ def test_field_world_labelable_cars_match_real_kitti():
     """The calibration of D-22.2, re-measured: the cars a KITTI annotator can label (front 90 deg,
     >= 1 LiDAR point) in kitti_hdl64 scans of the KITTI-sized field world, against the labelled
     Cars of 30 real KITTI frames (median 31.3 m, p90 60.1 m; 62 points median). 16 scans give
-    ~210 such cars; measured on 48 (benchmarks/field_world_calibration.py): median 34.4 m,
+    ~210 such cars; measured on 48 (studies/field_world_calibration/field_world_calibration.py): median 34.4 m,
     p90 64.4 m, KS 0.13, 38 points median."""
     rd, rn = _real_kitti_cars()
     assert rd.size == 64 and rn.min() >= 1  # every labelled real car has points

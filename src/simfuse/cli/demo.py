@@ -61,7 +61,7 @@ longest step, ~20 s on the 2-core development machine)."""
 
 _SEED_STRIDE = 100_000
 _SOURCE_OFFSET = 50_000
-_CALIBRATION_FRAMES = 12  # the calibration size benchmarks/repair_quality.py measured with (D-11.12)
+_CALIBRATION_FRAMES = 12  # the calibration size studies/repair_quality/repair_quality.py measured with (D-11.12)
 _N_EXAMPLES = 4
 
 

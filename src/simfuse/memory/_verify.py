@@ -28,7 +28,7 @@ false pseudo objects alike. This gate, in the spirit of spatial verification in 
    ``footprint`` box (:func:`register_bev`, :func:`footprint_dims`); Target Simulation then poses
    the source at the shifted box.
 
-Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.2 lists the signals measured
+Measured in ``studies/repair_quality/repair_quality.py`` (docs/decisions.md D-11.2 lists the signals measured
 and what did not work).
 """
 

@@ -61,10 +61,10 @@ class RepairConfig:
     intensity to KITTI's 0-1 and zero its time lag. ``None`` keeps values as stored."""
     beam_pattern: Optional[BeamPattern] = None
     """Beyond the paper, off by default: keep only inserted points near the target sensor's beam
-    elevations (:mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
+    elevations (:mod:`simfuse.simulation.view_filters`). Measured in studies/repair_quality/repair_quality.py."""
     visibility: Optional[Visibility] = None
     """Beyond the paper, off by default: drop inserted points the target sensor could not see
-    (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
+    (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in studies/repair_quality/repair_quality.py."""
     gate: str = "verified"
     """Which gate accepts a pseudo object. ``"verified"`` (default; beyond the paper, issue 11,
     docs/decisions.md D-11.18): size-consistent candidates posed at the pseudo box, scored by how much

@@ -129,14 +129,14 @@ class SimulationConfig:
     heading; the source points are rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``,
     whichever is closer to ``d_yaw`` (so the side the source sensor saw still faces the target
     sensor as well as it can; the box is the same solid either way). Measured in
-    benchmarks/repair_quality.py (docs/decisions.md D10)."""
+    studies/repair_quality/repair_quality.py (docs/decisions.md D10)."""
 
     box_dims: str = "source"
     """The replacement box's size (step 6). ``"source"`` (method.md §3 step 6, the paper): the
     retrieved source box's ``(dx, dy, dz)``. ``"pseudo"`` (beyond the paper, issue 11): the pseudo
     box's own size; ``"mean"``: the per-axis geometric mean of the two. With either, the source
     points are fitted to the kept size as ``fit`` says. Measured in
-    benchmarks/repair_quality.py (docs/decisions.md D-11.12)."""
+    studies/repair_quality/repair_quality.py (docs/decisions.md D-11.12)."""
     fit: str = "scale"
     """How the source points are fitted to a replacement box whose size is not the source's (only
     used when ``box_dims != "source"``). ``"scale"``: the points are rescaled per axis of the
@@ -170,7 +170,7 @@ class SimulationConfig:
 _D = float(np.pi / 180.0)
 #: Measured presets per (source platform, target platform): the lowest median Chamfer distance
 #: between inserted points and the target sensor's real view of the car, over a 4 x 4 x 2 x 3 grid
-#: of ``tau_az, tau_el, n_min, phi_max`` (``python benchmarks/repair_quality.py``; docs/decisions.md
+#: of ``tau_az, tau_el, n_min, phi_max`` (``python studies/repair_quality/repair_quality.py``; docs/decisions.md
 #: D11). ``heading="pseudo"`` in all of them: the paper's heading rule lost 30 deg of heading on
 #: every synthetic pair (D10). Pairs not listed use ``SimulationConfig()``.
 SIMULATION_PRESETS: Mapping[Tuple[str, str], SimulationConfig] = MappingProxyType({
@@ -188,7 +188,7 @@ def simulation_preset(source: str, target: str) -> SimulationConfig:
 
     Use with the paper's repair, ``RepairConfig.paper(simulation=simulation_preset(s, t))``: the
     presets were measured for the paper's gate and fixed cone without resampling
-    (``benchmarks/repair_quality.py``, docs/decisions.md D11). The default ``RepairConfig()``
+    (``studies/repair_quality/repair_quality.py``, docs/decisions.md D11). The default ``RepairConfig()``
     (verified gate, box cone, resampling; D-11.18) brings its own simulation and needs no preset.
 
     >>> simulation_preset("vehicle", "drone").phi_max >= 0.0

@@ -19,7 +19,7 @@ replacement box, one point where that ray would first meet the posed source surf
 
 Rays that returned nothing (sky, dropout, beyond max range) are unknown to the scan, so no point is
 inserted there; a real sensor would have hit the object there, so the result can be slightly
-sparser than the truth (measured: benchmarks/repair_quality.py).
+sparser than the truth (measured: studies/repair_quality/repair_quality.py).
 """
 
 from __future__ import annotations

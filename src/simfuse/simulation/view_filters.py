@@ -10,7 +10,7 @@
 
 Both act on the points of one simulated object, in the target scan's frame; both have a slow
 reference (``*_naive``) beside them. Whether they help is measured in
-``benchmarks/repair_quality.py`` before any preset turns them on.
+``studies/repair_quality/repair_quality.py`` before any preset turns them on.
 """
 
 from __future__ import annotations
