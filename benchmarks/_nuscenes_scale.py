@@ -1,4 +1,4 @@
-"""A nuScenes-sized synthetic source database (studies/memory_340k/memory_340k.py).
+"""A nuScenes-sized synthetic source database (benchmarks/memory_340k.py).
 
 nuScenes train has about 340k cars. Ray casting 15k ``nuscenes_hdl32`` sweeps takes too long on a
 shared 2-core machine, so each generated sweep is also written ``rotations - 1`` more times, turned

@@ -2,7 +2,7 @@
 
 1. database: an OpenPCDet nuScenes-layout gt database of ``--scenes`` synthetic ``nuscenes_hdl32``
    sweeps, each also written ``--rotations - 1`` more times turned about the sensor axis
-   (studies/memory_340k/_nuscenes_scale.py), by ``simfuse.io.write_openpcdet_gt_database``; defaults give
+   (benchmarks/_nuscenes_scale.py), by ``simfuse.io.write_openpcdet_gt_database``; defaults give
    ~345k cars. Reused when ``--db`` already holds it.
 2. exact build: ``simfuse memory build --storage exact`` on it in a child process, end to end
    (reading, encoding, PCA + HNSW, writing): wall time, the child's peak RSS (``wait4``).
@@ -19,7 +19,7 @@
    Gate agreement = same (accepted, top-1 index, voted label); recall@5 of the re-ranked top 5.
 The load average of the machine is printed at the start and the end of every part.
 
-Run: ``python studies/memory_340k/memory_340k.py --db /tmp/nus340k --work /tmp/mem340k`` (about 30 min on
+Run: ``python benchmarks/memory_340k.py --db /tmp/nus340k --work /tmp/mem340k`` (about 30 min on
 two quiet cores; much longer on a shared machine).
 """
 
@@ -176,7 +176,7 @@ def main():
     report = {}
     print(f"start: {_load()}", flush=True)
     if not (args.db / PKL).exists():
-        from _nuscenes_scale import write_database  # studies/memory_340k/_nuscenes_scale.py (scripts run from this folder)
+        from _nuscenes_scale import write_database  # benchmarks/_nuscenes_scale.py (scripts run from this folder)
 
         t0 = time.perf_counter()
         write_database(args.db, args.scenes, args.rotations)

@@ -1,7 +1,7 @@
 """Benchmark: the retrieval defaults at 351k entries (issue 15 item 4, docs/decisions.md D-15.5).
 
-Usage: ``python studies/memory_340k/memory_340k_reindex.py --work WORK [--queries 10000] [--batch 500]``
-after ``studies/memory_340k/memory_340k.py --work WORK`` has built ``WORK/exact`` (and ``WORK/compact``).
+Usage: ``python benchmarks/memory_340k_reindex.py --work WORK [--queries 10000] [--batch 500]``
+after ``benchmarks/memory_340k.py --work WORK`` has built ``WORK/exact`` (and ``WORK/compact``).
 
 1. queries: ``--queries`` GT cars of ``drone`` scenes (another platform), the same seeded stream
    as memory_340k.py's (its ``queries.npy`` is extended when it holds fewer).

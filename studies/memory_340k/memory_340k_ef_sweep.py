@@ -1,4 +1,4 @@
-"""Sweep of HNSW ef_search and candidate count on the 351k memory of studies/memory_340k/memory_340k.py (issue 15):
+"""Sweep of HNSW ef_search and candidate count on the 351k memory of benchmarks/memory_340k.py (issue 15):
 exact reference (brute force + re-rank + gate) for the first N queries, then the index with each setting.
 Usage: python studies/memory_340k/memory_340k_ef_sweep.py WORK N."""
 import os, sys, time, json, numpy as np

@@ -1,4 +1,4 @@
-"""Benchmark: retrieval on the 351k-entry memory of studies/memory_340k/memory_340k.py (issue 15).
+"""Benchmark: retrieval on the 351k-entry memory of benchmarks/memory_340k.py (issue 15).
 
 Usage: ``python studies/memory_340k/memory_340k_retrieval.py WORK N_QUERIES BATCH`` after
 ``memory_340k.py --work WORK`` has built ``WORK/exact`` and written ``WORK/queries.npy`` (drone GT

@@ -188,7 +188,7 @@ class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
         memory._class_names = names
         return memory
 
-    _build_index = staticmethod(build_index)  # studies/memory_340k/memory_340k_reindex.py rebuilds an index with it
+    _build_index = staticmethod(build_index)  # benchmarks/memory_340k_reindex.py rebuilds an index with it
 
     # -------------------------------------------------------------------------------- accessors
     def __len__(self) -> int:

@@ -75,7 +75,7 @@ class MemoryConfig:
     neighbours of outlying queries in tests/test_memory.py's structured set and gave recall@5
     0.9998 at 100k; 192 found all there); 256 since: at 351k entries in 4 ``"l2_mips"`` M-16
     shards it takes the gate to 99.92 % identical to exact search on 10,000 drone queries
-    (192: 99.87 %) at 12.6x the speed of brute force (studies/memory_340k/memory_340k_reindex.py)."""
+    (192: 99.87 %) at 12.6x the speed of brute force (benchmarks/memory_340k_reindex.py)."""
     shard_size: int = 100_000
     """Most entries per HNSW graph: a memory of N entries builds ``ceil(N / shard_size)`` graphs
     (round-robin rows) and a query searches them all (docs/decisions.md D-15.5). Measured on the
@@ -99,7 +99,7 @@ class MemoryConfig:
     """What the memory keeps (docs/decisions.md D-15.1): ``"exact"`` — float32 descriptors and
     points (9.2 kB of descriptor per entry), the gate is the paper's exact cosine; ``"compact"`` —
     ``code_dim`` PCA codes (1.15 kB) and int16/float16 points, candidates re-ranked on the codes.
-    Measured on real nuscenes_hdl32 descriptors (studies/memory_340k/memory_340k.py): the compact gate
+    Measured on real nuscenes_hdl32 descriptors (benchmarks/memory_340k.py): the compact gate
     takes the same accept decision for >= 99.9 % of cross-platform queries but not always the
     same top-1 entry, because near-ties between entries are closer (median top-1/top-2 gap
     3e-4 at 7k entries) than any ~1 kB code reproduces; hence exact is the default."""

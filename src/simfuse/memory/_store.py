@@ -41,7 +41,7 @@ any point before the swap leaves the target untouched and removes the temporary 
 Reading checks, naming the offending file in every error: the manifest parses and is ours and not
 from a newer format; every listed file exists with the recorded byte size (truncation) and npy
 header (shape, dtype); with ``verify=True`` every file's sha256 (about 1.2 GB/s on a quiet core:
-a 340k-entry exact memory holds ~4 GB, a compact one ~1.3 GB; studies/memory_340k/memory_340k.py); the
+a 340k-entry exact memory holds ~4 GB, a compact one ~1.3 GB; benchmarks/memory_340k.py); the
 index file is always hashed, because hnswlib does not validate what it loads.
 
 A streaming build (``ObjectMemory.build(..., path=...)``) writes its large columns straight into
