@@ -44,3 +44,66 @@ def test_readme_install_version_and_store_sizes_agree_with_the_code(capsys):
     for size in ("9.2 kB/entry", "13.2 kB/entry exact", "3.8 kB/entry compact"):
         assert size in help_text, size
     assert "13.2 kB" in text and "9.2 kB" in text and "3.8 kB" in text
+
+
+def _blocks(lang: str) -> list:
+    return re.findall(rf"```{lang}\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_framework_snippets_name_what_exists():
+    """The ```py blocks (ST3D / Pi3DET / mmdet3d snippets: they need your data or a framework, so
+    they are not run) compile, every simfuse module they import and every attribute they read from
+    it exists, and every simfuse type an mmdet3d config names is a class in simfuse.integrations."""
+    import ast
+    import importlib
+
+    blocks = _blocks("py")
+    assert len(blocks) >= 3, "expected the Pi3DET and MMDetection3D snippets as ```py blocks"
+    checked = 0
+    for code in blocks:
+        tree = ast.parse(code)
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.split(".")[0] == "simfuse":
+                        mod = importlib.import_module(a.name)
+                        aliases[a.asname or a.name.split(".")[0]] = mod if a.asname else importlib.import_module("simfuse")
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "simfuse":
+                mod = importlib.import_module(node.module)
+                for a in node.names:
+                    assert hasattr(mod, a.name), f"README: {node.module} has no {a.name}"
+                    checked += 1
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases:
+                assert hasattr(aliases[node.value.id], node.attr), f"README: {node.value.id}.{node.attr} does not exist"
+                checked += 1
+    assert checked >= 6, checked
+    defined = set()
+    for path in (README.parent / "src" / "simfuse" / "integrations").glob("*.py"):
+        defined |= {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)}
+    named = set(re.findall(r"type='((?:SimFuse|ApplySimFuse)\w*|\w+WithWeights)'", README.read_text()))
+    assert len(named) >= 5, named
+    assert named <= defined, f"README names mmdet3d types simfuse does not define: {sorted(named - defined)}"
+
+
+def test_readme_st3d_yaml_block_is_accepted_by_the_adapter(tmp_path):
+    """The ST3D block of the README is a valid SELF_TRAIN.SIMFUSE (its MEMORY pointed at a saved
+    memory): settings_from_cfg rejects unknown or missing keys, so a stale key here fails."""
+    import yaml
+
+    import simfuse
+    from simfuse.integrations.openpcdet import settings_from_cfg
+    from simfuse.io import instances_from_scenes
+    from simfuse.synthetic import generate_scenes
+
+    (block,) = [b for b in _blocks("yaml") if "SIMFUSE" in b]
+    cfg = yaml.safe_load(block)["SELF_TRAIN"]["SIMFUSE"]
+    assert cfg["ENABLED"] is True and cfg["MEMORY"]
+    memory = simfuse.ObjectMemory.build(instances_from_scenes(generate_scenes("vehicle", [0, 1], progress=False)),
+                                        progress=False)
+    memory.save(tmp_path / "memory")
+    settings = settings_from_cfg({**cfg, "MEMORY": str(tmp_path / "memory")})
+    assert settings.memory is not None and len(settings.memory) == len(memory)
+    with pytest.raises(ValueError, match="MEMORY"):
+        settings_from_cfg({k: v for k, v in cfg.items() if k != "MEMORY"})
