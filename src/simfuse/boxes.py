@@ -141,7 +141,7 @@ def _point_columns(points: np.ndarray):
 
 
 # Points are processed in tiles of this many (3 x 2048 float64 = 48 kB, cache-resident while all
-# boxes pass over them); measured 4.6 ms vs 6.6-7 ms untiled for 150k x 40 (bench_points_in_boxes).
+# boxes pass over them; timed against untiled in benchmarks/bench_points_in_boxes.py).
 _TILE = 2048
 
 

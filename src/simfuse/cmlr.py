@@ -30,22 +30,14 @@ __all__ = ["CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",
            "DEFAULT_GAMMA", "DEFAULT_OMEGA_MIN", "DEFAULT_BETA"]
 
 DEFAULT_GAMMA = 1.0
-"""Measured, kept (docs/decisions.md D-14.8: no swept value — 0.5, 2, 4 — beat it by two standard
-errors in the nuScenes → KITTI self-training sweep; the paper gives no value). ``s**1``: the weight follows the
-score linearly — there is no evidence yet for bending it either way."""
+"""Score exponent: the weight follows the score linearly. The paper gives no value; kept after
+the self-training sweep of docs/decisions.md D-14.8 (method.md §4)."""
 DEFAULT_OMEGA_MIN = 0.1
-"""Measured, kept (D-14.8: 0.8, the one swept value that binds above ST3D's 0.6 threshold, cost
-1.0 AP on the mean of four, 3.1 AP_3D@0.7). The floor only binds for scores below 0.1, i.e. it protects
-low-score rows kept by a low ``SCORE_THRESH`` (Pi3DET's ``NEG_THRESH`` is 0.2) from losing all
-localisation supervision, as the paper intends, without touching ST3D's usual positives
-(score >= 0.5)."""
+"""Weight floor before blending: binds only for scores below 0.1, so low-score rows kept by a low
+score threshold never lose all localisation supervision (docs/decisions.md D7, D-14.8)."""
 DEFAULT_BETA = 0.5
-"""Measured, kept (D-14.8: 0.25 and 1.0 were within noise of it, +0.15 / +0.23 ± 0.25 / 0.55 AP on
-the mean of four). Halfway between unit weights (``beta = 0``) and the raw
-score weight (``beta = 1``): weights lie in ``[0.55, 1]``. Teacher scores are only moderately
-related to box quality (Spearman 0.65 between score and IoU for the emulated teacher,
-docs/decisions.md D4; the paper's own reliability study finds point support matters as much as
-score), so the default does not trust the score fully."""
+"""Blend with unit weight, halfway: weights lie in ``[0.55, 1]``, since teacher scores are only
+moderately related to box quality (docs/decisions.md D7, D-14.8)."""
 
 
 def _check_params(gamma: Any, omega_min: Any, beta: Any) -> tuple:
@@ -88,7 +80,7 @@ def cmlr_weights(scores: Any, *, simulated: Any = None, gamma: float = DEFAULT_G
     scores: (...) float — pseudo-label scores in [0, 1] (any shape, e.g. (M,) or padded (B, G))
     simulated: optional (...) bool, same shape — objects whose weight is 1: simulated
         replacements (their score is reset to 1.0) and source-domain ground truth
-    gamma: > 0; omega_min: in [0, 1]; beta: in [0, 1] (defaults measured in D-14.8, see the
+    gamma: > 0; omega_min: in [0, 1]; beta: in [0, 1] (defaults: docs/decisions.md D7, D-14.8; see the
         module constants)
 
     returns weights of ``scores``' shape in ``[1 - beta + beta * omega_min, 1]``: float64 numpy

@@ -26,8 +26,7 @@ def frame_mismatch(ps: Dict[str, dict], load: Callable[[str], np.ndarray], *, op
 
     ps: ST3D records ``frame_id -> {'gt_boxes': (M, 9)}``; load: ``frame_id -> (N, 3+C)`` points
 
-    Measured on the six real KITTI frames of ``openpcdet_kitti_mini`` (D-23.21): the labelled boxes
-    hold 9-1349 points each (0 of 10 boxes below 5); raised by ST3D's 1.6 m shift, 8 of 10 do.
+    The threshold and the sample are set in docs/decisions.md D-23.21.
 
     >>> box = np.array([[10.0, 0, 0, 4, 2, 1.5, 0, 1, 0.9]])
     >>> ps = {str(i): {"gt_boxes": box} for i in range(5)}

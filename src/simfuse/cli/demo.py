@@ -27,8 +27,7 @@ Every file is written atomically.
 Seeds: target scene ``i`` is ``generate_scene(target, 100000 * seed + i)`` and source scene ``j``
 is ``generate_scene(source, 100000 * seed + 50000 + j)``, so the memory never holds the target's
 own cars (every platform sees the same world for the same scene seed); the teacher of target
-scene ``i`` is seeded with ``[seed, i]``. The default size (30 target, 100 source frames) runs in
-well under 2 minutes on two cores.
+scene ``i`` is seeded with ``[seed, i]``.
 
 Example: ``simfuse demo --out out/demo`` on the command line, or ::
 
@@ -57,7 +56,7 @@ DEFAULT_FRAMES = 30
 """Target scenes of the default demo (about 860 cars, 740 pseudo boxes for drone)."""
 DEFAULT_SOURCE_FRAMES = 100
 """Source scenes of the default demo (about 2,400 vehicle cars in the memory; encoding them is the
-longest step, ~20 s on the 2-core development machine)."""
+longest step)."""
 
 _SEED_STRIDE = 100_000
 _SOURCE_OFFSET = 50_000

@@ -155,8 +155,8 @@ WORLD_PRESETS: Mapping[str, WorldConfig] = MappingProxyType({
     # Issue 22: the hard world's vehicles and clutter, with cars out to 72 m, uniform in distance
     # (traffic lines roads), 36-144 of them so that ~23 stand within 27 m as in "hard" (24). Calibrated
     # on what a KITTI annotator can label (cars in the front 90 deg with LiDAR points): in
-    # kitti_hdl64 scans their distances and point counts match the 30 real KITTI frames' (median
-    # 34.1 vs 31.3 m, KS 0.13). Evidence: D-22.2, benchmarks/field_world_calibration.py.
+    # kitti_hdl64 scans their distances and point counts match the 30 real KITTI frames'
+    # (docs/decisions.md D-22.2).
     "field": WorldConfig(compact_fraction=0.25, van_fraction=0.2, num_trucks=(1, 4), num_pedestrian_groups=(1, 4),
                          num_barriers=(1, 4), num_hedges=(1, 3), num_trailers=(1, 3),
                          num_cars=(36, 144), car_range=(4.0, 72.0), car_distance_power=0.0),
