@@ -56,6 +56,18 @@ def test_readme_framework_snippets_name_what_exists():
     it exists, and every simfuse type an mmdet3d config names is a class in simfuse.integrations."""
     import ast
     import importlib
+    import importlib.util
+    import types
+
+    def load(name):
+        """The module, or for the mmdet3d adapters (importing mmengine costs ~10 s) a stand-in
+        holding the names its source file lists in ``__all__``."""
+        if not name.startswith("simfuse.integrations.mmdet3d"):
+            return importlib.import_module(name)
+        tree = ast.parse(open(importlib.util.find_spec(name).origin).read())
+        (names,) = [ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                    and any(isinstance(t, ast.Name) and t.id == "__all__" for t in n.targets)]
+        return types.SimpleNamespace(**{k: object() for k in names})
 
     blocks = _blocks("py")
     assert len(blocks) >= 3, "expected the Pi3DET and MMDetection3D snippets as ```py blocks"
@@ -67,10 +79,9 @@ def test_readme_framework_snippets_name_what_exists():
             if isinstance(node, ast.Import):
                 for a in node.names:
                     if a.name.split(".")[0] == "simfuse":
-                        mod = importlib.import_module(a.name)
-                        aliases[a.asname or a.name.split(".")[0]] = mod if a.asname else importlib.import_module("simfuse")
+                        aliases[a.asname or "simfuse"] = load(a.name) if a.asname else importlib.import_module("simfuse")
             elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "simfuse":
-                mod = importlib.import_module(node.module)
+                mod = load(node.module)
                 for a in node.names:
                     assert hasattr(mod, a.name), f"README: {node.module} has no {a.name}"
                     checked += 1
@@ -82,7 +93,7 @@ def test_readme_framework_snippets_name_what_exists():
     defined = set()
     for path in (README.parent / "src" / "simfuse" / "integrations").glob("*.py"):
         defined |= {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)}
-    named = set(re.findall(r"type='((?:SimFuse|ApplySimFuse)\w*|\w+WithWeights)'", README.read_text()))
+    named = set(re.findall(r"type='(\w*(?:SimFuse|WithWeight)\w*)'", README.read_text()))
     assert len(named) >= 5, named
     assert named <= defined, f"README names mmdet3d types simfuse does not define: {sorted(named - defined)}"
 
