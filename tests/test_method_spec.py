@@ -59,9 +59,9 @@ def test_every_section_cited_in_src_exists_in_docs_method_md():
     assert not missing, f"sections cited in src/ but absent from docs/method.md: {missing}"
 
 
-def test_sections_cited_by_readme_and_docs_exist():
+def test_sections_cited_by_readme_docs_and_examples_exist():
     sections = spec_sections(SPEC.read_text(encoding="utf-8"))
-    for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+    for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "examples").glob("*/README.md"))]:
         if path.name == "decisions.md":  # its older entries cite the team spec (../shared/method.md)
             continue
         missing = cited_sections(path.read_text(encoding="utf-8")) - sections
