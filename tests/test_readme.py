@@ -118,3 +118,15 @@ def test_readme_st3d_yaml_block_is_accepted_by_the_adapter(tmp_path):
     assert settings.memory is not None and len(settings.memory) == len(memory)
     with pytest.raises(ValueError, match="MEMORY"):
         settings_from_cfg({k: v for k, v in cfg.items() if k != "MEMORY"})
+
+
+def test_readme_and_docs_relative_links_resolve():
+    """Every relative markdown link in README.md and docs/*.md names a file or folder that exists
+    (files move in issue 26: a stale link fails here, not in a reader's browser)."""
+    root = README.parent
+    broken = []
+    for page in [README, *sorted((root / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" not in target and not (page.parent / target).exists():
+                broken.append(f"{page.relative_to(root)}: {target}")
+    assert not broken, broken
