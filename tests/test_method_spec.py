@@ -80,3 +80,44 @@ def test_docs_method_md_keeps_every_section_number_of_the_team_spec():
     team = spec_sections((_shared() / "method.md").read_text(encoding="utf-8"))
     assert team, "no numbered headings found in the team spec"
     assert team <= spec_sections(SPEC.read_text(encoding="utf-8"))
+
+
+def _verified_gate_settings():
+    """The default repair's verified-gate settings: ``RepairConfig().gate`` when it is a gate object
+    (issue 26's gate/), else ``RepairConfig().verify`` (the string-gate spelling before it)."""
+    from simfuse import RepairConfig
+
+    cfg = RepairConfig()
+    return cfg.gate if not isinstance(cfg.gate, str) else cfg.verify
+
+
+def test_the_defaults_docs_method_md_states_are_the_codes():
+    """Each default docs/method.md writes as ``name = value`` is the code's value: a changed
+    default fails here until the spec says so."""
+    import math
+
+    from simfuse import CMLRConfig, DescriptorConfig, MemoryConfig, RepairConfig, SimulationConfig
+    from simfuse.simulation import Resample
+
+    text = SPEC.read_text(encoding="utf-8")
+    d, m, s, r, c = DescriptorConfig(), MemoryConfig(), SimulationConfig(), Resample(), CMLRConfig()
+    g = _verified_gate_settings()
+    rep = RepairConfig().simulation
+    expected = [
+        f"`sparse_threshold = {d.sparse_threshold}`", f"`sparse_margin = {d.sparse_margin:g}` m",
+        f"`n_points = {d.n_points}`", f"`embed_dim = {d.embed_dim}`", f"`n_stages = {d.n_stages}`",
+        f"`k = {d.k}`", f"`alpha = {d.alpha:g}`", f"`beta = {d.beta:g}`", f'frame="{d.frame}"',
+        f"`K = {m.k}`", f"`delta_1 = {m.delta_1:g}`", f"`delta_n = {m.delta_n:g}`",
+        f"`pool = {g.pool}`", f"`candidates = {g.candidates}`", f"`size_tol = {g.size_tol:g}`",
+        f"`ground_margin = {g.ground_margin:g}` m", f"`radius = {g.radius:g}` m", f"`bins = {tuple(g.bins)}`",
+        f"search = {g.search:g}` m",
+        f"`tau_az = tau_el = {math.degrees(s.tau_az):g}°`", f"`n_min = {s.n_min}`", f"`phi_max = {s.phi_max:g}` (default)",
+        f'`SimulationConfig(heading="{rep.heading}", cone="{rep.cone}", box_dims="{rep.box_dims}")`',
+        f"`neighbours = {r.neighbours}`", f"`[{r.tol_min:g}, {r.tol_max:g}]` m", f"`depth_margin = {r.depth_margin:g}` m",
+        f"`gamma = {c.gamma}`", f"`omega_min = {c.omega_min}`", f"`beta = {c.beta}`",
+    ]
+    assert math.isclose(s.tau_az, s.tau_el)
+    assert RepairConfig().resample == Resample() and rep.fit == "scale"
+    assert g.register and g.rule == "thresholds"
+    missing = [e for e in expected if e not in text]
+    assert not missing, f"docs/method.md does not state these code defaults: {missing}"
