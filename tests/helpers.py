@@ -81,3 +81,55 @@ def spy_process_pools(monkeypatch):
 
     monkeypatch.setattr(fr, "_process_pool", spy)
     return seen
+
+
+def spy_calibration(monkeypatch):
+    """Record what :meth:`ObjectMemory.calibrate` fits on: a list that gets, per queried source
+    frame, ``(verified match, number of positive queries)`` (the positives come first in its
+    queries; calibrate module docstring). The gate and the queries run unchanged."""
+    import simfuse.memory._calibrate as cal_mod
+    import simfuse.memory._gate_verified as gate_mod
+
+    seen, n_pos = [], []
+    real_gate, real_queries = gate_mod.verified_query, cal_mod._queries
+
+    def queries(*a, **k):
+        pos, mis, bg = real_queries(*a, **k)
+        n_pos.append(pos.shape[0])
+        return pos, mis, bg
+
+    def gate(*a, **k):
+        res = real_gate(*a, **k)
+        seen.append((res, n_pos[-1]))
+        return res
+
+    monkeypatch.setattr(cal_mod, "_queries", queries)
+    monkeypatch.setattr(gate_mod, "verified_query", gate)
+    return seen
+
+
+def calibration_signals(seen):
+    """``(coverage, free_space, cosine, support, positive)`` (Q,) arrays of :func:`spy_calibration`'s
+    record, as the calibration reads them (cosine -1 where nothing was posed)."""
+    cov = np.concatenate([r.coverage for r, _ in seen]).astype(np.float64)
+    fs = np.concatenate([r.free_space for r, _ in seen]).astype(np.float64)
+    cos = np.concatenate([np.where(r.index >= 0, r.similarity, -1.0) for r, _ in seen]).astype(np.float64)
+    sup = np.concatenate([r.support for r, _ in seen])
+    pos = np.concatenate([np.arange(r.coverage.shape[0]) < n for r, n in seen])
+    return cov, fs, cos, sup, pos
+
+
+def fit_thresholds_literal(cov, fs, cos, pos, w, grids):
+    """The calibration's fit as its docstring states it, by brute force: the grid triple
+    ``(t_cov, t_fs, t_cos)`` maximising ``TPR - w FPR`` over one bin's queries, a query accepted iff
+    ``cov > 0``, ``cov >= t_cov``, ``fs <= t_fs`` and ``cos >= t_cos``; ties to the first of
+    lowest coverage, then loosest free space, then lowest cosine. grids: the three grids."""
+    best, arg = -math.inf, None
+    for tc in sorted(grids[0]):
+        for tf in sorted(grids[1], reverse=True):
+            for ts in sorted(grids[2]):
+                a = (cov > 0) & (cov >= tc) & (fs <= tf) & (cos >= ts)
+                j = (a[pos].mean() if pos.any() else 0.0) - w * (a[~pos].mean() if (~pos).any() else 0.0)
+                if j > best + 1e-12:
+                    best, arg = j, (tc, tf, ts)
+    return arg

@@ -146,8 +146,19 @@ def test_verified_mean_size_clears_the_replacement_box_actually_inserted():
 
 @pytest.mark.parametrize("resample", [None, Resample()])
 def test_replay_equals_repair(case, resample):
+    # replaying the stored edit gives Eq. 6 plus the clearing, built without apply_edit: the raw rows
+    # outside the pseudo box and not (inside the replacement box and above the ground estimate
+    # + margin), in scan order, then the inserted points (repair_scan's own points are apply_edit's)
+    scan = case["scan"]
     r = _repair(case, clear_replacement=ClearReplacement(), resample=resample)
-    np.testing.assert_array_equal(apply_edit(case["scan"], r.edit), r.points)
+    assert r.simulated.tolist() == [True] and r.edit.points.shape[0] > 0
+    floor = r.edit.clear_regions[0, 7]
+    assert floor == pytest.approx(GROUND + ClearReplacement().ground_margin)
+    cleared = in_box_literal(scan, r.boxes[0]) & (scan[:, 2] > floor)
+    assert cleared.sum() > 40  # the neighbour's points at least
+    want = eq6_literal(scan[~cleared], case["pseudo"], r.edit.points)
+    np.testing.assert_array_equal(apply_edit(scan, r.edit), want)
+    np.testing.assert_array_equal(r.points, want)
     scan_copy = case["scan"].copy()
     apply_edit(case["scan"], r.edit)
     np.testing.assert_array_equal(case["scan"], scan_copy)  # the caller's array is untouched

@@ -7,7 +7,8 @@ import pytest
 
 from simfuse.repair.edit_store import EditStore, EditStoreError, memory_fingerprint
 from simfuse.repair.frames import Frame, repair_frames
-from simfuse.repair import ScanEdit, apply_edit, repair_scan
+from simfuse.memory import VerifyConfig
+from simfuse.repair import RepairConfig, ScanEdit, apply_edit, repair_scan
 
 from .helpers import eq6_literal
 from .test_repair import WIDE, _memory, _scan
@@ -160,21 +161,37 @@ def test_a_worker_process_that_dies_is_an_error_not_a_hang(memory, monkeypatch):
         repair_frames(_frames(3), memory, config=WIDE, progress=False, processes=2)
 
 
-@pytest.mark.parametrize("threads, processes", [(0, 0), (1, 0), (2, 0), (3, 0), (0, 1), (0, 3)])
-def test_repair_frames_same_for_any_thread_count(memory, threads, processes):
-    """The workers (threads or processes) repair a chunk while the next one is encoded; the result
-    is the serial one, bit for bit (docs/decisions.md D-11.14, D-11.20)."""
+VERIFIED = RepairConfig.verified(verify=VerifyConfig(thresholds=((-1.0, 1.0, -1.0),) * 4))  # open thresholds
+
+
+@pytest.fixture(scope="module")
+def per_frame(memory):
+    """7 frames and each one's repair_scan, one frame at a time (no chunks, no workers), per config."""
     frames = _frames(7)
-    want = repair_frames(frames, memory, config=WIDE, chunk_frames=2, progress=False, threads=0)
-    got = repair_frames(iter(frames), memory, config=WIDE, chunk_frames=2, progress=False, threads=threads,
-                        processes=processes)
-    assert list(got.store) == [f.frame_id for f in frames] and got.store.meta == want.store.meta
-    assert want.store.meta["simulated"] > 0
+    return frames, {name: {f.frame_id: repair_scan(f.points, f.boxes, f.labels, f.scores, memory, config=cfg)
+                           for f in frames} for name, cfg in (("paper", WIDE), ("verified", VERIFIED))}
+
+
+@pytest.mark.parametrize("gate, threads, processes, chunk", [
+    ("paper", 0, 0, 1), ("paper", 0, 0, 3), ("paper", 1, 0, 2), ("paper", 2, 0, 3), ("paper", 3, 0, 7),
+    ("paper", 0, 1, 2), ("paper", 0, 3, 3), ("verified", 0, 0, 3), ("verified", 2, 0, 2), ("verified", 0, 2, 1)])
+def test_repair_frames_same_for_any_thread_count(memory, per_frame, gate, threads, processes, chunk):
+    """The workers (threads or processes) repair a chunk while the next one is encoded; for any
+    chunk size and worker count the result is repair_scan's frame by frame, bit for bit
+    (docs/decisions.md D-11.14, D-11.20), and the store's counts are those frames' counts."""
+    frames, want = per_frame[0], per_frame[1][gate]
+    got = repair_frames(iter(frames), memory, config=WIDE if gate == "paper" else VERIFIED, chunk_frames=chunk,
+                        progress=False, threads=threads, processes=processes)
+    assert list(got.store) == [f.frame_id for f in frames]
+    n_sim = sum(int(w.simulated.sum()) for w in want.values())
+    assert n_sim > 0 and (got.store.meta["frames"], got.store.meta["boxes"], got.store.meta["simulated"]) == \
+        (7, sum(f.boxes.shape[0] for f in frames), n_sim)
     for f in frames:
-        for name, x, y in zip(ScanEdit._fields, got.store[f.frame_id], want.store[f.frame_id]):
+        w = want[f.frame_id]
+        for name, x, y in zip(ScanEdit._fields, got.store[f.frame_id], w.edit):
             np.testing.assert_array_equal(x, y, err_msg=name)
-        for x, y in zip(got.labels[f.frame_id], want.labels[f.frame_id]):
-            np.testing.assert_array_equal(x, y)
+        for name in type(got.labels[f.frame_id])._fields:
+            np.testing.assert_array_equal(getattr(got.labels[f.frame_id], name), getattr(w, name), err_msg=name)
 
 
 def test_store_header_without_ids_is_a_clear_error(tmp_path):

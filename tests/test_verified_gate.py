@@ -349,19 +349,38 @@ def _frames(rng, n, sizes=((4.2, 1.8, 1.5),)):
     return out
 
 
-def test_calibrate_fits_stores_and_checks(tmp_path):
+def test_calibrate_fits_stores_and_checks(tmp_path, monkeypatch):
+    from simfuse.memory._calibrate import COSINE_GRID, COVERAGE_GRID, FREE_SPACE_GRID
+
+    from .helpers import calibration_signals, fit_thresholds_literal, spy_calibration
+
     rng = np.random.default_rng(4)
     frames = _frames(rng, 6)
     inst = [SourceInstance(f.points[np.all(np.abs(to_box_frame(f.points, b)) <= b[3:6] / 2, axis=1)], b, 1,
                            np.zeros(3), f.frame_id, k) for f in frames for k, b in enumerate(f.boxes)]
     memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
+    seen = spy_calibration(monkeypatch)
     cal_mem = memory.calibrate(frames, progress=False, min_positives=3, seed=0)
     cal = cal_mem.calibration
     assert memory.calibration is None and isinstance(cal, GateCalibration)
     assert len(cal.thresholds) == 4 and cal.n_frames == 6
     assert sum(p for p, _ in cal.counts) >= 12 and sum(n for _, n in cal.counts) >= 12
-    for t, (tpr, _), inh in zip(cal.thresholds, cal.rates, cal.inherited):
-        assert -1.0 <= t[0] <= 0.6 and 0.1 <= t[1] <= 1.0
+    # the thresholds are the documented fit of the gate's own signals on these queries, worked out
+    # independently (a brute force of the docstring's rule), inherited bins the nearest fitted one's
+    cov, fs, cos, sup, pos = calibration_signals(seen)
+    bins = VerifyConfig().bin_of(sup)
+    assert [(int((pos & (bins == b)).sum()), int((~pos & (bins == b)).sum())) for b in range(4)] == list(cal.counts)
+    fitted = [b for b in range(4) if cal.counts[b][0] >= 3]
+    assert fitted and list(cal.inherited) == [b not in fitted for b in range(4)]
+    for b, (t, (tpr, fpr), inh) in enumerate(zip(cal.thresholds, cal.rates, cal.inherited)):
+        src = min(fitted, key=lambda c: (abs(c - b), -c))
+        m = bins == src
+        assert t == fit_thresholds_literal(cov[m], fs[m], cos[m], pos[m], 0.5,
+                                           (COVERAGE_GRID, FREE_SPACE_GRID, COSINE_GRID)), b
+        a = (cov > 0) & (cov >= t[0]) & (fs <= t[1]) & (cos >= t[2]) & (bins == b)
+        assert tpr == (a[pos].sum() / (pos & (bins == b)).sum() if (pos & (bins == b)).any() else 0.0)
+        assert fpr == (a[~pos].sum() / (~pos & (bins == b)).sum() if (~pos & (bins == b)).any() else 0.0)
+    monkeypatch.undo()
     # deterministic for a seed
     assert memory.calibrate(frames, progress=False, min_positives=3, seed=0).calibration == cal
     # stored in the manifest, back on load

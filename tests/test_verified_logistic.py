@@ -3,6 +3,7 @@ the threshold rule, its storage in the manifest, old calibrations, and the gate 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 
@@ -106,17 +107,30 @@ def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_pat
     assert back.calibration == cal
     # the gate's decision is the stored model's: recompute it from the returned signals
     cfg = VerifyConfig(rule="logistic")
-    n_acc = 0
+    n_acc, scored = 0, []
     for f in frames:
         res = back.query_verified(f.points, f.boxes, config=cfg)
-        # open thresholds accept exactly the verified candidates (posed, coverage > 0, a class voted)
-        valid = back.query_verified(f.points, f.boxes, config=VerifyConfig(thresholds=OPEN)).accepted
+        # the verified candidates, from the returned signals (not from the gate's own acceptance):
+        # one was posed and covers something (coverage > 0) and the vote found a class (some
+        # size-consistent neighbour passed delta_n)
+        valid = (res.coverage > 0) & (res.neighbours >= 0).any(axis=1)
         x = features(res.coverage, res.free_space, res.similarity, res.top1_similarity, res.support)
         model = np.asarray(cal.logistic)[cfg.bin_of(res.support)]
         score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
         assert res.accepted.tolist() == (valid & (score >= model[:, 6])).tolist()
         n_acc += int(res.accepted.sum())
+        scored.append((f, valid, score))
     assert n_acc > 0  # the model accepts something on its own source frames
+    # the stored model accepts every verified candidate here; with its score threshold raised to
+    # the median verified score (a value some query has exactly) the score decides, >= inclusive
+    t = float(np.sort(np.concatenate([s_[v] for _, v, s_ in scored]))[sum(int(v.sum()) for _, v, _ in scored) // 2])
+    raised = back.with_calibration(dataclasses.replace(cal, logistic=tuple(r[:-1] + (t,) for r in cal.logistic)))
+    n_acc = n_rej = 0
+    for f, valid, score in scored:
+        got = raised.query_verified(f.points, f.boxes, config=cfg).accepted
+        assert got.tolist() == (valid & (score >= t)).tolist()
+        n_acc, n_rej = n_acc + int(got.sum()), n_rej + int((valid & ~got).sum())
+    assert n_acc > 0 and n_rej > 0
     # repair_scan with the logistic rule goes through the same gate
     f = frames[0]
     r = repair_scan(f.points, f.boxes, np.ones(4, np.int64), np.full(4, 0.5), back,

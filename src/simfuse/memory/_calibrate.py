@@ -17,7 +17,8 @@ other frames' entries can match it):
 Every query goes through the verified gate (:func:`~simfuse.memory._gate_verified.verified_query`,
 thresholds off); per support bin the ``(coverage, free_space, cosine)`` triple maximising
 ``TPR - negative_weight * FPR`` over a grid is kept (ties to the first in grid order: lowest
-coverage, strictest free space, lowest cosine). A bin with fewer
+coverage, loosest free space, lowest cosine — the most permissive of equally good triples; the
+free-space grid is searched from 1.0 down). A bin with fewer
 than ``min_positives`` positives takes the thresholds of the nearest bin that has enough (ties
 to the denser side). The same queries fit the ``rule="logistic"`` model per bin
 (:mod:`simfuse.memory._logistic`; same bins, same inheritance, the score threshold by the same
@@ -243,7 +244,8 @@ def _accept(cov: np.ndarray, fs: np.ndarray, cos: np.ndarray, t) -> np.ndarray:
 
 
 def _fit_bin(cov: np.ndarray, fs: np.ndarray, cos: np.ndarray, pos: np.ndarray, w: float):
-    """The grid triple maximising ``TPR - w FPR``; ties to the first in grid order."""
+    """The grid triple maximising ``TPR - w FPR``; ties to the first in grid order (coverage and
+    cosine ascending, free space descending: the loosest of equally good triples)."""
     best = (-np.inf, (-1.0, 1.0, -1.0))
     n_p, n_n = int(pos.sum()), int((~pos).sum())
     for tc in COVERAGE_GRID:
