@@ -411,3 +411,20 @@ def test_int16_codes_hold_twice_the_sample_range(book):
     hi, _ = codes.encode_codes(z[None], b)
     assert abs(int(hi[0, 0])) < 32767
     assert abs(hi[0, 0] * b.step_hi[0] - 1.5 * amax) <= 0.01 * amax
+
+
+# ------------------------------------------------------------------------- edit-store memory id
+def test_memory_fingerprint_ignores_each_query_time_setting_and_sees_content(one_car):
+    """memory_fingerprint docstring: the id of what the entries are; query-time settings (k,
+    delta_1, delta_n, ef_search, num_threads) do not change it, each on its own; another label
+    does."""
+    from simfuse.repair.edit_store import memory_fingerprint
+
+    memory = one_car[0]
+    fp = memory_fingerprint(memory)
+    for name, value in (("k", 2), ("delta_1", 0.3), ("delta_n", 0.2), ("ef_search", 32), ("num_threads", 1)):
+        assert memory_fingerprint(memory.with_config(**{name: value})) == fp, name
+    inst = [memory.instance(j) for j in range(len(memory))]
+    inst[0] = inst[0]._replace(label=2)
+    other = ObjectMemory.build(inst, memory.config, progress=False)
+    assert memory_fingerprint(other) != fp

@@ -166,8 +166,12 @@ VERIFIED = RepairConfig.verified(verify=VerifyConfig(thresholds=((-1.0, 1.0, -1.
 
 @pytest.fixture(scope="module")
 def per_frame(memory):
-    """7 frames and each one's repair_scan, one frame at a time (no chunks, no workers), per config."""
-    frames = _frames(7)
+    """7 frames and each one's repair_scan, one frame at a time (no chunks, no workers), per config;
+    every other frame has a pseudo box on nothing (never simulated), so counts of simulated rows
+    and of boxes differ."""
+    empty = np.array([[200.0, 200.0, -0.9, 4.0, 1.8, 1.5, 0.0]])
+    frames = [f if i % 2 else f._replace(boxes=np.r_[f.boxes, empty], labels=np.r_[f.labels, 1],
+                                         scores=np.r_[f.scores, 0.3]) for i, f in enumerate(_frames(7))]
     return frames, {name: {f.frame_id: repair_scan(f.points, f.boxes, f.labels, f.scores, memory, config=cfg)
                            for f in frames} for name, cfg in (("paper", WIDE), ("verified", VERIFIED))}
 
@@ -184,7 +188,7 @@ def test_repair_frames_same_for_any_thread_count(memory, per_frame, gate, thread
                         progress=False, threads=threads, processes=processes)
     assert list(got.store) == [f.frame_id for f in frames]
     n_sim = sum(int(w.simulated.sum()) for w in want.values())
-    assert n_sim > 0 and (got.store.meta["frames"], got.store.meta["boxes"], got.store.meta["simulated"]) == \
+    assert 0 < n_sim < sum(f.boxes.shape[0] for f in frames) and (got.store.meta["frames"], got.store.meta["boxes"], got.store.meta["simulated"]) == \
         (7, sum(f.boxes.shape[0] for f in frames), n_sim)
     for f in frames:
         w = want[f.frame_id]

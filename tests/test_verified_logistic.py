@@ -60,8 +60,13 @@ def test_best_threshold_hand_cases():
     assert best_threshold(s, pos, np.array([True, False, True, True]), 0.5) == 0.9
     # positives below every negative: nothing beats rejecting all
     assert best_threshold(np.array([0.9, 0.1]), np.array([False, True]), np.ones(2, bool), 2.0) == np.inf
-    # ties go to the lowest threshold (the most permissive of equal objectives)
-    assert best_threshold(np.array([0.2, 0.4]), np.array([True, True]), np.ones(2, bool), 0.5) == 0.2
+    # ties go to the lowest threshold (the most permissive of equal objectives): with w = 1, t = 0.2
+    # (both positives, the negative at 0.5: 1 - 1/2) and t = 0.8 (one positive, no negative: 1/2 - 0)
+    # tie exactly at 0.5, above t = 0.1 (0) and t = 0.5 (0)
+    s = np.array([0.1, 0.2, 0.5, 0.8])
+    pos = np.array([False, True, False, True])
+    assert best_threshold(s, pos, np.ones(4, bool), 1.0) == 0.2
+    assert best_threshold(s[::-1], pos[::-1], np.ones(4, bool), 1.0) == 0.2  # whatever the query order
 
 
 def test_fit_bin_model_scores_and_features():
