@@ -9,7 +9,6 @@ Private modules are imported in one place (below) so that a move only changes th
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -19,9 +18,9 @@ from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceIn
 from simfuse.metrics import APGroundTruth, APPredictions, average_precision
 from simfuse.repair import ClearReplacement, RepairConfig, clear_regions, repair_scan
 from simfuse.simulation import Resample, SimulationConfig, resample_to_scan
-from simfuse._rays import scan_rays, slab
 
 # private modules: one import each (re-point here when they move)
+from simfuse._rays import scan_rays, slab
 from simfuse.memory import _codes as codes
 from simfuse.memory import _logistic as logistic
 from simfuse.simulation import _resample as resample

@@ -188,6 +188,11 @@ MUTANTS: List[Mutant] = [
     Mutant("F34", "verify", "through = int(np.count_nonzero(met & (rr > t + _FS_MARGIN)))",
            "through = int(np.count_nonzero(met & (rr > t)))", (T_GATE, "-k", "free_space_hand_cases"),
            "free space: a return MORE than 0.3 m beyond the posed surface passed through it (free_space)"),
+    # ---- bugs the fixed weak tests now catch themselves (F23 and F29 above are the other two)
+    Mutant("W1", "calibrate", "a = _accept(cov_a, fs_a, cos_a, thr[b])", "a = _accept(cov_a, fs_a, cos_a, thr[0])",
+           (T_GATE + "::test_calibrate_fits_stores_and_checks",), "each bin's rates at its own thresholds"),
+    Mutant("W2", "gate", "return valid & (score >= model[bins, -1])", "return valid & (score > model[bins, -1])",
+           (T_LOG, "-k", "the_gate_applies"), "the logistic gate test decides at a threshold one query sits on"),
 ]
 
 
