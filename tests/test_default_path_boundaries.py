@@ -17,6 +17,7 @@ from simfuse.descriptor import DescriptorConfig
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance, VerifyConfig
 from simfuse.metrics import APGroundTruth, APPredictions, average_precision
 from simfuse.repair import ClearReplacement, RepairConfig, clear_regions, repair_scan
+from simfuse.repair._stamp import ScanStamp
 from simfuse.simulation import Resample, SimulationConfig, resample_to_scan
 
 # private modules: one import each (re-point here when they move)
@@ -346,6 +347,10 @@ def test_verified_repair_moves_the_box_by_the_shift_turned_by_the_box_heading():
     res = memory.query_verified(pts, pseudo[None], origin=origin, config=vcfg)
     out = repair_scan(pts, pseudo[None], [3], [0.4], memory, origin=origin, config=cfg)
     assert out.simulated.tolist() == [True] and out.labels.tolist() == [2] and out.scores.tolist() == [1.0]
+    np.testing.assert_array_equal(out.edit.clear_boxes, pseudo[None])  # Eq. 6 clears the teacher's box
+    np.testing.assert_array_equal(out.edit.boxes, out.boxes)
+    assert out.edit.labels.tolist() == [2]
+    assert ScanStamp.of(out.edit.scan).origin.tolist() == origin.tolist()  # the stamp records the origin used
     np.testing.assert_allclose(out.boxes[0, :2], pseudo[:2] + _rot(yaw) @ res.shift[0], atol=1e-9)
     assert np.linalg.norm(out.boxes[0, :2] - car[:2]) <= 0.12  # on the car: the shift is recovered
     assert np.linalg.norm(res.shift[0] - [0.35, 0.2]) <= 0.12

@@ -53,6 +53,7 @@ FILES = {
     "edit_store": "src/simfuse/repair/edit_store.py",
     "ap_inputs": "src/simfuse/metrics/_ap_inputs.py",
     "kernels": "src/simfuse/memory/_verify_kernels.py",
+    "stamp": "src/simfuse/repair/_stamp.py",
 }
 
 #: Test files, relative to the repository root.
@@ -193,6 +194,18 @@ MUTANTS: List[Mutant] = [
            (T_GATE + "::test_calibrate_fits_stores_and_checks",), "each bin's rates at its own thresholds"),
     Mutant("W2", "gate", "return valid & (score >= model[bins, -1])", "return valid & (score > model[bins, -1])",
            (T_LOG, "-k", "the_gate_applies"), "the logistic gate test decides at a threshold one query sits on"),
+    Mutant("F35", "scan", "edit = with_scan(edit, scan_stamp(pts, o_t))", "edit = with_scan(edit, scan_stamp(pts, np.zeros(3)))",
+           (T_BOUND, "-k", "turned_by_the_box_heading"), "the stamp records the sensor origin the repair used (D-23.1)"),
+    Mutant("F36", "scan", "edit = ScanEdit(kept, bx[kept].copy(), out_boxes[kept].copy()",
+           "edit = ScanEdit(kept, out_boxes[kept].copy(), out_boxes[kept].copy()",
+           (T_BOUND, "-k", "turned_by_the_box_heading"), "Eq. 6 clears the ORIGINAL pseudo box (method.md 3 step 9)"),
+    Mutant("F37", "scan", "out_scores[kept] = 1.0", "out_scores[kept] = sc[kept]",
+           (T_BOUND, "-k", "turned_by_the_box_heading"), "simulated rows score 1.0 (paper III-B)"),
+    Mutant("F38", "stamp", "head = np.ascontiguousarray(pts[:STAMP_ROWS], dtype=np.float32)",
+           "head = np.ascontiguousarray(pts[:STAMP_ROWS, :3], dtype=np.float32)",
+           ("tests/test_edit_store_provenance.py", "-k", "first_rows"), "the digest covers every column (D-23.1)"),
+    Mutant("F39", "clear", "out[e, 7] = ground + config.ground_margin", "out[e, 7] = ground",
+           (T_BOUND, "-k", "min_points"), "the floor is the ground + ground_margin (ClearReplacement.ground_margin)"),
 ]
 
 
