@@ -432,3 +432,23 @@ def test_memory_fingerprint_ignores_each_query_time_setting_and_sees_content(one
     inst[0] = inst[0]._replace(label=2)
     other = ObjectMemory.build(inst, memory.config, progress=False)
     assert memory_fingerprint(other) != fp
+
+
+def test_registration_reaches_an_object_a_full_search_away():
+    """register_bev tries shifts up to ``search`` (0.6 m) and the gate hands it the points within
+    search + 0.5 m of the box (verified_query): a car 0.6 m ahead of the teacher's box along its
+    heading (yaw 0.4), seen from ahead and a little aside (its +x end, 0.6 m beyond the box, and a
+    patch of its +y side, which fixes nothing along the heading), is found."""
+    rng = np.random.default_rng(8)
+    memory = _memory(_cars(rng, [(4.2, 1.8, 1.5)]))
+    yaw = 0.4
+    car = np.array([15.0, -3.0, -0.9, 4.2, 1.8, 1.5, yaw])
+    pseudo = car.copy()
+    pseudo[:2] -= _rot(yaw) @ np.array([0.6, 0.0])
+    origin = np.r_[car[:2] + _rot(yaw) @ np.array([14.0, 1.0]), 0.3]
+    end = np.c_[np.full(200, 2.08), rng.uniform(-0.88, 0.88, 200), rng.uniform(-0.5, 0.74, 200)]
+    side = np.c_[rng.uniform(-0.5, 0.5, 100), np.full(100, 0.88), rng.uniform(-0.5, 0.74, 100)]
+    pts = _world(np.vstack([end, side]), car).astype(np.float32)
+    res = memory.query_verified(pts, pseudo[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    assert res.accepted.tolist() == [True]
+    assert np.abs(res.shift[0] - [0.6, 0.0]).max() <= 0.051

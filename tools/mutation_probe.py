@@ -206,6 +206,9 @@ MUTANTS: List[Mutant] = [
            ("tests/test_edit_store_provenance.py", "-k", "first_rows"), "the digest covers every column (D-23.1)"),
     Mutant("F39", "clear", "out[e, 7] = ground + config.ground_margin", "out[e, 7] = ground",
            (T_BOUND, "-k", "min_points"), "the floor is the ground + ground_margin (ClearReplacement.ground_margin)"),
+    Mutant("F40", "gate", "grown[:, 3:5] += 2.0 * (config.search + 0.5)", "grown[:, 3:5] += config.search + 0.5",
+           (T_BOUND, "-k", "turned_by_the_box_heading or registration_reaches"),
+           "the registration sees the points within search + 0.5 m of the box (verified_query)"),
 ]
 
 
