@@ -29,7 +29,7 @@ def car(x, y=0.0, yaw=0.0, z=0.0):
     return np.r_[x, y, z, CAR, yaw]
 
 
-@pytest.mark.parametrize("module", [simfuse.metrics, simfuse.metrics._ap, simfuse.metrics._consistency, simfuse.metrics._recall,
+@pytest.mark.parametrize("module", [simfuse.metrics._report, simfuse.metrics._ap, simfuse.metrics._consistency, simfuse.metrics._recall,
                                     simfuse.metrics._reliability])
 def test_doctests(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)

@@ -1,29 +1,7 @@
-"""Object Memory: labelled source instances, their descriptors, and gated retrieval
-(method.md §2.3, §2.4; paper §III-B).
-
-- :class:`MemoryConfig` — frozen, validated settings (descriptor, index, ``k``, ``delta_1``, ``delta_n``).
-- :class:`SourceInstance` — one labelled source object: the points inside its box, in its sensor frame.
-- :class:`ObjectMemory` — ``ObjectMemory.build(instances, config)`` encodes and indexes;
-  :meth:`~ObjectMemory.query` / :meth:`~ObjectMemory.query_descriptors` apply the §2.4 gate and
-  return a :class:`QueryResult`; :meth:`~ObjectMemory.search` gives the raw re-ranked neighbours;
-  :meth:`~ObjectMemory.save` / :meth:`~ObjectMemory.load` persist it (memory-mappable directory,
-  :mod:`simfuse.memory._store`).
-
-Retrieval (method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
-of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
-blocked numpy brute force (``"exact"``, and ``exact=True`` on any query), then exact full-dimension
-cosine re-ranking (float32 values, float64 accumulation; ties to the smaller entry index) and the
-gate (:mod:`simfuse.memory._retrieval`). The approximate modes answer exactly like the brute force whenever
-the index's ``K'`` candidates contain the exact top ``K``; benchmarks/bench_retrieval.py measures it.
-
-The methods live by concern in private modules that ``ObjectMemory`` inherits from: the queries
-in :mod:`simfuse.memory._queries`, the class names in :mod:`simfuse.memory._classes`, the verified
-gate's calibration and query in :mod:`simfuse.memory._verified_api`.
-
-"No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
-crop with no points (method.md §2.1 step 4), and every query to an empty memory. An empty memory
-is legal (built from no encodable instance; it saves and loads).
-"""
+"""The :class:`ObjectMemory` class of :mod:`simfuse.memory` (private; re-exported there): build,
+load / save, entries, query-time settings. Its queries, class names and verified-gate entry points
+are the bases it inherits from (:mod:`simfuse.memory._queries`, :mod:`simfuse.memory._classes`,
+:mod:`simfuse.memory._verified_api`)."""
 
 from __future__ import annotations
 
@@ -36,21 +14,13 @@ from . import _codes
 from ._classes import ClassNamesMethods, check_class_names
 from ._assemble import assemble, build_index
 from ._build import row_blocks, unit_rows
-from ._config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
-                             SourceInstance)
+from ._config import QUERY_FIELDS, MemoryConfig, SourceInstance
 from ._queries import QueryMethods
-from ._store import MemoryFormatError
 from ._verified_api import VerifiedGateMethods
 from .._validation import check_array, check_int
-from ..descriptor import DescriptorConfig
+from ..descriptor import DescriptorConfig  # noqa: F401 (the class docstring's example uses it)
 
-from ._calibrate import GateCalibration
-from ._logistic import BUILTIN_LOGISTIC
-from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
-
-__all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"]
+__all__ = ["ObjectMemory"]
 
 
 class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
