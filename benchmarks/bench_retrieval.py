@@ -113,8 +113,8 @@ def part_a(args):
     t0 = time.perf_counter()
     mem = ObjectMemory.from_descriptors(z, _instances(args.n), MemoryConfig(), progress=False)
     info = mem.build_info
-    print(f"shipped index ({mem.config.index}, pca_dim={mem.config.pca_dim}, M={mem.config.hnsw_m}, "
-          f"ef={mem.config.ef_search}): built in {time.perf_counter() - t0:.1f} s "
+    print(f"shipped index ({mem.config.index}, pca_dim={mem.config.tuning.pca_dim}, M={mem.config.tuning.hnsw_m}, "
+          f"ef={mem.config.tuning.ef_search}): built in {time.perf_counter() - t0:.1f} s "
           f"(projection + HNSW {info['index_seconds']:.1f} s = {args.n / info['index_seconds']:.0f} entries/s)")
     res = _compare(mem, q, args.batch, "A: synthetic structured")
     ex1, ap1 = [], []

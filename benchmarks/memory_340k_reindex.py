@@ -70,14 +70,14 @@ def main() -> None:
     before = ObjectMemory.load(args.work / "exact", mmap=True, verify=False)
     n = len(before)
     print(f"{n} entries, {q.shape[0]} drone queries; saved index: {before._index.n_shards} graph(s), "
-          f"space {before._index.space!r}, M {before.config.hnsw_m}", flush=True)
+          f"space {before._index.space!r}, M {before.config.tuning.hnsw_m}", flush=True)
     new_cfg = MemoryConfig()
     cfg = dataclasses_replace(before.config, new_cfg)
     t0 = time.perf_counter()
     projection, index = ObjectMemory._build_index(before.descriptors, cfg, progress=False)
     build_s = time.perf_counter() - t0
-    print(f"index rebuilt with MemoryConfig() settings (M {cfg.hnsw_m}, {cfg.hnsw_space}, shard_size "
-          f"{cfg.shard_size} -> {index.n_shards} shards, ef_construction {cfg.ef_construction}): {build_s:.0f} s "
+    print(f"index rebuilt with MemoryConfig() settings (M {cfg.tuning.hnsw_m}, {cfg.tuning.hnsw_space}, shard_size "
+          f"{cfg.tuning.shard_size} -> {index.n_shards} shards, ef_construction {cfg.tuning.ef_construction}): {build_s:.0f} s "
           f"(PCA fit + projection + HNSW); {_load()}", flush=True)
     same_proj = np.array_equal(projection, before._projection)
     shipped = ObjectMemory._from_state(cfg, before._a, n_skipped=before.n_skipped, n_features=before.n_features,
@@ -140,7 +140,8 @@ def dataclasses_replace(stored, new):
     import dataclasses
 
     fields = ("hnsw_m", "hnsw_space", "shard_size", "ef_construction", "ef_search", "index_candidates")
-    return dataclasses.replace(stored, **{f: getattr(new, f) for f in fields})
+    return dataclasses.replace(stored, tuning=dataclasses.replace(
+        stored.tuning, **{f: getattr(new.tuning, f) for f in fields}))
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ res = {"n": len(exact), "queries": nq, "exact_ms": float(np.median(T["exact"])),
 res["shipped"] = agree(cat("shipped", 0), cat("shipped", 1), cat("shipped", 3), np.concatenate([o[0] for o in O["shipped"]]))
 print(json.dumps(res), flush=True)
 # compact emulation: codes as a compact build fits them, re-rank of the same index's candidates
-t = time.perf_counter(); book = C.fit_codebook(exact.descriptors, 1024, sample=cfg.pca_sample, seed=cfg.seed)
+t = time.perf_counter(); book = C.fit_codebook(exact.descriptors, 1024, sample=cfg.tuning.pca_sample, seed=cfg.tuning.seed)
 print(f"code book fitted in {time.perf_counter()-t:.0f} s", flush=True)
 cand = exact._candidates(q, R.candidate_count(cfg.k), False)
 rows = np.unique(cand[cand >= 0]); pos = np.full(len(exact), -1, np.int64); pos[rows] = np.arange(rows.size)

@@ -31,7 +31,7 @@ import numpy as np
 from simfuse.boxes import iou_3d
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
-from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.memory import MemoryConfig, ObjectMemory, similarity_study
 from simfuse.synthetic import emulate_teacher, generate_scenes
 
 QUANTILES = (0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99)
@@ -63,7 +63,7 @@ def run(source: str, target: str, n_source: int, n_target: int, seed: int, progr
     cfg = dataclasses.replace(cfg, descriptor=dataclasses.replace(cfg.descriptor, frame=frame))
     memory = ObjectMemory.build(instances_from_scenes(src), config=cfg, progress=progress)
     k = memory.config.k
-    loo = memory.similarity_study(n_queries=min(3000, len(memory)), seed=seed)
+    loo = similarity_study(memory, n_queries=min(3000, len(memory)), seed=seed)
     loo_top1 = np.asarray(loo.similarity)[:, 0]
     loo_topk = np.asarray(loo.similarity)[:, k - 1]
 

@@ -153,7 +153,7 @@ The leave-one-out similarity study shows how similar entries are to their neares
 neighbours — the scale against which the gate thresholds `delta_1`, `delta_n` are set."""),
     ("code", """import matplotlib.pyplot as plt
 
-study = loaded.similarity_study(n_queries=min(100, len(loaded)), seed=0)
+study = simfuse.memory.similarity_study(loaded, n_queries=min(100, len(loaded)), seed=0)
 print("gate: delta_1 =", loaded.config.delta_1, " delta_n =", loaded.config.delta_n)
 
 fig, (a0, a1) = plt.subplots(1, 2, figsize=(10, 3.5))

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from simfuse.memory import _retrieval as R
 from simfuse.descriptor import DescriptorConfig, encode_crops
-from simfuse.memory import MemoryConfig, ObjectMemory, QueryResult, SourceInstance
+from simfuse.memory import (IndexConfig, MemoryConfig, ObjectMemory, QueryResult, SourceInstance, apply_gate,
+                            similarity_study)
 
 D = 2304
 BOX = np.array([0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])
@@ -116,7 +117,7 @@ def test_gate_delta_1_rejects_but_reports():
 @pytest.mark.parametrize("index", ["exact", "hnsw", "hnsw_pca"])
 def test_k_larger_than_memory_pads(index):
     z, q = _controlled([0.9, 0.8, 0.7])
-    cfg = MemoryConfig(k=10, delta_1=0.5, delta_n=0.5, index=index, pca_dim=2)
+    cfg = MemoryConfig(k=10, delta_1=0.5, delta_n=0.5, index=index, tuning=IndexConfig(pca_dim=2))
     mem = ObjectMemory.from_descriptors(z, _instances(3, labels=[2, 1, 2]), cfg, progress=False)
     r = mem.query_descriptors(q)
     assert r.neighbours.shape == (1, 10)
@@ -207,7 +208,8 @@ def test_approximate_equals_exact_structured(structured_memory):
         # not the shipped index: plain HNSW on 2,304 dims needs M = 16, ef = 256 for this set
         other = ObjectMemory.from_descriptors(z, [mem.instance(j) for j in range(len(mem))],
                                               MemoryConfig(index=flavour, delta_1=0.985, delta_n=0.98,
-                                                           hnsw_m=16, ef_search=256), progress=False)
+                                                           tuning=IndexConfig(hnsw_m=16, ef_search=256)),
+                                              progress=False)
         _assert_same(other.query_descriptors(q), exact)
 
 
@@ -216,22 +218,22 @@ def test_search_apply_gate_and_with_config(structured_memory):
     q = z[:50]
     s = mem.search(q, k=8)
     assert s.index.shape == (50, 8) and np.all(np.diff(s.similarity, axis=1) <= 0)
-    _assert_same(mem.apply_gate(s), mem.query_descriptors(q))
+    _assert_same(apply_gate(mem, s), mem.query_descriptors(q))
     swept = mem.with_config(delta_1=0.999, delta_n=0.99)
     assert swept.config.delta_1 == 0.999 and mem.config.delta_1 == 0.985
-    _assert_same(mem.apply_gate(s, delta_1=0.999, delta_n=0.99), swept.query_descriptors(q))
+    _assert_same(apply_gate(mem, s, delta_1=0.999, delta_n=0.99), swept.query_descriptors(q))
     with pytest.raises(ValueError, match="query-time"):
         mem.with_config(pca_dim=64)
 
 
 def test_similarity_study_excludes_same_frame(structured_memory):
     mem, _ = structured_memory
-    study = mem.similarity_study(200, seed=3)
+    study = similarity_study(mem, 200, seed=3)
     assert study.similarity.shape == (200, mem.config.k)
     frames = np.asarray(mem.frame_ids)
     assert np.all(study.neighbours >= 0)
     assert np.all(frames[study.neighbours] != frames[study.query_index][:, None])
-    loo = mem.similarity_study(200, seed=3, exclude_same_frame=False)
+    loo = similarity_study(mem, 200, seed=3, exclude_same_frame=False)
     assert np.all(loo.neighbours != loo.query_index[:, None])
     assert np.all(loo.similarity[:, 0] >= study.similarity[:, 0])
     d = study.as_dict()
@@ -318,7 +320,7 @@ def test_build_skips_empty_and_round_trips_features():
             pts[:, 2] += 10
         inst.append(SourceInstance(pts.astype(np.float32), BOX + [i, 0, 0, 0, 0, 0, 0], 1 + i % 2,
                                    np.array([0.0, 0.0, 1.5]), f"frame_{i}", 10 + i))
-    mem = ObjectMemory.build(iter(inst), MemoryConfig(index="exact", chunk_size=4), progress=True)
+    mem = ObjectMemory.build(iter(inst), MemoryConfig(index="exact", tuning=IndexConfig(chunk_size=4)), progress=True)
     assert len(mem) == 4 and mem.n_skipped == 3 and mem.n_features == 2
     assert mem.build_info["skipped_empty"] == 2 and mem.build_info["skipped_unencodable"] == 1
     kept = [0, 2, 3, 5]
@@ -430,7 +432,7 @@ def test_bad_queries_raise(structured_memory):
 
 @pytest.mark.parametrize("kw, match", [
     (dict(k=0), "config.k"), (dict(delta_1=1.5), "delta_1"), (dict(delta_n=float("nan")), "delta_n"),
-    (dict(index="faiss"), "config.index"), (dict(pca_dim=2304), "pca_dim"), (dict(descriptor={}), "descriptor"),
+    (dict(index="faiss"), "config.index"), (dict(tuning=IndexConfig(pca_dim=2304)), "pca_dim"), (dict(descriptor={}), "descriptor"),
     (dict(num_threads=0), "num_threads"), (dict(delta_1="0.9"), "delta_1"),
 ])
 def test_config_validation(kw, match):

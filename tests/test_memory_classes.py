@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.memory import MemoryConfig, MemoryFormatError, ObjectMemory, SourceInstance
+from simfuse.memory import IndexConfig, MemoryConfig, MemoryFormatError, ObjectMemory, SourceInstance
 from simfuse.repair.edit_store import memory_fingerprint
 
 LEGACY = Path(__file__).parent / "data" / "memory_v0_1"
@@ -53,8 +53,8 @@ def test_names_recorded_saved_and_loaded(z, tmp_path):
 
 
 @pytest.mark.parametrize("cfg", [MemoryConfig(descriptor=TINY, index="exact"),
-                                 MemoryConfig(descriptor=TINY, index="exact", storage="compact", code_dim=32),
-                                 MemoryConfig(descriptor=TINY, pca_dim=16, shard_size=20)],
+                                 MemoryConfig(descriptor=TINY, index="exact", storage="compact", tuning=IndexConfig(code_dim=32)),
+                                 MemoryConfig(descriptor=TINY, tuning=IndexConfig(pca_dim=16, shard_size=20))],
                          ids=["exact", "compact", "shards"])
 def test_streaming_builds_keep_names(z, tmp_path, cfg):
     mem = _mem(z, config=cfg, path=tmp_path / "m")  # streamed into the directory, returned memory-mapped

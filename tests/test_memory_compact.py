@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from simfuse.boxes import points_in_boxes_mask
 from simfuse.descriptor import DescriptorConfig
-from simfuse.memory import MemoryConfig, ObjectMemory, QueryResult, SourceInstance
+from simfuse.memory import IndexConfig, MemoryConfig, ObjectMemory, QueryResult, SourceInstance, similarity_study
 from simfuse.memory import _build as B
 from simfuse.memory import _codes as C
 from simfuse.memory import _retrieval as R
@@ -139,13 +139,13 @@ def test_full_rank_codes_are_near_lossless():
 # ---------------------------------------------------------------------------- compact memory
 def test_compact_memory_answers_like_its_own_brute_force(structured):
     z, q, inst = structured
-    mem = ObjectMemory.from_descriptors(z, inst, MemoryConfig(descriptor=MID, pca_dim=64, storage="compact",
-                                                              code_dim=96, delta_1=0.985, delta_n=0.98), progress=False)
-    assert mem.storage == "compact" and "descriptors" not in mem._a
+    mem = ObjectMemory.from_descriptors(z, inst, MemoryConfig(descriptor=MID, storage="compact", delta_1=0.985, delta_n=0.98,
+                                                              tuning=IndexConfig(pca_dim=64, code_dim=96)), progress=False)
+    assert mem.config.storage == "compact" and "descriptors" not in mem._a
     approx, brute = mem.query_descriptors(q), mem.query_descriptors(q, exact=True)
     _same(approx, brute)  # the index found every code-ranked top-K entry here
-    full = ObjectMemory.from_descriptors(z, inst, MemoryConfig(descriptor=MID, pca_dim=64, delta_1=0.985,
-                                                               delta_n=0.98), progress=False)
+    full = ObjectMemory.from_descriptors(z, inst, MemoryConfig(descriptor=MID, delta_1=0.985,
+                                                               delta_n=0.98, tuning=IndexConfig(pca_dim=64)), progress=False)
     ref = full.query_descriptors(q, exact=True)
     # codes are approximate: the accept decision agrees almost always, the top-1 entry less often
     assert np.mean(np.asarray(approx.accepted) == np.asarray(ref.accepted)) >= 0.97
@@ -156,15 +156,15 @@ def test_compact_memory_answers_like_its_own_brute_force(structured):
     view = mem.descriptors
     assert view.shape == z.shape and np.asarray(view[::100]).shape == (15, z.shape[1])
     assert np.abs(np.asarray(view[[3, 7]]) - z[[3, 7]]).max() < 0.05
-    study = mem.similarity_study(50, seed=0)
+    study = similarity_study(mem, 50, seed=0)
     assert study.similarity.shape == (50, 5) and np.all(np.isfinite(study.similarity))
 
 
 @pytest.mark.parametrize("mmap", [True, False])
 def test_compact_round_trip_and_entries(structured, tmp_path, mmap):
     z, q, inst = structured
-    mem = ObjectMemory.from_descriptors(z[:300], inst[:300], MemoryConfig(descriptor=MID, pca_dim=64,
-                                                                          storage="compact", code_dim=160),
+    mem = ObjectMemory.from_descriptors(z[:300], inst[:300], MemoryConfig(descriptor=MID,
+                                                                          storage="compact", tuning=IndexConfig(pca_dim=64, code_dim=160)),
                                         progress=False)
     mem.save(tmp_path / "m")
     manifest = json.loads((tmp_path / "m" / S.MANIFEST).read_text())
@@ -183,9 +183,9 @@ def test_compact_round_trip_and_entries(structured, tmp_path, mmap):
 def test_config_validation():
     with pytest.raises(ValueError, match="config.storage"):
         MemoryConfig(storage="tiny")
-    with pytest.raises(ValueError, match="config.code_dim"):
-        MemoryConfig(storage="compact", descriptor=SMALL, pca_dim=8)
-    assert MemoryConfig(descriptor=SMALL, pca_dim=8).code_dim == 1024  # unused by exact storage
+    with pytest.raises(ValueError, match="config.tuning.code_dim"):
+        MemoryConfig(storage="compact", descriptor=SMALL, tuning=IndexConfig(pca_dim=8))
+    assert MemoryConfig(descriptor=SMALL, tuning=IndexConfig(pca_dim=8)).tuning.code_dim == 1024  # unused by exact storage
     assert MemoryConfig.from_dict({k: v for k, v in MemoryConfig().to_dict().items()
                                    if k not in ("storage", "code_dim")}).storage == "exact"
 
@@ -194,7 +194,7 @@ def test_config_validation():
 @pytest.mark.parametrize("storage", ["exact", "compact"])
 def test_build_into_a_directory_equals_build_then_save(tmp_path, storage):
     inst = _instances(90, seed=4, c=1)
-    cfg = MemoryConfig(descriptor=SMALL, pca_dim=8, code_dim=40, storage=storage, chunk_size=16)
+    cfg = MemoryConfig(descriptor=SMALL, storage=storage, tuning=IndexConfig(pca_dim=8, code_dim=40, chunk_size=16))
     ram = ObjectMemory.build(inst, cfg, progress=False)
     disk = ObjectMemory.build(iter(inst), cfg, progress=False, path=tmp_path / "m")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]  # no staging directory left
@@ -220,7 +220,7 @@ class _Interrupted(Exception):
 
 def test_interrupted_build_leaves_nothing(tmp_path):
     inst = _instances(60, seed=5)
-    cfg = MemoryConfig(descriptor=SMALL, pca_dim=8, chunk_size=8)
+    cfg = MemoryConfig(descriptor=SMALL, tuning=IndexConfig(pca_dim=8, chunk_size=8))
     old = ObjectMemory.build(inst[:10], cfg, progress=False, path=tmp_path / "m")
 
     def stream(exc):
@@ -251,12 +251,12 @@ def test_build_refuses_a_foreign_target_before_encoding(tmp_path):
             yield x
 
     with pytest.raises(FileExistsError, match="refusing"):
-        ObjectMemory.build(stream(), MemoryConfig(descriptor=SMALL, pca_dim=8), progress=False,
+        ObjectMemory.build(stream(), MemoryConfig(descriptor=SMALL, tuning=IndexConfig(pca_dim=8)), progress=False,
                            path=tmp_path / "notes")
     assert not consumed
-    ObjectMemory.build(_instances(5), MemoryConfig(descriptor=SMALL, pca_dim=8), progress=False, path=tmp_path / "m")
+    ObjectMemory.build(_instances(5), MemoryConfig(descriptor=SMALL, tuning=IndexConfig(pca_dim=8)), progress=False, path=tmp_path / "m")
     with pytest.raises(FileExistsError, match="overwrite"):
-        ObjectMemory.build(stream(), MemoryConfig(descriptor=SMALL, pca_dim=8), progress=False,
+        ObjectMemory.build(stream(), MemoryConfig(descriptor=SMALL, tuning=IndexConfig(pca_dim=8)), progress=False,
                            path=tmp_path / "m", overwrite=False)
     assert not consumed
 
@@ -282,7 +282,7 @@ def test_format_1_store_still_loads_and_is_exact():
     manifest = json.loads((store / S.MANIFEST).read_text())
     assert manifest["format_version"] == 1 and "storage" not in manifest["config"]
     mem = ObjectMemory.load(store)
-    assert mem.storage == "exact"
+    assert mem.config.storage == "exact"
     np.testing.assert_array_equal(np.asarray(mem.descriptors), np.load(store / "descriptors.npy"))
 
 
@@ -322,7 +322,7 @@ def test_cli_builds_a_compact_memory_from_a_nuscenes_database(tmp_path, capsys):
         assert main(["--quiet", "memory", "build", "--dbinfos", str(pkl), "--classes", "car", "--num-point-features",
                      "5", "--out", str(out), "--storage", storage]) == 0
         mem = ObjectMemory.load(out)
-        assert mem.storage == storage and len(mem) > 10 and mem.n_features == 2
+        assert mem.config.storage == storage and len(mem) > 10 and mem.n_features == 2
     exact, compact = ObjectMemory.load(tmp_path / "exact"), ObjectMemory.load(tmp_path / "compact")
     np.testing.assert_array_equal(exact.boxes, compact.boxes)
     for j in range(len(exact)):

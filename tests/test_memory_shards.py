@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simfuse.memory import MemoryConfig, MemoryFormatError, ObjectMemory, SourceInstance
+from simfuse.memory import IndexConfig, MemoryConfig, MemoryFormatError, ObjectMemory, SourceInstance
 from simfuse.memory import _retrieval as R
 from simfuse.memory import _store as S
 
@@ -76,7 +76,7 @@ def test_sharded_index_finds_the_exact_neighbours(space):
 
 def test_sharded_memory_equals_exact_and_round_trips(tmp_path):
     z, cl = R.structured_unit_vectors(1500, seed=5)
-    cfg = MemoryConfig(delta_1=0.985, delta_n=0.98, shard_size=400)
+    cfg = MemoryConfig(delta_1=0.985, delta_n=0.98, tuning=IndexConfig(shard_size=400))
     mem = ObjectMemory.from_descriptors(z, _instances(len(z)), cfg, progress=False)
     assert mem._index.n_shards == 4
     fresh, _ = R.structured_unit_vectors(1800, seed=5)
@@ -102,7 +102,7 @@ def test_sharded_memory_equals_exact_and_round_trips(tmp_path):
 
 def test_a_corrupt_or_missing_shard_is_named(tmp_path):
     z, _ = R.structured_unit_vectors(300, seed=1)
-    mem = ObjectMemory.from_descriptors(z, _instances(300), MemoryConfig(shard_size=100), progress=False)
+    mem = ObjectMemory.from_descriptors(z, _instances(300), MemoryConfig(tuning=IndexConfig(shard_size=100)), progress=False)
     mem.save(tmp_path / "m")
     shard = tmp_path / "m" / "index.2.bin"
     data = bytearray(shard.read_bytes())
@@ -130,11 +130,10 @@ def test_manifest_space_must_match_the_config(tmp_path):
 def test_a_store_from_before_sharding_is_one_ip_graph():
     mem = ObjectMemory.load(OLD_STORE)
     assert mem._index.n_shards == 1 and mem._index.space == "ip"
-    assert mem.config.hnsw_space == "ip" and mem.config.shard_size == max(len(mem), 1)
+    assert mem.config.tuning.hnsw_space == "ip" and mem.config.tuning.shard_size == max(len(mem), 1)
     # asking for today's defaults still loads it: the old layout is not "another configuration"
-    same = ObjectMemory.load(OLD_STORE, config=MemoryConfig(**{
-        k: v for k, v in mem.config.to_dict().items()
-        if k not in ("descriptor", "shard_size", "hnsw_space")}, descriptor=mem.config.descriptor))
+    same = ObjectMemory.load(OLD_STORE, config=MemoryConfig.from_dict({
+        k: v for k, v in mem.config.to_dict().items() if k not in ("shard_size", "hnsw_space")}))
     assert same._index.n_shards == 1
 
 
@@ -155,4 +154,4 @@ def test_index_candidates_are_re_ranked_then_cut_to_k_prime():
 ])
 def test_index_config_validation(kw, match):
     with pytest.raises(ValueError, match=match):
-        MemoryConfig(**kw)
+        IndexConfig(**kw)

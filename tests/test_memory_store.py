@@ -8,9 +8,10 @@ import os
 import numpy as np
 import pytest
 
+from simfuse.memory import _files as F
 from simfuse.memory import _store as S
 from simfuse.memory import _retrieval as R
-from simfuse.memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
+from simfuse.memory import IndexConfig, MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
 
 D = 2304
 
@@ -78,7 +79,7 @@ def test_manifest_contents(built, saved):
     assert m["format"] == S.FORMAT_NAME and m["format_version"] == S.FORMAT_VERSION
     assert MemoryConfig.from_dict(m["config"]) == mem.config
     assert m["counts"]["entries"] == 800 and m["counts"]["dim"] == D and m["counts"]["features"] == 2
-    assert m["index"]["ef_search"] == mem.config.ef_search and m["index"]["dim"] == mem.config.pca_dim
+    assert m["index"]["ef_search"] == mem.config.tuning.ef_search and m["index"]["dim"] == mem.config.tuning.pca_dim
     for name, info in m["files"].items():
         assert (saved / name).stat().st_size == info["bytes"] and len(info["sha256"]) == 64
 
@@ -97,10 +98,11 @@ def test_round_trip_other_index_kinds_and_empty(tmp_path, index):
 
 
 def test_query_time_config_may_change_build_time_may_not(saved):
-    back = ObjectMemory.load(saved, config=MemoryConfig(delta_1=0.5, delta_n=0.4, k=3, ef_search=64))
-    assert back.config.delta_1 == 0.5 and back.config.k == 3 and back.config.ef_search == 64
+    back = ObjectMemory.load(saved, config=MemoryConfig(delta_1=0.5, delta_n=0.4, k=3,
+                                                        tuning=IndexConfig(ef_search=64)))
+    assert back.config.delta_1 == 0.5 and back.config.k == 3 and back.config.tuning.ef_search == 64
     with pytest.raises(MemoryFormatError) as info:
-        ObjectMemory.load(saved, config=MemoryConfig(pca_dim=64))
+        ObjectMemory.load(saved, config=MemoryConfig(tuning=IndexConfig(pca_dim=64)))
     assert "manifest.json" in str(info.value) and "pca_dim" in str(info.value)
     from simfuse.descriptor import DescriptorConfig
 
@@ -211,7 +213,7 @@ def test_failed_save_leaves_old_memory_intact(built, saved, monkeypatch):
 def test_overwrite_replaces_completely(built, saved, monkeypatch, exchange):
     mem, _, _ = built
     if not exchange:
-        monkeypatch.setattr(S, "_exchange", lambda a, b: False)
+        monkeypatch.setattr(F, "_exchange", lambda a, b: False)  # the rename-aside fallback
     small = ObjectMemory.from_descriptors(np.asarray(mem.descriptors[:40]), _instances(40, seed=4),
                                           MemoryConfig(index="exact"), progress=False)
     small.save(saved)

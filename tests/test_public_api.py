@@ -13,7 +13,8 @@ import simfuse
 TOP_LEVEL = {
     "__version__", "boxes", "io", "metrics", "sampling", "synthetic",
     "points_in_boxes", "points_in_boxes_mask", "iou_bev", "iou_3d", "farthest_point_sampling", "fixed_size_indices",
-    "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
+    "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "IndexConfig",
+    "ObjectMemory",
     "QueryResult", "MemoryFormatError",
     "SimulationConfig", "SimulatedObject", "simulate_target", "simulation_preset", "RepairConfig", "RepairedScan", "ScanEdit",
     "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
@@ -72,9 +73,10 @@ MODULES = {
         "resolve_callable", "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY", "positive_gt_weights",
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights", "LidarFileLoader",
         "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
-    "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
+    "simfuse.memory": {"MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
                        "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
+                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC", "similarity_study", "apply_gate"},
+    "simfuse.memory.thresholds": {"SimilarityStudy", "similarity_study", "apply_gate"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "ProvenanceWarning", "memory_fingerprint",
                                   "FORMAT_VERSION"},
     "simfuse.synthetic": {"Scene", "SensorConfig", "PRESETS", "sensor_preset", "WorldConfig", "WORLD_PRESETS",
@@ -137,7 +139,7 @@ def test_old_module_paths_still_import_the_same_objects(old):
             "assert set(old.__all__) == set(new.__all__), (old.__all__, new.__all__)\n"
             "assert all(getattr(old, n) is getattr(new, n) for n in new.__all__)\n"
             "msgs = [str(x.message) for x in w if issubclass(x.category, DeprecationWarning)]\n"
-            f"assert any({new!r} in m for m in msgs), msgs\n")
+            f"assert any({new!r} in m and 'removed in 0.3' in m for m in msgs), msgs\n")
     # a fresh interpreter: the warning fires on first import only
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
 

@@ -20,7 +20,7 @@ from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
 from .repair.distributed import repair_frames_distributed
 from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
 from .repair.edit_store import EditStore, EditStoreError, memory_fingerprint
-from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
+from .memory import IndexConfig, MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
 from .repair.frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
 from .sampling import farthest_point_sampling, fixed_size_indices
@@ -48,6 +48,7 @@ __all__ = [
     "encode_crops",
     "SourceInstance",
     "MemoryConfig",
+    "IndexConfig",
     "ObjectMemory",
     "QueryResult",
     "MemoryFormatError",

@@ -1,4 +1,4 @@
-"""Deprecated location: this module moved to :mod:`simfuse.repair.frames` (issue 10's one-subpackage-per-concept
+"""Deprecated location (removed in 0.3): this module moved to :mod:`simfuse.repair.frames` (issue 10's one-subpackage-per-concept
 layout). Importing it still works and gives the same objects; it warns once so callers can move."""
 
 import warnings as _warnings
@@ -6,4 +6,4 @@ import warnings as _warnings
 from .repair.frames import *  # noqa: F401,F403
 from .repair.frames import __all__  # noqa: F401
 
-_warnings.warn("simfuse.refresh moved to simfuse.repair.frames; import it from there", DeprecationWarning, stacklevel=2)
+_warnings.warn("simfuse.refresh moved to simfuse.repair.frames; import it from there (this path is removed in 0.3)", DeprecationWarning, stacklevel=2)

@@ -105,6 +105,8 @@ def _load_memory(path: Path) -> Any:
 
 
 def _cmd_memory_inspect(args: argparse.Namespace) -> int:
+    from ..memory import similarity_study
+
     memory = _load_memory(args.directory)
     labels = np.asarray(memory.labels)
     counts = np.asarray(memory.points_per_entry)
@@ -122,7 +124,7 @@ def _cmd_memory_inspect(args: argparse.Namespace) -> int:
         },
     }
     if len(memory) > 1:
-        study = memory.similarity_study(n_queries=min(args.study_queries, len(memory)), seed=0)
+        study = similarity_study(memory, n_queries=min(args.study_queries, len(memory)), seed=0)
         summary["similarity_study"] = study.as_dict() if hasattr(study, "as_dict") else study
     if args.json:
         print(json.dumps(summary, indent=2, default=float))

@@ -1,22 +1,26 @@
 """Object Memory: labelled source instances, their descriptors, and gated retrieval
 (method.md §2.3, §2.4; paper §III-B).
 
-- :class:`MemoryConfig` — frozen, validated settings (descriptor, index, ``k``, ``delta_1``, ``delta_n``).
+- :class:`MemoryConfig` — frozen, validated settings (descriptor, ``k``, ``delta_1``, ``delta_n``, index,
+  storage, threads); the index / storage tuning grouped in its ``tuning`` (:class:`IndexConfig`).
 - :class:`SourceInstance` — one labelled source object: the points inside its box, in its sensor frame.
 - :class:`ObjectMemory` — ``ObjectMemory.build(instances, config)`` encodes and indexes;
   :meth:`~ObjectMemory.query` / :meth:`~ObjectMemory.query_descriptors` apply the §2.4 gate and
   return a :class:`QueryResult`; :meth:`~ObjectMemory.search` gives the raw re-ranked neighbours;
   :meth:`~ObjectMemory.save` / :meth:`~ObjectMemory.load` persist it (memory-mappable directory,
   :mod:`simfuse.memory._store`).
+- :func:`similarity_study` / :func:`apply_gate` — threshold studies on a memory
+  (:mod:`simfuse.memory.thresholds`).
 
 Retrieval (method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
 of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
 blocked numpy brute force (``"exact"``, and ``exact=True`` on any query), then exact full-dimension
 cosine re-ranking (float32 values, float64 accumulation; ties to the smaller entry index) and the
 gate (:mod:`simfuse.memory._retrieval`). The approximate modes answer exactly like the brute force whenever
-the index's ``K'`` candidates contain the exact top ``K``; benchmarks/bench_retrieval.py measures it.
+the index's ``K'`` candidates contain the exact top ``K`` (docs/decisions.md D12, D-15.5).
 
-The methods live by concern in private modules that ``ObjectMemory`` inherits from: the queries
+``ObjectMemory`` is defined in :mod:`simfuse.memory._object_memory`; its methods live by concern in
+private modules it inherits from: the queries
 in :mod:`simfuse.memory._queries`, the class names in :mod:`simfuse.memory._classes`, the verified
 gate's calibration and query in :mod:`simfuse.memory._verified_api`.
 
@@ -27,15 +31,15 @@ is legal (built from no encodable instance; it saves and loads).
 
 from __future__ import annotations
 
-from ._config import (QUERY_FIELDS, MemoryConfig, QueryResult, SearchResult, SimilarityStudy,
-                      SourceInstance)
+from ._config import QUERY_FIELDS, IndexConfig, MemoryConfig, QueryResult, SearchResult, SourceInstance
 from ._object_memory import ObjectMemory
 from ._store import MemoryFormatError
+from .thresholds import SimilarityStudy, apply_gate, similarity_study
 
 from ._calibrate import GateCalibration
 from ._logistic import BUILTIN_LOGISTIC
 from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
 
-__all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
+__all__ = ["MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
            "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"]
+           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC", "similarity_study", "apply_gate"]

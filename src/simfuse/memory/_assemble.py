@@ -91,7 +91,7 @@ def assemble(instances: Iterable[Any], config: MemoryConfig, given: Optional[np.
                 n_sparse_no_ctx += 1
             chunk.append((i, checked))
             n_seen += 1
-            if len(chunk) >= config.chunk_size:
+            if len(chunk) >= config.tuning.chunk_size:
                 flush()
         flush()
     except BaseException:
@@ -126,12 +126,13 @@ def assemble(instances: Iterable[Any], config: MemoryConfig, given: Optional[np.
 
 def build_codes(z: np.ndarray, config: MemoryConfig, staging: Any):
     """The compact storage's code book and codes of ``z: (N, D) float32`` (streamed to ``staging``)."""
-    book = _codes.fit_codebook(z, config.code_dim, sample=config.pca_sample, seed=config.seed)
+    t = config.tuning
+    book = _codes.fit_codebook(z, t.code_dim, sample=t.pca_sample, seed=t.seed)
     for a in book:
         a.setflags(write=False)
     h = book.hi
     cols = {"codes_hi": Column(np.int16, (h,), None if staging is None else staging / "codes_hi.npy"),
-            "codes_lo": Column(np.int8, (config.code_dim - h,),
+            "codes_lo": Column(np.int8, (t.code_dim - h,),
                                None if staging is None else staging / "codes_lo.npy")}
     try:
         for _, block in row_blocks(z, 16384):
@@ -151,15 +152,16 @@ def build_index(z: np.ndarray, config: MemoryConfig, progress: bool):
         return None, None
     from tqdm.auto import tqdm
 
+    t = config.tuning
     projection = None
     if config.index == "hnsw_pca":
-        projection = _r.fit_projection(z, config.pca_dim, sample=config.pca_sample, seed=config.seed)
+        projection = _r.fit_projection(z, t.pca_dim, sample=t.pca_sample, seed=t.seed)
         projection.setflags(write=False)
     vectors = np.empty((z.shape[0], z.shape[1] if projection is None else projection.shape[1]), np.float32)
     for s, block in row_blocks(z, 16384):  # plain reads: a memory-mapped staging file stays on disk
         vectors[s:s + block.shape[0]] = block if projection is None else block @ projection
     with tqdm(total=z.shape[0], desc="ObjectMemory: indexing", unit="obj", disable=not progress) as bar:
-        index = _r.HnswIndex.build(vectors, m=config.hnsw_m, ef_construction=config.ef_construction,
-                                   seed=config.seed, num_threads=config.num_threads,
-                                   shard_size=config.shard_size, space=config.hnsw_space, progress=bar)
+        index = _r.HnswIndex.build(vectors, m=t.hnsw_m, ef_construction=t.ef_construction,
+                                   seed=t.seed, num_threads=config.num_threads,
+                                   shard_size=t.shard_size, space=t.hnsw_space, progress=bar)
     return projection, index

@@ -5,9 +5,7 @@ Descriptors become PCA codes: ``z ~ mean + basis @ c`` with a centred PCA basis 
 sample; the first ``HI = 128`` coefficients are kept as int16 with a per-coefficient step of
 ``2 max|c| / 32767`` over the sample (finer than float16 for all but tiny values, and numba
 reads it), the rest of the ``code_dim`` as int8 with a step of ``4 sigma / 127`` (sigma measured on
-the sample, values clipped). That layout (1,152 bytes at ``code_dim = 1024``) was the best of the
-fixed-length ones tried at 1.15 kB on real nuscenes_hdl32 descriptors (16-bit x 576, int8 x 1152,
-int4 tails), as good as an ideally entropy-coded uniform quantiser of the same size.
+the sample, values clipped): 1,152 bytes at ``code_dim = 1024`` (why this layout: D-15.1).
 
 The similarity of a query ``q`` (a full-precision unit row) to entry j is then
 ``q . mean + ((basis^T q)[:HI] * step_hi) . hi_j + ((basis^T q)[HI:] * step) . lo_j``, summed in
@@ -29,7 +27,7 @@ __all__ = ["HI", "CLIP_SIGMA", "CodeBook", "fit_codebook", "encode_codes", "code
            "CodeMatrix", "ReconstructedRows"]
 
 HI = 128
-"""Leading PCA coefficients stored as float16 (the rest of ``code_dim`` as int8)."""
+"""Leading PCA coefficients stored as int16 with a per-coefficient step (the rest of ``code_dim`` as int8; D-15.1)."""
 CLIP_SIGMA = 4.0
 """int8 range of a coefficient, in standard deviations of the fitting sample."""
 FLOAT16_MAX = 65504.0

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -11,14 +13,66 @@ import numpy as np
 from .._validation import check_int
 from ..descriptor import DescriptorConfig
 
-__all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "QUERY_FIELDS", "config_diff"]
+__all__ = ["MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "QUERY_FIELDS",
+           "config_diff", "replace_flat"]
 
 _INDEX_KINDS = ("hnsw_pca", "hnsw", "exact")
 _STORAGE = ("exact", "compact")
 _HNSW_SPACES = ("l2_mips", "ip")
-#: MemoryConfig fields that only affect queries; a loaded memory may take new values for them.
+#: Names (in the flat :meth:`MemoryConfig.to_dict` layout) of the settings that only affect queries:
+#: a loaded memory may take new values for them (:meth:`ObjectMemory.with_config`, ``load(config=)``).
 QUERY_FIELDS = ("k", "delta_1", "delta_n", "ef_search", "index_candidates", "num_threads")
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """Index and storage tuning of an :class:`ObjectMemory` (``MemoryConfig.tuning``). Frozen;
+    validated on construction. The defaults were measured (docs/decisions.md D12, D-15.1, D-15.5);
+    none of them changes which entries exist, only how fast and how exactly they are found.
+
+    >>> IndexConfig().ef_search, IndexConfig(ef_search=512).ef_search
+    (256, 512)
+    """
+
+    pca_dim: int = 256
+    """Dimensions of the ``index="hnsw_pca"`` projection (D12)."""
+    pca_sample: int = 20000
+    """Entries (a seeded sample) the projection and the compact code book are fitted on (D12)."""
+    hnsw_m: int = 16
+    """HNSW graph degree M (D-15.5)."""
+    hnsw_space: str = "l2_mips"
+    """How the graph measures the inner product: ``"l2_mips"`` (Euclidean on norm-augmented
+    vectors: the same ranking, a metric graph) or ``"ip"`` (hnswlib's ``1 - dot``, the layout of
+    memories saved before D-15.5, which still load)."""
+    ef_construction: int = 200
+    """HNSW build beam width (hnswlib's default)."""
+    ef_search: int = 256
+    """HNSW query beam width per shard; the effective value is ``max(ef_search, candidates)``.
+    Query-time: hnswlib does not save it, the manifest does (D-15.5)."""
+    shard_size: int = 100_000
+    """Most entries per HNSW graph: N entries build ``ceil(N / shard_size)`` graphs of round-robin
+    rows, and a query searches them all (D-15.5)."""
+    index_candidates: int = 64
+    """Entries the index returns per query for the exact re-rank, of which the best
+    ``K' = max(4K, 32)`` are kept (method.md §2.4; D-15.5). Query-time."""
+    seed: int = 0
+    """Seeds the index build (hnswlib ``random_seed``) and the projection's fitting sample."""
+    chunk_size: int = 512
+    """Instances encoded per call during :meth:`ObjectMemory.build` (bounds the build's memory)."""
+    code_dim: int = 1024
+    """PCA coefficients per entry in ``storage="compact"``: the first 128 as int16, the rest int8
+    (1,152 bytes at 1024; :mod:`simfuse.memory._codes`, D-15.1)."""
+
+    def __post_init__(self) -> None:
+        for name, lo in (("pca_dim", 1), ("pca_sample", 1), ("hnsw_m", 2), ("ef_construction", 1),
+                         ("ef_search", 1), ("shard_size", 1), ("index_candidates", 1), ("seed", 0),
+                         ("chunk_size", 1), ("code_dim", 1)):
+            object.__setattr__(self, name, check_int(getattr(self, name), f"config.tuning.{name}", minimum=lo))
+        if not isinstance(self.hnsw_space, str) or self.hnsw_space not in _HNSW_SPACES:
+            raise ValueError(f"config.tuning.hnsw_space: expected one of {_HNSW_SPACES}, got {self.hnsw_space!r}")
+
+
+_TUNING = tuple(f.name for f in dataclasses.fields(IndexConfig))
 
 
 @dataclass(frozen=True)
@@ -26,10 +80,14 @@ class MemoryConfig:
     """Settings of an :class:`ObjectMemory`. Frozen; validated on construction.
 
     >>> cfg = MemoryConfig(k=3, index="exact")
-    >>> cfg.k, cfg.delta_1, cfg.descriptor.dim
-    (3, 0.98, 2304)
+    >>> cfg.k, cfg.delta_1, cfg.descriptor.dim, cfg.tuning.ef_search
+    (3, 0.98, 2304, 256)
     >>> MemoryConfig.from_dict(cfg.to_dict()) == cfg
     True
+
+    The index / storage tuning lives in ``tuning`` (:class:`IndexConfig`). The 0.1 flat keywords
+    (``MemoryConfig(ef_search=128)``) and attributes (``cfg.ef_search``) still work with a
+    ``DeprecationWarning`` and are removed in 0.3 (D-26.10).
     """
 
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
@@ -37,82 +95,31 @@ class MemoryConfig:
     k: int = 5
     """Neighbours K voting in the gate: paper §IV ("Object Memory retrieves K = 5 neighbors")."""
     delta_1: float = 0.98
-    """Top-1 acceptance threshold of the gate (method.md §2.4; the paper gives no value). Measured
-    by ``python benchmarks/similarity_study.py`` (docs/decisions.md D10): on the synthetic
-    vehicle -> drone transfer (200 source scenes, 4,766 entries; 80 target scenes, 1,772 teacher
-    pseudo objects) the Youden-optimal cut between real cars and false positives on clutter is
-    0.9825 (J = 0.64), floored to 0.98: it accepts 97 % of well-localised cars (IoU >= 0.5), 69 % of
-    poorly localised ones and 21 % of false positives. vehicle -> quadruped gives the same value
-    (0.9815), and so does the ``frame="ray"`` descriptor (0.9822)."""
+    """Top-1 acceptance threshold of the gate (method.md §2.4; the paper gives no value): the
+    Youden-optimal cut between real cars and false positives, floored (docs/decisions.md D10)."""
     delta_n: float = 0.95
-    """Minimum similarity of a voting neighbour (method.md §2.4): the 5 % quantile (0.9565) of the
-    K-th leave-one-out neighbour's similarity in the same study, floored to 0.01 — a voter must be
-    as similar as the source's own neighbours usually are."""
+    """Minimum similarity of a voting neighbour (method.md §2.4): the 5 % quantile of the K-th
+    leave-one-out neighbour's similarity, floored (docs/decisions.md D10)."""
     index: str = "hnsw_pca"
-    """Candidate search: ``"hnsw_pca"`` (HNSW on a ``pca_dim`` projection, then exact re-ranking),
-    ``"hnsw"`` (HNSW on the full descriptors) or ``"exact"`` (brute force). Chosen by
-    benchmarks/bench_retrieval.py: the projection makes the index ~10x smaller and faster to build
-    at the same recall on structured descriptors (docs/decisions.md)."""
-    pca_dim: int = 256
-    """Dimensions of the index projection (``"hnsw_pca"``); benchmarks/bench_retrieval.py."""
-    pca_sample: int = 20000
-    """Entries (seeded sample) the projection is fitted on."""
-    hnsw_m: int = 16
-    """HNSW graph degree M. First chosen as 12 on 100k structured descriptors
-    (benchmarks/bench_retrieval.py: M = 8/12/16 all reach recall@5 1.0 at ef 192-256 there); raised
-    to 16 with the ``"l2_mips"`` space and shards (D-15.5): on the 351k nuScenes-like memory at
-    ef 192, one M-12 ``"ip"`` graph missed 1.2 % of drone queries' exact top-1, one M-16 ``"ip"``
-    graph 0.9 %, one M-16 ``"l2_mips"`` graph 0.5 %."""
-    hnsw_space: str = "l2_mips"
-    """How the graph measures the inner product (:class:`~simfuse.memory._retrieval.HnswIndex`):
-    ``"l2_mips"`` (Euclidean on norm-augmented vectors: the same ranking, a metric graph) or
-    ``"ip"`` (hnswlib's ``1 - dot``, the layout before D-15.5; memories saved so still load)."""
-    ef_construction: int = 200
-    """HNSW build beam width (hnswlib default)."""
-    ef_search: int = 256
-    """HNSW query beam width per shard; the effective value is ``max(ef_search, candidates)``.
-    hnswlib does not save it, the manifest does. 192 until D-15.5 (ef = 128 missed exact top-5
-    neighbours of outlying queries in tests/test_memory.py's structured set and gave recall@5
-    0.9998 at 100k; 192 found all there); 256 since: at 351k entries in 4 ``"l2_mips"`` M-16
-    shards it takes the gate to 99.92 % identical to exact search on 10,000 drone queries
-    (192: 99.87 %) at 12.6x the speed of brute force (benchmarks/memory_340k_reindex.py)."""
-    shard_size: int = 100_000
-    """Most entries per HNSW graph: a memory of N entries builds ``ceil(N / shard_size)`` graphs
-    (round-robin rows) and a query searches them all (docs/decisions.md D-15.5). Measured on the
-    351k nuScenes-like memory with 10,000 drone queries: one graph missed the exact top-1 of
-    0.5 % of queries (M 16, ``"l2_mips"``, ef 192) and 1.2 % as first shipped (M 12, ``"ip"``);
-    4 graphs of 88k at ef 256 0.08 % at 12.6x brute force, 8 graphs of 44k at ef 192 0.07 % at
-    only 9.6x. Memories up to 100k entries (every test) keep one graph."""
-    index_candidates: int = 64
-    """Entries the index returns per query for the exact re-rank, of which the best ``K'`` are
-    kept (so answers stay the §2.4 ``K' = max(4K, 32)`` re-ranked entries). Measured: with exact
-    search on the PCA-256 projection itself, 32 candidates contain the exact top-1 of 99.87 % of
-    10,000 cross-platform queries at 351k entries, 64 of 99.96 % (D-15.5)."""
-    num_threads: int = 2
-    """Threads for index build and query (the 2-core machines here). With more than one build
-    thread the graph can depend on scheduling; ``num_threads=1`` builds bit-reproducibly."""
-    seed: int = 0
-    """Seeds the index build (hnswlib ``random_seed``) and the projection's fitting sample."""
-    chunk_size: int = 512
-    """Instances encoded per call during :meth:`ObjectMemory.build`."""
+    """Candidate search: ``"hnsw_pca"`` (HNSW on a ``tuning.pca_dim`` projection, then the exact
+    re-rank), ``"hnsw"`` (HNSW on the full descriptors) or ``"exact"`` (brute force) (D12)."""
     storage: str = "exact"
-    """What the memory keeps (docs/decisions.md D-15.1): ``"exact"`` — float32 descriptors and
-    points (9.2 kB of descriptor per entry), the gate is the paper's exact cosine; ``"compact"`` —
-    ``code_dim`` PCA codes (1.15 kB) and int16/float16 points, candidates re-ranked on the codes.
-    Measured on real nuscenes_hdl32 descriptors (benchmarks/bench_memory_340k.py): the compact gate
-    takes the same accept decision for >= 99.9 % of cross-platform queries but not always the
-    same top-1 entry, because near-ties between entries are closer (median top-1/top-2 gap
-    3e-4 at 7k entries) than any ~1 kB code reproduces; hence exact is the default."""
-    code_dim: int = 1024
-    """PCA coefficients per entry in ``storage="compact"``: the first 128 as float16, the rest
-    int8 (1,152 bytes at 1024; :mod:`simfuse.memory._codes`)."""
+    """What the memory keeps: ``"exact"`` — float32 descriptors and points, the gate is the
+    paper's exact cosine; ``"compact"`` — ``tuning.code_dim`` PCA codes and int16 xyz / float16
+    feature points, candidates re-ranked on the codes (docs/decisions.md D-15.1, D-15.2)."""
+    num_threads: int = 2
+    """Threads for index build and query (the default suits the 2-core machines the defaults were
+    measured on). With more than one build thread the graph can depend on scheduling;
+    ``num_threads=1`` builds bit-reproducibly. Query-time."""
+    tuning: IndexConfig = field(default_factory=IndexConfig)
+    """Index and storage tuning (:class:`IndexConfig`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.descriptor, DescriptorConfig):
             raise TypeError(f"config.descriptor: expected a DescriptorConfig, got {type(self.descriptor).__name__}")
-        for name, lo in (("k", 1), ("pca_dim", 1), ("pca_sample", 1), ("hnsw_m", 2), ("ef_construction", 1),
-                         ("ef_search", 1), ("shard_size", 1), ("index_candidates", 1), ("num_threads", 1),
-                         ("seed", 0), ("chunk_size", 1), ("code_dim", 1)):
+        if not isinstance(self.tuning, IndexConfig):
+            raise TypeError(f"config.tuning: expected an IndexConfig, got {type(self.tuning).__name__}")
+        for name, lo in (("k", 1), ("num_threads", 1)):
             object.__setattr__(self, name, check_int(getattr(self, name), f"config.{name}", minimum=lo))
         for name in ("delta_1", "delta_n"):
             v = getattr(self, name)
@@ -123,34 +130,81 @@ class MemoryConfig:
             object.__setattr__(self, name, float(v))
         if not isinstance(self.index, str) or self.index not in _INDEX_KINDS:
             raise ValueError(f"config.index: expected one of {_INDEX_KINDS}, got {self.index!r}")
-        if not isinstance(self.hnsw_space, str) or self.hnsw_space not in _HNSW_SPACES:
-            raise ValueError(f"config.hnsw_space: expected one of {_HNSW_SPACES}, got {self.hnsw_space!r}")
         if not isinstance(self.storage, str) or self.storage not in _STORAGE:
             raise ValueError(f"config.storage: expected one of {_STORAGE}, got {self.storage!r}")
-        if self.storage == "compact" and self.code_dim > self.descriptor.dim:
-            raise ValueError(f"config.code_dim: expected <= descriptor dim {self.descriptor.dim}, got {self.code_dim}")
-        if self.index == "hnsw_pca" and self.pca_dim >= self.descriptor.dim:
-            raise ValueError(f"config.pca_dim: expected < descriptor dim {self.descriptor.dim}, got {self.pca_dim}")
+        t = self.tuning
+        if self.storage == "compact" and t.code_dim > self.descriptor.dim:
+            raise ValueError(f"config.tuning.code_dim: expected <= descriptor dim {self.descriptor.dim}, got {t.code_dim}")
+        if self.index == "hnsw_pca" and t.pca_dim >= self.descriptor.dim:
+            raise ValueError(f"config.tuning.pca_dim: expected < descriptor dim {self.descriptor.dim}, got {t.pca_dim}")
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached for names the instance lacks: the 0.1 flat spelling of a tuning field
+        if name in _TUNING:
+            warnings.warn(f"MemoryConfig.{name} is deprecated and removed in 0.3; read "
+                          f"MemoryConfig.tuning.{name}", DeprecationWarning, stacklevel=2)
+            return getattr(self.tuning, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def to_dict(self) -> dict:
-        """Plain JSON-able dict (the descriptor config nested), inverse of :meth:`from_dict`."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """Plain JSON-able dict, inverse of :meth:`from_dict`: the descriptor config nested, the
+        tuning fields flat beside the others — the 0.1 layout, which saved manifests hold and
+        :func:`~simfuse.repair.memory_fingerprint` hashes, so stores written by 0.1 keep their ids
+        (D-26.10)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "tuning"}
         d["descriptor"] = self.descriptor.to_dict()
+        d.update(dataclasses.asdict(self.tuning))
         return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MemoryConfig":
-        """Config from :meth:`to_dict` output; unknown fields are an error."""
+        """Config from :meth:`to_dict` output (missing fields take the defaults); unknown fields are
+        an error."""
         if not isinstance(d, Mapping):
             raise TypeError(f"d: expected a mapping, got {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = {f.name for f in dataclasses.fields(cls) if f.name != "tuning"} | set(_TUNING)
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"d: unknown MemoryConfig fields {unknown}; expected a subset of {sorted(names)}")
-        kw = dict(d)
+        kw = {k: v for k, v in d.items() if k not in _TUNING}
         if "descriptor" in kw:
             kw["descriptor"] = DescriptorConfig.from_dict(kw["descriptor"])
-        return cls(**kw)
+        return cls(**kw, tuning=IndexConfig(**{k: v for k, v in d.items() if k in _TUNING}))
+
+
+_dataclass_init = MemoryConfig.__init__
+
+
+@functools.wraps(_dataclass_init)
+def _init_accepting_flat_tuning(self: MemoryConfig, *args: Any, **kwargs: Any) -> None:
+    flat = {name: kwargs.pop(name) for name in _TUNING if name in kwargs}
+    if flat:
+        spelled = ", ".join(f"{n}=..." for n in flat)
+        warnings.warn(f"MemoryConfig({spelled}) is deprecated and removed in 0.3; write "
+                      f"MemoryConfig(tuning=IndexConfig({spelled}))", DeprecationWarning, stacklevel=2)
+        given = kwargs.get("tuning", args[7] if len(args) > 7 else IndexConfig())
+        if not isinstance(given, IndexConfig):
+            raise TypeError(f"config.tuning: expected an IndexConfig, got {type(given).__name__}")
+        tuning = dataclasses.replace(given, **flat)
+        if len(args) > 7:
+            args = args[:7] + (tuning,) + args[8:]
+        else:
+            kwargs["tuning"] = tuning
+    _dataclass_init(self, *args, **kwargs)
+
+
+MemoryConfig.__init__ = _init_accepting_flat_tuning
+
+
+def replace_flat(config: MemoryConfig, changes: Mapping[str, Any]) -> MemoryConfig:
+    """``config`` with ``changes`` given by their flat :meth:`~MemoryConfig.to_dict` names (a tuning
+    field or a top-level one), without the deprecation warning (the store's and
+    :meth:`ObjectMemory.with_config`'s spelling).
+
+    >>> replace_flat(MemoryConfig(), {"ef_search": 64, "k": 3}).tuning.ef_search
+    64
+    """
+    return MemoryConfig.from_dict(dict(config.to_dict(), **changes))
 
 
 class SourceInstance(NamedTuple):
@@ -219,42 +273,6 @@ class SearchResult(NamedTuple):
     """(Q, k) int64 — entries by decreasing exact cosine, -1 padded."""
     similarity: Any
     """(Q, k) float32 — their cosines, -inf where padded."""
-
-
-class SimilarityStudy(NamedTuple):
-    """Leave-one-out similarities of a memory against itself (:meth:`ObjectMemory.similarity_study`).
-
-    >>> import numpy as np
-    >>> s = SimilarityStudy(np.array([0, 1]), np.float32([[0.99, 0.9], [0.97, 0.95]]),
-    ...                     np.array([[1, 2], [0, 2]]), np.array([[True, False], [True, True]]), (0.5,))
-    >>> d = s.as_dict()
-    >>> d["n_queries"], d["k"], round(d["top1"]["0.5"], 3), d["top1_same_label"]
-    (2, 2, 0.98, 1.0)
-    """
-
-    query_index: np.ndarray
-    """(S,) int64 — the sampled entries used as queries."""
-    similarity: np.ndarray
-    """(S, K) float32 — their top-K exact cosines to other entries (other frames), -inf padded."""
-    neighbours: np.ndarray
-    """(S, K) int64 — those entries."""
-    same_label: np.ndarray
-    """(S, K) bool — neighbour has the query's label."""
-    quantiles: tuple
-    """The quantile levels used in :meth:`as_dict`."""
-
-    def as_dict(self) -> dict:
-        """``{"top1": {q: v}, "topK": {q: v}, "n_queries": S, "k": K}`` (JSON-able)."""
-        top1 = self.similarity[:, 0] if self.similarity.shape[1] else np.zeros(0)
-        topk = self.similarity[:, -1] if self.similarity.shape[1] else np.zeros(0)
-
-        def qs(v):
-            v = v[np.isfinite(v)]
-            return {f"{q:g}": (float(np.quantile(v, q)) if v.size else None) for q in self.quantiles}
-
-        return {"n_queries": int(self.query_index.size), "k": int(self.similarity.shape[1]),
-                "top1": qs(top1), f"top{self.similarity.shape[1]}": qs(topk),
-                "top1_same_label": float(self.same_label[:, 0].mean()) if self.same_label.size else None}
 
 
 def config_diff(a: MemoryConfig, b: MemoryConfig, skip: Sequence[str] = ()) -> list:

@@ -5,7 +5,6 @@ are the bases it inherits from (:mod:`simfuse.memory._queries`, :mod:`simfuse.me
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Dict, Iterable, Optional, Sequence, Tuple
 
 import numpy as np
@@ -14,13 +13,19 @@ from . import _codes
 from ._classes import ClassNamesMethods, check_class_names
 from ._assemble import assemble, build_index
 from ._build import row_blocks, unit_rows
-from ._config import QUERY_FIELDS, MemoryConfig, SourceInstance
+from ._config import QUERY_FIELDS, MemoryConfig, SourceInstance, replace_flat
 from ._queries import QueryMethods
 from ._verified_api import VerifiedGateMethods
 from .._validation import check_array, check_int
 from ..descriptor import DescriptorConfig  # noqa: F401 (the class docstring's example uses it)
 
 __all__ = ["ObjectMemory"]
+
+
+def _moved(old: str, new: str) -> None:
+    import warnings
+
+    warnings.warn(f"{old} is deprecated and removed in 0.3; use {new}", DeprecationWarning, stacklevel=3)
 
 
 class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
@@ -77,11 +82,11 @@ class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
         Entries whose crop is empty (no points) or that the encoder marks invalid are skipped and
         counted (:attr:`n_skipped`, :attr:`build_info`); bad input (NaN points, label < 1,
         non-positive box sizes, differing feature columns) raises ``ValueError`` naming the instance.
-        Encodes ``config.chunk_size`` instances per call with a tqdm bar (``progress=False`` hides it).
+        Encodes ``config.tuning.chunk_size`` instances per call with a tqdm bar (``progress=False`` hides it).
 
         path: build straight into this memory directory (as :meth:`save` writes it) and return the
           memory memory-mapped from there. Descriptors and points stream to disk chunk by chunk,
-          the index projection is fitted on ``config.pca_sample`` entries, so memory stays bounded
+          the index projection is fitted on ``config.tuning.pca_sample`` entries, so memory stays bounded
           (a nuScenes-sized memory builds in a few GB). Atomic: everything goes into a hidden
           sibling directory that replaces ``path`` only when complete; an error or an interrupt
           (Ctrl-C) removes it and leaves ``path`` as it was. ``overwrite`` as in :meth:`save`.
@@ -175,7 +180,6 @@ class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
     n_features = property(lambda self: self._n_features, doc="Feature columns C of the stored points.")
     dim = property(lambda self: self._config.descriptor.dim, doc="Descriptor length D.")
     build_info = property(lambda self: dict(self._info), doc="Counts and timings of the build.")
-    storage = property(lambda self: self._config.storage, doc="``config.storage``: ``'exact'`` or ``'compact'``.")
 
     @property
     def descriptors(self) -> Any:
@@ -217,15 +221,37 @@ class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
     # queries: _queries.QueryMethods; class names (D-23.10): _classes.ClassNamesMethods;
     # verified gate (issue 11): _verified_api.VerifiedGateMethods
     def with_config(self, **changes: Any) -> "ObjectMemory":
-        """The same memory (arrays shared) with new query-time settings (``k``, ``delta_1``,
-        ``delta_n``, ``ef_search``, ``index_candidates``, ``num_threads``), e.g. for a threshold sweep."""
+        """The same memory (arrays shared) with new query-time settings, e.g. for a threshold sweep:
+        ``k``, ``delta_1``, ``delta_n``, ``num_threads`` and the tuning's ``ef_search`` and
+        ``index_candidates``, each named flat (``memory.with_config(ef_search=512)``)."""
         bad = sorted(set(changes) - set(QUERY_FIELDS))
         if bad:
             raise ValueError(f"with_config: only query-time fields {QUERY_FIELDS} can change, got {bad}")
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
-        new._config = dataclasses.replace(self._config, **changes)
+        new._config = replace_flat(self._config, changes)
         return new
+
+    # ------------------------------------------------------------- deprecated (removed in 0.3)
+    @property
+    def storage(self) -> str:
+        """Deprecated (removed in 0.3): ``config.storage``."""
+        _moved("ObjectMemory.storage", "ObjectMemory.config.storage")
+        return self._config.storage
+
+    def similarity_study(self, *args: Any, **kwargs: Any) -> Any:
+        """Deprecated (removed in 0.3): :func:`simfuse.memory.thresholds.similarity_study`."""
+        from .thresholds import similarity_study
+
+        _moved("ObjectMemory.similarity_study(...)", "simfuse.memory.similarity_study(memory, ...)")
+        return similarity_study(self, *args, **kwargs)
+
+    def apply_gate(self, *args: Any, **kwargs: Any) -> Any:
+        """Deprecated (removed in 0.3): :func:`simfuse.memory.thresholds.apply_gate`."""
+        from .thresholds import apply_gate
+
+        _moved("ObjectMemory.apply_gate(...)", "simfuse.memory.apply_gate(memory, ...)")
+        return apply_gate(self, *args, **kwargs)
 
     # ---------------------------------------------------------------------------------- storage
     def save(self, path: Any, *, overwrite: bool = True) -> None:

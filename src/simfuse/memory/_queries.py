@@ -1,8 +1,8 @@
 """The §2.4 queries of an :class:`~simfuse.memory.ObjectMemory` (private; method.md §2.3-§2.4).
 
 :class:`QueryMethods` is a base of ``ObjectMemory``: users call ``memory.query(...)``,
-``memory.query_descriptors(...)``, ``memory.search(...)``, ``memory.apply_gate(...)`` and
-``memory.similarity_study(...)`` there. Candidates come from the index or the brute force, the
+``memory.query_descriptors(...)`` and ``memory.search(...)`` there (the threshold studies are
+functions of :mod:`simfuse.memory.thresholds`). Candidates come from the index or the brute force, the
 exact re-rank and the gate from :mod:`simfuse.memory._retrieval`; a ``storage="compact"`` memory
 answers from its codes (:mod:`simfuse.memory._codes`). The methods read the memory's state
 (``_config``, ``_a``, ``_index``, ``_projection``, ``_book``) that ``ObjectMemory`` sets up.
@@ -11,15 +11,15 @@ answers from its codes (:mod:`simfuse.memory._codes`). The methods read the memo
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import numpy as np
 
 from . import _retrieval as _r
 from . import _codes
 from ._build import unit_rows
-from ._config import QueryResult, SearchResult, SimilarityStudy, config_diff
-from .._validation import check_array, check_boxes, check_int, check_points, check_vector, make_rng, to_numpy
+from ._config import QueryResult, SearchResult, config_diff
+from .._validation import check_array, check_boxes, check_int, check_points, check_vector, to_numpy
 from ..descriptor import DescriptorConfig, EncodedCrops, encode_crops
 
 __all__ = ["QueryMethods"]
@@ -57,9 +57,9 @@ class QueryMethods:
         if exact or self._index is None:
             return self._brute_force(q, kc)
         x = _r.project(q, self._projection)
-        kf = min(max(kc, self._config.index_candidates), n)  # more than K' for the re-rank: D-15.5
+        kf = min(max(kc, self._config.tuning.index_candidates), n)  # more than K' for the re-rank: D-15.5
         try:
-            return self._index.knn(x, kf, ef=max(self._config.ef_search, kf), num_threads=self._config.num_threads)
+            return self._index.knn(x, kf, ef=max(self._config.tuning.ef_search, kf), num_threads=self._config.num_threads)
         except RuntimeError as exc:  # hnswlib could not return kc results: answer exactly instead
             import warnings
 
@@ -139,45 +139,3 @@ class QueryMethods:
         org = None if origin is None else check_vector(origin, "origin", 3)
         enc = encode_crops(pts, bx, origin=org, config=self._config.descriptor)
         return self._gate(np.asarray(enc.descriptors), np.asarray(enc.valid, bool), exact, restore)
-
-    def apply_gate(self, search: SearchResult, *, delta_1: Optional[float] = None,
-                   delta_n: Optional[float] = None) -> QueryResult:
-        """The gate on a :meth:`search` result with ``k >= config.k``, optionally with other
-        thresholds (a sweep without searching again). Equals :meth:`query_descriptors` for the same
-        thresholds up to float32 rounding of the similarities (a :class:`SearchResult` stores them
-        as float32; a similarity within ~1e-7 of a threshold may fall on the other side)."""
-        c = dataclasses.replace(self._config,
-                                delta_1=self._config.delta_1 if delta_1 is None else delta_1,
-                                delta_n=self._config.delta_n if delta_n is None else delta_n)
-        idx = np.asarray(search.index)
-        sim = np.asarray(search.similarity, np.float64)
-        if idx.ndim != 2 or idx.shape[1] < c.k or sim.shape != idx.shape:
-            raise ValueError(f"search: expected a SearchResult with k >= {c.k} columns, got {idx.shape}")
-        return QueryResult(*_r.gate(idx, sim, np.asarray(self._a["labels"]), c.k, c.delta_1, c.delta_n))
-
-    def similarity_study(self, n_queries: int = 2000, *, seed: int = 0, exclude_same_frame: bool = True,
-                         quantiles: Sequence[float] = (0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99)
-                         ) -> SimilarityStudy:
-        """Leave-one-out similarities of the memory against itself: ``n_queries`` seeded entries,
-        each against all entries except itself and (``exclude_same_frame``) entries of its own
-        frame, exact brute force (``O(n_queries N D)``), top ``config.k``. Calibration input for
-        ``delta_1`` / ``delta_n`` (method.md §2.4)."""
-        n = len(self)
-        s = min(check_int(n_queries, "n_queries", minimum=1), n)
-        rng = make_rng(seed)
-        rows = np.sort(rng.choice(n, size=s, replace=False)) if s else np.zeros(0, np.int64)
-        if exclude_same_frame:
-            _, groups = np.unique(np.asarray(self._a["frame_ids"]), return_inverse=True)
-        else:
-            groups = np.arange(n)
-        q = np.asarray(self.descriptors[rows], np.float32)
-        k = self._config.k
-        cand = self._brute_force(q, _r.candidate_count(k), exclude=(groups[rows], groups))
-        idx, sim = self._rerank(q, cand)
-        out_i = np.full((s, k), -1, np.int64)
-        out_s = np.full((s, k), -np.inf, np.float32)
-        w = min(k, idx.shape[1])
-        out_i[:, :w], out_s[:, :w] = idx[:, :w], sim[:, :w]
-        labels = np.asarray(self._a["labels"])
-        same = (out_i >= 0) & (labels[np.maximum(out_i, 0)] == labels[rows][:, None])
-        return SimilarityStudy(rows.astype(np.int64), out_s, out_i, same, tuple(float(x) for x in quantiles))
