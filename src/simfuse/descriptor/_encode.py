@@ -95,8 +95,8 @@ def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backen
       numpy array or torch tensor.
     config: :class:`DescriptorConfig` (``n_points``, ``embed_dim``, ``n_stages``, ``k``, ``alpha``,
       ``beta`` are used).
-    backend: ``"auto"`` (numba for numpy and CPU tensors — it is ~20-40x faster than torch on the
-      CPU, benchmarks/bench_descriptor.py — torch for tensors on other devices), ``"numba"``
+    backend: ``"auto"`` (numba for numpy and CPU tensors, the faster on a CPU
+      (benchmarks/bench_descriptor.py); torch for tensors on other devices), ``"numba"``
       (fused CPU kernel) or ``"torch"`` (chunked torch, on the tensor's device; numpy input runs it
       on the CPU).
     _chunk: private — objects per torch chunk (default 32 on CPU, 256 on CUDA), for tests.
@@ -130,8 +130,8 @@ def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backen
 
 def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, dtype: Any = np.float32) -> Any:
     """The literal reference of :func:`encode`: plain numpy, one object at a time, method.md §2.2
-    word by word (see :mod:`simfuse.descriptor._naive` for its arithmetic). Slow (~30-50 ms per
-    object, materialising every (G, K, 2C) tensor); for tests and benchmarks.
+    word by word (see :mod:`simfuse.descriptor._naive` for its arithmetic). Slow (it materialises
+    every (G, K, 2C) tensor); for tests and benchmarks.
 
     points: (B, n_points, 3) float — centred point sets (numpy or torch).
     dtype: ``np.float32`` (the spec) or ``np.float64`` (every step in float64, for error studies).

@@ -21,7 +21,7 @@ __all__ = ["encode_torch", "default_chunk"]
 
 
 def default_chunk(device: "torch.device") -> int:
-    """Objects per chunk: 32 on CPU (bandwidth-bound; best of 8-64 in benchmarks/bench_descriptor.py),
+    """Objects per chunk: 32 on CPU (bandwidth-bound; chosen with benchmarks/bench_descriptor.py),
     256 on CUDA (about 1 GB of intermediates)."""
     return 256 if device.type == "cuda" else 32
 
