@@ -167,3 +167,28 @@ def test_the_old_store_answers_like_a_fresh_build_of_its_entries(mmap):
     dense = np.array([i.points.shape[0] >= memory.config.descriptor.sparse_threshold for i in inst])
     assert dense.any()
     assert cos[dense].min() > 0.99999
+
+
+#: packages whose __init__.py still holds implementation (issue 26 moves it out): the gate
+#: engineer's simulation/, and cli/ (its commands)
+INIT_WITH_CODE = {"simulation", "cli"}
+
+
+def _is_reexport(node: ast.stmt) -> bool:
+    if isinstance(node, (ast.Import, ast.ImportFrom)):
+        return True
+    if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+        return True  # the docstring
+    targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) else []
+    return [getattr(t, "id", None) for t in targets] == ["__all__"]
+
+
+@pytest.mark.parametrize("init", sorted(p.relative_to(PKG).as_posix() for p in PKG.glob("*/__init__.py")))
+def test_package_inits_import_and_reexport_only(init):
+    """Issue 26: a package's __init__.py imports and re-exports; the implementation lives in named modules."""
+    body = ast.parse((PKG / init).read_text()).body
+    code = [f"line {n.lineno}: {type(n).__name__}" for n in body if not _is_reexport(n)]
+    if init.split("/")[0] in INIT_WITH_CODE:  # kept honest: once moved out, drop it from the set
+        assert code, f"{init} re-exports only now: remove it from INIT_WITH_CODE"
+    else:
+        assert not code, f"{init} holds code, not only imports and __all__: {code}"
