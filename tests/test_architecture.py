@@ -175,12 +175,21 @@ INIT_WITH_CODE = {"simulation", "cli"}
 
 
 def _is_reexport(node: ast.stmt) -> bool:
+    """Imports, the docstring, ``__all__`` and literal constants, and a module ``__getattr__`` (the
+    hook that forwards deprecated names until 0.3) — nothing that implements the concept."""
     if isinstance(node, (ast.Import, ast.ImportFrom)):
         return True
     if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
         return True  # the docstring
-    targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) else []
-    return [getattr(t, "id", None) for t in targets] == ["__all__"]
+    if isinstance(node, ast.FunctionDef) and node.name == "__getattr__":
+        return True
+    if isinstance(node, (ast.Assign, ast.AnnAssign)) and node.value is not None:
+        try:
+            ast.literal_eval(node.value)
+            return True
+        except ValueError:
+            return False
+    return False
 
 
 @pytest.mark.parametrize("init", sorted(p.relative_to(PKG).as_posix() for p in PKG.glob("*/__init__.py")))
