@@ -170,8 +170,8 @@ def test_the_old_store_answers_like_a_fresh_build_of_its_entries(mmap):
 
 
 #: packages whose __init__.py still holds implementation (issue 26 moves it out): the gate
-#: engineer's simulation/, and cli/ (its commands)
-INIT_WITH_CODE = {"simulation", "cli"}
+#: engineer's simulation/ (drop it here when that branch lands)
+INIT_WITH_CODE = {"simulation"}
 
 
 def _is_reexport(node: ast.stmt) -> bool:
