@@ -23,14 +23,18 @@ ALLOWED = {
     "descriptor": set(),
     "memory": {"descriptor"},
     "simulation": set(),
-    "repair": {"descriptor", "memory", "simulation"},
+    "gate": {"descriptor", "memory", "simulation"},
+    "repair": {"descriptor", "memory", "simulation", "gate"},
     "metrics": set(),
     "synthetic": set(),
     "io": {"descriptor", "memory", "synthetic"},
-    "integrations": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io"},
-    "cli": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io", "integrations"},
-    "__init__": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io"},
+    "integrations": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io"},
+    "cli": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io", "integrations"},
+    "__init__": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io"},
 }
+#: the deprecated forwards of names that moved from memory/ to gate/ (issue 26; removed in 0.3): the
+#: only upward imports, function-level, each listed by file and target
+DEPRECATED_UPWARD = {("memory/__init__.py", "simfuse.gate"), ("memory/_verified_api.py", "simfuse.gate")}
 #: thin re-exports at the flat layout's old paths (tests/test_public_api.py pins them)
 SHIMS = {"refresh", "edit_store", "distributed", "view_filters", "demo"}
 FRAMEWORKS = {"pcdet", "mmdet3d", "mmengine", "mmcv", "mmdet"}
@@ -90,7 +94,7 @@ def violations():
                 continue
             if other in SHIMS:
                 out.append(f"{rel}:{line} imports the deprecated path {full}")
-            elif other not in ALLOWED[own]:
+            elif other not in ALLOWED[own] and (rel.as_posix(), full) not in DEPRECATED_UPWARD:
                 out.append(f"{rel}:{line}: layer {own!r} may not import {full} (layer {other!r})")
         for node in ast.walk(tree):  # frameworks: only in integrations
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
@@ -130,7 +134,7 @@ def test_demo_does_not_import_the_cli():
 
 
 def test_every_concept_has_its_folder():
-    for concept in ("descriptor", "memory", "simulation", "repair", "metrics", "cli", "io", "integrations",
+    for concept in ("descriptor", "memory", "simulation", "gate", "repair", "metrics", "cli", "io", "integrations",
                     "synthetic"):
         assert (PKG / concept / "__init__.py").is_file(), concept
     flat_private = sorted(p.name for p in PKG.glob("_*.py") if not p.name.startswith("__"))

@@ -13,13 +13,14 @@ The usual loop, at each pseudo-label refresh::
     # ... train on out.points / out.boxes, weighting box regression by simfuse.cmlr_weights
 """
 
-from . import boxes, io, metrics, sampling, synthetic
+from . import boxes, gate, io, metrics, sampling, synthetic
 from ._version import __version__
 from .boxes import iou_3d, iou_bev, points_in_boxes, points_in_boxes_mask
 from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
 from .repair.distributed import repair_frames_distributed
 from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
 from .repair.edit_store import EditStore, EditStoreError, memory_fingerprint
+from .gate import PaperGate, VerifiedGate
 from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
 from .repair.frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
@@ -30,6 +31,7 @@ __all__ = [
     "__version__",
     # submodules
     "boxes",
+    "gate",
     "io",
     "metrics",
     "sampling",
@@ -51,6 +53,9 @@ __all__ = [
     "ObjectMemory",
     "QueryResult",
     "MemoryFormatError",
+    # the gate (method.md §2.4; issue 11)
+    "PaperGate",
+    "VerifiedGate",
     # Target Simulation and repair (method.md §3)
     "SimulationConfig",
     "SimulatedObject",

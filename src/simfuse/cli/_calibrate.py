@@ -1,5 +1,5 @@
 """``simfuse memory calibrate`` (private; :mod:`simfuse.cli` calls :func:`run`): fit the verified
-gate's thresholds (:meth:`simfuse.ObjectMemory.calibrate`) from labelled **source** frames — the
+gate's thresholds (:func:`simfuse.gate.calibrate`) from labelled **source** frames — the
 infos of OpenPCDet's KITTI, nuScenes or Waymo datasets or MMDetection3D's v2 infos and their point
 files (:mod:`simfuse.cli._sources`) — and save the memory with its calibration (docs/decisions.md
 D-11.21, D-23.12 .. D-23.16).
@@ -144,15 +144,15 @@ def _check_inputs(infos: Sequence[object], classes: Dict[str, int], args: argpar
 def summary_lines(cal: object) -> list:
     """One line per support bin: its point range, positives, negatives and thresholds.
 
-    >>> from simfuse.memory import GateCalibration, VerifyConfig
-    >>> cal = GateCalibration(((0.1, 1.0, -1.0),) * 4, VerifyConfig().signature(), {}, counts=((3, 4),) * 4,
+    >>> from simfuse.gate import GateCalibration, VerifiedGate
+    >>> cal = GateCalibration(((0.1, 1.0, -1.0),) * 4, VerifiedGate().signature(), {}, counts=((3, 4),) * 4,
     ...                       inherited=(True, False, False, False))
     >>> summary_lines(cal)[0]
     '  0-9 pts: 3 positives / 4 negatives, thresholds coverage >= 0.1, free space <= 1, cosine >= -1 (inherited)'
     """
-    from ..memory import VerifyConfig
+    from ..gate import VerifiedGate
 
-    edges = list(cal.verify.get("bins", VerifyConfig().bins))
+    edges = list(cal.verify.get("bins", VerifiedGate().bins))
     lo = [0] + edges
     hi = [f"{e - 1}" for e in edges] + ["inf"]
     out = []
@@ -165,6 +165,7 @@ def summary_lines(cal: object) -> list:
 def run(args: argparse.Namespace) -> int:
     """The ``simfuse memory calibrate`` command (module docstring)."""
     from ._sources import check_point_features, read_source_infos
+    from ..gate import calibrate
     from ..memory import ObjectMemory
 
     for name in ("max_frames", "per_frame", "min_positives"):
@@ -185,9 +186,8 @@ def run(args: argparse.Namespace) -> int:
     own = memory_frame_ids(memory, use)
     frames = source_frames(infos, fmt, classes, args.num_point_features, args.max_frames, tuple(args.origin), own)
     try:
-        calibrated = memory.calibrate(frames, seed=args.seed, min_positives=args.min_positives,
-                                      max_frames=args.max_frames, per_frame=args.per_frame,
-                                      progress=not args.quiet)
+        calibrated = calibrate(memory, frames, seed=args.seed, min_positives=args.min_positives,
+                               max_frames=args.max_frames, per_frame=args.per_frame, progress=not args.quiet)
     except ValueError as exc:
         msg = str(exc)
         if msg.startswith("frames: ") and args.max_frames is not None:  # the calibration's data-shortage messages

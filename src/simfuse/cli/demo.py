@@ -164,7 +164,9 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
         n_cal = min(_CALIBRATION_FRAMES, len(src_scenes))
         cal_frames = [src_scenes[j] for j in np.sort(rng.choice(len(src_scenes), size=n_cal, replace=False))]
         min_pos = max(3, min(20, round(20 * n_cal / _CALIBRATION_FRAMES)))
-        memory = memory.calibrate(cal_frames, seed=seed, min_positives=min_pos, progress=progress)
+        from ..gate import calibrate
+
+        memory = calibrate(memory, cal_frames, seed=seed, min_positives=min_pos, progress=progress)
         calibration = {"frames": n_cal, "min_positives": min_pos,
                        "counts": [list(map(int, c)) for c in memory.calibration.counts]}
         lap("calibration")
@@ -255,7 +257,7 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
     report = {
         "simfuse_version": __version__,
         "config": {"source": source, "target": target, "frames": frames, "source_frames": source_frames,
-                   "seed": seed, "gate": repair_config.gate, "repair_config": repair_config.fingerprint(),
+                   "seed": seed, "gate": repair_config.gate.name, "repair_config": repair_config.fingerprint(),
                    "calibration": calibration,
                    "simulation": {"tau_az": sim_config.tau_az, "tau_el": sim_config.tau_el,
                                   "n_min": sim_config.n_min, "phi_max": sim_config.phi_max,

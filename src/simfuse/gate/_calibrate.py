@@ -14,13 +14,13 @@ other frames' entries can match it):
   lowest 5 % of the points under the box, resting on those points, holding at least 5 points above
   the ground margin, 3D IoU <= 0.05 to every GT box.
 
-Every query goes through the verified gate (:func:`~simfuse.memory._gate_verified.verified_query`,
+Every query goes through the verified gate (:func:`~simfuse.gate._verified.verified_query`,
 thresholds off); per support bin the ``(coverage, free_space, cosine)`` triple maximising
 ``TPR - negative_weight * FPR`` over a grid is kept (ties to the first in grid order: lowest
 coverage, strictest free space, lowest cosine). A bin with fewer
 than ``min_positives`` positives takes the thresholds of the nearest bin that has enough (ties
 to the denser side). The same queries fit the ``rule="logistic"`` model per bin
-(:mod:`simfuse.memory._logistic`; same bins, same inheritance, the score threshold by the same
+(:mod:`simfuse.gate._logistic`; same bins, same inheritance, the score threshold by the same
 objective). The result, a :class:`GateCalibration`, is stored in the memory's manifest.
 
 A calibration that would check nothing is refused (``ValueError``, docs/decisions.md D-23.12), from
@@ -44,14 +44,13 @@ from typing import Any, Iterable, Optional, Tuple
 
 import numpy as np
 
-from . import _retrieval as _r
-from ._config import SearchResult
-from ._logistic import N_FEATURES, features as logistic_features, fit_bins
-from ._verify import VerifyConfig, check_thresholds
+from ..memory import GateCalibration, SearchResult
+from ..memory import _retrieval as _r
+from ._logistic import features as logistic_features, fit_bins
 from .._validation import check_boxes, check_int, check_points, check_positive, check_vector, make_rng
 from ..boxes import iou_3d, points_in_boxes_mask
 
-__all__ = ["GateCalibration", "calibrate", "COVERAGE_GRID", "FREE_SPACE_GRID", "COSINE_GRID", "RESOLUTION",
+__all__ = ["fit_calibration", "COVERAGE_GRID", "FREE_SPACE_GRID", "COSINE_GRID", "RESOLUTION",
            "positives_needed"]
 
 # Query perturbations (module docstring). Measured on vehicle -> drone (docs/decisions.md D-11.3):
@@ -68,95 +67,6 @@ COSINE_GRID = (-1.0, 0.95, 0.96, 0.97, 0.975, 0.98, 0.985, 0.99)
 #: A fitted bin's thresholds must reject at least this fraction of the negatives that pass the
 #: candidate filter (coverage > 0): below it they accept (almost) everything (D-23.12).
 RESOLUTION = 0.1
-
-
-@dataclass(frozen=True)
-class GateCalibration:
-    """Thresholds of the verified gate fitted on source data (:func:`calibrate`).
-
-    >>> cal = GateCalibration(thresholds=((0.1, 1.0, -1.0), (0.2, 0.5, 0.97), (0.3, 0.5, 0.98), (0.3, 0.4, 0.98)),
-    ...                       verify=VerifyConfig().signature(), descriptor={"n_points": 256})
-    >>> GateCalibration.from_dict(cal.to_dict()) == cal
-    True
-    """
-
-    thresholds: Tuple[Tuple[float, float, float], ...]
-    """``(coverage, free_space, cosine)`` per support bin of ``verify["bins"]``."""
-    verify: dict
-    """:meth:`VerifyConfig.signature` of the config it was fitted with (checked at query time)."""
-    descriptor: dict
-    """``DescriptorConfig.to_dict()`` of the memory it was fitted on (checked at query time)."""
-    counts: Tuple[Tuple[int, int], ...] = ()
-    """``(positives, negatives)`` per bin."""
-    rates: Tuple[Tuple[float, float], ...] = ()
-    """``(accepted positives, accepted negatives)`` fraction per bin at the chosen thresholds."""
-    inherited: Tuple[bool, ...] = ()
-    """Bins whose thresholds came from a neighbouring bin (too few positives)."""
-    n_frames: int = 0
-    negative_weight: float = 0.5
-    seed: int = 0
-    logistic: Tuple[Tuple[float, ...], ...] = ()
-    """Per support bin ``(b, w_1 .. w_5, t)``: the ``rule="logistic"`` model and its score
-    threshold (:mod:`simfuse.memory._logistic`; ``t = inf`` rejects the bin). Empty in a
-    calibration stored before the model existed: it still loads, and ``rule="logistic"`` raises."""
-    logistic_rates: Tuple[Tuple[float, float], ...] = ()
-    """``(accepted positives, accepted negatives)`` fraction per bin under the logistic model."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "thresholds",
-                           check_thresholds(self.thresholds, len(self.verify.get("bins", ())) + 1, "thresholds")
-                           if "bins" in self.verify else tuple(tuple(map(float, t)) for t in self.thresholds))
-        object.__setattr__(self, "counts", tuple(tuple(int(v) for v in c) for c in self.counts))
-        object.__setattr__(self, "rates", tuple(tuple(float(v) for v in c) for c in self.rates))
-        object.__setattr__(self, "inherited", tuple(bool(v) for v in self.inherited))
-        object.__setattr__(self, "logistic_rates", tuple(tuple(float(v) for v in c) for c in self.logistic_rates))
-        try:
-            lg = tuple(tuple(float(v) for v in row) for row in self.logistic)
-        except (TypeError, ValueError):
-            raise TypeError(f"logistic: expected one (b, w_1 .. w_{N_FEATURES}, t) row of numbers per support bin, "
-                            f"got {self.logistic!r}") from None
-        if lg:
-            if len(lg) != len(self.thresholds) or any(len(r) != N_FEATURES + 2 for r in lg):
-                raise ValueError(f"logistic: expected {len(self.thresholds)} rows (one per support bin) of "
-                                 f"{N_FEATURES + 2} numbers, got {[len(r) for r in lg]}")
-            if not all(np.isfinite(r[:-1]).all() and not np.isnan(r[-1]) for r in lg):
-                raise ValueError(f"logistic: expected finite weights and a non-NaN threshold, got {lg!r}")
-        object.__setattr__(self, "logistic", lg)
-
-    def to_dict(self) -> dict:
-        """JSON-able form (the memory manifest's ``"calibration"`` entry)."""
-        return {"thresholds": [list(t) for t in self.thresholds], "verify": dict(self.verify),
-                "descriptor": dict(self.descriptor), "counts": [list(c) for c in self.counts],
-                "rates": [list(r) for r in self.rates], "inherited": list(self.inherited),
-                "n_frames": self.n_frames, "negative_weight": self.negative_weight, "seed": self.seed,
-                # strict JSON has no inf: a reject-all threshold is stored as null
-                "logistic": [[v if np.isfinite(v) else None for v in r] for r in self.logistic],
-                "logistic_rates": [list(r) for r in self.logistic_rates]}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "GateCalibration":
-        """Inverse of :meth:`to_dict`."""
-        return cls(thresholds=tuple(tuple(t) for t in d["thresholds"]), verify=dict(d["verify"]),
-                   descriptor=dict(d["descriptor"]), counts=tuple(tuple(c) for c in d.get("counts", ())),
-                   rates=tuple(tuple(r) for r in d.get("rates", ())), inherited=tuple(d.get("inherited", ())),
-                   n_frames=int(d.get("n_frames", 0)), negative_weight=float(d.get("negative_weight", 0.5)),
-                   seed=int(d.get("seed", 0)),
-                   logistic=tuple(tuple(float("inf") if v is None else v for v in r) for r in d.get("logistic", ())),
-                   logistic_rates=tuple(tuple(r) for r in d.get("logistic_rates", ())))
-
-    def check_compatible(self, memory: Any, config: VerifyConfig) -> None:
-        """Raise ``ValueError`` when this calibration does not fit ``memory`` / ``config``."""
-        mine = memory.config.descriptor.to_dict()
-        if dict(self.descriptor) != mine:
-            diff = sorted(k for k in set(mine) | set(self.descriptor) if mine.get(k) != self.descriptor.get(k))
-            raise ValueError(f"calibration: fitted with another descriptor config than the memory's (differs in "
-                             f"{diff}); recalibrate this memory")
-        sig = config.signature()
-        if {k: self.verify.get(k) for k in sig} != sig:
-            diff = sorted(k for k in sig if self.verify.get(k) != sig[k])
-            raise ValueError(f"calibration: fitted with VerifyConfig {', '.join(f'{k}={self.verify.get(k)!r}' for k in diff)}"
-                             f", the query uses {', '.join(f'{k}={sig[k]!r}' for k in diff)}; recalibrate or "
-                             f"query with the calibration's settings")
 
 
 def _frame_fields(f: Any, i: int):
@@ -285,7 +195,7 @@ def _more(n_have: int, n_want: int, n_frames: int) -> str:
             f"{n_have / n_frames:.2g} objects per frame")
 
 
-def _refusal(config: VerifyConfig, counts, thr, inherited, rates, passing, rejected, fitted, n_frames: int,
+def _refusal(config: Any, counts, thr, inherited, rates, passing, rejected, fitted, n_frames: int,
              w: float, min_positives: int) -> Optional[str]:
     """The ValueError message for a degenerate calibration (module docstring), else None."""
     names = _bin_names(config.bins)
@@ -310,9 +220,9 @@ def _refusal(config: VerifyConfig, counts, thr, inherited, rates, passing, rejec
             f"{n_frames} source frames: " + "; ".join(bad) + f" [per bin: {table}]")
 
 
-def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = VerifyConfig(), seed: Any = 0,
-              negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
-              per_frame: int = 8, progress: bool = True, strict: bool = True) -> GateCalibration:
+def fit_calibration(memory: Any, frames: Iterable[Any], *, config: Any = None, seed: Any = 0,
+                    negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
+                    per_frame: int = 8, progress: bool = True, strict: bool = True, depth: int = 0) -> GateCalibration:
     """Fit the verified gate's thresholds per support bin from labelled **source** frames (module
     docstring). No target labels are used.
 
@@ -332,10 +242,12 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     from tqdm.auto import tqdm
 
     from ..descriptor import encode_crops
-    from ._gate_verified import verified_query
+    from ._gates import VerifiedGate
+    from ._verified import verified_query
 
-    if not isinstance(config, VerifyConfig):
-        raise TypeError(f"config: expected a VerifyConfig, got {type(config).__name__}")
+    config = VerifiedGate() if config is None else config
+    if not isinstance(config, VerifiedGate):
+        raise TypeError(f"config: expected a VerifiedGate, got {type(config).__name__}")
     if len(memory) == 0:
         raise ValueError("memory: cannot calibrate an empty memory (it rejects every query)")
     w = check_positive(negative_weight, "negative_weight")
@@ -357,7 +269,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
     fid_to_group = {str(u): g for g, u in enumerate(uniq)}
     cov, fsp, cos, sup, is_pos, top1, ok = [], [], [], [], [], [], []
     n_frames = 0
-    for i, f in enumerate(tqdm(frames, desc="ObjectMemory.calibrate", unit="frame", disable=not progress)):
+    for i, f in enumerate(tqdm(frames, desc="simfuse.gate.calibrate", unit="frame", disable=not progress)):
         if max_frames is not None and n_frames >= max_frames:
             break
         pts, gt, org, fid = _frame_fields(f, i)
@@ -415,7 +327,7 @@ def calibrate(memory: Any, frames: Iterable[Any], *, config: VerifyConfig = Veri
             raise ValueError(refusal)
         import warnings
 
-        warnings.warn(f"calibrate(strict=False): {refusal}", UserWarning, stacklevel=3)
+        warnings.warn(f"calibrate(strict=False): {refusal}", UserWarning, stacklevel=2 + depth)
     x = logistic_features(cov_a, fs_a, cos_a, np.concatenate(top1), np.concatenate(sup))
     lg, lg_rates = fit_bins(x, pos_a, np.concatenate(ok), bins, sorted(fitted), nb, w)
     return GateCalibration(thresholds=tuple(thr), verify=config.signature(),

@@ -1,14 +1,14 @@
 """A small logistic acceptance model per support bin for the verified gate (private; used by
-:mod:`simfuse.memory._calibrate` and :mod:`simfuse.memory._gate_verified`).
+:mod:`simfuse.gate._calibrate` and :mod:`simfuse.gate._verified`).
 
-Beyond the paper (issue 11; docs/decisions.md D-11.13). ``VerifyConfig(rule="logistic")`` accepts
+Beyond the paper (issue 11; docs/decisions.md D-11.13). ``VerifiedGate(rule="logistic")`` accepts
 a verified candidate (one was posed, its coverage is > 0 and the vote found a class) when
 ``w . f + b >= t`` for its support bin, with the features below, all already computed by the gate:
 
     f = (coverage, free_space, 20 (cosine - 0.97), 20 (top-1 cosine - 0.97), log(1 + support) / 5)
 
 (the fixed offsets and scales only put every feature on a unit-ish range so that one L2 penalty
-fits them all). ``w, b`` are fitted by :meth:`ObjectMemory.calibrate` on the same source-only
+fits them all). ``w, b`` are fitted by :func:`simfuse.gate.calibrate` on the same source-only
 queries as the per-bin thresholds, by L2-penalised logistic regression (Newton's method,
 :func:`fit_logistic`; :func:`fit_logistic_naive` is the gradient-descent reference), and ``t``
 maximises ``TPR - negative_weight * FPR`` over the bin's queries, as for the thresholds.
@@ -20,14 +20,16 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
+from ..memory._calibration import LOGISTIC_FEATURES
+
 __all__ = ["N_FEATURES", "BUILTIN_LOGISTIC", "features", "fit_logistic", "fit_logistic_naive", "best_threshold",
            "fit_bin_logistic", "fit_bins", "logistic_scores"]
 
-N_FEATURES = 5
-#: Built-in ``(b, w_1 .. w_5, t)`` per support bin of ``VerifyConfig().bins``, the fallback of
+N_FEATURES = LOGISTIC_FEATURES  # the stored record validates rows of this width
+#: Built-in ``(b, w_1 .. w_5, t)`` per support bin of ``VerifiedGate().bins``, the fallback of
 #: ``rule="logistic"`` for a memory without calibration (``thresholds="auto"`` warns when it uses
 #: them). The source-only calibration of a synthetic hard-world ``vehicle`` memory (60 scenes, seeds
-#: 0-59, 1,509 entries; ``ObjectMemory.calibrate`` with its defaults on 60 further vehicle scenes,
+#: 0-59, 1,509 entries; ``simfuse.gate.calibrate`` with its defaults on 60 further vehicle scenes,
 #: seeds 60-119; docs/decisions.md D-11.13).
 BUILTIN_LOGISTIC: Tuple[Tuple[float, ...], ...] = (
     (0.538442, 0.432346, -0.503869, 0.811019, 0.885764, 0.224928, -0.554062),

@@ -1,5 +1,5 @@
 """BEV registration of an accepted box, the verified gate's last step (private; re-exported by
-:mod:`simfuse.memory._verify`; docs/decisions.md D-11.2, speed D-11.10)."""
+:mod:`simfuse.gate._verify`; docs/decisions.md D-11.2, speed D-11.10)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ _STEP, _CAP, _LAMBDA, _COARSE, _FINE = 0.1, 0.5, 0.3, 0.2, 0.05
 
 
 def footprint_dims(source: np.ndarray, pseudo: np.ndarray, footprint: str) -> np.ndarray:
-    """The box size :func:`register_bev` fits in, by ``VerifyConfig.footprint``.
+    """The box size :func:`register_bev` fits in, by ``VerifiedGate.footprint``.
 
     source: (3,) float — the retrieved source box's (dx, dy, dz); pseudo: (3,) float — the pseudo
     box's; footprint: ``"source"``, ``"mean"`` (per axis ``sqrt(source * pseudo)``, the replacement

@@ -1,4 +1,4 @@
-"""The verified gate over a whole scan (private; :mod:`simfuse.memory._verify` has the model and the
+"""The verified gate over a whole scan (private; :mod:`simfuse.gate._verify` has the model and the
 geometry, :meth:`simfuse.memory.ObjectMemory.query_verified` is the public entry)."""
 
 from __future__ import annotations
@@ -9,11 +9,12 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
-from . import _retrieval as _r
-from ._config import SearchResult
+from ..memory import SearchResult
+from ..memory import _retrieval as _r
+from ._gates import VerifiedGate, default_footprint
 from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
 from ._register import _register_bev_numpy, footprint_dims, register_bev
-from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig, _coverage_kdtree, _free_space, free_space,
+from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, _coverage_kdtree, _free_space, free_space,
                       from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
 from ._verify_kernels import _pose_cover_kernel
 from .._median import median
@@ -22,9 +23,9 @@ from ..boxes import _points_in_boxes_mask_checked
 __all__ = ["resolve_thresholds", "resolve_logistic", "resolve_rule", "verified_query", "verified_query_naive"]
 
 
-def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
+def resolve_thresholds(memory: Any, config: VerifiedGate, depth: int = 0) -> np.ndarray:
     """``(n_bins, 3)`` float64 ``(coverage, free_space, cosine)`` thresholds for ``config`` on ``memory``
-    (rules in :attr:`VerifyConfig.thresholds`)."""
+    (rules in :attr:`VerifiedGate.thresholds`)."""
     t = config.thresholds
     if not isinstance(t, str):
         return np.asarray(t, np.float64)
@@ -34,20 +35,20 @@ def resolve_thresholds(memory: Any, config: VerifyConfig) -> np.ndarray:
         return np.asarray(cal.thresholds, np.float64)
     if t == "calibration":
         raise ValueError("memory: has no gate calibration, but config.thresholds='calibration' requires one; "
-                         "call memory = memory.calibrate(source_frames) (and save it), pass explicit thresholds, "
-                         "or use the paper's gate (gate='paper')")
-    if config.bins != VerifyConfig().bins:
+                         "call memory = simfuse.gate.calibrate(memory, source_frames) (and save it), pass explicit thresholds, "
+                         "or use the paper's gate (gate=PaperGate())")
+    if config.bins != VerifiedGate().bins:
         raise ValueError(f"memory: has no gate calibration and config.bins={config.bins} differ from the bins of "
-                         f"the built-in thresholds {VerifyConfig().bins}; calibrate the memory or pass thresholds")
+                         f"the built-in thresholds {VerifiedGate().bins}; calibrate the memory or pass thresholds")
     warnings.warn("ObjectMemory has no gate calibration: the verified gate uses the built-in thresholds measured on "
-                  "the synthetic world (simfuse.memory.BUILTIN_THRESHOLDS); call memory.calibrate(source_frames) "
-                  "to fit them to your source data", UserWarning, stacklevel=4)
+                  "the synthetic world (simfuse.memory.BUILTIN_THRESHOLDS); call simfuse.gate.calibrate(memory, source_frames) "
+                  "to fit them to your source data", UserWarning, stacklevel=4 + depth)
     return np.asarray(BUILTIN_THRESHOLDS, np.float64)
 
 
-def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
+def resolve_logistic(memory: Any, config: VerifiedGate, depth: int = 0) -> np.ndarray:
     """``(n_bins, 7)`` float64 per-bin logistic models ``(b, w_1 .. w_5, t)`` for ``rule="logistic"``
-    (:mod:`simfuse.memory._logistic`): the memory's calibration; without one, the same rules as
+    (:mod:`simfuse.gate._logistic`): the memory's calibration; without one, the same rules as
     :func:`resolve_thresholds` (``"calibration"`` raises, ``"auto"`` warns and uses
     :data:`BUILTIN_LOGISTIC`); a calibration stored before the model existed raises."""
     cal = getattr(memory, "calibration", None)
@@ -55,34 +56,34 @@ def resolve_logistic(memory: Any, config: VerifyConfig) -> np.ndarray:
         cal.check_compatible(memory, config)
         if not cal.logistic:
             raise ValueError("calibration: holds no logistic model (it was fitted by a simfuse without "
-                             "rule='logistic'); recalibrate the memory (memory.calibrate(source_frames)) or use "
+                             "rule='logistic'); recalibrate the memory (simfuse.gate.calibrate(memory, source_frames)) or use "
                              "rule='thresholds'")
         return np.asarray(cal.logistic, np.float64)
     if config.thresholds == "calibration":
         raise ValueError("memory: has no gate calibration, but config.thresholds='calibration' requires one; "
-                         "call memory = memory.calibrate(source_frames) (and save it), or use the paper's gate "
-                         "(gate='paper')")
-    if config.bins != VerifyConfig().bins:
+                         "call memory = simfuse.gate.calibrate(memory, source_frames) (and save it), or use the paper's gate "
+                         "(gate=PaperGate())")
+    if config.bins != VerifiedGate().bins:
         raise ValueError(f"memory: has no gate calibration and config.bins={config.bins} differ from the bins of "
-                         f"the built-in logistic model {VerifyConfig().bins}; calibrate the memory")
+                         f"the built-in logistic model {VerifiedGate().bins}; calibrate the memory")
     warnings.warn("ObjectMemory has no gate calibration: the verified gate's logistic rule uses the built-in model "
                   "fitted on the synthetic world (simfuse.memory.BUILTIN_LOGISTIC); call "
-                  "memory.calibrate(source_frames) to fit it to your source data", UserWarning, stacklevel=4)
+                  "simfuse.gate.calibrate(memory, source_frames) to fit it to your source data", UserWarning, stacklevel=4 + depth)
     return np.asarray(BUILTIN_LOGISTIC, np.float64)
 
 
-def resolve_rule(memory: Any, config: VerifyConfig):
+def resolve_rule(memory: Any, config: VerifiedGate, depth: int = 0):
     """``(thresholds, model)`` of :func:`verified_query` for ``config`` on ``memory``, resolved once
     (:func:`resolve_logistic` for ``rule="logistic"``, else :func:`resolve_thresholds`; the other is
     None), so that a caller repairing many scans (:func:`simfuse.repair_frames`, its worker threads)
     warns or raises once, from its own thread. Call it from the function whose caller the fallback
     warning should name (its stacklevel counts this helper)."""
     if config.rule == "logistic":
-        return None, resolve_logistic(memory, config)
-    return resolve_thresholds(memory, config), None
+        return None, resolve_logistic(memory, config, depth)
+    return resolve_thresholds(memory, config, depth), None
 
 
-def _rule(memory: Any, config: VerifyConfig, thresholds: Optional[np.ndarray], resolved: Any):
+def _rule(memory: Any, config: VerifiedGate, thresholds: Optional[np.ndarray], resolved: Any):
     """``(thresholds, model)`` of one :func:`verified_query` call: ``resolved`` when given, else the
     explicit ``thresholds`` (threshold rule), else :func:`resolve_rule`. Public entry points resolve
     first (``resolved``), so that a fallback warning names their caller."""
@@ -116,7 +117,7 @@ def _entry_xyz(memory: Any, entries: np.ndarray, cache: dict):
 
 
 def _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted) -> np.ndarray:
-    """(Q,) bool: step 5 of :mod:`simfuse.memory._verify` (thresholds) or the logistic rule, on a
+    """(Q,) bool: step 5 of :mod:`simfuse.gate._verify` (thresholds) or the logistic rule, on a
     verified candidate (one was posed, its coverage is > 0 and the vote found a class)."""
     valid = (index >= 0) & (cov > 0) & (voted > 0)
     if model is not None:
@@ -143,7 +144,7 @@ class _Setup(NamedTuple):
     empty: Optional[VerifiedMatch]  # the answer when there is nothing to match
 
 
-def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifiedGate,
            search: Optional[SearchResult]) -> _Setup:
     nq = boxes.shape[0]
     if search is None:
@@ -181,7 +182,7 @@ def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarra
     return _Setup(idx, sim, k, labels, mboxes, _points_in_boxes_mask_checked(points, grown), state, None)
 
 
-def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: VerifyConfig):
+def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: VerifiedGate):
     """Box ``i``'s evidence, the same for both gate implementations: the grown region's points in
     the box frame, which of them stand above the ground margin, the observed in-box non-ground
     points, the in-box median (the box centre when empty) and the size-consistent candidate
@@ -202,10 +203,10 @@ def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: Veri
     return loc, above, obs, tmed, cons
 
 
-def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifiedGate,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
                    rays: Any = None, resolved: Any = None) -> VerifiedMatch:
-    """The verified gate (module docstring of :mod:`simfuse.memory._verify`) for Q boxes of one scan.
+    """The verified gate (module docstring of :mod:`simfuse.gate._verify`) for Q boxes of one scan.
 
     points: (N, 3+C) float32 — the scan (validated); boxes: (Q, 7) float64 (validated);
     origin: (3,) float64; search: optional precomputed :meth:`ObjectMemory.search` result with at
@@ -255,16 +256,17 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     bins = config.bin_of(support)
     accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
     if config.register:
+        footprint = default_footprint() if config.footprint is None else config.footprint
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
-            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], config.footprint)
+            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], footprint)
             shift[i] = register_bev(region, posed, dims, config.search)
     index = np.where(accepted, index, -1)
     return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
                          neighbours, cov, fs, support, shift, top1.astype(np.float32))
 
 
-def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifyConfig,
+def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifiedGate,
                    search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
                    rays: Any = None, resolved: Any = None) -> VerifiedMatch:
     """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
@@ -306,9 +308,10 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
     bins = config.bin_of(support)
     accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
     if config.register:
+        footprint = default_footprint() if config.footprint is None else config.footprint
         for i in np.nonzero(accepted)[0]:
             region, posed = posed_best[i]
-            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], config.footprint)
+            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], footprint)
             shift[i] = _register_bev_numpy(region, posed, dims, config.search)
     index = np.where(accepted, index, -1)
     return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),

@@ -20,7 +20,7 @@ false pseudo objects alike. This gate, in the spirit of spatial verification in 
 5. **Thresholds per point-support bin** (support = points inside the pseudo box, the crop of
    method.md §2.1): accept iff ``coverage >= t_cov``, ``free_space <= t_fs`` and
    ``cosine >= t_cos`` of its bin, with the
-   thresholds from :meth:`ObjectMemory.calibrate` (source data only), given explicitly, or the
+   thresholds from :func:`simfuse.gate.calibrate` (source data only), given explicitly, or the
    documented built-in fallback :data:`BUILTIN_THRESHOLDS`.
 6. **Class**: the §2.4 vote over the size-consistent candidates among the top ``K`` (``delta_n``).
 7. **Registration** (accepted rows): the BEV translation, within ``+-search`` metres, that best
@@ -35,141 +35,20 @@ and what did not work).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, NamedTuple, Tuple, Union
+from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
-from .._validation import check_int, check_positive
-
-__all__ = ["VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
+__all__ = ["VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
            "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims",
            "pose_in_box_frame", "to_box_frame", "from_box_frame"]
 
-#: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifyConfig().bins``, the
+#: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifiedGate().bins``, the
 #: fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them). They
 #: are the source-only calibration of a synthetic ``vehicle`` memory (60 scenes, 1,464 entries;
-#: ``ObjectMemory.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.3).
+#: ``simfuse.gate.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.3).
 BUILTIN_THRESHOLDS: Tuple[Tuple[float, float, float], ...] = ((0.0, 1.0, -1.0), (0.15, 1.0, -1.0), (0.15, 1.0, -1.0),
                                                               (0.3, 1.0, -1.0))
-
-
-@dataclass(frozen=True)
-class VerifyConfig:
-    """Settings of the verified gate (module docstring). Frozen; validated on construction.
-
-    >>> cfg = VerifyConfig()
-    >>> cfg.candidates, cfg.pool, round(cfg.radius, 2), cfg.bins
-    (5, 32, 0.2, (10, 30, 100))
-    >>> cfg.bin_of([0, 9, 10, 99, 100, 5000]).tolist()
-    [0, 0, 1, 2, 3, 3]
-    """
-
-    candidates: int = 5
-    """Size-consistent candidates posed and scored per query. 5 = the paper's K; the issue's probe
-    posed the top 5 (coverage of the best of 8 was no better in our probe: AUC 0.819 vs 0.822)."""
-    pool: int = 32
-    """Re-ranked candidates searched for size-consistent ones: the §2.4 ``K' = max(4K, 32)``."""
-    size_tol: float = 0.25
-    """Largest ``|log(dim_source / dim_pseudo)|`` on any axis (0.25 = 28 %). Measured on the
-    vehicle -> drone probe: 0.15 / 0.2 / 0.25 / none kept 61 / 72 / 80 / 90 % of well-localised
-    objects at the same rule, with 2.5 / 3.8 / 6.0 / 13.5 % wrong-size matches (> 25 % off GT)."""
-    radius: float = 0.2
-    """Metres: an observed point is explained when a posed source point lies this close (the
-    issue's probe; about one OS1-64 ring spacing at 16 m)."""
-    ground_margin: float = 0.2
-    """Metres: observed points less than this above the pseudo box's bottom face are ground, not
-    evidence of the object (the teacher's boxes sit on the road)."""
-    bins: Tuple[int, ...] = (10, 30, 100)
-    """Support bin edges (points inside the pseudo box): ``[0,10), [10,30), [30,100), [100,inf)``,
-    the point bins of the paper's Fig. 5 reliability analysis, merged where they held few objects."""
-    register: bool = True
-    """Refine the BEV centre of accepted objects (:func:`register_bev`)."""
-    search: float = 0.6
-    """Metres: registration searches translations within ``+-search`` on both box axes (the
-    emulated teacher's centre noise at difficulty 2 is ~0.5 m)."""
-    footprint: str = "source"
-    """The BEV footprint :func:`register_bev` fits in (counts the observed points inside):
-    ``"source"`` (the retrieved source's box, D-11.2), ``"mean"`` (per axis ``sqrt(d_source *
-    d_pseudo)``: the replacement box of ``SimulationConfig(box_dims="mean")``) or ``"pseudo"`` (the
-    teacher's box). Use the size the label will have: a footprint larger than the object leaves
-    the box free to slide within the slack toward where the posed source is dense, also the wrong
-    side of a mirrored view. ``RepairConfig.verified()`` sets ``"mean"``, matching its
-    ``box_dims="mean"``; measured in docs/decisions.md D-11.16. Not part of the calibration's
-    signature (calibration does not register)."""
-    thresholds: Union[str, Tuple[Tuple[float, float], ...]] = "auto"
-    """``"auto"``: the memory's calibration (:meth:`ObjectMemory.calibrate`) when it has one,
-    else:data:`BUILTIN_THRESHOLDS` with a warning; ``"calibration"``: the memory's calibration
-    or a ``ValueError``; or explicit ``((coverage, cosine), ...)`` one pair per bin."""
-    rule: str = "thresholds"
-    """How a verified candidate is accepted. ``"thresholds"`` (step 5 of the module docstring):
-    per-bin thresholds on coverage, free space and cosine. ``"logistic"``: a small logistic model
-    per support bin on (coverage, free space, cosine, top-1 cosine, support), fitted with a score
-    threshold by :meth:`ObjectMemory.calibrate` from source data alone (:mod:`simfuse.memory._logistic`);
-    ``thresholds`` must stay a string: ``"auto"`` uses the memory's calibration, or warns and falls
-    back to :data:`BUILTIN_LOGISTIC`; ``"calibration"`` requires one. Measured in docs/decisions.md
-    D-11.13."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
-        object.__setattr__(self, "pool", check_int(self.pool, "config.pool", minimum=1))
-        if self.pool < self.candidates:
-            raise ValueError(f"config.pool: expected >= config.candidates ({self.candidates}), got {self.pool}")
-        for name in ("size_tol", "radius", "search"):
-            object.__setattr__(self, name, check_positive(getattr(self, name), f"config.{name}"))
-        object.__setattr__(self, "ground_margin",
-                           check_positive(self.ground_margin, "config.ground_margin", allow_zero=True))
-        try:
-            bins = tuple(int(b) for b in self.bins)
-        except (TypeError, ValueError):
-            raise TypeError(f"config.bins: expected increasing point counts, got {self.bins!r}") from None
-        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
-            raise ValueError(f"config.bins: expected strictly increasing positive point counts, got {self.bins!r}")
-        object.__setattr__(self, "bins", bins)
-        if not isinstance(self.register, bool):
-            raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
-        if self.footprint not in ("source", "mean", "pseudo"):
-            raise ValueError(f"config.footprint: expected 'source', 'mean' or 'pseudo', got {self.footprint!r}")
-        if self.rule not in ("thresholds", "logistic"):
-            raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
-        t = self.thresholds
-        if self.rule == "logistic" and not isinstance(t, str):
-            raise ValueError("config.thresholds: explicit thresholds apply to rule='thresholds'; rule='logistic' "
-                             "takes its model from the memory's calibration (thresholds='auto' or 'calibration')")
-        if isinstance(t, str):
-            if t not in ("auto", "calibration"):
-                raise ValueError(f"config.thresholds: expected 'auto', 'calibration' or (coverage, cosine) pairs, "
-                                 f"got {t!r}")
-        else:
-            object.__setattr__(self, "thresholds", check_thresholds(t, len(bins) + 1, "config.thresholds"))
-
-    @property
-    def n_bins(self) -> int:
-        """Number of support bins (``len(bins) + 1``)."""
-        return len(self.bins) + 1
-
-    def bin_of(self, n_points: Any) -> np.ndarray:
-        """Support bin of each point count. n_points: (Q,) int. Returns (Q,) int64."""
-        return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side="right").astype(np.int64)
-
-    def signature(self) -> dict:
-        """The fields a calibration depends on (stored with it, checked at query time)."""
-        return {"candidates": self.candidates, "pool": self.pool, "size_tol": self.size_tol, "radius": self.radius,
-                "ground_margin": self.ground_margin, "bins": list(self.bins)}
-
-
-def check_thresholds(t: Any, n_bins: int, name: str) -> Tuple[Tuple[float, float, float], ...]:
-    """Validate ``((coverage, free_space, cosine), ...)``, one triple per support bin."""
-    try:
-        pairs = tuple((float(a), float(b), float(c)) for a, b, c in t)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected {n_bins} (coverage, free_space, cosine) triples, got {t!r}") from None
-    if len(pairs) != n_bins:
-        raise ValueError(f"{name}: expected {n_bins} (coverage, free_space, cosine) triples (one per support bin), "
-                         f"got {len(pairs)}")
-    if not all(math.isfinite(v) for p in pairs for v in p):
-        raise ValueError(f"{name}: expected finite thresholds, got {pairs!r}")
-    return pairs
 
 
 class VerifiedMatch(NamedTuple):

@@ -1,5 +1,5 @@
-"""numba kernels behind the verified gate (private, pure; :mod:`simfuse.memory._verify` holds the
-public functions and their references, :mod:`simfuse.memory._gate_verified` the loop over boxes).
+"""numba kernels behind the verified gate (private, pure; :mod:`simfuse.gate._verify` holds the
+public functions and their references, :mod:`simfuse.gate._verified` the loop over boxes).
 
 Each kernel repeats its reference's floating-point operations in the same order (box-frame
 rotations, cKDTree's x, y, z squared-distance sum, numpy's pairwise summation of a row), so the
@@ -23,7 +23,7 @@ _TWO_PI = 2.0 * math.pi
 
 @numba.njit(cache=True, nogil=True)
 def _wrap(a):  # pragma: no cover - numba
-    """``simfuse.memory._verify._wrap``: numba's float ``%`` follows Python's (the sign of the
+    """``simfuse.gate._verify._wrap``: numba's float ``%`` follows Python's (the sign of the
     divisor; tested against it), then -pi -> pi."""
     w = (a + _PI) % _TWO_PI - _PI
     return _PI if w == -_PI else w
@@ -74,8 +74,8 @@ def _coverage_kernel(obs, posed, radius):  # pragma: no cover - numba
 @numba.njit(cache=True, nogil=True)
 def _pose_cover_kernel(src, off, sbox, sorig, at, box, obs, radius):  # pragma: no cover - numba
     """Pose candidates ``c`` (source xyz ``src[off[c]:off[c + 1]]``, boxes ``sbox``, origins
-    ``sorig``) at ``box`` as :func:`~simfuse.memory._verify.view_flip` and
-    :func:`~simfuse.memory._verify.pose_in_box_frame` do, and count the observed points
+    ``sorig``) at ``box`` as :func:`~simfuse.gate._verify.view_flip` and
+    :func:`~simfuse.gate._verify.pose_in_box_frame` do, and count the observed points
     (``obs``, box frame) each explains. ``at``: azimuth of the target median from the target
     origin. Candidates after one that explains every observed point are skipped (a later one
     cannot beat it: ties keep the first). Returns ``(count (C,), flip (C,), posed (S, 3), done)``;
@@ -204,7 +204,7 @@ def _pairwise_sum(a, lo, n):  # pragma: no cover - numba
 
 @numba.njit(cache=True, nogil=True)
 def _register_scores_kernel(rx, ry, occ, half, n0, n1, dims, shifts, step, cap, lam, dist):  # pragma: no cover
-    """Score of each BEV shift (:func:`~simfuse.memory._verify.register_bev`): ``rx, ry`` the
+    """Score of each BEV shift (:func:`~simfuse.gate._verify.register_bev`): ``rx, ry`` the
     region points, ``occ`` the (n0, n1) occupancy grid of the posed points, ``dist`` a (n0, n1)
     cache of capped grid distances (negative = not computed yet; filled as needed)."""
     r_n = rx.shape[0]

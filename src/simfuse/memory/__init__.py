@@ -18,7 +18,8 @@ the index's ``K'`` candidates contain the exact top ``K``; benchmarks/bench_retr
 
 The methods live by concern in private modules that ``ObjectMemory`` inherits from: the queries
 in :mod:`simfuse.memory._queries`, the class names in :mod:`simfuse.memory._classes`, the verified
-gate's calibration and query in :mod:`simfuse.memory._verified_api`.
+gate's calibration record in :mod:`simfuse.memory._verified_api` (the gate itself is
+:mod:`simfuse.gate`).
 
 "No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
 crop with no points (method.md §2.1 step 4), and every query to an empty memory. An empty memory
@@ -44,13 +45,25 @@ from ._verified_api import VerifiedGateMethods
 from .._validation import check_array, check_int
 from ..descriptor import DescriptorConfig
 
-from ._calibrate import GateCalibration
-from ._logistic import BUILTIN_LOGISTIC
-from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
+from ._calibration import GateCalibration
 
 __all__ = ["MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"]
+           "ObjectMemory", "MemoryFormatError", "GateCalibration"]
+
+#: names that moved to :mod:`simfuse.gate` (issue 26); they resolve here until 0.3 with a warning
+_MOVED_TO_GATE = ("VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MOVED_TO_GATE:
+        import warnings
+
+        from .. import gate  # the deprecated path only; memory/ itself never uses the gate (D-26.1)
+
+        warnings.warn(f"simfuse.memory.{name} moved to simfuse.gate.{name}; the old path is removed in 0.3",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(gate, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):

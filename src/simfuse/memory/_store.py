@@ -476,7 +476,7 @@ def load_memory(cls: Any, path: Any, *, mmap: bool, verify: bool, config: Any) -
     memory = cls._from_state(stored, arrays, n_skipped=skipped, n_features=n_features, projection=projection,
                              index=index, info=build_info, book=book)
     if manifest.get("calibration") is not None:  # the verified gate's thresholds (issue 11)
-        from ._calibrate import GateCalibration
+        from ._calibration import GateCalibration
 
         try:
             cal = GateCalibration.from_dict(manifest["calibration"])

@@ -1,21 +1,20 @@
-"""The verified gate's entry points on an :class:`~simfuse.memory.ObjectMemory` (private; issue 11).
+"""The verified gate's calibration as attached to an :class:`~simfuse.memory.ObjectMemory`
+(private; issue 11, D-26.1).
 
-:class:`VerifiedGateMethods` is a base of ``ObjectMemory``: users call ``memory.calibrate(...)``,
-``memory.with_calibration(...)``, ``memory.calibration`` and ``memory.query_verified(...)``
-there. The fit is :mod:`simfuse.memory._calibrate`, the gate :mod:`simfuse.memory._gate_verified`
-(both imported on first use). Warnings raised below these methods count their stacklevel from
-here, so they name the user's call.
+:class:`VerifiedGateMethods` is a base of ``ObjectMemory``: ``memory.calibration`` and
+``memory.with_calibration(...)`` are the memory's (the record, :mod:`simfuse.memory._calibration`,
+stored in the manifest). Fitting and querying are :mod:`simfuse.gate`'s
+(:func:`simfuse.gate.calibrate`, :meth:`simfuse.gate.VerifiedGate.query`); ``memory.calibrate``
+and ``memory.query_verified`` forward there with a ``DeprecationWarning`` until 0.3 — the only
+imports of ``gate/`` from ``memory/`` (tests/test_architecture.py lists them).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Iterable, Optional
 
-import numpy as np
-
-from ._calibrate import GateCalibration
-from ._verify import VerifiedMatch, VerifyConfig
-from .._validation import check_boxes, check_points, check_vector
+from ._calibration import GateCalibration
 
 __all__ = ["VerifiedGateMethods"]
 
@@ -25,8 +24,8 @@ class VerifiedGateMethods:
 
     @property
     def calibration(self) -> Optional[GateCalibration]:
-        """The verified gate's :class:`GateCalibration` (from :meth:`calibrate`, saved in the
-        manifest), or None."""
+        """The verified gate's :class:`GateCalibration` (from :func:`simfuse.gate.calibrate`, saved
+        in the manifest), or None."""
         return getattr(self, "_calibration", None)
 
     def with_calibration(self, calibration: Optional[GateCalibration]) -> "ObjectMemory":
@@ -35,49 +34,29 @@ class VerifiedGateMethods:
         if calibration is not None:
             if not isinstance(calibration, GateCalibration):
                 raise TypeError(f"calibration: expected a GateCalibration or None, got {type(calibration).__name__}")
-            calibration.check_compatible(self, VerifyConfig(**{k: (tuple(v) if k == "bins" else v)
-                                                                 for k, v in calibration.verify.items()}))
+            calibration.check_compatible(self, {k: calibration.verify[k] for k in calibration.verify})
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         new._calibration = calibration
         return new
 
-    def calibrate(self, frames: Iterable[Any], *, config: Optional[VerifyConfig] = None, seed: Any = 0,
-                  negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
-                  per_frame: int = 8, progress: bool = True, strict: bool = True) -> "ObjectMemory":
-        """Fit the verified gate's thresholds from labelled **source** frames (no target labels)
-        and return this memory with the :class:`GateCalibration` attached (:meth:`save` stores it
-        in the manifest). Method: :mod:`simfuse.memory._calibrate`.
+    def calibrate(self, frames: Iterable[Any], *, config: Any = None, **kwargs: Any) -> "ObjectMemory":
+        """Deprecated (removed in 0.3): ``simfuse.gate.calibrate(memory, frames, gate=config, ...)``."""
+        from .. import gate  # deprecated forward (module docstring)
 
-        frames: iterable of source frames with ``points (N, 3+C)``, GT ``boxes (M, 7)``, ``origin
-          (3,)`` and ``frame_id`` (synthetic ``Scene`` or :class:`simfuse.repair.Frame`); a frame's
-          own entries never answer its queries.
-        A calibration that checks (almost) nothing, or ``min_positives <= 1 / negative_weight``, is
-        refused with a ``ValueError`` saying per bin what data would fix it (D-23.12); ``strict=False``
-        returns it with a ``UserWarning`` instead (tests on a handful of frames).
-        """
-        from ._calibrate import calibrate
+        warnings.warn("ObjectMemory.calibrate(frames, config=...) is deprecated and removed in 0.3: use "
+                      "simfuse.gate.calibrate(memory, frames, gate=VerifiedGate(...))", DeprecationWarning,
+                      stacklevel=2)
+        return gate.calibrate(self, frames, gate=config, _depth=1, **kwargs)
 
-        cal = calibrate(self, frames, config=VerifyConfig() if config is None else config, seed=seed,
-                        negative_weight=negative_weight, min_positives=min_positives, max_frames=max_frames,
-                        per_frame=per_frame, progress=progress, strict=strict)
-        return self.with_calibration(cal)
+    def query_verified(self, points: Any, boxes: Any, *, origin: Any = None, config: Any = None) -> Any:
+        """Deprecated (removed in 0.3): ``simfuse.gate.VerifiedGate(...).query(memory, points, boxes, origin=...)``."""
+        from .. import gate  # deprecated forward (module docstring)
 
-    def query_verified(self, points: Any, boxes: Any, *, origin: Any = None,
-                       config: Optional[VerifyConfig] = None) -> VerifiedMatch:
-        """The verified gate (:mod:`simfuse.memory._verify`) for Q boxes of one scan: size-consistent
-        candidates posed at each box and scored by coverage, per-support-bin thresholds.
-
-        points: (N, 3+C) float32 — the target scan; boxes: (Q, 7) float (method.md §1);
-        origin: (3,) float — the sensor position (default zeros).
-        """
-        from ._gate_verified import resolve_rule, verified_query
-
-        cfg = VerifyConfig() if config is None else config
-        if not isinstance(cfg, VerifyConfig):
-            raise TypeError(f"config: expected a VerifyConfig, got {type(cfg).__name__}")
-        pts = check_points(points, "points")
-        bx = check_boxes(boxes, "boxes")
-        org = np.zeros(3) if origin is None else check_vector(origin, "origin", 3)
-        # resolved here, so that a fallback warning names this method's caller (its stacklevel)
-        return verified_query(self, pts, bx, org, cfg, resolved=resolve_rule(self, cfg))
+        warnings.warn("ObjectMemory.query_verified(points, boxes, config=...) is deprecated and removed in 0.3: use "
+                      "simfuse.gate.VerifiedGate(...).query(memory, points, boxes, origin=origin)",
+                      DeprecationWarning, stacklevel=2)
+        cfg = gate.VerifiedGate() if config is None else config
+        if not isinstance(cfg, gate.VerifiedGate):
+            raise TypeError(f"config: expected a VerifiedGate, got {type(cfg).__name__}")
+        return cfg.query(self, points, boxes, origin=origin, _depth=1)

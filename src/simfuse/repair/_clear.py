@@ -42,7 +42,7 @@ class ClearReplacement:
 
     ground_margin: float = 0.2
     """Metres: raw points less than this above the local ground are ground and stay. The verified
-    gate's ``VerifyConfig.ground_margin`` (the same notion: ground is not the object)."""
+    gate's ``VerifiedGate.ground_margin`` (the same notion: ground is not the object)."""
     ground_quantile: float = 0.05
     """The ground height is this quantile of the footprint's point heights (the 5 % of
     :meth:`ObjectMemory.calibrate`'s background seeding: robust to a few returns below the road)."""

@@ -10,12 +10,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from ..memory import VerifyConfig
+from ..gate import PaperGate, VerifiedGate
 from ..simulation import Resample, SimulationConfig
 from ..simulation.view_filters import BeamPattern, Visibility
 from ._clear import ClearReplacement
@@ -28,25 +29,24 @@ class RepairConfig:
     """Settings of :func:`repair_scan`. Frozen; validated on construction.
 
     **Defaults** (docs/decisions.md D-11.18): the field defaults *are* the verified configuration
-    of issue 11 — ``gate="verified"``, ``SimulationConfig(heading="pseudo", cone="box",
-    box_dims="mean")``, ``VerifyConfig(footprint="mean")``, ``resample=Resample()`` — so
-    ``RepairConfig() == RepairConfig.verified()``. It beat the paper's repair on every AP of issue
-    14's self-training benchmark (D-11.18) and on box quality (D-11.12, D-11.16). It wants a
-    calibrated memory (:meth:`ObjectMemory.calibrate`): without one the query warns once and uses
-    built-in thresholds.
+    of issue 11 — ``gate=VerifiedGate()`` (its registration footprint follows
+    ``simulation.box_dims``, D-26.3), ``SimulationConfig(heading="pseudo", cone="box",
+    box_dims="mean")``, ``resample=Resample()`` — so ``RepairConfig() == RepairConfig.verified()``.
+    It wants a calibrated memory (:func:`simfuse.gate.calibrate`): without one the query warns once
+    and uses built-in thresholds.
 
     **The paper's behaviour** (method.md §2.4 gate, method.md §3 simulation ``SimulationConfig()``,
     no resampling) is :meth:`paper`. Overriding single fields keeps the *other* defaults:
-    ``RepairConfig(gate="paper")`` is the paper's gate on the verified configuration's simulation and
+    ``RepairConfig(gate=PaperGate())`` is the paper's gate on the verified configuration's simulation and
     resampling, not the paper's repair; ``RepairConfig(simulation=simulation_preset(s, t))`` keeps
     the verified gate. Start from :meth:`paper` (``RepairConfig.paper(simulation=...)``) for
     anything the paper's measurements were made with, e.g. :func:`simulation_preset`.
 
     >>> cfg = RepairConfig(feature_scale=[1 / 255])
-    >>> round(cfg.feature_scale[0], 6), cfg.gate, cfg.simulation.cone, cfg.visibility is None
+    >>> round(cfg.feature_scale[0], 6), cfg.gate.name, cfg.simulation.cone, cfg.visibility is None
     (0.003922, 'verified', 'box', True)
     >>> RepairConfig.paper().gate, RepairConfig.paper().simulation == SimulationConfig()
-    ('paper', True)
+    (PaperGate(), True)
     """
 
     simulation: SimulationConfig = field(
@@ -65,16 +65,15 @@ class RepairConfig:
     visibility: Optional[Visibility] = None
     """Beyond the paper, off by default: drop inserted points the target sensor could not see
     (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in benchmarks/repair_quality.py."""
-    gate: str = "verified"
-    """Which gate accepts a pseudo object. ``"verified"`` (default; beyond the paper, issue 11,
-    docs/decisions.md D-11.18): size-consistent candidates posed at the pseudo box, scored by how much
-    of the observed object they explain, per-support-bin thresholds from :meth:`ObjectMemory.calibrate`,
-    and a BEV registration of the accepted box (:mod:`simfuse.memory._verify`; D-11.2). ``"paper"``
-    (:meth:`paper`): method.md §2.4 (top-1 cosine >= ``delta_1`` and the vote, :meth:`ObjectMemory.query`)."""
-    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(footprint="mean"))
-    """Settings of the verified gate (used when ``gate="verified"``). Default: the BEV registration
-    fitted in the replacement box (``footprint="mean"``, matching ``simulation.box_dims``; D-11.16);
-    an own ``verify=`` should keep ``footprint`` equal to ``simulation.box_dims``."""
+    gate: Any = field(default_factory=VerifiedGate)
+    """Which gate accepts a pseudo object, and its settings: :class:`~simfuse.gate.VerifiedGate`
+    (default, D-11.18; beyond the paper, D-11.2) or :class:`~simfuse.gate.PaperGate` (method.md
+    §2.4; :meth:`paper`). The gate object decides how the repair queries (D-26.2). A verified gate's
+    ``footprint`` must be None (follows ``simulation.box_dims``) or equal to it (D-26.3). The old
+    spellings ``gate="verified"`` / ``gate="paper"`` work until 0.3 with a ``DeprecationWarning``."""
+    verify: Any = field(default=None, compare=False, repr=False)
+    """Deprecated (removed in 0.3): ``verify=VerifyConfig(...)`` is folded into ``gate`` (then
+    ``gate=VerifiedGate(...)``); always None after construction — read ``config.gate``."""
     resample: Optional[Resample] = field(default_factory=Resample)
     """Beyond the paper: put inserted points on the target scan's own rays
     (:func:`simfuse.simulation.resample_to_scan`), so an inserted object has the density the target
@@ -87,45 +86,50 @@ class RepairConfig:
 
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
-        """The issue-11 configuration — since docs/decisions.md D-11.18 the default, so
-        ``RepairConfig.verified(**changes) == RepairConfig(**changes)``; kept so code written
-        before D-11.18 says what it means. The verified gate, the pseudo box's heading with the
-        box-extent cone and the mean replacement size (D-11.12), the registration fitted in that
-        box (D-11.16) and resampling onto the target scan's rays (D-11.4); any field can be overridden.
+        """The issue-11 configuration — since D-11.18 the default, so
+        ``RepairConfig.verified(**changes) == RepairConfig(**changes)``: the verified gate, the
+        pseudo box's heading with the box-extent cone and the mean replacement size (D-11.12), the
+        registration fitted in that box (D-11.16, D-26.3) and resampling onto the target scan's rays
+        (D-11.4); any field can be overridden.
 
         >>> cfg = RepairConfig.verified(feature_scale=(1 / 255,))
-        >>> cfg.gate, cfg.simulation.heading, cfg.simulation.cone, cfg.simulation.box_dims, cfg.resample is not None
+        >>> cfg.gate.name, cfg.simulation.heading, cfg.simulation.cone, cfg.simulation.box_dims, cfg.resample is not None
         ('verified', 'pseudo', 'box', 'mean', True)
-        >>> cfg.verify.footprint, cfg == RepairConfig(feature_scale=(1 / 255,))
+        >>> cfg.active_gate.footprint, cfg == RepairConfig(feature_scale=(1 / 255,))
         ('mean', True)
         """
-        kw = dict(gate="verified", simulation=SimulationConfig(heading="pseudo", cone="box", box_dims="mean"),
-                  verify=VerifyConfig(footprint="mean"), resample=Resample())
+        kw = dict(gate=VerifiedGate(), simulation=SimulationConfig(heading="pseudo", cone="box", box_dims="mean"),
+                  resample=Resample())
         kw.update(changes)
         return cls(**kw)
 
     @classmethod
     def paper(cls, **changes: Any) -> "RepairConfig":
-        """The paper's repair, the library's default before docs/decisions.md D-11.18: the method.md
-        §2.4 gate (``gate="paper"``: top-1 cosine >= ``delta_1`` and the vote), method.md §3's
-        Target Simulation as written (``SimulationConfig()``), no resampling (``resample=None``),
-        ``VerifyConfig()`` (unused by this gate); any field can be overridden, e.g.
+        """The paper's repair, the default before D-11.18: the method.md §2.4 gate
+        (:class:`~simfuse.gate.PaperGate`), method.md §3's Target Simulation as written
+        (``SimulationConfig()``), no resampling; any field can be overridden, e.g.
         ``RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))`` (the measured
-        presets are for this gate and its fixed cone). Needs no calibration; ~2x cheaper per
-        refresh than the verified gate (D-11.14). Its fingerprint equals the old default's, so edit
-        stores written with the old ``RepairConfig()`` resume with ``RepairConfig.paper()``.
+        presets are for this gate and its fixed cone). Needs no calibration. Its fingerprint equals
+        the pre-D-11.18 default's, so edit stores written with it resume.
 
         >>> cfg = RepairConfig.paper(feature_scale=(1 / 255,))
-        >>> cfg.gate, cfg.simulation == SimulationConfig(), cfg.resample, cfg.verify == VerifyConfig()
-        ('paper', True, None, True)
+        >>> cfg.gate, cfg.simulation == SimulationConfig(), cfg.resample
+        (PaperGate(), True, None)
         """
-        kw = dict(gate="paper", simulation=SimulationConfig(), verify=VerifyConfig(), resample=None)
+        kw = dict(gate=PaperGate(), simulation=SimulationConfig(), resample=None)
         kw.update(changes)
         return cls(**kw)
+
+    @property
+    def active_gate(self) -> Any:
+        """``gate`` bound to this repair: a verified gate's ``footprint`` set to ``simulation.box_dims``."""
+        return self._bound_gate
 
     def fingerprint(self) -> str:
         """16 hex digits naming every setting; the edit stores record it (``meta["repair_config"]``)
         so a resume can tell a store made with other settings (``load_edit_store(config=...)``).
+        Hashes the 0.1 layout (``gate`` a name, the verified settings as ``verify``), so equivalent
+        configs keep their 0.1 fingerprints and 0.1 stores resume (D-26.2).
 
         >>> RepairConfig().fingerprint() == RepairConfig.paper().fingerprint()
         False
@@ -139,21 +143,24 @@ class RepairConfig:
                 return [plain(v) for v in o]
             return o
 
-        text = json.dumps(plain(self), sort_keys=True)
+        state = {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name not in ("gate", "verify")}
+        verify = self.gate.legacy_verify(self.simulation.box_dims)
+        state.update(type="RepairConfig", gate=self.gate.name,
+                     verify=dict(plain(verify), type="VerifyConfig"))
+        text = json.dumps(state, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def __post_init__(self) -> None:
-        if self.gate not in ("paper", "verified"):
-            raise ValueError(f"config.gate: expected 'paper' or 'verified', got {self.gate!r}")
-        if not isinstance(self.verify, VerifyConfig):
-            raise TypeError(f"config.verify: expected a VerifyConfig, got {type(self.verify).__name__}")
+        if not isinstance(self.simulation, SimulationConfig):
+            raise TypeError(f"config.simulation: expected a SimulationConfig, got {type(self.simulation).__name__}")
+        object.__setattr__(self, "gate", _legacy_gate(self.gate, self.verify, self.simulation.box_dims))
+        object.__setattr__(self, "verify", None)
+        object.__setattr__(self, "_bound_gate", self.gate.bind(self.simulation.box_dims))
         if self.clear_replacement is not None and not isinstance(self.clear_replacement, ClearReplacement):
             raise TypeError(f"config.clear_replacement: expected a ClearReplacement or None, got "
                             f"{type(self.clear_replacement).__name__}")
         if self.resample is not None and not isinstance(self.resample, Resample):
             raise TypeError(f"config.resample: expected a Resample or None, got {type(self.resample).__name__}")
-        if not isinstance(self.simulation, SimulationConfig):
-            raise TypeError(f"config.simulation: expected a SimulationConfig, got {type(self.simulation).__name__}")
         if self.beam_pattern is not None and not isinstance(self.beam_pattern, BeamPattern):
             raise TypeError(f"config.beam_pattern: expected a BeamPattern or None, got {type(self.beam_pattern).__name__}")
         if self.visibility is not None and not isinstance(self.visibility, Visibility):
@@ -163,3 +170,36 @@ class RepairConfig:
             if not all(np.isfinite(fs)):
                 raise ValueError(f"config.feature_scale: expected finite numbers, got {self.feature_scale!r}")
             object.__setattr__(self, "feature_scale", fs)
+
+
+def _legacy_gate(gate: Any, verify: Any, box_dims: str) -> Any:
+    """``gate`` as a gate object, from the 0.1 spellings ``gate="verified"|"paper"`` and
+    ``verify=VerifyConfig(...)`` (each a ``DeprecationWarning``, removed in 0.3; D-26.2). A verified
+    gate whose footprint equals ``box_dims`` is stored with ``footprint=None`` (the same repair)."""
+    if isinstance(gate, str):
+        if gate not in ("paper", "verified"):
+            raise ValueError(f"config.gate: expected PaperGate() or VerifiedGate(...), got {gate!r}")
+        new = "PaperGate()" if gate == "paper" else "VerifiedGate(...)"
+        warnings.warn(f"RepairConfig(gate={gate!r}) is deprecated and removed in 0.3: use "
+                      f"RepairConfig(gate=simfuse.gate.{new})", DeprecationWarning, stacklevel=4)
+        gate = PaperGate() if gate == "paper" else VerifiedGate()
+    if verify is not None:
+        if not isinstance(verify, VerifiedGate):
+            raise TypeError(f"config.verify: expected a VerifyConfig, got {type(verify).__name__}")
+        warnings.warn("RepairConfig(verify=VerifyConfig(...)) is deprecated and removed in 0.3: use "
+                      "RepairConfig(gate=simfuse.gate.VerifiedGate(...)); the footprint now follows "
+                      "simulation.box_dims (an old default footprint='source' beside another box_dims is "
+                      "replaced by it, D-26.3)", DeprecationWarning, stacklevel=4)
+        if isinstance(gate, VerifiedGate):  # with the paper gate the verify settings were unused
+            gate = verify
+    if not isinstance(gate, (PaperGate, VerifiedGate)):
+        raise TypeError(f"config.gate: expected PaperGate() or VerifiedGate(...), got {type(gate).__name__}")
+    if isinstance(gate, VerifiedGate):
+        fields = {f.name: getattr(gate, f.name) for f in dataclasses.fields(VerifiedGate)}
+        if type(gate) is not VerifiedGate and fields["footprint"] == "source":
+            fields["footprint"] = None  # the deprecated VerifyConfig's old default, indistinguishable from unset
+        if fields["footprint"] == box_dims:
+            fields["footprint"] = None
+        if type(gate) is not VerifiedGate or fields["footprint"] != gate.footprint:
+            gate = VerifiedGate(**fields)
+    return gate

@@ -26,7 +26,6 @@ import numpy as np
 
 from .._validation import check_boxes, check_labels, check_points, check_scores, check_vector
 from ..boxes import _points_in_boxes_mask_checked
-from ..memory import SearchResult, VerifiedMatch
 from .._rays import scan_rays_indexed
 from ..simulation import _simulate, resample_to_scan
 from ..simulation.view_filters import beam_pattern_mask, visibility_mask
@@ -142,7 +141,7 @@ def repair_scan(
     >>> memory = ObjectMemory.build([SourceInstance(obj, box, 1, np.zeros(3), "src", 0)], cfg, progress=False)
     >>> scan = np.vstack([obj, [[0, 10, 0], [-5, 0, 0]]]).astype(np.float32)
     >>> r = repair_scan(scan, box[None], np.array([2]), np.array([0.4]), memory,
-    ...                 config=RepairConfig.paper())  # open paper gate; the default wants memory.calibrate
+    ...                 config=RepairConfig.paper())  # open paper gate; the default wants a calibration
     >>> r.simulated.tolist(), r.labels.tolist(), r.scores.tolist(), r.points.shape
     ([True], [1], [1.0], (52, 3))
     >>> bool(np.array_equal(apply_edit(scan, r.edit), r.points))
@@ -156,12 +155,9 @@ def repair_scan(
     o_t = check_vector(origin, "origin")
     if not isinstance(config, RepairConfig):
         raise TypeError(f"config: expected a RepairConfig, got {type(config).__name__}")
-    resolved = None
-    if config.gate == "verified" and (query is None or isinstance(query, SearchResult)):
-        from ..memory._gate_verified import resolve_rule
-
-        # here, so that a fallback warning names this function's caller (its stacklevel)
-        resolved = resolve_rule(memory, config.verify)
+    gate = config.active_gate
+    # here, so that a fallback warning names this function's caller (its stacklevel)
+    resolved = gate.resolve(memory) if gate.poses(query) else None
     out, edit = _repair_checked(pts, bx, lab, sc, memory, o_t, config, query, resolved)
     return RepairedScan(_apply_checked(pts, edit), *out, edit)
 
@@ -193,26 +189,15 @@ class RepairedLabels(NamedTuple):
 def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.ndarray, memory: Any, o_t: np.ndarray,
                     config: RepairConfig, query: Any, resolved: Any) -> Tuple[RepairedLabels, ScanEdit]:
     """:func:`repair_scan` on validated inputs, without replaying the edit on the scan; ``resolved``:
-    the verified gate's :func:`~simfuse.memory._gate_verified.resolve_rule` (None: resolved by the
-    gate). Touches no shared state, so :func:`simfuse.repair_frames` runs it for several frames at
+    the gate's :meth:`~simfuse.gate.VerifiedGate.resolve` (None: resolved by the gate). Touches no
+    shared state, so :func:`simfuse.repair_frames` runs it for several frames at
     once (threads or processes)."""
     m = bx.shape[0]
     scan = None  # (rays of the scan, the point row of each ray): sorted once, shared by gate and resampling
-    if config.gate == "verified":
-        if isinstance(query, SearchResult) or query is None:
-            from ..memory._gate_verified import verified_query
-
-            if config.resample is not None and m:
-                scan = scan_rays_indexed(pts, o_t)
-            query = verified_query(memory, pts, bx, o_t, config.verify, search=query,
-                                   rays=None if scan is None else scan[0], resolved=resolved)
-        elif not isinstance(query, VerifiedMatch):
-            raise TypeError(f"query: with gate='verified' expected a SearchResult or VerifiedMatch, got "
-                            f"{type(query).__name__} (a paper-gate QueryResult cannot be verified)")
-    elif query is None:
-        query = memory.query(pts, bx, origin=o_t)
-    elif isinstance(query, (SearchResult, VerifiedMatch)):
-        raise TypeError(f"query: with gate='paper' expected a QueryResult, got {type(query).__name__}")
+    gate = config.active_gate
+    if gate.poses(query) and config.resample is not None and m:
+        scan = scan_rays_indexed(pts, o_t)
+    query = gate.match(memory, pts, bx, o_t, query, resolved=resolved, rays=None if scan is None else scan[0])
     accepted = np.asarray(query.accepted, bool)
     top = np.asarray(query.index, np.int64)
     voted = np.asarray(query.label, np.int64)
@@ -226,7 +211,8 @@ def _repair_checked(pts: np.ndarray, bx: np.ndarray, lab: np.ndarray, sc: np.nda
     inserted, new_boxes, kept_rows, kept_regions = [], [], [], []
     if rows.size:
         crops = _points_in_boxes_mask_checked(pts, bx[rows])
-        shift = np.asarray(query.shift, np.float64) if isinstance(query, VerifiedMatch) else None
+        shift = getattr(query, "shift", None)  # the verified gate's registration (VerifiedMatch.shift)
+        shift = None if shift is None else np.asarray(shift, np.float64)
         sims = []
         for r, row in enumerate(rows):
             inst = memory.instance(int(top[row]))

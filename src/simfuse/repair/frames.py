@@ -245,15 +245,11 @@ def repair_frames(
             # each row is the one encode_crops gives for its scan)
             enc = _encode_scans([(p[1], p[2], p[5]) for p in prepared], memory.config.descriptor)
             z, valid = enc.descriptors, np.asarray(enc.valid, bool)
-            if config.gate == "verified":  # the verified gate poses candidates per scan (repair_scan)
-                q_all = memory.search(z, k=config.verify.pool, valid=valid, descriptor_config=memory.config.descriptor)
-                if resolved is None:
-                    from ..memory._gate_verified import resolve_rule
-
-                    # here, not in a worker or a helper: a fallback warning names repair_frames' caller
-                    resolved = resolve_rule(memory, config.verify)
-            else:
-                q_all = memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
+            gate = config.active_gate
+            q_all = gate.chunk_query(memory, z, valid)  # the verified gate poses its candidates per scan
+            if resolved is None and gate.poses(q_all):
+                # here, not in a worker or a helper: a fallback warning names repair_frames' caller
+                resolved = gate.resolve(memory)
             collect()  # the previous chunk, repaired meanwhile by the workers
             start = 0
             for fid, pts, bx, lab, sc, org in prepared:

@@ -1,0 +1,286 @@
+"""The two gates as objects (private; re-exported by :mod:`simfuse.gate`): :class:`PaperGate`
+(method.md §2.4) and :class:`VerifiedGate` (beyond the paper, issue 11, docs/decisions.md D-11.2,
+D-11.18). A :class:`~simfuse.repair.RepairConfig` holds one (``gate=``) and the repair asks it
+what to do (:meth:`chunk_query`, :meth:`resolve`, :meth:`poses`, :meth:`match`), so that no
+caller compares strings or checks result types to pick a gate (D-26.2).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar, Iterable, Optional, Tuple, Union
+
+import numpy as np
+
+from .._validation import check_boxes, check_int, check_points, check_positive, check_vector
+from ..memory import QueryResult, SearchResult
+from ..memory._calibration import check_thresholds
+from ..simulation import SimulationConfig
+from ._verify import VerifiedMatch
+
+__all__ = ["PaperGate", "VerifiedGate", "VerifyConfig", "calibrate", "FOOTPRINTS", "default_footprint"]
+
+#: Registration footprints: the sizes a replacement box can take (``SimulationConfig.box_dims``).
+FOOTPRINTS = ("source", "mean", "pseudo")
+
+
+def default_footprint() -> str:
+    """The footprint of a :class:`VerifiedGate` queried outside a repair: ``SimulationConfig()``'s
+    ``box_dims`` (method.md §3 step 6), the one place the default is defined (D-26.3)."""
+    return SimulationConfig.__dataclass_fields__["box_dims"].default
+
+
+@dataclass(frozen=True)
+class PaperGate:
+    """The paper's gate (method.md §2.4): top-1 cosine ``>= delta_1`` and the ``delta_n`` vote over
+    the top ``K``, with the thresholds of the memory's :class:`~simfuse.memory.MemoryConfig`. No
+    settings of its own; needs no calibration.
+
+    >>> PaperGate().name, PaperGate() == PaperGate()
+    ('paper', True)
+    """
+
+    name: ClassVar[str] = "paper"
+
+    def query(self, memory: Any, points: Any, boxes: Any, *, origin: Any = None) -> QueryResult:
+        """:meth:`ObjectMemory.query` (points: (N, 3+C) float32 scan; boxes: (Q, 7) float;
+        origin: (3,) float sensor position, default zeros)."""
+        return memory.query(points, boxes, origin=np.zeros(3) if origin is None else origin)
+
+    # ------------------------------------------------------------- what simfuse.repair asks a gate
+    def bind(self, box_dims: str) -> "PaperGate":
+        """This gate inside a repair whose replacement boxes take ``box_dims`` (nothing to bind)."""
+        return self
+
+    def chunk_query(self, memory: Any, z: np.ndarray, valid: np.ndarray) -> QueryResult:
+        """The gate's answer for a batch of descriptors z: (Q, D) float32 (valid: (Q,) bool)."""
+        return memory.query_descriptors(z, valid=valid, descriptor_config=memory.config.descriptor)
+
+    def resolve(self, memory: Any, depth: int = 0) -> None:
+        """Nothing to resolve once per refresh (the verified gate resolves its rule)."""
+        return None
+
+    def poses(self, query: Any) -> bool:
+        """Whether :meth:`match` poses candidates on the scan for ``query``: never."""
+        return False
+
+    def match(self, memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, query: Any = None,
+              resolved: Any = None, rays: Any = None) -> QueryResult:
+        """The gate's :class:`~simfuse.memory.QueryResult` for validated boxes of one scan:
+        ``query`` (a precomputed one) or :meth:`ObjectMemory.query`."""
+        if query is None:
+            return memory.query(points, boxes, origin=origin)
+        if isinstance(query, (SearchResult, VerifiedMatch)):
+            raise TypeError(f"query: the paper gate expects a QueryResult, got {type(query).__name__}")
+        return query
+
+    def legacy_verify(self, box_dims: str) -> "VerifiedGate":
+        """The ``verify`` settings a 0.1 ``RepairConfig`` carried beside this gate (unused by it):
+        the defaults, footprint = ``box_dims``; :meth:`RepairConfig.fingerprint` hashes them."""
+        return VerifiedGate(footprint=box_dims)
+
+
+@dataclass(frozen=True)
+class VerifiedGate:
+    """The verified gate (:mod:`simfuse.gate._verify`; D-11.2): size-consistent candidates posed at
+    the pseudo box, scored by coverage and free space, accepted per point-support bin, registered
+    in BEV. Frozen; validated on construction. Defaults: D-11.2 unless a field says otherwise.
+
+    >>> g = VerifiedGate()
+    >>> g.name, g.candidates, g.pool, round(g.radius, 2), g.bins, g.footprint
+    ('verified', 5, 32, 0.2, (10, 30, 100), None)
+    >>> g.bin_of([0, 9, 10, 99, 100, 5000]).tolist()
+    [0, 0, 1, 2, 3, 3]
+    """
+
+    name: ClassVar[str] = "verified"
+
+    candidates: int = 5
+    """Size-consistent candidates posed and scored per query (the paper's K)."""
+    pool: int = 32
+    """Re-ranked entries searched for size-consistent ones: §2.4's ``K' = max(4K, 32)``."""
+    size_tol: float = 0.25
+    """Largest ``|log(dim_source / dim_pseudo)|`` on any axis (0.25 = 28 %)."""
+    radius: float = 0.2
+    """Metres: an observed point is explained when a posed source point lies this close."""
+    ground_margin: float = 0.2
+    """Metres: observed points less than this above the pseudo box's bottom face are ground."""
+    bins: Tuple[int, ...] = (10, 30, 100)
+    """Support bin edges (points inside the pseudo box): ``[0,10), [10,30), [30,100), [100,inf)``,
+    the point bins of the paper's Fig. 5, merged where they held few objects."""
+    register: bool = True
+    """Refine the BEV centre of accepted objects (:func:`simfuse.gate.register_bev`)."""
+    search: float = 0.6
+    """Metres: registration tries translations within ``+-search`` on both box axes."""
+    footprint: Optional[str] = None
+    """The box size the registration fits in, one of :data:`FOOTPRINTS`. None (default, D-26.3):
+    the replacement box's size, i.e. ``simulation.box_dims`` of the :class:`RepairConfig` holding
+    the gate (D-11.16: use the size the label will have), ``SimulationConfig().box_dims`` when
+    queried alone. An explicit value that differs from the repair's ``box_dims`` is an error."""
+    thresholds: Union[str, Tuple[Tuple[float, float, float], ...]] = "auto"
+    """``"auto"``: the memory's calibration when it has one, else :data:`BUILTIN_THRESHOLDS` with a
+    warning; ``"calibration"``: the memory's calibration or a ``ValueError``; or explicit
+    ``((coverage, free_space, cosine), ...)``, one triple per bin."""
+    rule: str = "thresholds"
+    """``"thresholds"``: per-bin thresholds on coverage, free space and cosine. ``"logistic"``: a
+    per-bin logistic model fitted by :func:`calibrate` (:mod:`simfuse.gate._logistic`, D-11.13);
+    ``thresholds`` must then stay ``"auto"`` or ``"calibration"``."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
+        object.__setattr__(self, "pool", check_int(self.pool, "config.pool", minimum=1))
+        if self.pool < self.candidates:
+            raise ValueError(f"config.pool: expected >= config.candidates ({self.candidates}), got {self.pool}")
+        for name in ("size_tol", "radius", "search"):
+            object.__setattr__(self, name, check_positive(getattr(self, name), f"config.{name}"))
+        object.__setattr__(self, "ground_margin",
+                           check_positive(self.ground_margin, "config.ground_margin", allow_zero=True))
+        try:
+            bins = tuple(int(b) for b in self.bins)
+        except (TypeError, ValueError):
+            raise TypeError(f"config.bins: expected increasing point counts, got {self.bins!r}") from None
+        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
+            raise ValueError(f"config.bins: expected strictly increasing positive point counts, got {self.bins!r}")
+        object.__setattr__(self, "bins", bins)
+        if not isinstance(self.register, bool):
+            raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
+        if self.footprint is not None and self.footprint not in FOOTPRINTS:
+            raise ValueError(f"config.footprint: expected None, 'source', 'mean' or 'pseudo', got {self.footprint!r}")
+        if self.rule not in ("thresholds", "logistic"):
+            raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
+        t = self.thresholds
+        if self.rule == "logistic" and not isinstance(t, str):
+            raise ValueError("config.thresholds: explicit thresholds apply to rule='thresholds'; rule='logistic' "
+                             "takes its model from the memory's calibration (thresholds='auto' or 'calibration')")
+        if isinstance(t, str):
+            if t not in ("auto", "calibration"):
+                raise ValueError(f"config.thresholds: expected 'auto', 'calibration' or (coverage, free_space, "
+                                 f"cosine) triples, got {t!r}")
+        else:
+            object.__setattr__(self, "thresholds", check_thresholds(t, len(bins) + 1, "config.thresholds"))
+
+    @property
+    def n_bins(self) -> int:
+        """Number of support bins (``len(bins) + 1``)."""
+        return len(self.bins) + 1
+
+    def bin_of(self, n_points: Any) -> np.ndarray:
+        """Support bin of each point count. n_points: (Q,) int. Returns (Q,) int64."""
+        return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side="right").astype(np.int64)
+
+    def signature(self) -> dict:
+        """The fields a calibration depends on (stored with it, checked at query time)."""
+        return {"candidates": self.candidates, "pool": self.pool, "size_tol": self.size_tol, "radius": self.radius,
+                "ground_margin": self.ground_margin, "bins": list(self.bins)}
+
+    # ------------------------------------------------------------------------- user entry points
+    def query(self, memory: Any, points: Any, boxes: Any, *, origin: Any = None, _depth: int = 0) -> VerifiedMatch:
+        """The verified gate for Q boxes of one scan.
+
+        points: (N, 3+C) float32 — the target scan, metres; boxes: (Q, 7) float (method.md §1);
+        origin: (3,) float — the sensor position (default zeros). Returns a :class:`VerifiedMatch`.
+        """
+        from ._verified import resolve_rule, verified_query
+
+        pts = check_points(points, "points")
+        bx = check_boxes(boxes, "boxes")
+        org = np.zeros(3) if origin is None else check_vector(origin, "origin", 3)
+        # resolved here, so that a fallback warning names this method's caller (its stacklevel)
+        return verified_query(memory, pts, bx, org, self, resolved=resolve_rule(memory, self, depth=_depth))
+
+    def calibrate(self, memory: Any, frames: Iterable[Any], **kwargs: Any) -> Any:
+        """:func:`calibrate` with this gate's settings: the memory with the fitted calibration attached."""
+        return _calibrated(memory, frames, self, 0, **kwargs)
+
+    # ------------------------------------------------------------- what simfuse.repair asks a gate
+    def bind(self, box_dims: str) -> "VerifiedGate":
+        """This gate inside a repair whose replacement boxes take ``box_dims``: the footprint set
+        to it (``footprint=None``), or ``ValueError`` when an explicit footprint differs (D-26.3)."""
+        if self.footprint is None:
+            return replace(self, footprint=box_dims)
+        if self.footprint != box_dims:
+            raise ValueError(f"config.gate.footprint: expected the replacement box's size "
+                             f"simulation.box_dims={box_dims!r} (or None, which follows it), got {self.footprint!r}; "
+                             f"the registration must fit the box the label gets (D-11.16, D-26.3)")
+        return self
+
+    def chunk_query(self, memory: Any, z: np.ndarray, valid: np.ndarray) -> SearchResult:
+        """The ``pool`` re-ranked neighbours of a batch of descriptors z: (Q, D) float32 (valid: (Q,)
+        bool); the gate poses them per scan in :meth:`match`."""
+        return memory.search(z, k=self.pool, valid=valid, descriptor_config=memory.config.descriptor)
+
+    def resolve(self, memory: Any, depth: int = 0) -> Any:
+        """The acceptance rule on ``memory`` (thresholds or logistic model), resolved once per refresh
+        so that a fallback warning or a missing calibration is reported once, naming the caller of the
+        function ``depth`` frames above this method's caller."""
+        from ._verified import resolve_rule
+
+        return resolve_rule(memory, self, depth=depth + 1)
+
+    def poses(self, query: Any) -> bool:
+        """Whether :meth:`match` poses candidates on the scan for ``query`` (and can share its rays)."""
+        return query is None or isinstance(query, SearchResult)
+
+    def match(self, memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, query: Any = None,
+              resolved: Any = None, rays: Any = None) -> VerifiedMatch:
+        """The gate's :class:`VerifiedMatch` for validated boxes of one scan: ``query`` when it is one
+        already, else posed from ``query`` (a :class:`~simfuse.memory.SearchResult`) or a fresh search.
+        rays: optional :class:`simfuse._rays.ScanRays` of ``points``; resolved: :meth:`resolve`'s."""
+        if self.poses(query):
+            from ._verified import verified_query
+
+            return verified_query(memory, points, boxes, origin, self, search=query, rays=rays, resolved=resolved)
+        if not isinstance(query, VerifiedMatch):
+            raise TypeError(f"query: the verified gate expects a SearchResult or VerifiedMatch, got "
+                            f"{type(query).__name__} (a paper-gate QueryResult cannot be verified)")
+        return query
+
+    def legacy_verify(self, box_dims: str) -> "VerifiedGate":
+        """These settings as a 0.1 ``RepairConfig.verify`` held them (footprint resolved)."""
+        return self.bind(box_dims) if self.footprint is None else self
+
+
+@dataclass(frozen=True)
+class VerifyConfig(VerifiedGate):
+    """Deprecated (removed in 0.3): :class:`VerifiedGate`, whose ``footprint`` follows the repair's
+    ``simulation.box_dims``; this old name keeps its old default ``footprint="source"``."""
+
+    footprint: Optional[str] = "source"
+
+    def __post_init__(self) -> None:
+        warnings.warn("simfuse VerifyConfig is deprecated and removed in 0.3: use simfuse.gate.VerifiedGate(...) "
+                      "(RepairConfig(gate=VerifiedGate(...)); its footprint follows simulation.box_dims)",
+                      DeprecationWarning, stacklevel=3)
+        super().__post_init__()
+
+
+def calibrate(memory: Any, frames: Iterable[Any], *, gate: Optional[VerifiedGate] = None, seed: Any = 0,
+              negative_weight: float = 0.5, min_positives: int = 20, max_frames: Optional[int] = None,
+              per_frame: int = 8, progress: bool = True, strict: bool = True, _depth: int = 0) -> Any:
+    """Fit the verified gate's thresholds and logistic model from labelled **source** frames (no
+    target labels; :mod:`simfuse.gate._calibrate`) and return ``memory`` with the
+    :class:`~simfuse.memory.GateCalibration` attached (:meth:`ObjectMemory.save` stores it).
+
+    frames: iterable of source frames with ``points (N, 3+C)``, GT ``boxes (M, 7)``, ``origin
+      (3,)`` and ``frame_id`` (synthetic ``Scene`` or :class:`simfuse.repair.Frame`); a frame's
+      own entries never answer its queries.
+    gate: the :class:`VerifiedGate` whose signature the calibration is fitted for (default
+      ``VerifiedGate()``).
+    negative_weight: w in ``TPR - w * FPR`` (D-11.3); min_positives: positives a bin needs to fit
+      its own thresholds, > ``1 / negative_weight`` (D-23.12); a calibration that checks (almost)
+      nothing is refused with a ``ValueError`` saying per bin what data would fix it;
+      ``strict=False`` returns it with a ``UserWarning`` instead (tests on a handful of frames).
+    per_frame: at most this many GT objects of a frame are queried (a seeded subset).
+    """
+    return _calibrated(memory, frames, VerifiedGate() if gate is None else gate, _depth, seed=seed,
+                       negative_weight=negative_weight, min_positives=min_positives, max_frames=max_frames,
+                       per_frame=per_frame, progress=progress, strict=strict)
+
+
+def _calibrated(memory: Any, frames: Iterable[Any], gate: Any, depth: int, **kwargs: Any) -> Any:
+    from ._calibrate import fit_calibration
+
+    if not isinstance(gate, VerifiedGate):
+        raise TypeError(f"gate: expected a VerifiedGate, got {type(gate).__name__}")
+    return memory.with_calibration(fit_calibration(memory, frames, config=gate, depth=depth + 2, **kwargs))
