@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
-from simfuse.memory._calibrate import RESOLUTION, positives_needed
-from simfuse.memory._verify import to_box_frame
+from simfuse.gate import calibrate
+from simfuse.gate._calibrate import RESOLUTION, positives_needed
+from simfuse.gate._verify import to_box_frame
 
 from .test_verified_gate import TINY, _frames
 
@@ -36,17 +37,17 @@ def test_positives_needed_follows_the_objective():
 def test_too_few_positives_to_fit_anything():
     memory, frames = _setup(4)
     with pytest.raises(ValueError, match=r"min_positives: expected more than 1 / negative_weight = 2 .*got 2"):
-        memory.calibrate(frames, min_positives=2, progress=False)
+        calibrate(memory, frames, min_positives=2, progress=False)
     with pytest.raises(ValueError, match=r"more than 1 / negative_weight = 4 .*got 4"):
-        memory.calibrate(frames, min_positives=4, negative_weight=0.25, progress=False)
+        calibrate(memory, frames, min_positives=4, negative_weight=0.25, progress=False)
     with pytest.raises(ValueError, match="negative_weight"):  # w = 0: accept-all always wins the fit
-        memory.calibrate(frames, negative_weight=0.0, progress=False)
+        calibrate(memory, frames, negative_weight=0.0, progress=False)
 
 
 def test_accept_all_thresholds_are_refused_with_what_would_fix_them():
     memory, frames = _setup(6)
     with pytest.raises(ValueError) as exc:
-        memory.calibrate(frames, min_positives=3, seed=0, progress=False)
+        calibrate(memory, frames, min_positives=3, seed=0, progress=False)
     msg = str(exc.value)
     assert msg.startswith("frames: refusing a calibration that accepts (almost) everything")
     m = re.search(r"bin (\d+)-(\w+) pts: thresholds \(-1\.0, 1\.0, -1\.0\) reject 0% of the (\d+) negatives that pass "
@@ -60,7 +61,7 @@ def test_accept_all_thresholds_are_refused_with_what_would_fix_them():
     # strict=False gives the same calibration back, with the message as a warning; its thresholds in
     # that bin are indeed the open ones
     with pytest.warns(UserWarning, match=r"calibrate\(strict=False\): frames: refusing"):
-        cal = memory.calibrate(frames, min_positives=3, seed=0, progress=False, strict=False).calibration
+        cal = calibrate(memory, frames, min_positives=3, seed=0, progress=False, strict=False).calibration
     lo = int(m.group(1))
     b = [0, 10, 30, 100].index(lo)
     assert cal.thresholds[b] == OPEN and not cal.inherited[b] and cal.counts[b][0] == int(m.group(5))
@@ -71,6 +72,6 @@ def test_right_setup_calibrates_silently():
     memory, frames = _setup(4)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        cal = memory.calibrate(frames, min_positives=3, seed=0, progress=False).calibration
+        cal = calibrate(memory, frames, min_positives=3, seed=0, progress=False).calibration
     fitted = [t for t, inh in zip(cal.thresholds, cal.inherited) if not inh]
     assert fitted and all(t != OPEN for t in fitted)

@@ -108,7 +108,7 @@ def test_verified_mean_size_clears_the_replacement_box_actually_inserted():
     """``RepairConfig.verified()`` sizes the replacement box as the geometric mean of the source's
     and the pseudo box's (D-11.12); with the clearing option the region cleared is that box, at
     its registered pose: not the source-size box, not the pseudo box."""
-    from simfuse.memory import VerifyConfig
+    from simfuse.gate import VerifiedGate
 
     from .test_verified_gate import OPEN, _memory, _scan
 
@@ -123,7 +123,7 @@ def test_verified_mean_size_clears_the_replacement_box_actually_inserted():
                   car[2] + local[:, 2]]
     scan = np.vstack([_scan(rng, [car]), extra]).astype(np.float32)
     run = lambda **kw: repair_scan(scan, car[None], np.array([1]), np.array([0.5]), memory,  # noqa: E731
-                                   config=RepairConfig.verified(verify=VerifyConfig(thresholds=OPEN), **kw))
+                                   config=RepairConfig.verified(gate=VerifiedGate(thresholds=OPEN), **kw))
     off, on = run(), run(clear_replacement=ClearReplacement())
     assert on.simulated.tolist() == [True] and off.simulated.tolist() == [True]
     np.testing.assert_array_equal(on.boxes, off.boxes)             # clearing comes after the gate and step 6

@@ -19,6 +19,7 @@ import pytest
 
 from simfuse import ObjectMemory, RepairConfig
 from simfuse.cli import main
+from simfuse.gate import calibrate
 from simfuse.cli._calibrate import source_frames
 from simfuse.cli._sources import read_source_infos
 from simfuse.io import write_kitti_dataset, write_openpcdet_gt_database
@@ -91,7 +92,7 @@ def _python_frames(files):
 def test_calibrate_in_place_equals_python(files, calibrated):
     cal = ObjectMemory.load(calibrated).calibration
     assert cal is not None and cal.n_frames == N_FRAMES and cal.seed == 3
-    ref = ObjectMemory.load(files["memory"]).calibrate(_python_frames(files), seed=3, min_positives=MIN_POS,
+    ref = calibrate(ObjectMemory.load(files["memory"]), _python_frames(files), seed=3, min_positives=MIN_POS,
                                                        progress=False).calibration
     assert cal.thresholds == ref.thresholds
     assert cal.counts == ref.counts and cal.logistic == ref.logistic

@@ -16,6 +16,7 @@ import pytest
 
 from simfuse import ObjectMemory
 from simfuse.cli import main
+from simfuse.gate import calibrate
 from simfuse.cli._calibrate import memory_frame_ids
 from simfuse.cli._sources import detect_format, read_source_infos
 from simfuse.io import kitti_calibration, write_openpcdet_gt_database
@@ -53,7 +54,7 @@ def _calibrate(mem, infos, points, *extra):
 
 
 def _python(mem, frames):
-    return ObjectMemory.load(mem).calibrate(frames, seed=1, min_positives=MIN_POS, progress=False).calibration
+    return calibrate(ObjectMemory.load(mem), frames, seed=1, min_positives=MIN_POS, progress=False).calibration
 
 
 def _own_ids(mem, read, want):
@@ -346,6 +347,6 @@ def test_real_kitti_tiny30_right_setup_calibrates(tmp_path, capsys):
     with_cars = len({i.frame_id for i in inst})  # frames without a car have no entry to find
     assert 0 < with_cars < 30 and "on 30 source frames" in out and f"{with_cars} of them found in the memory" in out
     cal = ObjectMemory.load(mem).calibration
-    ref = ObjectMemory.load(mem).with_calibration(None).calibrate(frames, progress=False).calibration
+    ref = calibrate(ObjectMemory.load(mem).with_calibration(None), frames, progress=False).calibration
     assert cal.to_dict() == ref.to_dict()
     assert any(p >= 20 for p, _ in cal.counts) and not all(cal.inherited)

@@ -128,12 +128,12 @@ def test_settings_repair_config_block():
     assert sp.ST3DSettings(memory=None, repair=False).repair_config == RepairConfig()
     s = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "paper", "PRESET": ["vehicle", "drone"]}})
     assert s.repair_config == RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))
-    assert s.repair_config.gate == "paper" and s.repair_config.resample is None
+    assert s.repair_config.gate.name == "paper" and s.repair_config.resample is None
     assert s.repair_config.simulation != RepairConfig.paper().simulation            # the preset is not the default
     p = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "paper"}})
     assert p.repair_config == RepairConfig.paper()
     v = sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"GATE": "verified", "CLEAR_REPLACEMENT": True}})
-    assert v.repair_config.gate == "verified" and v.repair_config.clear_replacement is not None
+    assert v.repair_config.gate.name == "verified" and v.repair_config.clear_replacement is not None
     assert v.repair_config.simulation == RepairConfig.verified().simulation
     with pytest.raises(ValueError, match="PRESET: only with GATE: paper"):           # the default gate is verified
         sp.settings_from_cfg({**base, "REPAIR_CONFIG": {"PRESET": ["vehicle", "drone"]}})

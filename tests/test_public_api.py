@@ -11,10 +11,10 @@ import pytest
 import simfuse
 
 TOP_LEVEL = {
-    "__version__", "boxes", "io", "metrics", "sampling", "synthetic",
+    "__version__", "boxes", "gate", "io", "metrics", "sampling", "synthetic",
     "points_in_boxes", "points_in_boxes_mask", "iou_bev", "iou_3d", "farthest_point_sampling", "fixed_size_indices",
     "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
-    "QueryResult", "MemoryFormatError",
+    "QueryResult", "MemoryFormatError", "PaperGate", "VerifiedGate",
     "SimulationConfig", "SimulatedObject", "simulate_target", "simulation_preset", "RepairConfig", "RepairedScan", "ScanEdit",
     "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
     "repair_frames_distributed", "EditStore",
@@ -73,8 +73,9 @@ MODULES = {
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights", "LidarFileLoader",
         "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
     "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-                       "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
+                       "ObjectMemory", "MemoryFormatError", "GateCalibration"},
+    "simfuse.gate": {"PaperGate", "VerifiedGate", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
+                     "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "ProvenanceWarning", "memory_fingerprint",
                                   "FORMAT_VERSION"},
     "simfuse.synthetic": {"Scene", "SensorConfig", "PRESETS", "sensor_preset", "WorldConfig", "WORLD_PRESETS",

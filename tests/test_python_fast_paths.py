@@ -15,10 +15,11 @@ import simfuse.simulation as S
 from simfuse import _rays as R
 from simfuse import _validation as V
 from simfuse.boxes import _box_corners, _points_in_boxes_mask_checked, box_corners, points_in_boxes_mask
-from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
-from simfuse.memory import _gate_verified as G
-from simfuse.memory import _register as REG
-from simfuse.memory import _verify as VER
+from simfuse.gate import BUILTIN_THRESHOLDS, VerifiedGate
+from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.gate import _verified as G
+from simfuse.gate import _register as REG
+from simfuse.gate import _verify as VER
 from simfuse.repair import ClearReplacement, Frame, RepairConfig, repair_frames
 
 
@@ -282,9 +283,9 @@ def _old_paths(monkeypatch):
 def test_verified_refresh_equals_the_refresh_on_the_old_python_paths(refresh_inputs, monkeypatch, variant):
     memory, frames = refresh_inputs
     if variant == "verified":
-        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+        cfg = RepairConfig.verified(gate=VerifiedGate(thresholds=BUILTIN_THRESHOLDS))
     else:
-        cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
+        cfg = RepairConfig.verified(gate=VerifiedGate(rule="logistic"), clear_replacement=ClearReplacement())
 
     def refresh():
         if variant == "verified":

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from simfuse.memory import VerifyConfig
+from simfuse.gate import PaperGate, VerifiedGate
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import Resample, SimulationConfig, simulation_preset
 
@@ -17,13 +17,14 @@ from .test_repair import WIDE, _memory, _scan
 
 # the paper's default as it stood before D-11.18, field by field (fingerprint a4e24ef978695f45)
 OLD_DEFAULT = dict(simulation=SimulationConfig(), feature_scale=None, beam_pattern=None, visibility=None,
-                   gate="paper", verify=VerifyConfig(), resample=None, clear_replacement=None)
+                   gate=PaperGate(), verify=None, resample=None, clear_replacement=None)
 
 
 def test_default_is_the_verified_configuration():
     cfg = RepairConfig()
     assert cfg == RepairConfig.verified()
-    assert cfg.gate == "verified" and cfg.resample == Resample() and cfg.verify == VerifyConfig(footprint="mean")
+    assert cfg.gate.name == "verified" and cfg.resample == Resample() and cfg.gate == VerifiedGate()
+    assert cfg.active_gate == VerifiedGate(footprint="mean")  # the registration fits the replacement box (D-26.3)
     assert cfg.simulation == SimulationConfig(heading="pseudo", cone="box", box_dims="mean")
     assert cfg.clear_replacement is None and cfg.beam_pattern is None and cfg.visibility is None
     # verified(**changes) still equals the default with the same changes
@@ -43,10 +44,10 @@ def test_paper_is_the_old_default_field_by_field():
 def test_paper_takes_changes_and_keeps_the_rest():
     preset = simulation_preset("vehicle", "drone")
     cfg = RepairConfig.paper(simulation=preset, feature_scale=(1 / 255,))
-    assert cfg.simulation == preset and cfg.gate == "paper" and cfg.resample is None
+    assert cfg.simulation == preset and cfg.gate.name == "paper" and cfg.resample is None
     assert cfg.feature_scale == (1 / 255,)
     # a single field on the default keeps the *verified* rest (documented in the class docstring)
-    mixed = RepairConfig(gate="paper")
+    mixed = RepairConfig(gate=PaperGate())
     assert mixed.resample == Resample() and mixed.simulation.cone == "box" and mixed != RepairConfig.paper()
     with pytest.raises(ValueError, match="config.gate"):
         RepairConfig.paper(gate="strict")
@@ -54,7 +55,7 @@ def test_paper_takes_changes_and_keeps_the_rest():
 
 def test_method_md_gate_tests_run_on_the_paper_config():
     # test_repair's §2.4 / Eq. 6 tests (and test_refresh, test_view_filters that import WIDE) use WIDE
-    assert WIDE.gate == "paper" and WIDE.resample is None
+    assert WIDE.gate.name == "paper" and WIDE.resample is None
     assert dataclasses.replace(WIDE, simulation=SimulationConfig()) == RepairConfig.paper()
 
 

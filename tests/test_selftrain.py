@@ -523,18 +523,18 @@ def test_verified_repair_setup(monkeypatch, capsys):
     paper = repair_modes.prepare_repair("paper", "vehicle", "drone", memory, src)
     assert paper.memory is memory and paper.config == simfuse.RepairConfig.paper(
         simulation=simfuse.simulation.simulation_preset("vehicle", "drone"))
-    assert paper.config.gate == "paper" and paper.config.resample is None
+    assert paper.config.gate.name == "paper" and paper.config.resample is None
     assert set(paper.info) == {"mode", "gate", "config"} and paper.info["gate"] == "paper"
     seen = _spy_calibrate(monkeypatch)
     ver = repair_modes.prepare_repair("verified", "vehicle", "drone", memory, src, n_frames=6, seed=4)
     cfg = ver.config
-    assert cfg.gate == "verified" and cfg.resample is not None
+    assert cfg.gate.name == "verified" and cfg.resample is not None
     assert (cfg.simulation.cone, cfg.simulation.heading, cfg.simulation.box_dims) == ("box", "pseudo", "mean")
-    assert cfg == simfuse.RepairConfig.verified(verify=simfuse.memory.VerifyConfig(thresholds="calibration",
+    assert cfg == simfuse.RepairConfig.verified(gate=simfuse.gate.VerifiedGate(thresholds="calibration",
                                                                                    footprint="mean"))
-    assert cfg.verify.footprint == simfuse.RepairConfig.verified().verify.footprint  # the shipped registration
+    assert cfg.active_gate.footprint == simfuse.RepairConfig.verified().active_gate.footprint  # the shipped registration
     # the default follows RepairConfig() (D-11.18): verified, in the ablation and the diagnosis
-    assert dataclasses.replace(cfg, verify=simfuse.RepairConfig().verify) == simfuse.RepairConfig()
+    assert dataclasses.replace(cfg, gate=simfuse.RepairConfig().gate) == simfuse.RepairConfig()
     assert inspect.signature(ablation.run_ablation).parameters["repair"].default == "verified"
     src_ids = [s.frame_id for s in src]
     assert len(seen) == 1 and len(seen[0]) == 6 and set(seen[0]) <= set(src_ids)  # source frames only

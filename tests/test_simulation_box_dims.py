@@ -130,7 +130,7 @@ def test_bad_policy_names_the_field(field, value):
 
 
 def test_repair_scan_replacement_boxes_follow_the_policy():
-    from simfuse.memory import VerifyConfig
+    from simfuse.gate import VerifiedGate
     from simfuse.repair import RepairConfig, repair_scan
 
     from .test_verified_gate import OPEN, _memory, _scan
@@ -139,7 +139,7 @@ def test_repair_scan_replacement_boxes_follow_the_policy():
     memory = _memory(rng, [(4.4, 1.9, 1.6)])
     car = np.array([12.0, 2.0, -0.9, 4.0, 1.7, 1.45, 0.3])  # a pseudo box ~10 % smaller than the sources
     pts = _scan(rng, [car])
-    ref = RepairConfig.verified(verify=VerifyConfig(thresholds=OPEN))
+    ref = RepairConfig.verified(gate=VerifiedGate(thresholds=OPEN))
     assert ref.simulation.box_dims == "mean"
     out = {}
     for policy in ("source", "pseudo", "mean"):
@@ -151,7 +151,11 @@ def test_repair_scan_replacement_boxes_follow_the_policy():
     np.testing.assert_allclose(out["source"][0][3:6], src)
     np.testing.assert_allclose(out["pseudo"][0][3:6], car[3:6])
     np.testing.assert_allclose(out["mean"][0][3:6], np.sqrt(src * car[3:6]))
-    # the same registered centre and bottom face whatever the size
-    for policy in ("pseudo", "mean"):
-        np.testing.assert_allclose(out[policy][0][:2], out["source"][0][:2])
+    # the centre moves by the registration fitted in the box of the kept size (its footprint follows
+    # box_dims, D-26.3), turned by the box's yaw; the bottom face stays the pseudo box's
+    c, s = np.cos(car[6]), np.sin(car[6])
+    for policy in ("source", "pseudo", "mean"):
+        t = VerifiedGate(thresholds=OPEN, footprint=policy).query(memory, pts, car[None]).shift[0]
+        want = car[:2] + [c * t[0] - s * t[1], s * t[0] + c * t[1]]
+        np.testing.assert_allclose(out[policy][0][:2], want, rtol=0, atol=1e-9)
         np.testing.assert_allclose(out[policy][0][2] - out[policy][0][5] / 2, car[2] - car[5] / 2, atol=1e-9)

@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 
 from simfuse._rays import scan_rays, slab
 from simfuse.descriptor import DescriptorConfig
-from simfuse.memory import (BUILTIN_THRESHOLDS, GateCalibration, MemoryConfig, ObjectMemory, SourceInstance,
-                            VerifiedMatch, VerifyConfig)
-from simfuse.memory._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
+from simfuse.gate import BUILTIN_THRESHOLDS, PaperGate, VerifiedGate, VerifiedMatch, calibrate
+from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
+from simfuse.gate._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
                                     from_box_frame, pose_in_box_frame, register_bev, register_bev_naive, to_box_frame,
                                     view_flip)
 from simfuse.repair import RepairConfig, repair_scan
@@ -224,23 +224,23 @@ def test_pose_in_box_frame_matches_simulate_target():
 # -------------------------------------------------------------------------------- the config
 def test_verify_config_validation():
     with pytest.raises(ValueError, match="config.size_tol"):
-        VerifyConfig(size_tol=0)
+        VerifiedGate(size_tol=0)
     with pytest.raises(ValueError, match="config.pool"):
-        VerifyConfig(candidates=8, pool=4)
+        VerifiedGate(candidates=8, pool=4)
     with pytest.raises(ValueError, match="config.bins"):
-        VerifyConfig(bins=(30, 10))
+        VerifiedGate(bins=(30, 10))
     with pytest.raises(ValueError, match="config.thresholds"):
-        VerifyConfig(thresholds="sometimes")
+        VerifiedGate(thresholds="sometimes")
     with pytest.raises(ValueError, match="config.footprint"):
-        VerifyConfig(footprint="gt")
-    assert VerifyConfig().footprint == "source" and RepairConfig.verified().verify.footprint == "mean"
+        VerifiedGate(footprint="gt")
+    assert VerifiedGate().footprint is None and RepairConfig.verified().active_gate.footprint == "mean"
     with pytest.raises(ValueError, match="4 .* triples"):
-        VerifyConfig(thresholds=((0.1, 1.0, -1.0),))
+        VerifiedGate(thresholds=((0.1, 1.0, -1.0),))
     with pytest.raises(TypeError, match="config.thresholds"):
-        VerifyConfig(thresholds=((0.1, 1.0),) * 4)
-    assert VerifyConfig(thresholds=OPEN).thresholds == OPEN
-    assert len(BUILTIN_THRESHOLDS) == VerifyConfig().n_bins
-    assert VerifyConfig().bin_of([0, 9, 10, 29, 30, 99, 100]).tolist() == [0, 0, 1, 1, 2, 2, 3]
+        VerifiedGate(thresholds=((0.1, 1.0),) * 4)
+    assert VerifiedGate(thresholds=OPEN).thresholds == OPEN
+    assert len(BUILTIN_THRESHOLDS) == VerifiedGate().n_bins
+    assert VerifiedGate().bin_of([0, 9, 10, 29, 30, 99, 100]).tolist() == [0, 0, 1, 1, 2, 2, 3]
 
 
 # ------------------------------------------------------------------------------- end to end
@@ -274,7 +274,7 @@ def test_verified_gate_accepts_a_matching_object_and_rejects_wrong_sizes():
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
     van = np.array([14.0, -4.0, -0.3, 6.5, 2.4, 2.7, -0.2])  # no source entry has this size
     pts = _scan(rng, [car, van])
-    res = memory.query_verified(pts, np.stack([car, van]), config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, pts, np.stack([car, van]))
     assert isinstance(res, VerifiedMatch)
     assert res.accepted.tolist() == [True, False]
     assert res.index[1] == -1 and res.label.tolist() == [1, 0]
@@ -290,15 +290,15 @@ def test_verified_gate_thresholds_per_bin_decide():
     memory = _memory(rng, [(4.2, 1.8, 1.5)])
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
     pts = _scan(rng, [car])
-    res = memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=OPEN))
-    b = int(VerifyConfig().bin_of(res.support)[0])
+    res = VerifiedGate(thresholds=OPEN).query(memory, pts, car[None])
+    b = int(VerifiedGate().bin_of(res.support)[0])
     strict = [list(t) for t in OPEN]
     strict[b][0] = float(res.coverage[0]) + 1e-3  # just above this object's coverage: rejected
-    assert not memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+    assert not VerifiedGate(thresholds=strict).query(memory, pts, car[None]).accepted[0]
     strict[b][0] = float(res.coverage[0])  # equal: accepted (closed inequality)
-    assert memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+    assert VerifiedGate(thresholds=strict).query(memory, pts, car[None]).accepted[0]
     strict[b][2] = float(res.similarity[0]) + 1e-6  # cosine floor above the match: rejected
-    assert not memory.query_verified(pts, car[None], config=VerifyConfig(thresholds=strict)).accepted[0]
+    assert not VerifiedGate(thresholds=strict).query(memory, pts, car[None]).accepted[0]
 
 
 def test_verified_gate_votes_among_size_consistent_candidates():
@@ -308,7 +308,7 @@ def test_verified_gate_votes_among_size_consistent_candidates():
     inst = [a.instance(j) for j in range(len(a))] + [b.instance(j) for j in range(len(b))]
     memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
-    res = memory.query_verified(_scan(rng, [car]), car[None], config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, _scan(rng, [car]), car[None])
     assert res.accepted[0] and res.label[0] == 2
     nb = res.neighbours[0][res.neighbours[0] >= 0]
     assert nb.size and np.all(np.asarray(memory.labels)[nb] == 2)
@@ -320,18 +320,18 @@ def test_verified_gate_bad_input_and_fallbacks():
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
     pts = _scan(rng, [car])
     with pytest.raises(ValueError, match="no gate calibration"):
-        memory.query_verified(pts, car[None], config=VerifyConfig(thresholds="calibration"))
+        VerifiedGate(thresholds="calibration").query(memory, pts, car[None])
     with pytest.warns(UserWarning, match="built-in thresholds"):
-        memory.query_verified(pts, car[None])
+        VerifiedGate().query(memory, pts, car[None])
     with pytest.raises(ValueError, match="bins"):
-        memory.query_verified(pts, car[None], config=VerifyConfig(bins=(5, 50)))
-    with pytest.raises(TypeError, match="VerifyConfig"):
-        memory.query_verified(pts, car[None], config=RepairConfig())
+        VerifiedGate(bins=(5, 50)).query(memory, pts, car[None])
+    with pytest.raises(TypeError, match="config.gate: expected PaperGate"):
+        RepairConfig(gate=RepairConfig())
     empty = ObjectMemory.build([], MemoryConfig(descriptor=TINY, index="exact"), progress=False)
-    res = empty.query_verified(pts, car[None], config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(empty, pts, car[None])
     assert res.accepted.tolist() == [False] and res.index.tolist() == [-1]
     with pytest.raises(ValueError, match="empty memory"):
-        empty.calibrate([], progress=False)
+        calibrate(empty, [], progress=False)
 
 
 class _Frame:
@@ -355,7 +355,7 @@ def test_calibrate_fits_stores_and_checks(tmp_path):
     inst = [SourceInstance(f.points[np.all(np.abs(to_box_frame(f.points, b)) <= b[3:6] / 2, axis=1)], b, 1,
                            np.zeros(3), f.frame_id, k) for f in frames for k, b in enumerate(f.boxes)]
     memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
-    cal_mem = memory.calibrate(frames, progress=False, min_positives=3, seed=0)
+    cal_mem = calibrate(memory, frames, progress=False, min_positives=3, seed=0)
     cal = cal_mem.calibration
     assert memory.calibration is None and isinstance(cal, GateCalibration)
     assert len(cal.thresholds) == 4 and cal.n_frames == 6
@@ -363,7 +363,7 @@ def test_calibrate_fits_stores_and_checks(tmp_path):
     for t, (tpr, _), inh in zip(cal.thresholds, cal.rates, cal.inherited):
         assert -1.0 <= t[0] <= 0.6 and 0.1 <= t[1] <= 1.0
     # deterministic for a seed
-    assert memory.calibrate(frames, progress=False, min_positives=3, seed=0).calibration == cal
+    assert calibrate(memory, frames, progress=False, min_positives=3, seed=0).calibration == cal
     # stored in the manifest, back on load
     cal_mem.save(tmp_path / "m")
     back = ObjectMemory.load(tmp_path / "m")
@@ -375,10 +375,10 @@ def test_calibrate_fits_stores_and_checks(tmp_path):
     # a calibrated memory answers without a warning, with the calibration's thresholds
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        back.query_verified(frames[0].points, frames[0].boxes)
+        VerifiedGate().query(back, frames[0].points, frames[0].boxes)
     # a calibration fitted with other verify settings: a clear error, not a silent change
     with pytest.raises(ValueError, match="radius"):
-        back.query_verified(frames[0].points, frames[0].boxes, config=VerifyConfig(radius=0.3))
+        VerifiedGate(radius=0.3).query(back, frames[0].points, frames[0].boxes)
     # a calibration from another descriptor config
     other = ObjectMemory.build(inst, MemoryConfig(descriptor=dataclasses.replace(TINY, k=3), index="exact",
                                                   delta_n=0.5), progress=False)
@@ -387,7 +387,7 @@ def test_calibrate_fits_stores_and_checks(tmp_path):
     with pytest.raises(TypeError, match="GateCalibration"):
         memory.with_calibration({"thresholds": []})
     with pytest.raises(ValueError, match="no usable source frame|positive queries"):
-        memory.calibrate([_Frame(frames[0].points[:10], np.zeros((0, 7)), "x")], progress=False)
+        calibrate(memory, [_Frame(frames[0].points[:10], np.zeros((0, 7)), "x")], progress=False)
 
 
 # ------------------------------------------------------------------------------------ repair
@@ -398,7 +398,7 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
     pts = _scan(rng, [car])
     pseudo = car + [0.35, 0.0, 0, 0, 0, 0, 0]  # the teacher's box is 35 cm off along the heading
     # the verified gate with the source's size and no resampling: the shift alone moves the box
-    cfg = RepairConfig(gate="verified", verify=VerifyConfig(thresholds=OPEN),
+    cfg = RepairConfig(gate=VerifiedGate(thresholds=OPEN),
                        simulation=SimulationConfig(heading="pseudo", cone="box"), resample=None)
     out = repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg)
     assert out.simulated.tolist() == [True] and out.scores.tolist() == [1.0]
@@ -406,7 +406,7 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
     assert out.edit.clear_boxes[0].tolist() == pseudo.tolist()  # Eq. 6 clears the original pseudo box
     with pytest.raises(TypeError, match="QueryResult"):
         repair_scan(pts, pseudo[None], [1], [0.4], memory, config=cfg, query=memory.query(pts, pseudo[None]))
-    with pytest.raises(TypeError, match="gate='paper'"):
+    with pytest.raises(TypeError, match="paper gate expects a QueryResult"):
         repair_scan(pts, pseudo[None], [1], [0.4], memory, config=RepairConfig.paper(),
                     query=memory.search(np.zeros((1, TINY.dim), np.float32)))
     with pytest.raises(ValueError, match="config.gate"):
@@ -415,14 +415,14 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
 
 @pytest.mark.parametrize("footprint", ["source", "mean", "pseudo"])
 def test_the_gate_registers_in_the_configured_footprint(monkeypatch, footprint):
-    from simfuse.memory import _gate_verified as GV
+    from simfuse.gate import _verified as GV
 
     rng = np.random.default_rng(8)
     memory = _memory(rng, [(4.2, 1.8, 1.5)])
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.0])
     pts = _scan(rng, [car])
     pseudo = np.array([12.3, 2.1, -0.95, 3.9, 1.65, 1.4, 0.0])  # the teacher's box: off and smaller
-    cfg = VerifyConfig(thresholds=OPEN, footprint=footprint)
+    cfg = VerifiedGate(thresholds=OPEN, footprint=footprint)
     seen = {}
     for name, real in (("fast", GV.register_bev), ("naive", GV._register_bev_numpy)):
         def spy(region, posed, dims, search, _real=real, _name=name):
@@ -444,8 +444,8 @@ def test_repair_frames_with_the_verified_gate_equals_per_frame_repair():
 
     rng = np.random.default_rng(6)
     memory = _memory(rng, [(4.2, 1.8, 1.5), (4.6, 1.9, 1.6)])
-    cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=OPEN))
-    assert cfg.gate == "verified" and isinstance(cfg.resample, Resample) and cfg.simulation.cone == "box"
+    cfg = RepairConfig.verified(gate=VerifiedGate(thresholds=OPEN))
+    assert cfg.gate.name == "verified" and isinstance(cfg.resample, Resample) and cfg.simulation.cone == "box"
     frames = []
     for f in range(3):
         boxes = np.array([np.r_[9 + 6 * k, rng.uniform(-5, 5), -0.9, 4.2, 1.8, 1.5, rng.uniform(-3, 3)] for k in range(2)])

@@ -13,12 +13,13 @@ from scipy.spatial import cKDTree
 
 from simfuse import _rays as R
 from simfuse._rays_kernels import _kth_distance_kernel
-from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
-from simfuse.memory import _gate_verified as G
-from simfuse.memory._register import _register_bev_numpy
-from simfuse.memory._verify import (_wrap, coverage, coverage_naive, pose_in_box_frame, register_bev,
+from simfuse.gate import BUILTIN_THRESHOLDS, VerifiedGate
+from simfuse.memory import MemoryConfig, ObjectMemory
+from simfuse.gate import _verified as G
+from simfuse.gate._register import _register_bev_numpy
+from simfuse.gate._verify import (_wrap, coverage, coverage_naive, pose_in_box_frame, register_bev,
                                     register_bev_naive, to_box_frame, view_flip)
-from simfuse.memory._verify_kernels import _pairwise_sum, _pose_cover_kernel, _wrap as _wrap_kernel
+from simfuse.gate._verify_kernels import _pairwise_sum, _pose_cover_kernel, _wrap as _wrap_kernel
 from simfuse.repair import ClearReplacement, Frame, RepairConfig, repair_frames
 from simfuse.simulation import Resample, SimulationConfig
 from simfuse.simulation import _resample as RS
@@ -235,9 +236,9 @@ def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch, 
     memory, frames = drone_refresh
     if variant == "thresholds":
         # the shipped footprint (D-11.16); the logistic variant below keeps the source's
-        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
+        cfg = RepairConfig.verified(gate=VerifiedGate(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
     else:  # the other options that ride on the kernels: the logistic rule and the replacement-box clearing
-        cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
+        cfg = RepairConfig.verified(gate=VerifiedGate(rule="logistic"), clear_replacement=ClearReplacement())
 
     def refresh():  # the uncalibrated memory's logistic rule is the built-in model, with its warning
         if variant == "thresholds":
@@ -276,7 +277,7 @@ def test_verified_refresh_equals_the_naive_pipeline(drone_refresh, monkeypatch, 
 
 def test_verified_query_equals_naive_on_every_signal(drone_refresh):
     memory, frames = drone_refresh
-    cfg = VerifyConfig(thresholds=((0.0, 1.0, -1.0),) * 4)  # every signal computed for every box
+    cfg = VerifiedGate(thresholds=((0.0, 1.0, -1.0),) * 4)  # every signal computed for every box
     for f in frames:
         pts, bx, o = f.points, np.asarray(f.boxes, np.float64), np.asarray(f.origin, np.float64)
         a = G.verified_query(memory, pts, bx, o, cfg)
@@ -286,10 +287,10 @@ def test_verified_query_equals_naive_on_every_signal(drone_refresh):
 
 
 def test_verified_query_equals_naive_with_the_logistic_rule(drone_refresh):
-    from simfuse.memory import BUILTIN_LOGISTIC
+    from simfuse.gate import BUILTIN_LOGISTIC
 
     memory, frames = drone_refresh
-    cfg = VerifyConfig(rule="logistic")
+    cfg = VerifiedGate(rule="logistic")
     n_acc = 0
     for f in frames:
         pts, bx, o = f.points, np.asarray(f.boxes, np.float64), np.asarray(f.origin, np.float64)
@@ -304,7 +305,7 @@ def test_verified_query_equals_naive_with_the_logistic_rule(drone_refresh):
 
 
 def test_the_naive_gates_kdtree_coverage_equals_the_pairwise_reference():
-    from simfuse.memory._verify import _coverage_kdtree
+    from simfuse.gate._verify import _coverage_kdtree
 
     rng = np.random.default_rng(3)
     for _ in range(20):
@@ -324,9 +325,9 @@ def test_verified_refresh_is_the_same_for_any_thread_count(drone_refresh, varian
 
     memory, frames = drone_refresh
     if variant == "thresholds":
-        cfg = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS))
+        cfg = RepairConfig.verified(gate=VerifiedGate(thresholds=BUILTIN_THRESHOLDS))
     else:
-        cfg = RepairConfig.verified(verify=VerifyConfig(rule="logistic"), clear_replacement=ClearReplacement())
+        cfg = RepairConfig.verified(gate=VerifiedGate(rule="logistic"), clear_replacement=ClearReplacement())
     runs = []
     # (threads, processes, chunk): the worker processes are forked after this process ran numba's
     # parallel kernels, so a parallel region on their path would abort them (D-11.20)

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance, VerifyConfig
-from simfuse.memory._logistic import (best_threshold, features, fit_bin_logistic, fit_logistic, fit_logistic_naive,
+from simfuse.gate import VerifiedGate, calibrate
+from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
+from simfuse.gate._logistic import (best_threshold, features, fit_bin_logistic, fit_logistic, fit_logistic_naive,
                                       logistic_scores)
-from simfuse.memory._verify import to_box_frame
+from simfuse.gate._verify import to_box_frame
 from simfuse.repair import RepairConfig, repair_scan
 
 from .test_verified_gate import OPEN, TINY, _frames
@@ -74,11 +75,11 @@ def test_fit_bin_model_scores_and_features():
 
 
 def test_config_rules():
-    assert VerifyConfig().rule == "thresholds"
+    assert VerifiedGate().rule == "thresholds"
     with pytest.raises(ValueError, match="config.rule"):
-        VerifyConfig(rule="forest")
+        VerifiedGate(rule="forest")
     with pytest.raises(ValueError, match="config.thresholds"):
-        VerifyConfig(rule="logistic", thresholds=((-1.0, 1.0, -1.0),) * 4)
+        VerifiedGate(rule="logistic", thresholds=((-1.0, 1.0, -1.0),) * 4)
 
 
 def _calibrated(rng):
@@ -88,7 +89,7 @@ def _calibrated(rng):
     memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact", delta_n=0.5), progress=False)
     with warnings.catch_warnings():  # six tiny frames: a mechanism test, not a calibration to train with (D-23.12)
         warnings.filterwarnings("ignore", message=r"calibrate\(strict=False\)")
-        cal = memory.calibrate(frames, progress=False, min_positives=3, seed=0, strict=False)
+        cal = calibrate(memory, frames, progress=False, min_positives=3, seed=0, strict=False)
     return memory, cal, frames
 
 
@@ -105,12 +106,12 @@ def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_pat
     back = ObjectMemory.load(tmp_path / "m")
     assert back.calibration == cal
     # the gate's decision is the stored model's: recompute it from the returned signals
-    cfg = VerifyConfig(rule="logistic")
+    cfg = VerifiedGate(rule="logistic")
     n_acc = 0
     for f in frames:
-        res = back.query_verified(f.points, f.boxes, config=cfg)
+        res = cfg.query(back, f.points, f.boxes)
         # open thresholds accept exactly the verified candidates (posed, coverage > 0, a class voted)
-        valid = back.query_verified(f.points, f.boxes, config=VerifyConfig(thresholds=OPEN)).accepted
+        valid = VerifiedGate(thresholds=OPEN).query(back, f.points, f.boxes).accepted
         x = features(res.coverage, res.free_space, res.similarity, res.top1_similarity, res.support)
         model = np.asarray(cal.logistic)[cfg.bin_of(res.support)]
         score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
@@ -120,8 +121,8 @@ def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_pat
     # repair_scan with the logistic rule goes through the same gate
     f = frames[0]
     r = repair_scan(f.points, f.boxes, np.ones(4, np.int64), np.full(4, 0.5), back,
-                    config=RepairConfig.verified(verify=cfg))
-    assert r.simulated.tolist() == back.query_verified(f.points, f.boxes, config=cfg).accepted.tolist()
+                    config=RepairConfig.verified(gate=cfg))
+    assert r.simulated.tolist() == cfg.query(back, f.points, f.boxes).accepted.tolist()
 
 
 def test_old_calibrations_load_and_the_logistic_rule_says_recalibrate(tmp_path):
@@ -133,11 +134,11 @@ def test_old_calibrations_load_and_the_logistic_rule_says_recalibrate(tmp_path):
     mem.save(tmp_path / "old")
     back = ObjectMemory.load(tmp_path / "old")
     f = frames[0]
-    back.query_verified(f.points, f.boxes)  # the threshold rule still works
+    VerifiedGate().query(back, f.points, f.boxes)  # the threshold rule still works
     with pytest.raises(ValueError, match="recalibrate"):
-        back.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+        VerifiedGate(rule="logistic").query(back, f.points, f.boxes)
     with pytest.raises(ValueError, match="no gate calibration"):
-        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic", thresholds="calibration"))
+        VerifiedGate(rule="logistic", thresholds="calibration").query(memory, f.points, f.boxes)
     with pytest.raises(ValueError, match="logistic"):
         GateCalibration(thresholds=legacy.thresholds, verify=legacy.verify, descriptor=legacy.descriptor,
                         logistic=((0.0,) * 7,) * 3)
@@ -147,23 +148,23 @@ def test_old_calibrations_load_and_the_logistic_rule_says_recalibrate(tmp_path):
 
 
 def test_uncalibrated_memory_falls_back_to_the_builtin_model_with_a_warning():
-    from simfuse.memory import BUILTIN_LOGISTIC
+    from simfuse.gate import BUILTIN_LOGISTIC
 
     memory, _, frames = _calibrated(np.random.default_rng(6))
     f = frames[0]
-    assert len(BUILTIN_LOGISTIC) == VerifyConfig().n_bins and all(len(r) == 7 for r in BUILTIN_LOGISTIC)
+    assert len(BUILTIN_LOGISTIC) == VerifiedGate().n_bins and all(len(r) == 7 for r in BUILTIN_LOGISTIC)
     with pytest.warns(UserWarning, match="BUILTIN_LOGISTIC"):
-        res = memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic"))
+        res = VerifiedGate(rule="logistic").query(memory, f.points, f.boxes)
     x = features(res.coverage, res.free_space, res.similarity, res.top1_similarity, res.support)
-    model = np.asarray(BUILTIN_LOGISTIC)[VerifyConfig().bin_of(res.support)]
+    model = np.asarray(BUILTIN_LOGISTIC)[VerifiedGate().bin_of(res.support)]
     score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
     assert not np.any(res.accepted & (score < model[:, 6]))
     with pytest.raises(ValueError, match="bins"):
-        memory.query_verified(f.points, f.boxes, config=VerifyConfig(rule="logistic", bins=(5, 50)))
+        VerifiedGate(rule="logistic", bins=(5, 50)).query(memory, f.points, f.boxes)
 
 
 def test_fit_bins_inherits_pools_and_gives_up_clearly():
-    from simfuse.memory._logistic import fit_bins
+    from simfuse.gate._logistic import fit_bins
 
     rng = np.random.default_rng(9)
     x, y = _data(9, n=400)

@@ -21,6 +21,7 @@ import numpy as np
 def scenario():
     """(memory, calibrated memory, target frames): vehicle source, drone target, seeded."""
     from simfuse.io import instances_from_scenes
+    from simfuse.gate import calibrate
     from simfuse.memory import MemoryConfig, ObjectMemory
     from simfuse.repair.frames import Frame
     from simfuse.synthetic import emulate_teacher, generate_scenes
@@ -30,7 +31,7 @@ def scenario():
     memory = ObjectMemory.build(list(instances_from_scenes(src)), config=MemoryConfig(), progress=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        calibrated = memory.calibrate(src[:6], seed=0, min_positives=3, progress=False, strict=False)
+        calibrated = calibrate(memory, src[:6], seed=0, min_positives=3, progress=False, strict=False)
     frames = []
     for i, sc in enumerate(tgt):
         pl = emulate_teacher(sc, np.random.default_rng([0, i]))
