@@ -15,8 +15,8 @@ import simfuse
 PKG = Path(simfuse.__file__).parent
 DATA = Path(__file__).parent / "data"
 
-FOUNDATION = {"_validation", "_version", "_atomic", "_iou", "_median", "_rays", "_rays_kernels", "boxes", "sampling",
-              "cmlr"}
+FOUNDATION = {"_validation", "_version", "_atomic", "_angles", "_iou", "_median", "_rays", "_rays_kernels", "boxes",
+              "sampling", "cmlr"}
 #: layer -> simfuse layers it may import besides the foundation (docs/architecture.md).
 ALLOWED = {
     "foundation": set(),
@@ -138,7 +138,7 @@ def test_every_concept_has_its_folder():
                     "synthetic"):
         assert (PKG / concept / "__init__.py").is_file(), concept
     flat_private = sorted(p.name for p in PKG.glob("_*.py") if not p.name.startswith("__"))
-    assert flat_private == ["_atomic.py", "_iou.py", "_median.py", "_rays.py", "_rays_kernels.py", "_validation.py",
+    assert flat_private == ["_angles.py", "_atomic.py", "_iou.py", "_median.py", "_rays.py", "_rays_kernels.py", "_validation.py",
                             "_version.py"], \
         flat_private
 

@@ -17,7 +17,8 @@ from simfuse.gate import BUILTIN_THRESHOLDS, VerifiedGate
 from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.gate import _verified as G
 from simfuse.gate._register import _register_bev_numpy
-from simfuse.gate._verify import (_wrap, coverage, coverage_naive, pose_in_box_frame, register_bev,
+from simfuse._angles import wrap_angle1 as _wrap
+from simfuse.gate._verify import (coverage, coverage_naive, pose_in_box_frame, register_bev,
                                     register_bev_naive, to_box_frame, view_flip)
 from simfuse.gate._verify_kernels import _pairwise_sum, _pose_cover_kernel, _wrap as _wrap_kernel
 from simfuse.repair import ClearReplacement, Frame, RepairConfig, repair_frames

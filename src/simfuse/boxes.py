@@ -34,11 +34,13 @@ re-exported here.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numba
 import numpy as np
 
+from ._angles import wrap_angle
 from ._iou import iou_3d, iou_3d_naive, iou_bev, iou_bev_naive
 from ._validation import check_array, check_box, check_boxes, check_points, check_positive, to_numpy
 
@@ -57,6 +59,7 @@ __all__ = [
     "iou_3d_naive",
     "boxes_to_bottom_center",
     "boxes_from_bottom_center",
+    "wrap_angle",
 ]
 
 # Corner signs in units of half sizes, in the documented order.
@@ -318,14 +321,33 @@ def points_to_box_frame(points: Any, box: Any) -> Any:
     (dtype('float32'), [[2.0, 0.0, 0.5, 7.0]])
     """
     restore, p, b, out_dtype = _frame_inputs(points, box, "points")
-    c, s = np.cos(b[6]), np.sin(b[6])
-    ddx = p[:, 0] - b[0]
-    ddy = p[:, 1] - b[1]
     out = p.copy()
-    out[:, 0] = ddx * c + ddy * s
-    out[:, 1] = ddy * c - ddx * s
-    out[:, 2] = p[:, 2] - b[2]
+    out[:, :3] = _xyz_to_box_frame(p, b)
     return restore(out.astype(out_dtype, copy=False))
+
+
+def _xyz_to_box_frame(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(P, 3) float64 box-local xyz of validated ``xyz`` (P, 3+C) float and ``box`` (7,) float: the
+    one implementation of the box frame (:func:`points_to_box_frame`, the gate's posing)."""
+    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
+    d = np.asarray(xyz, np.float64)[:, :3] - np.asarray(box[:3], np.float64)
+    out = np.empty((d.shape[0], 3))  # column by column: what np.stack built, without its overhead
+    out[:, 0] = c * d[:, 0] + s * d[:, 1]
+    out[:, 1] = -s * d[:, 0] + c * d[:, 1]
+    out[:, 2] = d[:, 2]
+    return out
+
+
+def _xyz_from_box_frame(local: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_xyz_to_box_frame`: (P, 3) float64 scan-frame xyz of box-local ``local`` (P, 3+C)."""
+    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
+    loc = np.asarray(local, np.float64)
+    out = np.empty((loc.shape[0], 3))
+    out[:, 0] = c * loc[:, 0] - s * loc[:, 1]
+    out[:, 1] = s * loc[:, 0] + c * loc[:, 1]
+    out[:, 2] = loc[:, 2]
+    out += np.asarray(box[:3], np.float64)
+    return out
 
 
 def points_from_box_frame(local: Any, box: Any) -> Any:
@@ -341,11 +363,8 @@ def points_from_box_frame(local: Any, box: Any) -> Any:
     [[1.0, 2.0, 0.5, 7.0]]
     """
     restore, p, b, out_dtype = _frame_inputs(local, box, "local")
-    c, s = np.cos(b[6]), np.sin(b[6])
     out = p.copy()
-    out[:, 0] = p[:, 0] * c - p[:, 1] * s + b[0]
-    out[:, 1] = p[:, 0] * s + p[:, 1] * c + b[1]
-    out[:, 2] = p[:, 2] + b[2]
+    out[:, :3] = _xyz_from_box_frame(p, b)
     return restore(out.astype(out_dtype, copy=False))
 
 

@@ -9,32 +9,24 @@ from typing import Tuple
 
 import numpy as np
 
+from ..simulation import replacement_dims
+
 __all__ = ["register_bev", "register_bev_naive", "footprint_dims"]
 
 _STEP, _CAP, _LAMBDA, _COARSE, _FINE = 0.1, 0.5, 0.3, 0.2, 0.05
 
 
 def footprint_dims(source: np.ndarray, pseudo: np.ndarray, footprint: str) -> np.ndarray:
-    """The box size :func:`register_bev` fits in, by ``VerifiedGate.footprint``.
+    """The box size :func:`register_bev` fits in: the replacement box's size for ``footprint``
+    (a ``SimulationConfig.box_dims`` value), :func:`simfuse.simulation.replacement_dims` — the label's
+    size, so that the score's in-footprint term holds the box on the object (D-11.16).
 
     source: (3,) float — the retrieved source box's (dx, dy, dz); pseudo: (3,) float — the pseudo
-    box's; footprint: ``"source"``, ``"mean"`` (per axis ``sqrt(source * pseudo)``, the replacement
-    size of ``SimulationConfig(box_dims="mean")``) or ``"pseudo"``. Returns (3,) float64.
-
-    Why the label's size (docs/decisions.md D-11.16): the score's in-footprint term holds the box on
-    the object only as tightly as the footprint fits it; a source footprint larger than the object
-    leaves a slack in which the one-sided distance term slides the box toward the posed source's
-    dense side, which is the wrong side when the source was seen from the object's other flank.
+    box's; footprint: ``"source"``, ``"mean"`` or ``"pseudo"``. Returns (3,) float64, a new array.
     """
-    s = np.asarray(source, np.float64)
-    p = np.asarray(pseudo, np.float64)
-    if footprint == "source":
-        return s.copy()
-    if footprint == "mean":
-        return np.sqrt(s * p)
-    if footprint == "pseudo":
-        return p.copy()
-    raise ValueError(f"footprint: expected 'source', 'mean' or 'pseudo', got {footprint!r}")
+    if footprint not in ("source", "mean", "pseudo"):
+        raise ValueError(f"footprint: expected 'source', 'mean' or 'pseudo', got {footprint!r}")
+    return replacement_dims(source, pseudo, footprint)
 
 
 def _grid(posed: np.ndarray, dims: np.ndarray, search: float):

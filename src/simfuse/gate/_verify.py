@@ -39,6 +39,9 @@ from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
+from ..boxes import _xyz_from_box_frame, _xyz_to_box_frame
+from ..simulation import pseudo_heading_turn, viewpoint_angles
+
 __all__ = ["VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
            "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims",
            "pose_in_box_frame", "to_box_frame", "from_box_frame"]
@@ -88,51 +91,24 @@ class VerifiedMatch(NamedTuple):
 
 
 # ------------------------------------------------------------------------------------ geometry
-def to_box_frame(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """(P, 3) float64 — points in the frame of ``box`` (centre origin, x along the heading).
-
-    xyz: (P, 3+C) float — points; box: (7,) float (method.md §1).
-
-    >>> to_box_frame(np.array([[11.0, 2.0, 0.5]]), np.array([10.0, 2, 0, 4, 2, 1.5, np.pi / 2])).round(6).tolist()
-    [[0.0, -1.0, 0.5]]
-    """
-    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
-    d = np.asarray(xyz, np.float64)[:, :3] - np.asarray(box[:3], np.float64)
-    out = np.empty((d.shape[0], 3))  # filled column by column: what np.stack built, without its overhead
-    out[:, 0] = c * d[:, 0] + s * d[:, 1]
-    out[:, 1] = -s * d[:, 0] + c * d[:, 1]
-    out[:, 2] = d[:, 2]
-    return out
-
-
-def from_box_frame(local: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`to_box_frame`. local: (P, 3) float. Returns (P, 3) float64."""
-    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
-    loc = np.asarray(local, np.float64)
-    out = np.empty((loc.shape[0], 3))
-    out[:, 0] = c * loc[:, 0] - s * loc[:, 1]
-    out[:, 1] = s * loc[:, 0] + c * loc[:, 1]
-    out[:, 2] = loc[:, 2]
-    out += np.asarray(box[:3], np.float64)
-    return out
-
-
-def _wrap(a: float) -> float:
-    w = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return math.pi if w == -math.pi else w
+# the box frame is boxes.py's (one implementation); these names are the gate's for it
+to_box_frame = _xyz_to_box_frame
+from_box_frame = _xyz_from_box_frame
 
 
 def view_flip(source_points: np.ndarray, source_box: np.ndarray, source_origin: np.ndarray,
               target_median: np.ndarray, box: np.ndarray, origin: np.ndarray) -> bool:
     """True when ``heading="pseudo"`` Target Simulation turns the source by ``yaw_t - yaw_s + pi``
-    (the flip closer to the ray alignment ``d_yaw``, method.md §3 steps 1-2) rather than by
-    ``yaw_t - yaw_s``. Same rule as :func:`simfuse.simulation.simulate_target`."""
-    mu_s = np.median(np.asarray(source_points, np.float64)[:, :3], axis=0)
-    v_s, v_t = mu_s - source_origin, np.asarray(target_median, np.float64) - origin
-    d_yaw = _wrap(math.atan2(v_t[1], v_t[0]) - math.atan2(v_s[1], v_s[0]))
-    turn = _wrap(float(box[6]) - float(source_box[6]))
-    flip = _wrap(turn + math.pi)
-    return abs(_wrap(turn - d_yaw)) > abs(_wrap(flip - d_yaw))
+    rather than ``yaw_t - yaw_s`` (the flip closer to the ray alignment ``d_yaw``, method.md §3
+    steps 1-2): :func:`simfuse.simulation.viewpoint_angles` and
+    :func:`simfuse.simulation.pseudo_heading_turn`, the simulation's own rule.
+
+    source_points: (P, 3+C) float; source_box, box: (7,) float; source_origin, origin: (3,) float;
+    target_median: (3,) float — the median of the target crop (the box centre when empty)."""
+    d_yaw, _ = viewpoint_angles(np.asarray(source_points, np.float64), np.asarray(source_origin, np.float64),
+                                np.asarray(target_median, np.float64)[None], np.asarray(box, np.float64),
+                                np.asarray(origin, np.float64), 0.0)
+    return pseudo_heading_turn(float(box[6]), float(source_box[6]), d_yaw)[1]
 
 
 def pose_in_box_frame(source_points: np.ndarray, source_box: np.ndarray, flip: bool, box: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ _TWO_PI = 2.0 * math.pi
 
 @numba.njit(cache=True, nogil=True)
 def _wrap(a):  # pragma: no cover - numba
-    """``simfuse.gate._verify._wrap``: numba's float ``%`` follows Python's (the sign of the
+    """``simfuse._angles.wrap_angle1``: numba's float ``%`` follows Python's (the sign of the
     divisor; tested against it), then -pi -> pi."""
     w = (a + _PI) % _TWO_PI - _PI
     return _PI if w == -_PI else w

@@ -53,6 +53,7 @@ from typing import Any, Iterable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from .._angles import wrap_angle
 from .._validation import check_boxes, check_points
 from ..synthetic.scene import Scene
 from .._atomic import PathLike, _batch, as_path
@@ -131,13 +132,6 @@ class KittiObjects(NamedTuple):
     truncated: Optional[np.ndarray] = None
     occluded: Optional[np.ndarray] = None
     score: Optional[np.ndarray] = None
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi] (method.md §1)."""
-    a = np.asarray(a, dtype=np.float64)
-    out = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(out <= -np.pi, out + 2.0 * np.pi, out)
 
 
 def kitti_calibration() -> dict:
@@ -232,7 +226,7 @@ def _camera_boxes_to_lidar(cam: np.ndarray, lidar2cam: np.ndarray) -> np.ndarray
     hom = np.hstack([cam[:, :3], np.ones((cam.shape[0], 1))])
     xyz = (np.linalg.inv(np.asarray(lidar2cam, np.float64)) @ hom.T).T[:, :3]
     xyz[:, 2] += cam[:, 4] / 2.0
-    return np.column_stack([xyz, cam[:, 3], cam[:, 5], cam[:, 4], _wrap(-cam[:, 6] - np.pi / 2.0)])
+    return np.column_stack([xyz, cam[:, 3], cam[:, 5], cam[:, 4], wrap_angle(-cam[:, 6] - np.pi / 2.0)])
 
 
 def _corners(boxes: np.ndarray) -> np.ndarray:
@@ -318,8 +312,8 @@ def _label_lines(calib: dict, boxes: np.ndarray, names: Sequence[str]) -> str:
     bottom = boxes[:, :3].copy()
     bottom[:, 2] -= boxes[:, 5] / 2.0
     loc = _velo_to_rect(calib, bottom)
-    ry = _wrap(-boxes[:, 6] - np.pi / 2.0)
-    alpha = _wrap(-np.arctan2(-boxes[:, 1], boxes[:, 0]) + ry)
+    ry = wrap_angle(-boxes[:, 6] - np.pi / 2.0)
+    alpha = wrap_angle(-np.arctan2(-boxes[:, 1], boxes[:, 0]) + ry)
     bbox = _image_boxes(calib, boxes)
     lines = []
     for j in range(boxes.shape[0]):

@@ -18,6 +18,7 @@ from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .._angles import wrap_angle, wrap_angle1 as _wrap1
 from .._median import median
 from .._validation import check_box, check_int, check_points, check_positive, check_vector
 from ..boxes import _box_corners, _points_in_boxes_mask_checked, box_corners
@@ -30,6 +31,8 @@ __all__ = [
     "SimulatedObject",
     "simulate_target",
     "viewpoint_angles",
+    "pseudo_heading_turn",
+    "replacement_dims",
     "wrap_angle",
     "azimuth",
     "elevation",
@@ -39,28 +42,6 @@ __all__ = [
     "resample_to_scan",
     "box_angular_extent",
 ]
-
-
-def wrap_angle(a: Any) -> Any:
-    """Wrap angles (radians) to ``(-pi, pi]`` (method.md §1).
-
-    a: array-like float — angles in radians, any shape. Returns float64 of the same shape.
-
-    >>> import numpy as np
-    >>> np.round(wrap_angle([np.pi, -np.pi, 3 * np.pi / 2, 0.5]), 6).tolist()
-    [3.141593, 3.141593, -1.570796, 0.5]
-    """
-    a = np.asarray(a, dtype=np.float64)
-    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
-    return np.where(w == -np.pi, np.pi, w)
-
-
-def _wrap1(a: float) -> float:
-    """``float(wrap_angle(a))`` of one finite angle in Python floats, for the per-object scalars of
-    :func:`simulate_target`: the same IEEE operations (Python's float ``%`` is ``np.mod``: fmod,
-    then the divisor's sign), without numpy's per-call overhead (tests/test_python_fast_paths.py)."""
-    w = (float(a) + math.pi) % (2.0 * math.pi) - math.pi
-    return math.pi if w == -math.pi else w
 
 
 def azimuth(v: Any) -> Any:
@@ -297,6 +278,40 @@ def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, targe
     return d_yaw, d_pitch
 
 
+def pseudo_heading_turn(yaw_t: float, yaw_s: float, d_yaw: float) -> Tuple[float, bool]:
+    """``(rotation, flipped)`` of ``heading="pseudo"`` (method.md §3 steps 1-2, D10): the source is
+    turned by ``yaw_t - yaw_s`` or by ``yaw_t - yaw_s + pi``, whichever is closer to the ray
+    alignment ``d_yaw`` (ties: the unflipped turn); ``flipped`` says it was the latter. Radians,
+    wrapped to ``(-pi, pi]``.
+
+    >>> rot, flipped = pseudo_heading_turn(0.0, 0.0, 3.0)
+    >>> round(rot, 6), flipped
+    (3.141593, True)
+    """
+    turn = _wrap1(yaw_t - yaw_s)
+    flip = _wrap1(turn + np.pi)
+    if abs(_wrap1(turn - d_yaw)) <= abs(_wrap1(flip - d_yaw)):
+        return turn, False
+    return flip, True
+
+
+def replacement_dims(source: np.ndarray, pseudo: np.ndarray, box_dims: str) -> np.ndarray:
+    """(3,) float64 — the replacement box's ``(dx, dy, dz)`` by ``SimulationConfig.box_dims``
+    (method.md §3 step 6, D-11.12): ``"source"``, ``"pseudo"`` or ``"mean"`` (per axis
+    ``sqrt(source * pseudo)``). source, pseudo: (3,) float, metres. Always a new array.
+
+    >>> replacement_dims(np.array([4.0, 2.0, 1.0]), np.array([1.0, 2.0, 4.0]), "mean").tolist()
+    [2.0, 2.0, 2.0]
+    """
+    if box_dims == "source":
+        return np.array(source, np.float64)
+    if box_dims == "pseudo":
+        return np.array(pseudo, np.float64)
+    if box_dims == "mean":
+        return np.sqrt(np.asarray(source, np.float64) * np.asarray(pseudo, np.float64))
+    raise ValueError(f"box_dims: expected 'source', 'pseudo' or 'mean', got {box_dims!r}")
+
+
 def simulate_target(
     box: Any,
     source_instance: Any,
@@ -352,17 +367,10 @@ def _simulate(b_t: np.ndarray, pts_s: np.ndarray, b_s: np.ndarray, o_s: np.ndarr
     ``o_s``, ``o_t`` (3,) float64; ``tgt`` None or (Q, 3+C') float32, finite. Reads its inputs only."""
     d_yaw, d_pitch = viewpoint_angles(pts_s, o_s, tgt, b_t, o_t, config.phi_max)
     if config.heading == "pseudo":
-        turn = _wrap1(b_t[6] - b_s[6])
-        flip = _wrap1(turn + np.pi)
-        d_yaw = turn if abs(_wrap1(turn - d_yaw)) <= abs(_wrap1(flip - d_yaw)) else flip
+        d_yaw = pseudo_heading_turn(b_t[6], b_s[6], d_yaw)[0]
     x, y, z, h = b_t[0], b_t[1], b_t[2], b_t[5]
     c_s, yaw_s = b_s[:3], b_s[6]
-    if config.box_dims == "source":
-        dims = b_s[3:6].astype(np.float64)
-    elif config.box_dims == "pseudo":
-        dims = b_t[3:6].astype(np.float64)
-    else:
-        dims = np.sqrt(b_s[3:6].astype(np.float64) * b_t[3:6])
+    dims = replacement_dims(b_s[3:6], b_t[3:6], config.box_dims)
     scale = dims / b_s[3:6] if (config.box_dims != "source" and config.fit == "scale") else np.ones(3)
     # Step 4: target BEV centre and bottom face, the replacement height (the source's by default).
     c = np.array([x, y, z - h / 2.0 + dims[2] / 2.0])

@@ -43,6 +43,7 @@ from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
+from .._angles import wrap_angle
 from ..boxes import iou_3d
 from .._validation import check_fraction, check_int, check_positive, make_rng
 from ._layout import CAR_SIZED_CLUTTER as _CAR_SIZED
@@ -178,11 +179,6 @@ class PseudoLabels(NamedTuple):
         return np.column_stack([self.boxes, self.labels, self.scores]).astype(np.float32).reshape(-1, 9)
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    out = np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(out <= -np.pi, out + 2.0 * np.pi, out)
-
-
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free logistic
 
@@ -232,7 +228,7 @@ def _true_positives(scene: Scene, rng: np.random.Generator, cfg: TeacherConfig):
     scale *= np.where(u_bias < cfg.size_bias_prob, 1.0 + bias_sign * cfg.size_bias_scale, 1.0)[:, None]
     boxes[:, 3:6] = np.maximum(gt[:, 3:6] * scale, 0.05)
     flip = u_flip < np.minimum(cfg.yaw_flip_prob * d, 0.5)
-    boxes[:, 6] = _wrap(gt[:, 6] + cfg.yaw_sigma * d * e_yaw + np.where(flip, np.pi, 0.0))
+    boxes[:, 6] = wrap_angle(gt[:, 6] + cfg.yaw_sigma * d * e_yaw + np.where(flip, np.pi, 0.0))
 
     idx = np.nonzero(keep)[0]
     boxes = boxes[idx]
@@ -259,7 +255,7 @@ def _false_positives(scene: Scene, rng: np.random.Generator, cfg: TeacherConfig)
     boxes[:, 1] = clutter[:, 1] + s * local[:, 0] + c * local[:, 1]
     boxes[:, 2] = clutter[:, 2] - clutter[:, 5] / 2.0 + size[:, 2] / 2.0
     boxes[:, 3:6] = size
-    boxes[:, 6] = _wrap(clutter[:, 6] + cfg.fp_yaw_sigma * e_yaw)
+    boxes[:, 6] = wrap_angle(clutter[:, 6] + cfg.fp_yaw_sigma * e_yaw)
     car_sized = np.isin(scene.clutter_kinds, _CAR_SIZED)
     mean = np.where(car_sized, cfg.fp_car_sized_score_logit_mean, cfg.fp_score_logit_mean)
     scores = _sigmoid(mean + cfg.fp_score_logit_sigma * e_score)
