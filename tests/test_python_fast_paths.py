@@ -12,6 +12,8 @@ import pytest
 
 import simfuse.boxes as B
 import simfuse.simulation as S
+import simfuse.simulation._pose as SS
+import simfuse.simulation._viewpoint as SV
 from simfuse import _rays as R
 from simfuse import _validation as V
 from simfuse.boxes import _box_corners, _points_in_boxes_mask_checked, box_corners, points_in_boxes_mask
@@ -126,10 +128,10 @@ def test_wrap1_equals_wrap_angle():
                  np.nextafter(np.pi, 0), np.nextafter(np.pi, 4), np.nextafter(-np.pi, 0), np.nextafter(-np.pi, -4),
                  1e-300, -1e-300, 1e6 + 0.1]
     for v in vals:
-        got, want = S._wrap1(v), float(S.wrap_angle(v))
+        got, want = SV._wrap1(v), float(S.wrap_angle(v))
         assert isinstance(got, float)
         assert math.copysign(1, got) == math.copysign(1, want) and got == want, v
-    assert S._wrap1(-np.pi) == np.pi
+    assert SV._wrap1(-np.pi) == np.pi
 
 
 def test_dtype_kinds_equal_issubdtype():
@@ -159,7 +161,7 @@ def test_unchecked_in_box_mask_and_corners_equal_the_public_ones(seed):
     assert _points_in_boxes_mask_checked(pts[:0].astype(np.float32), boxes).shape == (boxes.shape[0], 0)
     _same(_box_corners(boxes), box_corners(boxes))
     for b in boxes:
-        _same(S._box_angular_extent(_box_corners(b[None])[0], b, b[:3], np.zeros(3)),
+        _same(SV._box_angular_extent(_box_corners(b[None])[0], b, b[:3], np.zeros(3)),
               S.box_angular_extent(b, b[:3], np.zeros(3)))
 
 
@@ -260,20 +262,21 @@ def refresh_inputs():
 
 
 def _old_paths(monkeypatch):
-    for mod in (R, G, S):
+    for mod in (R, G, SV):
         monkeypatch.setattr(mod, "median", _np_median)
     monkeypatch.setattr(B, "_points_in_boxes_mask_checked", points_in_boxes_mask)  # the descriptor's crops
     monkeypatch.setattr(G, "_points_in_boxes_mask_checked", points_in_boxes_mask)
-    monkeypatch.setattr(S, "_points_in_boxes_mask_checked", points_in_boxes_mask)
-    monkeypatch.setattr(S, "_box_corners", box_corners)
-    monkeypatch.setattr(S, "_wrap1", lambda a: float(S.wrap_angle(a)))
+    monkeypatch.setattr(SS, "_points_in_boxes_mask_checked", points_in_boxes_mask)
+    monkeypatch.setattr(SS, "_box_corners", box_corners)
+    for mod in (SS, SV):
+        monkeypatch.setattr(mod, "_wrap1", lambda a: float(S.wrap_angle(a)))
     monkeypatch.setattr(R, "window", _old_window)
     monkeypatch.setattr(R, "surface_tolerance", _old_surface_tolerance)
     monkeypatch.setattr(R, "_direction_search", _old_direction_search)
     monkeypatch.setattr(R, "scan_rays_indexed", _old_scan_rays_indexed)
     monkeypatch.setattr("simfuse.repair._scan.scan_rays_indexed", _old_scan_rays_indexed)
     monkeypatch.setattr(REG, "_shifts", _old_shifts)
-    for mod in (G, VER):
+    for mod in (G, VER):  # the gate's names for boxes._xyz_to_box_frame
         monkeypatch.setattr(mod, "to_box_frame", _old_to_box_frame)
         monkeypatch.setattr(mod, "from_box_frame", _old_from_box_frame)
     monkeypatch.setattr(V, "_dtype_kinds", _old_dtype_kinds)

@@ -39,7 +39,6 @@ of the negatives; the frames that would take are estimated from the bin's positi
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Tuple
 
 import numpy as np
