@@ -416,6 +416,7 @@ def test_repair_scan_with_the_verified_gate_moves_the_box_by_the_registration():
 @pytest.mark.parametrize("footprint", ["source", "mean", "pseudo"])
 def test_the_gate_registers_in_the_configured_footprint(monkeypatch, footprint):
     from simfuse.gate import _verified as GV
+    from simfuse.gate import _verified_naive as GN
 
     rng = np.random.default_rng(8)
     memory = _memory(rng, [(4.2, 1.8, 1.5)])
@@ -424,11 +425,11 @@ def test_the_gate_registers_in_the_configured_footprint(monkeypatch, footprint):
     pseudo = np.array([12.3, 2.1, -0.95, 3.9, 1.65, 1.4, 0.0])  # the teacher's box: off and smaller
     cfg = VerifiedGate(thresholds=OPEN, footprint=footprint)
     seen = {}
-    for name, real in (("fast", GV.register_bev), ("naive", GV._register_bev_numpy)):
-        def spy(region, posed, dims, search, _real=real, _name=name):
+    for name, mod, attr in (("fast", GV, "register_bev"), ("naive", GN, "_register_bev_numpy")):
+        def spy(region, posed, dims, search, _real=getattr(mod, attr), _name=name):
             seen[_name] = np.array(dims)
             return _real(region, posed, dims, search)
-        monkeypatch.setattr(GV, "register_bev" if name == "fast" else "_register_bev_numpy", spy)
+        monkeypatch.setattr(mod, attr, spy)
     fast = GV.verified_query(memory, pts, pseudo[None], np.zeros(3), cfg)
     naive = GV.verified_query_naive(memory, pts, pseudo[None], np.zeros(3), cfg)
     assert fast.accepted[0] and naive.accepted[0]

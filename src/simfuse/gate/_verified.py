@@ -13,9 +13,8 @@ from ..memory import SearchResult
 from ..memory import _retrieval as _r
 from ._gates import VerifiedGate, default_footprint
 from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
-from ._register import _register_bev_numpy, footprint_dims, register_bev
-from ._verify import (BUILTIN_THRESHOLDS, VerifiedMatch, _coverage_kdtree, _free_space, free_space,
-                      from_box_frame, pose_in_box_frame, to_box_frame, view_flip)
+from ._register import footprint_dims, register_bev
+from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, free_space, from_box_frame, to_box_frame
 from ._verify_kernels import _pose_cover_kernel
 from .._median import median
 from ..boxes import _points_in_boxes_mask_checked
@@ -133,7 +132,7 @@ def _vote(cons_idx: np.ndarray, cons_sim: np.ndarray, labels: np.ndarray, k: int
 
 
 class _Setup(NamedTuple):
-    """What both gate implementations start from (one place, so the reference cannot drift)."""
+    """What :func:`verified_query` starts from."""
     idx: np.ndarray  # (Q, pool) int64 re-ranked entries, -1 padded
     sim: np.ndarray  # (Q, pool) float64 their cosines
     k: int
@@ -183,7 +182,7 @@ def _setup(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarra
 
 
 def _observe(i: int, st: _Setup, points: np.ndarray, b: np.ndarray, config: VerifiedGate):
-    """Box ``i``'s evidence, the same for both gate implementations: the grown region's points in
+    """Box ``i``'s evidence: the grown region's points in
     the box frame, which of them stand above the ground margin, the observed in-box non-ground
     points, the in-box median (the box centre when empty) and the size-consistent candidate
     columns. Fills ``support[i]``, ``cons_idx[i]`` and ``cons_sim[i]`` of ``st.state``."""
@@ -266,53 +265,4 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
                          neighbours, cov, fs, support, shift, top1.astype(np.float32))
 
 
-def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: np.ndarray, config: VerifiedGate,
-                   search: Optional[SearchResult] = None, thresholds: Optional[np.ndarray] = None,
-                   rays: Any = None, resolved: Any = None) -> VerifiedMatch:
-    """Reference for :func:`verified_query`: the per-candidate loop in numpy and scipy (cKDTree
-    coverage, scipy distance transform), as before the numba kernels (docs/decisions.md D-11.10)."""
-    nq = boxes.shape[0]
-    thr, model = _rule(memory, config, thresholds, resolved)
-    st = _setup(memory, points, boxes, origin, config, search)
-    if st.empty is not None:
-        return st.empty
-    idx, sim, k, labels, mboxes = st.idx, st.sim, st.k, st.labels, st.mboxes
-    accepted, index, chosen_sim, top1, cov, fs, support, shift, cons_idx, cons_sim = st.state
-    posed_best = [None] * nq
-    for i in range(nq):
-        b = boxes[i]
-        loc, above, obs, tmed, cons = _observe(i, st, points, b, config)
-        best = None
-        for c in cons[:config.candidates]:
-            inst = memory.instance(int(idx[i, c]))
-            flip = view_flip(inst.points, inst.box, inst.origin, tmed, b, origin)
-            posed = pose_in_box_frame(inst.points, inst.box, flip, b)
-            score = _coverage_kdtree(obs, posed, config.radius)
-            if best is None or score > best[0]:
-                best = (score, c, posed)
-        if best is None:
-            continue
-        cov[i] = best[0]
-        chosen_sim[i] = np.float32(sim[i, best[1]])
-        index[i] = idx[i, best[1]]
-        posed_best[i] = (loc[above], best[2])
-        if best[0] > 0:
-            if rays is None:
-                from .._rays import scan_rays
-
-                rays = scan_rays(points, origin)
-            src_box = mboxes[index[i]]
-            rep = np.array([b[0], b[1], b[2] - b[5] / 2 + src_box[5] / 2, src_box[3], src_box[4], src_box[5], b[6]])
-            fs[i] = _free_space(from_box_frame(best[2], b), rep, rays, 4, naive=True)[0]
-    voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
-    bins = config.bin_of(support)
-    accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
-    if config.register:
-        footprint = default_footprint() if config.footprint is None else config.footprint
-        for i in np.nonzero(accepted)[0]:
-            region, posed = posed_best[i]
-            dims = footprint_dims(mboxes[index[i], 3:6], boxes[i, 3:6], footprint)
-            shift[i] = _register_bev_numpy(region, posed, dims, config.search)
-    index = np.where(accepted, index, -1)
-    return VerifiedMatch(accepted, index, chosen_sim.astype(np.float32), np.where(accepted, voted, 0).astype(np.int64),
-                         neighbours, cov, fs, support, shift, top1.astype(np.float32))
+from ._verified_naive import verified_query_naive  # noqa: E402  (the independent reference, its own module)
