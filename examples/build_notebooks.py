@@ -41,10 +41,10 @@ print("simfuse", simfuse.__version__)"""),
 Every platform sees the same world for the same scene seed, so the source scenes use other seeds
 than the target scenes (the memory must not contain the target's own cars). The default repair's
 verified gate takes its thresholds from the memory's calibration, fitted on labelled *source*
-scenes only (`ObjectMemory.calibrate`; without it the gate warns and uses built-in thresholds)."""),
+scenes only (`simfuse.gate.calibrate`; without it the gate warns and uses built-in thresholds)."""),
     ("code", """source_scenes = generate_scenes("vehicle", range(50_000, 50_008), progress=False)
 memory = simfuse.ObjectMemory.build(instances_from_scenes(source_scenes), progress=False)
-memory = memory.calibrate(source_scenes, seed=0, progress=False)
+memory = simfuse.gate.calibrate(memory, source_scenes, seed=0, progress=False)
 memory"""),
     ("md", "## 2. Target scenes and a teacher's pseudo labels"),
     ("code", """target_scenes = generate_scenes("drone", range(3), progress=False)

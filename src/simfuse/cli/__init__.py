@@ -218,7 +218,7 @@ def _cmd_repair(args: argparse.Namespace) -> int:
     n_sim = sum(e.n_objects for e in res.store.values())
     print(f"simfuse: repaired {n_sim} of {meta.get('eligible_boxes', 0)} eligible boxes in {len(ps)} frames "
           f"(memory {res.store.memory_id}, classes {list(classes) if classes else 'not recorded'}, "
-          f"gate {config.gate})")
+          f"gate {config.gate.name})")
     print(f"  repaired pseudo labels  {out_pkl}")
     print(f"  edit store              {store}")
     return 0

@@ -381,7 +381,7 @@ class SimFuseRefreshHook(Hook):
             logger.info(f"simfuse: memory {self.memory_dir} ({len(memory)} entries, classes "
                         f"{list(names) if names else 'not recorded'}, "
                         f"{'calibrated' if memory.calibration is not None else 'not calibrated'}), gate "
-                        f"{self.repair_config.gate}, refreshes at epochs {fires[:10]}{' ...' if len(fires) > 10 else ''}"
+                        f"{self.repair_config.gate.name}, refreshes at epochs {fires[:10]}{' ...' if len(fires) > 10 else ''}"
                         f" -> {self.out_dir}, {f'resuming refresh e{older[-1]}' if older else 'no refresh to resume'}"
                         f", CMLR heads {sorted(set(heads)) or 'none'}")
 

@@ -205,7 +205,7 @@ def start_log_line(settings: Optional[ST3DSettings], resume: Optional[ST3DResume
         return f"simfuse: on; REPAIR: False (CMLR weights only: {cmlr})"
     mem = settings.memory
     names = getattr(mem, "class_names", None)
-    gate = settings.repair_config.gate
+    gate = settings.repair_config.gate.name
     calibrated = mem.calibration is not None
     cal = ("calibrated" if calibrated else
            "NOT calibrated (the verified gate uses built-in thresholds: `simfuse memory calibrate`)"
