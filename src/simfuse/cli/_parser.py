@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = _sub(mem_sub, "calibrate", "fit the verified gate's thresholds from labelled source frames",
              _MEMORY_CALIBRATE_EXAMPLE,
-             "Calibrate a saved Object Memory for the verified gate (ObjectMemory.calibrate, docs/decisions.md "
+             "Calibrate a saved Object Memory for the verified gate (simfuse.gate.calibrate, docs/decisions.md "
              "D-11.18): queries made from the GT boxes of labelled SOURCE frames (whole scans, not gt-database "
              "crops) fit its thresholds per support bin; no target labels. Saves the memory with the "
              "calibration atomically (default: in place, rewriting only manifest.json); prints per bin the positives, "

@@ -5,7 +5,7 @@ an early cross-platform teacher on ``target`` scenes (default ``drone``,
 :func:`simfuse.synthetic.emulate_teacher`), repairs its pseudo labels with the library's defaults
 (``RepairConfig()``: the verified gate and target-faithful replacement, docs/decisions.md D-11.18;
 ``MemoryConfig()``; ``CMLRConfig()`` for the weights; :func:`simfuse.repair_frames`) and reports
-what changed. The memory is calibrated (:meth:`simfuse.ObjectMemory.calibrate`) on a seeded subset
+what changed. The memory is calibrated (:func:`simfuse.gate.calibrate`) on a seeded subset
 of at most 12 of the *source* scenes, never a target scene; ``gate="paper"`` runs the paper's repair
 (``RepairConfig.paper(simulation=simulation_preset(source, target))``, no calibration) instead:
 

@@ -1,5 +1,5 @@
 """Self-calibrated thresholds of the verified gate, from source data alone (private; public names
-re-exported by :mod:`simfuse.memory`; the paper's stated future work, adaptive thresholds).
+used by :func:`simfuse.gate.calibrate`; the paper's stated future work, adaptive thresholds).
 
 :func:`calibrate` turns labelled source frames into three kinds of queries against the memory,
 each with the frame's own entries excluded (the object is seen "from another viewpoint": only
@@ -21,7 +21,7 @@ coverage, strictest free space, lowest cosine). A bin with fewer
 than ``min_positives`` positives takes the thresholds of the nearest bin that has enough (ties
 to the denser side). The same queries fit the ``rule="logistic"`` model per bin
 (:mod:`simfuse.gate._logistic`; same bins, same inheritance, the score threshold by the same
-objective). The result, a :class:`GateCalibration`, is stored in the memory's manifest.
+objective). The result, a :class:`~simfuse.memory.GateCalibration`, is stored in the memory's manifest.
 
 A calibration that would check nothing is refused (``ValueError``, docs/decisions.md D-23.12), from
 the objective's own arithmetic: giving up one of a bin's ``n_p`` positives costs ``1 / n_p`` of
@@ -52,9 +52,7 @@ from ..boxes import iou_3d, points_in_boxes_mask
 __all__ = ["fit_calibration", "COVERAGE_GRID", "FREE_SPACE_GRID", "COSINE_GRID", "RESOLUTION",
            "positives_needed"]
 
-# Query perturbations (module docstring). Measured on vehicle -> drone (docs/decisions.md D-11.3):
-# positives jittered by 0.15 m and mis-localisations of 0.3-0.8 lengths were easier than the target's
-# teacher boxes (well-localised acceptance 75 %); 0.25 m and 0.15-0.6 lengths match them better (82 %).
+# Query perturbations (module docstring); chosen to match a teacher's boxes, docs/decisions.md D-11.3.
 _POS_SIGMA = 0.25
 _MIS_LO, _MIS_HI = 0.15, 0.6
 #: Coverage thresholds tried per bin (-1 = no coverage requirement beyond > 0).

@@ -27,7 +27,11 @@ FOOTPRINTS = ("source", "mean", "pseudo")
 
 def default_footprint() -> str:
     """The footprint of a :class:`VerifiedGate` queried outside a repair: ``SimulationConfig()``'s
-    ``box_dims`` (method.md §3 step 6), the one place the default is defined (D-26.3)."""
+    ``box_dims`` (method.md §3 step 6), the one place the default is defined (D-26.3).
+
+    >>> default_footprint()
+    'source'
+    """
     return SimulationConfig.__dataclass_fields__["box_dims"].default
 
 

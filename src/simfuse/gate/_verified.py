@@ -1,5 +1,6 @@
 """The verified gate over a whole scan (private; :mod:`simfuse.gate._verify` has the model and the
-geometry, :meth:`simfuse.memory.ObjectMemory.query_verified` is the public entry)."""
+geometry, :meth:`simfuse.gate.VerifiedGate.query` and :func:`simfuse.repair_scan` are the public
+entries; :mod:`simfuse.gate._verified_naive` is the independent reference)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
 """The verified gate: size-consistent candidates, posed at the pseudo box and scored by how much
-of the observed object they explain (private; public names re-exported by :mod:`simfuse.memory`).
+of the observed object they explain (private; public names re-exported by :mod:`simfuse.gate`).
 
 Beyond the paper (issue 11; docs/decisions.md D-11.2). The paper's gate (method.md §2.4) accepts on
-descriptor cosine alone; on our transfers cosines crowd at 0.98-0.99 for good, poorly localised and
-false pseudo objects alike. This gate, in the spirit of spatial verification in image retrieval:
+descriptor cosine alone, which on our transfers barely separates good, poorly localised and false
+pseudo objects (D-11.2). This gate, in the spirit of spatial verification in image retrieval:
 
 1. **Candidates**: the ``pool`` best entries by exact cosine (the §2.4 re-rank, ``K' = 32``).
 2. **Size consistency**: an entry whose box differs from the pseudo box by more than ``size_tol``
@@ -28,8 +28,9 @@ false pseudo objects alike. This gate, in the spirit of spatial verification in 
    ``footprint`` box (:func:`register_bev`, :func:`footprint_dims`); Target Simulation then poses
    the source at the shifted box.
 
-Measured in ``benchmarks/repair_quality.py`` (docs/decisions.md D-11.2 lists the signals measured
-and what did not work).
+The signals measured and those that did not work: docs/decisions.md D-11.2. Settings:
+:class:`simfuse.gate.VerifiedGate`; the loop over boxes: :mod:`simfuse.gate._verified` (its
+independent reference :mod:`simfuse.gate._verified_naive`).
 """
 
 from __future__ import annotations
@@ -46,10 +47,9 @@ __all__ = ["VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
            "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims",
            "pose_in_box_frame", "to_box_frame", "from_box_frame"]
 
-#: Built-in ``((coverage, cosine), ...)`` thresholds per support bin of ``VerifiedGate().bins``, the
-#: fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them). They
-#: are the source-only calibration of a synthetic ``vehicle`` memory (60 scenes, 1,464 entries;
-#: ``simfuse.gate.calibrate`` with its defaults on 20 further vehicle scenes; docs/decisions.md D-11.3).
+#: Built-in ``(coverage, free_space, cosine)`` thresholds per support bin of ``VerifiedGate().bins``,
+#: the fallback for a memory without calibration (``thresholds="auto"`` warns when it uses them):
+#: the source-only calibration of a synthetic ``vehicle`` memory (docs/decisions.md D-11.3).
 BUILTIN_THRESHOLDS: Tuple[Tuple[float, float, float], ...] = ((0.0, 1.0, -1.0), (0.15, 1.0, -1.0), (0.15, 1.0, -1.0),
                                                               (0.3, 1.0, -1.0))
 

@@ -219,7 +219,7 @@ class SimFuseRefreshHook(Hook):
     score_thr: drop predictions below it (float or one per 0-based class) before repair
     origin: (3,) sensor position, or a callable / import path ``sample_idx -> (3,)``
     repair_config: :class:`~simfuse.repair.RepairConfig` (default ``RepairConfig()``, the verified
-        gate: calibrate the memory, ``ObjectMemory.calibrate``; ``RepairConfig.paper()`` is the
+        gate: calibrate the memory, ``simfuse.gate.calibrate``; ``RepairConfig.paper()`` is the
         paper's repair; docs/decisions.md D-11.18)
     memory_config: dict of query-time memory settings (``delta_1``, ``delta_n``, ``k``, ...) or
         a :class:`~simfuse.memory.MemoryConfig`

@@ -24,7 +24,7 @@ checked against the target's ``CLASS_NAMES``. The yaml key names stay here, the 
         PROCESSES: 0                    # forked worker processes per rank for the repair (simfuse.repair_frames)
 
 ``GATE`` defaults to ``verified`` since docs/decisions.md D-11.18 (it follows ``RepairConfig()``);
-the verified gate wants a calibrated memory (``ObjectMemory.calibrate`` before ``save``), else each
+the verified gate wants a calibrated memory (``simfuse.gate.calibrate`` before ``save``), else each
 refresh warns and uses built-in thresholds. ``GATE: paper`` (optionally with ``PRESET``) is the
 paper's repair as before D-11.18. ``PROCESSES`` (int >= 0, default 0: the repair in the
 training process) forks that many workers on every rank at each refresh for the per-frame repair

@@ -11,7 +11,7 @@ stays (the inserted object stands on it, as in the target's real scans).
 
 The ground under a replacement box is the scan's own: a low quantile (``ground_quantile``) of the
 heights of the raw points in the box's footprint grown by ``grow`` on every side, from ``grow``
-below the box's bottom face up to its top — the same estimator :meth:`ObjectMemory.calibrate`
+below the box's bottom face up to its top — the same estimator :func:`simfuse.gate.calibrate`
 seeds its background boxes with. Fewer than ``min_points`` points there: the box's bottom face
 (the teacher's, method.md §3 step 4) is the ground. Each edited object records its region as
 ``(box, floor)`` (:attr:`ScanEdit.clear_regions`), so a training loop replays exactly the points
@@ -45,7 +45,7 @@ class ClearReplacement:
     gate's ``VerifiedGate.ground_margin`` (the same notion: ground is not the object)."""
     ground_quantile: float = 0.05
     """The ground height is this quantile of the footprint's point heights (the 5 % of
-    :meth:`ObjectMemory.calibrate`'s background seeding: robust to a few returns below the road)."""
+    :func:`simfuse.gate.calibrate`'s background seeding: robust to a few returns below the road)."""
     grow: float = 1.0
     """Metres: the footprint is the replacement box grown by this on every side (so the ground
     beside the object is seen even where the object hides the ground under it), and the column
@@ -53,7 +53,7 @@ class ClearReplacement:
     not tuned: about one emulated-teacher centre error (~0.5 m) plus margin."""
     min_points: int = 5
     """Fewer raw points than this in the footprint: the box's bottom face is the ground (the count
-    :meth:`ObjectMemory.calibrate`'s background seeding requires)."""
+    :func:`simfuse.gate.calibrate`'s background seeding requires)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ground_margin",

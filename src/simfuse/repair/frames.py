@@ -147,19 +147,16 @@ def repair_frames(
     threads: worker threads for the per-frame work after each chunk's query (the verified gate,
         Target Simulation, resampling, Eq. 6: numba kernels that release the GIL, and Python that
         does not); they repair a chunk while the calling thread encodes and queries the next one.
-        Default 0: everything in the calling thread, one chunk after the other — on the shared
-        2-core machine 1 or 2 workers were measured 15-25 % *slower* for the verified gate (GIL
-        and core contention; docs/decisions.md D-11.14); try them where cores are free. The result
-        is the same for any value (tested bit for bit); the encoder and the index search keep their
-        own threads (numba's, ``MemoryConfig.num_threads``).
+        Default 0: everything in the calling thread, one chunk after the other (measured in
+        docs/decisions.md D-11.14: workers pay only where cores are free). The result is the same
+        for any value (tested bit for bit); the encoder and the index search keep their own threads
+        (numba's, ``MemoryConfig.num_threads``).
     processes: worker *processes* for the same per-frame work (instead of ``threads``; at most one
         of the two may be > 0). They are forked at the start of the refresh and hold the memory
         copy-on-write; each frame's scan goes to a worker and its edit comes back. Unlike threads
         they run the per-box Python in parallel, which pays for the verified gate and not for the
-        paper's (its per-frame work is too small for the cost of sending the scans): on the 2-core
-        machine ``processes=2`` took the verified refresh of 7,000 frames x 5 boxes from 2.6-2.7 min
-        to 1.8-2.0 min, the paper gate's from 1.0 to 1.04-1.14 min (docs/decisions.md D-11.20,
-        ``benchmarks/bench_repair.py --processes 2``). Default 0.
+        paper's (its per-frame work is too small for the cost of sending the scans; measured in
+        docs/decisions.md D-11.20). Default 0.
         Needs the ``fork`` start method (Linux; raises elsewhere). The workers run only numpy and
         serial numba kernels (numba's GNU OpenMP layer aborts a forked child that starts a parallel
         region: tested). The result is the same for any value (tested bit for bit).

@@ -19,10 +19,9 @@ __all__ = ["SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "Simul
 class SimulationConfig:
     """Parameters of Target Simulation (method.md §3). Radians and points; frozen, validated.
 
-    The paper calls all four task-specific and gives no values; method.md asks for presets per
-    platform pair measured on the synthetic benchmark. Until that study (issue 4's repair-quality
-    benchmark) has run, the defaults below are PROVISIONAL and chosen to change as little as
-    possible: a wide cone, the cross-dataset ``phi_max = 0``.
+    The paper calls the four filter parameters task-specific and gives no values; the defaults
+    change as little as possible (a wide cone, the cross-dataset ``phi_max = 0``, method.md §3), the
+    measured per-pair values are :data:`SIMULATION_PRESETS` (D11).
 
     >>> import numpy as np
     >>> cfg = SimulationConfig(tau_az=float(np.deg2rad(20)), n_min=4)
@@ -31,14 +30,12 @@ class SimulationConfig:
     """
 
     tau_az: float = float(np.deg2rad(15.0))
-    """Azimuth half-width of the kept cone around the centre ray (step 7). PROVISIONAL: 15 deg
-    is wider than a 5 m car seen from 10 m (~14 deg half-width), so the filter trims only
-    stray points until a measured preset replaces it."""
+    """Azimuth half-width of the kept cone around the centre ray (step 7), radians; wider than a
+    5 m car seen from 10 m, so the filter trims only stray points (method.md §3)."""
     tau_el: float = float(np.deg2rad(15.0))
-    """Elevation half-width of the kept cone (step 7). PROVISIONAL, as ``tau_az``."""
+    """Elevation half-width of the kept cone (step 7), radians; as ``tau_az``."""
     n_min: int = 8
-    """Fewer survivors than this and the filter is skipped, all aligned points are kept (step 7).
-    PROVISIONAL."""
+    """Fewer survivors than this and the filter is skipped, all aligned points are kept (step 7)."""
     phi_max: float = 0.0
     """Bound of the pitch correction ``d_pitch`` (step 3); 0 disables it, the cross-dataset default
     of method.md §3. Cross-platform presets set it."""
@@ -46,23 +43,22 @@ class SimulationConfig:
     """How wide the angular filter of step 7 is. ``"fixed"`` (method.md §3, the paper): half-widths
     ``tau_az`` / ``tau_el``. ``"box"`` (beyond the paper, issue 11 item 5): each half-width grows
     to at least the replacement box's own angular half-extent seen from the target origin, plus
-    1 deg, so a near object is not cut to its middle (a fixed 15 deg kept 34 of 303 points of a
-    real car 4 m away)."""
+    1 deg, so a near object is not cut to its middle (D-11.4)."""
     heading: str = "aligned"
     """Where the replacement heading comes from. ``"aligned"`` (method.md §3 steps 2, 5, 6, the
     paper): the source heading rotated by the ray azimuth difference, ``yaw_s + d_yaw``.
     ``"pseudo"`` (beyond the paper, off by default): the replacement box takes the pseudo box's own
     heading; the source points are rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``,
     whichever is closer to ``d_yaw`` (so the side the source sensor saw still faces the target
-    sensor as well as it can; the box is the same solid either way). Measured in
-    benchmarks/repair_quality.py (docs/decisions.md D10)."""
+    sensor as well as it can; the box is the same solid either way; :func:`pseudo_heading_turn`).
+    Measured: docs/decisions.md D10."""
 
     box_dims: str = "source"
     """The replacement box's size (step 6). ``"source"`` (method.md §3 step 6, the paper): the
     retrieved source box's ``(dx, dy, dz)``. ``"pseudo"`` (beyond the paper, issue 11): the pseudo
     box's own size; ``"mean"``: the per-axis geometric mean of the two. With either, the source
-    points are fitted to the kept size as ``fit`` says. Measured in
-    benchmarks/repair_quality.py (docs/decisions.md D-11.12)."""
+    points are fitted to the kept size as ``fit`` says (:func:`replacement_dims`; D-11.12). The
+    verified gate registers in a footprint of this size (D-26.3)."""
     fit: str = "scale"
     """How the source points are fitted to a replacement box whose size is not the source's (only
     used when ``box_dims != "source"``). ``"scale"``: the points are rescaled per axis of the
@@ -95,9 +91,8 @@ class SimulationConfig:
 
 _D = float(np.pi / 180.0)
 #: Measured presets per (source platform, target platform): the lowest median Chamfer distance
-#: between inserted points and the target sensor's real view of the car, over a 4 x 4 x 2 x 3 grid
-#: of ``tau_az, tau_el, n_min, phi_max`` (``python benchmarks/repair_quality.py``; docs/decisions.md
-#: D11). ``heading="pseudo"`` in all of them: the paper's heading rule lost 30 deg of heading on
+#: between inserted points and the target sensor's real view of the car over a grid of
+#: ``tau_az, tau_el, n_min, phi_max`` (docs/decisions.md D11). ``heading="pseudo"`` in all of them: the paper's heading rule lost 30 deg of heading on
 #: every synthetic pair (D10). Pairs not listed use ``SimulationConfig()``.
 SIMULATION_PRESETS: Mapping[Tuple[str, str], SimulationConfig] = MappingProxyType({
     ("vehicle", "drone"): SimulationConfig(tau_az=20 * _D, tau_el=12 * _D, n_min=8, phi_max=0.0, heading="pseudo"),
