@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from simfuse.boxes import enlarge_boxes, iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame
 from simfuse.memory import ObjectMemory, SourceInstance, VerifyConfig
-from simfuse.memory._calibrate import _fit_bin
+from simfuse.gate._calibrate import _fit_bin
 from simfuse.repair import ClearReplacement, RepairConfig, clear_mask, clear_regions, repair_scan
 from simfuse.simulation import Resample, SimulationConfig
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher
@@ -95,7 +95,7 @@ def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig, cache: O
         if cache is not None and cfg.gate == "verified":
             key = (id(memory), cfg.verify, id(scene), fi)
             if key not in cache:
-                from simfuse.memory._gate_verified import verified_query
+                from simfuse.gate._verified import verified_query
 
                 cache[key] = verified_query(memory, scene.points, np.asarray(pl.boxes, np.float64),
                                             np.asarray(scene.origin, np.float64), cfg.verify)

@@ -31,9 +31,9 @@ from simfuse.boxes import iou_3d
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes, iter_openpcdet_gt_database, write_openpcdet_gt_database
 from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
-from simfuse.memory import _calibrate as C
-from simfuse.memory._gate_verified import verified_query
-from simfuse.memory._logistic import features, fit_bin_logistic, fit_logistic, logistic_scores
+from simfuse.gate import _calibrate as C
+from simfuse.gate._verified import verified_query
+from simfuse.gate._logistic import features, fit_bin_logistic, fit_logistic, logistic_scores
 from simfuse.synthetic import emulate_teacher, generate_scenes
 from simfuse.synthetic._layout import CLUTTER_KINDS
 

@@ -146,7 +146,7 @@ def _naive_verified_path():
     before the numba kernels of docs/decisions.md D-11.10), to time the speed-up in the same run."""
     import contextlib
 
-    import simfuse.memory._gate_verified as gate
+    import simfuse.gate._verified as gate
     import simfuse.repair._scan as scan
     from simfuse import _rays
     from simfuse.simulation import _resample

@@ -37,8 +37,8 @@ from scipy import ndimage
 
 from simfuse.boxes import iou_3d, iou_bev
 from simfuse.memory import MemoryConfig, ObjectMemory
-from simfuse.memory import _gate_verified as GV
-from simfuse.memory import _register as R
+from simfuse.gate import _verified as GV
+from simfuse.gate import _register as R
 from simfuse.repair import RepairConfig, repair_scan
 
 import _gate_study as G  # benchmarks/_gate_study.py (scripts run from this folder)
