@@ -63,8 +63,7 @@ def box_size_variants(base: RepairConfig, prefix: str = "verified_faithful", **c
     for dims, fit in (("source", "scale"), ("pseudo", "scale"), ("pseudo", "crop"), ("mean", "scale")):
         name = f"{prefix}_dims_{dims}" + ("_crop" if fit == "crop" else "")
         # the registration fits in the box the label will have (VerifyConfig.footprint, D-11.16)
-        out[name] = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=dims, fit=fit),
-                                        verify=dataclasses.replace(ref.verify, footprint=dims))
+        out[name] = dataclasses.replace(ref, simulation=dataclasses.replace(ref.simulation, box_dims=dims, fit=fit))
     return out
 
 
@@ -92,13 +91,13 @@ def evaluate(frames: Sequence, memory: ObjectMemory, cfg: RepairConfig, cache: O
         if pl.boxes.shape[0] == 0:
             continue
         q = None
-        if cache is not None and cfg.gate == "verified":
-            key = (id(memory), cfg.verify, id(scene), fi)
+        if cache is not None and cfg.gate.name == "verified":
+            key = (id(memory), cfg.active_gate, id(scene), fi)
             if key not in cache:
                 from simfuse.gate._verified import verified_query
 
                 cache[key] = verified_query(memory, scene.points, np.asarray(pl.boxes, np.float64),
-                                            np.asarray(scene.origin, np.float64), cfg.verify)
+                                            np.asarray(scene.origin, np.float64), cfg.active_gate)
             q = cache[key]
         r = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin, config=cfg,
                         query=q)

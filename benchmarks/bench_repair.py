@@ -204,7 +204,7 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     # footprint="mean" as RepairConfig()'s own VerifyConfig, so that this is the default repair)
     ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
     assert ver == RepairConfig(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
-    assert dataclasses.replace(ver, verify=RepairConfig().verify) == RepairConfig()
+    assert dataclasses.replace(ver, gate=RepairConfig().gate) == RepairConfig()
     n_threads, more = threads[0], threads[1:]
     repair_frames(frames[:2], mem, config=ver, progress=False, threads=n_threads)  # numba kernels loaded
     # each row: (label, config, threads); interleaved, so that a change of load hits all alike.

@@ -54,7 +54,7 @@ def record(frames, memory, cfg: RepairConfig) -> List[dict]:
         calls.append((np.array(region), np.array(posed), float(search)))
         return real(region, posed, dims, search)
 
-    noreg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, register=False))
+    noreg = dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, register=False))
     rows = []
     GV.register_bev = spy
     try:
@@ -65,7 +65,7 @@ def record(frames, memory, cfg: RepairConfig) -> List[dict]:
             boxes = np.asarray(pl.boxes, np.float64)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the leave-one-frame-out memories use the built-in thresholds
-                q = GV.verified_query(memory, scene.points, boxes, np.asarray(scene.origin, np.float64), cfg.verify)
+                q = GV.verified_query(memory, scene.points, boxes, np.asarray(scene.origin, np.float64), cfg.active_gate)
                 q0 = q._replace(shift=np.zeros_like(q.shift))
                 r0 = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin,
                                  config=noreg, query=q0)

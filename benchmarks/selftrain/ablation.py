@@ -274,7 +274,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                            seed=run.scene_seed, log=log)
     memory, repair_cfg = setup.memory, setup.config
     if memory is not None:
-        log(f"repair {repair}: gate {repair_cfg.gate}, simulation {repair_cfg.simulation}")
+        log(f"repair {repair}: gate {repair_cfg.gate.name}, simulation {repair_cfg.simulation}")
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
     base_rows = [k for k in ("sn", "ros") if k in baselines]

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     cat = {k: {f: np.concatenate([r[f] for r in v]) for f in v[0]} for k, v in rows.items()}
     sup, sim, simm = np.concatenate(support), np.concatenate(sims), np.concatenate(simulated)
     bins = {"0-15": (sup >= 0) & (sup <= 15), "16-30": (sup >= 16) & (sup <= 30), ">=31": sup >= 31, "all": sup >= -1}
-    res = {"repair": a.repair, "gate": cfg.gate, "n_pseudo": int(sup.size), "match_rate": float(simm.mean()),
+    res = {"repair": a.repair, "gate": cfg.gate.name, "n_pseudo": int(sup.size), "match_rate": float(simm.mean()),
            "similarity_quantiles": {q: float(np.quantile(sim[np.isfinite(sim)], q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
            "memory": {"delta_1": memory.config.delta_1, "delta_n": memory.config.delta_n,
                       "frame": memory.config.descriptor.frame}, "bins": {}}

@@ -102,7 +102,7 @@ def prepare_repair(mode: str, source: str, target: str, memory: Any, source_trai
     :func:`calibration_frames` ``(source_train, n_frames, seed)`` (``seed`` also seeds the
     calibration's own queries). ``source_train``: the source-train scenes the memory was built from."""
     cfg = repair_config(mode, source, target)
-    info: Dict[str, Any] = {"mode": mode, "gate": cfg.gate, "config": _jsonable(cfg)}
+    info: Dict[str, Any] = {"mode": mode, "gate": cfg.gate.name, "config": _jsonable(cfg)}
     if mode == "paper" or memory is None:
         return RepairSetup(memory, cfg, info)
     frames = calibration_frames(source_train, n_frames, seed)
