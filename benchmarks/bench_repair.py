@@ -38,7 +38,8 @@ import numpy as np
 from simfuse.boxes import points_in_boxes_mask
 from simfuse.descriptor import encode_crops
 from simfuse.io import instances_from_scenes
-from simfuse.memory import BUILTIN_THRESHOLDS, MemoryConfig, ObjectMemory, VerifyConfig
+from simfuse.gate import BUILTIN_THRESHOLDS, VerifiedGate
+from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.repair import (Frame, RepairConfig, ScanEdit, adapt_features, apply_edit, empty_edit, repair_frames,
                             repair_scan)
 from simfuse.simulation import simulate_target, simulation_preset
@@ -146,7 +147,7 @@ def _naive_verified_path():
     before the numba kernels of docs/decisions.md D-11.10), to time the speed-up in the same run."""
     import contextlib
 
-    import simfuse.memory._gate_verified as gate
+    import simfuse.gate._verified as gate
     import simfuse.repair._scan as scan
     from simfuse import _rays
     from simfuse.simulation import _resample
@@ -201,10 +202,10 @@ def refresh(mem: ObjectMemory, n_frames: int, repeats: int, naive: bool, threads
     cfg = _paper_repair_config(simulation_preset("vehicle", "drone"))
     # issue 11: the verified gate with target-faithful replacement, same frames, same memory
     # (explicit built-in thresholds: calibration is a one-off cost, measured in repair_quality.py;
-    # footprint="mean" as RepairConfig()'s own VerifyConfig, so that this is the default repair)
-    ver = RepairConfig.verified(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
-    assert ver == RepairConfig(verify=VerifyConfig(thresholds=BUILTIN_THRESHOLDS, footprint="mean"))
-    assert dataclasses.replace(ver, verify=RepairConfig().verify) == RepairConfig()
+    # the footprint follows box_dims as in RepairConfig(), so that this is the default repair)
+    ver = RepairConfig.verified(gate=VerifiedGate(thresholds=BUILTIN_THRESHOLDS))
+    assert ver == RepairConfig(gate=VerifiedGate(thresholds=BUILTIN_THRESHOLDS))
+    assert dataclasses.replace(ver, gate=RepairConfig().gate) == RepairConfig()
     n_threads, more = threads[0], threads[1:]
     repair_frames(frames[:2], mem, config=ver, progress=False, threads=n_threads)  # numba kernels loaded
     # each row: (label, config, threads); interleaved, so that a change of load hits all alike.

@@ -87,8 +87,8 @@ def spy_calibration(monkeypatch):
     """Record what :meth:`ObjectMemory.calibrate` fits on: a list that gets, per queried source
     frame, ``(verified match, number of positive queries)`` (the positives come first in its
     queries; calibrate module docstring). The gate and the queries run unchanged."""
-    import simfuse.memory._calibrate as cal_mod
-    import simfuse.memory._gate_verified as gate_mod
+    import simfuse.gate._calibrate as cal_mod
+    import simfuse.gate._verified as gate_mod
 
     seen, n_pos = [], []
     real_gate, real_queries = gate_mod.verified_query, cal_mod._queries

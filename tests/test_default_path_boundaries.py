@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance, VerifyConfig
+from simfuse.gate import VerifiedGate, VerifyConfig
+from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.metrics import APGroundTruth, APPredictions, average_precision
 from simfuse.repair import ClearReplacement, RepairConfig, clear_regions, repair_scan
 from simfuse.repair._stamp import ScanStamp
@@ -23,7 +24,7 @@ from simfuse.simulation import Resample, SimulationConfig, resample_to_scan
 # private modules: one import each (re-point here when they move)
 from simfuse._rays import scan_rays, slab
 from simfuse.memory import _codes as codes
-from simfuse.memory import _logistic as logistic
+from simfuse.gate import _logistic as logistic
 from simfuse.simulation import _resample as resample
 
 TINY = DescriptorConfig(n_points=16, embed_dim=12, n_stages=2, k=4)
@@ -341,10 +342,9 @@ def test_verified_repair_moves_the_box_by_the_shift_turned_by_the_box_heading():
     pseudo[:2] -= _rot(yaw) @ np.array([0.35, 0.2])
     origin = np.array([-2.0, 1.5, 0.4])
     pts = _scan(rng, [car], origin)
-    vcfg = VerifyConfig(thresholds=OPEN)
-    cfg = RepairConfig(gate="verified", verify=vcfg, simulation=SimulationConfig(heading="pseudo", cone="box"),
-                       resample=None)
-    res = memory.query_verified(pts, pseudo[None], origin=origin, config=vcfg)
+    gate = VerifiedGate(thresholds=OPEN)
+    cfg = RepairConfig(gate=gate, simulation=SimulationConfig(heading="pseudo", cone="box"), resample=None)
+    res = gate.query(memory, pts, pseudo[None], origin=origin)
     out = repair_scan(pts, pseudo[None], [3], [0.4], memory, origin=origin, config=cfg)
     assert out.simulated.tolist() == [True] and out.labels.tolist() == [2] and out.scores.tolist() == [1.0]
     np.testing.assert_array_equal(out.edit.clear_boxes, pseudo[None])  # Eq. 6 clears the teacher's box

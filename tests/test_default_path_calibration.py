@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance, VerifiedMatch, VerifyConfig
+from simfuse.gate import VerifiedMatch, VerifyConfig
+from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 
 # private modules: one import each (re-point here when they move)
-from simfuse.memory import _calibrate as calibrate_mod
-from simfuse.memory import _gate_verified as gate_mod
+from simfuse.gate import _calibrate as calibrate_mod
+from simfuse.gate import _verified as gate_mod
 
 from .helpers import fit_thresholds_literal
 

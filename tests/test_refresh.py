@@ -7,7 +7,7 @@ import pytest
 
 from simfuse.repair.edit_store import EditStore, EditStoreError, memory_fingerprint
 from simfuse.repair.frames import Frame, repair_frames
-from simfuse.memory import VerifyConfig
+from simfuse.gate import VerifyConfig
 from simfuse.repair import RepairConfig, ScanEdit, apply_edit, repair_scan
 
 from .helpers import eq6_literal

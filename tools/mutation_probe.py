@@ -38,11 +38,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: Module files, relative to the repository root (re-point here when modules move).
 FILES = {
-    "gate": "src/simfuse/memory/_gate_verified.py",
-    "verify": "src/simfuse/memory/_verify.py",
-    "calibrate": "src/simfuse/memory/_calibrate.py",
-    "logistic": "src/simfuse/memory/_logistic.py",
-    "register": "src/simfuse/memory/_register.py",
+    "gate": "src/simfuse/gate/_verified.py",
+    "verify": "src/simfuse/gate/_verify.py",
+    "calibrate": "src/simfuse/gate/_calibrate.py",
+    "logistic": "src/simfuse/gate/_logistic.py",
+    "register": "src/simfuse/gate/_register.py",
     "codes": "src/simfuse/memory/_codes.py",
     "retrieval": "src/simfuse/memory/_retrieval.py",
     "resample": "src/simfuse/simulation/_resample.py",
@@ -52,8 +52,10 @@ FILES = {
     "edit": "src/simfuse/repair/_edit.py",
     "edit_store": "src/simfuse/repair/edit_store.py",
     "ap_inputs": "src/simfuse/metrics/_ap_inputs.py",
-    "kernels": "src/simfuse/memory/_verify_kernels.py",
+    "kernels": "src/simfuse/gate/_verify_kernels.py",
     "stamp": "src/simfuse/repair/_stamp.py",
+    "gates": "src/simfuse/gate/_gates.py",
+    "viewpoint": "src/simfuse/simulation/_viewpoint.py",
 }
 
 #: Test files, relative to the repository root.
@@ -123,10 +125,11 @@ MUTANTS: List[Mutant] = [
     Mutant("F9", "gate", "at = math.atan2(float(tmed[1] - origin[1]), float(tmed[0] - origin[0]))",
            "at = math.atan2(float(tmed[1]), float(tmed[0]))", (T_BOUND, "-k", "coverage_counts"),
            "the flip closer to the ray alignment seen from the target origin (step 3)"),
-    Mutant("F10", "verify", "return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side=\"right\")",
+    Mutant("F10", "gates", "return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side=\"right\")",
            "return np.searchsorted(np.asarray(self.bins), np.asarray(n_points, np.int64), side=\"left\")",
            (T_GATE + "::test_verify_config_validation",), "bins [0,10), [10,30), ... (VerifyConfig.bins)"),
-    Mutant("F11", "register", "return np.sqrt(s * p)", "return (s + p) / 2.0",
+    Mutant("F11", "viewpoint", "return np.sqrt(np.asarray(source, np.float64) * np.asarray(pseudo, np.float64))",
+           "return (np.asarray(source, np.float64) + np.asarray(pseudo, np.float64)) / 2.0",
            (T_GATE + "::test_footprint_dims_hand_values_and_errors",), "footprint 'mean' is sqrt(source * pseudo)"),
     Mutant("F12", "calibrate", "for tf in FREE_SPACE_GRID[::-1]:", "for tf in FREE_SPACE_GRID:", (T_CAL,),
            "ties to the loosest free space (the fixed _calibrate docstring)"),

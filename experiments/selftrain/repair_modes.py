@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence
 import numpy as np
 
 import simfuse
-from simfuse.memory import VerifyConfig
+from simfuse.gate import VerifiedGate
 from simfuse.simulation import simulation_preset
 
 __all__ = ["REPAIR_MODES", "CALIBRATION_FRAMES", "CALIBRATION_MIN_POSITIVES", "repair_config",
@@ -52,8 +52,8 @@ def repair_config(mode: str, source: str, target: str) -> simfuse.RepairConfig:
         raise ValueError(f"repair: expected one of {REPAIR_MODES}, got {mode!r}")
     if mode == "paper":
         return simfuse.RepairConfig.paper(simulation=simulation_preset(source, target))
-    # an own VerifyConfig replaces verified()'s: keep its registration footprint (D-11.16)
-    return simfuse.RepairConfig.verified(verify=VerifyConfig(thresholds="calibration", footprint="mean"))
+    # the footprint follows simulation.box_dims ("mean"), the registration of D-11.16 (D-26.3)
+    return simfuse.RepairConfig.verified(gate=VerifiedGate(thresholds="calibration"))
 
 
 def calibration_frames(scenes: Sequence[Any], n: int, seed: int) -> List[Any]:
@@ -102,7 +102,7 @@ def prepare_repair(mode: str, source: str, target: str, memory: Any, source_trai
     :func:`calibration_frames` ``(source_train, n_frames, seed)`` (``seed`` also seeds the
     calibration's own queries). ``source_train``: the source-train scenes the memory was built from."""
     cfg = repair_config(mode, source, target)
-    info: Dict[str, Any] = {"mode": mode, "gate": cfg.gate, "config": _jsonable(cfg)}
+    info: Dict[str, Any] = {"mode": mode, "gate": cfg.gate.name, "config": _jsonable(cfg)}
     if mode == "paper" or memory is None:
         return RepairSetup(memory, cfg, info)
     frames = calibration_frames(source_train, n_frames, seed)

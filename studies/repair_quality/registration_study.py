@@ -37,8 +37,8 @@ from scipy import ndimage
 
 from simfuse.boxes import iou_3d, iou_bev
 from simfuse.memory import MemoryConfig, ObjectMemory
-from simfuse.memory import _gate_verified as GV
-from simfuse.memory import _register as R
+from simfuse.gate import _verified as GV
+from simfuse.gate import _register as R
 from simfuse.repair import RepairConfig, repair_scan
 
 import _gate_study as G  # studies/repair_quality/_gate_study.py (scripts run from this folder)
@@ -54,7 +54,7 @@ def record(frames, memory, cfg: RepairConfig) -> List[dict]:
         calls.append((np.array(region), np.array(posed), float(search)))
         return real(region, posed, dims, search)
 
-    noreg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, register=False))
+    noreg = dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, register=False))
     rows = []
     GV.register_bev = spy
     try:
@@ -65,7 +65,7 @@ def record(frames, memory, cfg: RepairConfig) -> List[dict]:
             boxes = np.asarray(pl.boxes, np.float64)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the leave-one-frame-out memories use the built-in thresholds
-                q = GV.verified_query(memory, scene.points, boxes, np.asarray(scene.origin, np.float64), cfg.verify)
+                q = GV.verified_query(memory, scene.points, boxes, np.asarray(scene.origin, np.float64), cfg.active_gate)
                 q0 = q._replace(shift=np.zeros_like(q.shift))
                 r0 = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin,
                                  config=noreg, query=q0)

@@ -62,7 +62,8 @@ from scipy.spatial import cKDTree
 
 from simfuse.boxes import points_in_boxes_mask, points_to_box_frame
 from simfuse.io import instances_from_scenes, iter_openpcdet_gt_database, write_openpcdet_gt_database
-from simfuse.memory import MemoryConfig, ObjectMemory, VerifyConfig
+from simfuse.gate import VerifyConfig
+from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.metrics import RepairAccumulator, match_to_gt
 from simfuse.repair import ClearReplacement, RepairConfig, repair_scan
 from simfuse.simulation import SIMULATION_PRESETS, Resample, SimulationConfig

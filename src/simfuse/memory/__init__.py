@@ -22,7 +22,8 @@ the index's ``K'`` candidates contain the exact top ``K`` (docs/decisions.md D12
 ``ObjectMemory`` is defined in :mod:`simfuse.memory._object_memory`; its methods live by concern in
 private modules it inherits from: the queries
 in :mod:`simfuse.memory._queries`, the class names in :mod:`simfuse.memory._classes`, the verified
-gate's calibration and query in :mod:`simfuse.memory._verified_api`.
+gate's calibration record in :mod:`simfuse.memory._verified_api` (the gate itself is
+:mod:`simfuse.gate`).
 
 "No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
 crop with no points (method.md §2.1 step 4), and every query to an empty memory. An empty memory
@@ -31,15 +32,29 @@ is legal (built from no encodable instance; it saves and loads).
 
 from __future__ import annotations
 
+from typing import Any
+
 from ._config import QUERY_FIELDS, IndexConfig, MemoryConfig, QueryResult, SearchResult, SourceInstance
 from ._object_memory import ObjectMemory
 from ._store import MemoryFormatError
 from .thresholds import SimilarityStudy, apply_gate, similarity_study
 
-from ._calibrate import GateCalibration
-from ._logistic import BUILTIN_LOGISTIC
-from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, VerifyConfig
+from ._calibration import GateCalibration
 
 __all__ = ["MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-           "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC", "similarity_study", "apply_gate"]
+           "ObjectMemory", "MemoryFormatError", "GateCalibration", "similarity_study", "apply_gate"]
+
+#: names that moved to :mod:`simfuse.gate` (issue 26); they resolve here until 0.3 with a warning
+_MOVED_TO_GATE = ("VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MOVED_TO_GATE:
+        import warnings
+
+        from .. import gate  # the deprecated path only; memory/ itself never uses the gate (D-26.1)
+
+        warnings.warn(f"simfuse.memory.{name} moved to simfuse.gate.{name}; the old path is removed in 0.3",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(gate, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
