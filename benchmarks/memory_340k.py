@@ -176,8 +176,7 @@ def main():
     report = {}
     print(f"start: {_load()}", flush=True)
     if not (args.db / PKL).exists():
-        sys.path.insert(0, str(HERE.parent))
-        from benchmarks._nuscenes_scale import write_database
+        from _nuscenes_scale import write_database  # benchmarks/_nuscenes_scale.py (scripts run from this folder)
 
         t0 = time.perf_counter()
         write_database(args.db, args.scenes, args.rotations)

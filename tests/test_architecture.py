@@ -15,22 +15,26 @@ import simfuse
 PKG = Path(simfuse.__file__).parent
 DATA = Path(__file__).parent / "data"
 
-FOUNDATION = {"_validation", "_version", "_atomic", "_iou", "_median", "_rays", "_rays_kernels", "boxes", "sampling",
-              "cmlr"}
+FOUNDATION = {"_validation", "_version", "_atomic", "_angles", "_iou", "_median", "_rays", "_rays_kernels", "boxes",
+              "sampling", "cmlr"}
 #: layer -> simfuse layers it may import besides the foundation (docs/architecture.md).
 ALLOWED = {
     "foundation": set(),
     "descriptor": set(),
     "memory": {"descriptor"},
     "simulation": set(),
-    "repair": {"descriptor", "memory", "simulation"},
+    "gate": {"descriptor", "memory", "simulation"},
+    "repair": {"descriptor", "memory", "simulation", "gate"},
     "metrics": set(),
     "synthetic": set(),
     "io": {"descriptor", "memory", "synthetic"},
-    "integrations": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io"},
-    "cli": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io", "integrations"},
-    "__init__": {"descriptor", "memory", "simulation", "repair", "metrics", "synthetic", "io"},
+    "integrations": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io"},
+    "cli": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io", "integrations"},
+    "__init__": {"descriptor", "memory", "simulation", "gate", "repair", "metrics", "synthetic", "io"},
 }
+#: the deprecated forwards of names that moved from memory/ to gate/ (issue 26; removed in 0.3): the
+#: only upward imports, function-level, each listed by file and target
+DEPRECATED_UPWARD = {("memory/__init__.py", "simfuse.gate"), ("memory/_verified_api.py", "simfuse.gate")}
 #: thin re-exports at the flat layout's old paths (tests/test_public_api.py pins them)
 SHIMS = {"refresh", "edit_store", "distributed", "view_filters", "demo"}
 FRAMEWORKS = {"pcdet", "mmdet3d", "mmengine", "mmcv", "mmdet"}
@@ -90,7 +94,7 @@ def violations():
                 continue
             if other in SHIMS:
                 out.append(f"{rel}:{line} imports the deprecated path {full}")
-            elif other not in ALLOWED[own]:
+            elif other not in ALLOWED[own] and (rel.as_posix(), full) not in DEPRECATED_UPWARD:
                 out.append(f"{rel}:{line}: layer {own!r} may not import {full} (layer {other!r})")
         for node in ast.walk(tree):  # frameworks: only in integrations
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
@@ -130,11 +134,11 @@ def test_demo_does_not_import_the_cli():
 
 
 def test_every_concept_has_its_folder():
-    for concept in ("descriptor", "memory", "simulation", "repair", "metrics", "cli", "io", "integrations",
+    for concept in ("descriptor", "memory", "simulation", "gate", "repair", "metrics", "cli", "io", "integrations",
                     "synthetic"):
         assert (PKG / concept / "__init__.py").is_file(), concept
     flat_private = sorted(p.name for p in PKG.glob("_*.py") if not p.name.startswith("__"))
-    assert flat_private == ["_atomic.py", "_iou.py", "_median.py", "_rays.py", "_rays_kernels.py", "_validation.py",
+    assert flat_private == ["_angles.py", "_atomic.py", "_iou.py", "_median.py", "_rays.py", "_rays_kernels.py", "_validation.py",
                             "_version.py"], \
         flat_private
 
@@ -167,3 +171,37 @@ def test_the_old_store_answers_like_a_fresh_build_of_its_entries(mmap):
     dense = np.array([i.points.shape[0] >= memory.config.descriptor.sparse_threshold for i in inst])
     assert dense.any()
     assert cos[dense].min() > 0.99999
+
+
+#: packages whose __init__.py still holds implementation (issue 26 moves it out): the gate
+#: engineer's simulation/ (drop it here when that branch lands)
+INIT_WITH_CODE: set = set()
+
+
+def _is_reexport(node: ast.stmt) -> bool:
+    """Imports, the docstring, ``__all__`` and literal constants, and a module ``__getattr__`` (the
+    hook that forwards deprecated names until 0.3) — nothing that implements the concept."""
+    if isinstance(node, (ast.Import, ast.ImportFrom)):
+        return True
+    if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+        return True  # the docstring
+    if isinstance(node, ast.FunctionDef) and node.name == "__getattr__":
+        return True
+    if isinstance(node, (ast.Assign, ast.AnnAssign)) and node.value is not None:
+        try:
+            ast.literal_eval(node.value)
+            return True
+        except ValueError:
+            return False
+    return False
+
+
+@pytest.mark.parametrize("init", sorted(p.relative_to(PKG).as_posix() for p in PKG.glob("*/__init__.py")))
+def test_package_inits_import_and_reexport_only(init):
+    """Issue 26: a package's __init__.py imports and re-exports; the implementation lives in named modules."""
+    body = ast.parse((PKG / init).read_text()).body
+    code = [f"line {n.lineno}: {type(n).__name__}" for n in body if not _is_reexport(n)]
+    if init.split("/")[0] in INIT_WITH_CODE:  # kept honest: once moved out, drop it from the set
+        assert code, f"{init} re-exports only now: remove it from INIT_WITH_CODE"
+    else:
+        assert not code, f"{init} holds code, not only imports and __all__: {code}"

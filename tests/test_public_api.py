@@ -11,10 +11,11 @@ import pytest
 import simfuse
 
 TOP_LEVEL = {
-    "__version__", "boxes", "io", "metrics", "sampling", "synthetic",
+    "__version__", "boxes", "gate", "io", "metrics", "sampling", "synthetic",
     "points_in_boxes", "points_in_boxes_mask", "iou_bev", "iou_3d", "farthest_point_sampling", "fixed_size_indices",
-    "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "ObjectMemory",
-    "QueryResult", "MemoryFormatError",
+    "DescriptorConfig", "EncodedCrops", "encode", "encode_crops", "SourceInstance", "MemoryConfig", "IndexConfig",
+    "ObjectMemory",
+    "QueryResult", "MemoryFormatError", "PaperGate", "VerifiedGate",
     "SimulationConfig", "SimulatedObject", "simulate_target", "simulation_preset", "RepairConfig", "RepairedScan", "ScanEdit",
     "repair_scan", "apply_edit", "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
     "repair_frames_distributed", "EditStore",
@@ -25,14 +26,14 @@ MODULES = {
     "simfuse.boxes": {"box_corners", "points_in_boxes", "points_in_boxes_mask", "points_in_boxes_naive",
                       "points_in_boxes_mask_naive", "enlarge_boxes", "points_to_box_frame", "points_from_box_frame",
                       "iou_bev", "iou_3d", "iou_bev_naive", "iou_3d_naive", "boxes_to_bottom_center",
-                      "boxes_from_bottom_center"},
+                      "boxes_from_bottom_center", "wrap_angle"},
     "simfuse.sampling": {"farthest_point_sampling", "farthest_point_sampling_packed", "fixed_size_indices",
                          "farthest_point_sampling_naive", "fixed_size_indices_naive"},
     "simfuse.descriptor": {"DescriptorConfig", "EncodedCrops", "encode", "encode_naive", "encode_crops",
                            "encode_crops_packed"},
     "simfuse.simulation": {"SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "SimulatedObject", "simulate_target", "viewpoint_angles",
                            "wrap_angle", "azimuth", "elevation", "Resample", "ScanRays", "scan_rays",
-                           "resample_to_scan", "box_angular_extent"},
+                           "resample_to_scan", "box_angular_extent", "pseudo_heading_turn", "replacement_dims"},
     "simfuse.repair": {"RepairConfig", "ScanEdit", "RepairedScan", "repair_scan", "apply_edit", "empty_edit",
                        "adapt_features", "ClearReplacement", "clear_regions", "clear_mask", "clear_mask_naive",
                        "Frame", "RepairedLabels", "FramesRepair", "repair_frames",
@@ -72,9 +73,11 @@ MODULES = {
         "resolve_callable", "ApplySimFuseEdits", "GT_WEIGHTS_KEY", "REFRESH_ID_KEY", "positive_gt_weights",
         "anchor_bbox_weights", "anchor_avg_factor", "rcnn_bbox_weights", "LidarFileLoader",
         "dataset_lidar_path", "check_same_samples", "check_keeps_empty_samples"},
-    "simfuse.memory": {"MemoryConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-                       "ObjectMemory", "MemoryFormatError", "VerifyConfig", "VerifiedMatch", "GateCalibration",
-                       "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC"},
+    "simfuse.memory": {"MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
+                       "ObjectMemory", "MemoryFormatError", "GateCalibration", "similarity_study", "apply_gate"},
+    "simfuse.memory.thresholds": {"SimilarityStudy", "similarity_study", "apply_gate"},
+    "simfuse.gate": {"PaperGate", "VerifiedGate", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
+                     "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig"},
     "simfuse.memory.examples": {"TinyMemory", "tiny_memory"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "ProvenanceWarning", "memory_fingerprint",
                                   "FORMAT_VERSION"},
@@ -138,7 +141,7 @@ def test_old_module_paths_still_import_the_same_objects(old):
             "assert set(old.__all__) == set(new.__all__), (old.__all__, new.__all__)\n"
             "assert all(getattr(old, n) is getattr(new, n) for n in new.__all__)\n"
             "msgs = [str(x.message) for x in w if issubclass(x.category, DeprecationWarning)]\n"
-            f"assert any({new!r} in m for m in msgs), msgs\n")
+            f"assert any({new!r} in m and 'removed in 0.3' in m for m in msgs), msgs\n")
     # a fresh interpreter: the warning fires on first import only
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
 

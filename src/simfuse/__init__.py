@@ -13,14 +13,15 @@ The usual loop, at each pseudo-label refresh::
     # ... train on out.points / out.boxes, weighting box regression by simfuse.cmlr_weights
 """
 
-from . import boxes, io, metrics, sampling, synthetic
+from . import boxes, gate, io, metrics, sampling, synthetic
 from ._version import __version__
 from .boxes import iou_3d, iou_bev, points_in_boxes, points_in_boxes_mask
 from .cmlr import CMLRConfig, cmlr_weights, unit_weights, weighted_loss
 from .repair.distributed import repair_frames_distributed
 from .descriptor import DescriptorConfig, EncodedCrops, encode, encode_crops
 from .repair.edit_store import EditStore, EditStoreError, memory_fingerprint
-from .memory import MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
+from .gate import PaperGate, VerifiedGate
+from .memory import IndexConfig, MemoryConfig, MemoryFormatError, ObjectMemory, QueryResult, SourceInstance
 from .repair.frames import Frame, FramesRepair, RepairedLabels, repair_frames
 from .repair import RepairConfig, RepairedScan, ScanEdit, apply_edit, repair_scan
 from .sampling import farthest_point_sampling, fixed_size_indices
@@ -30,6 +31,7 @@ __all__ = [
     "__version__",
     # submodules
     "boxes",
+    "gate",
     "io",
     "metrics",
     "sampling",
@@ -48,9 +50,13 @@ __all__ = [
     "encode_crops",
     "SourceInstance",
     "MemoryConfig",
+    "IndexConfig",
     "ObjectMemory",
     "QueryResult",
     "MemoryFormatError",
+    # the gate (method.md §2.4; issue 11)
+    "PaperGate",
+    "VerifiedGate",
     # Target Simulation and repair (method.md §3)
     "SimulationConfig",
     "SimulatedObject",

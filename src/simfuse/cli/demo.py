@@ -5,7 +5,7 @@ an early cross-platform teacher on ``target`` scenes (default ``drone``,
 :func:`simfuse.synthetic.emulate_teacher`), repairs its pseudo labels with the library's defaults
 (``RepairConfig()``: the verified gate and target-faithful replacement, docs/decisions.md D-11.18;
 ``MemoryConfig()``; ``CMLRConfig()`` for the weights; :func:`simfuse.repair_frames`) and reports
-what changed. The memory is calibrated (:meth:`simfuse.ObjectMemory.calibrate`) on a seeded subset
+what changed. The memory is calibrated (:func:`simfuse.gate.calibrate`) on a seeded subset
 of at most 12 of the *source* scenes, never a target scene; ``gate="paper"`` runs the paper's repair
 (``RepairConfig.paper(simulation=simulation_preset(source, target))``, no calibration) instead:
 
@@ -27,8 +27,7 @@ Every file is written atomically.
 Seeds: target scene ``i`` is ``generate_scene(target, 100000 * seed + i)`` and source scene ``j``
 is ``generate_scene(source, 100000 * seed + 50000 + j)``, so the memory never holds the target's
 own cars (every platform sees the same world for the same scene seed); the teacher of target
-scene ``i`` is seeded with ``[seed, i]``. The default size (30 target, 100 source frames) runs in
-well under 2 minutes on two cores.
+scene ``i`` is seeded with ``[seed, i]``.
 
 Example: ``simfuse demo --out out/demo`` on the command line, or ::
 
@@ -57,11 +56,11 @@ DEFAULT_FRAMES = 30
 """Target scenes of the default demo (about 860 cars, 740 pseudo boxes for drone)."""
 DEFAULT_SOURCE_FRAMES = 100
 """Source scenes of the default demo (about 2,400 vehicle cars in the memory; encoding them is the
-longest step, ~20 s on the 2-core development machine)."""
+longest step)."""
 
 _SEED_STRIDE = 100_000
 _SOURCE_OFFSET = 50_000
-_CALIBRATION_FRAMES = 12  # the calibration size benchmarks/repair_quality.py measured with (D-11.12)
+_CALIBRATION_FRAMES = 12  # the calibration size studies/repair_quality/repair_quality.py measured with (D-11.12)
 _N_EXAMPLES = 4
 
 
@@ -164,7 +163,9 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
         n_cal = min(_CALIBRATION_FRAMES, len(src_scenes))
         cal_frames = [src_scenes[j] for j in np.sort(rng.choice(len(src_scenes), size=n_cal, replace=False))]
         min_pos = max(3, min(20, round(20 * n_cal / _CALIBRATION_FRAMES)))
-        memory = memory.calibrate(cal_frames, seed=seed, min_positives=min_pos, progress=progress)
+        from ..gate import calibrate
+
+        memory = calibrate(memory, cal_frames, seed=seed, min_positives=min_pos, progress=progress)
         calibration = {"frames": n_cal, "min_positives": min_pos,
                        "counts": [list(map(int, c)) for c in memory.calibration.counts]}
         lap("calibration")
@@ -255,7 +256,7 @@ def run_demo(source: str = "vehicle", target: str = "drone", *, frames: int = DE
     report = {
         "simfuse_version": __version__,
         "config": {"source": source, "target": target, "frames": frames, "source_frames": source_frames,
-                   "seed": seed, "gate": repair_config.gate, "repair_config": repair_config.fingerprint(),
+                   "seed": seed, "gate": repair_config.gate.name, "repair_config": repair_config.fingerprint(),
                    "calibration": calibration,
                    "simulation": {"tau_az": sim_config.tau_az, "tau_el": sim_config.tau_el,
                                   "n_min": sim_config.n_min, "phi_max": sim_config.phi_max,
