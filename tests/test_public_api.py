@@ -60,6 +60,9 @@ MODULES = {
     "simfuse.integrations.pi3det": {
         "pi3det_records", "check_memory_classes", "refresh_pi3det", "resume_pi3det", "share_rank0_records",
         "apply_pi3det_edits", "NoStoreWarning"},
+    "simfuse.io.kitti": {"KittiLabels", "KittiObjects", "KittiFrame", "read_kitti_objects", "KITTI_IMAGE_SIZE",
+                         "kitti_calibration", "write_kitti_dataset", "read_kitti_labels", "read_kitti_calibration",
+                         "read_kitti_frame"},
     "simfuse.io.pi3det": {"PI3DET_INFO_KEYS", "pi3det_calibration", "write_pi3det_dataset", "read_pi3det_infos",
                           "read_pi3det_points", "iter_pi3det_instances"},
     "simfuse.repair.distributed": {"repair_frames_distributed", "dist_info", "DistributedRepairError",

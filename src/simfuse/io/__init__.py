@@ -1,8 +1,8 @@
 """Readers and writers for the real on-disk formats simfuse meets (KITTI, OpenPCDet and
 MMDetection3D gt databases, ST3D pseudo-label pickles, Pi3DET infos)."""
 
-from .kitti import (KittiLabels, KittiObjects, kitti_calibration, read_kitti_calibration, read_kitti_labels,
-                    read_kitti_objects, write_kitti_dataset)
+from .kitti import (KittiFrame, KittiLabels, KittiObjects, kitti_calibration, read_kitti_calibration, read_kitti_frame,
+                    read_kitti_labels, read_kitti_objects, write_kitti_dataset)
 from .mmdet3d import write_mmdet3d_gt_database
 from .openpcdet import write_openpcdet_gt_database
 from .kitti_eval import (KITTI_EVAL_CLASSES, KITTI_NEIGHBOURS, KittiAPInputs, kitti_ap_inputs, kitti_image_boxes,
@@ -15,6 +15,8 @@ __all__: list = [
     "write_kitti_dataset",
     "read_kitti_labels",
     "read_kitti_objects",
+    "read_kitti_frame",
+    "KittiFrame",
     "KittiObjects",
     "read_kitti_calibration",
     "KittiLabels",

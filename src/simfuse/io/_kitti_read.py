@@ -19,7 +19,8 @@ import numpy as np
 
 from .._atomic import PathLike, as_path
 
-__all__ = ["KittiLabels", "KittiObjects", "read_kitti_calibration", "read_kitti_labels", "read_kitti_objects"]
+__all__ = ["KittiLabels", "KittiObjects", "KittiFrame", "read_kitti_calibration", "read_kitti_labels",
+           "read_kitti_objects", "read_kitti_frame"]
 
 
 class KittiLabels(NamedTuple):
@@ -200,3 +201,58 @@ def read_kitti_objects(label_path: PathLike, calib_path: PathLike) -> KittiObjec
     boxes = _camera_boxes_to_lidar(a[:, [10, 11, 12, 9, 7, 8, 13]], _lidar_to_cam(calib))
     score = None if np.isnan(a[:, 14]).all() else a[:, 14].copy()
     return KittiObjects(boxes, names, a[:, 3:7].copy(), a[:, 0].copy(), a[:, 1].astype(np.int64), score)
+
+
+class KittiFrame(NamedTuple):
+    """One labelled KITTI frame in the LiDAR frame (:func:`read_kitti_frame`).
+
+    frame_id: str — the file stem ("000008")
+    points: (N, 4) float32 — x, y, z in metres in the LiDAR frame (origin at the sensor), reflectance in [0, 1]
+    boxes: (M, 7) float64 — method.md §1 LiDAR boxes (geometric centre, dx along heading, yaw)
+    names: list of M str — the label lines' ``type`` ("Car", "Van", ...; DontCare skipped)
+
+    >>> import numpy as np
+    >>> f = KittiFrame("000000", np.zeros((2, 4), np.float32), np.zeros((1, 7)), ["Car"])
+    >>> f.points.shape, f.names
+    ((2, 4), ['Car'])
+    """
+
+    frame_id: str
+    points: np.ndarray
+    boxes: np.ndarray
+    names: List[str]
+
+
+def read_kitti_frame(root: PathLike, frame_id: str) -> KittiFrame:
+    """Read ``velodyne/{frame_id}.bin``, ``label_2/{frame_id}.txt`` and ``calib/{frame_id}.txt``
+    under ``root`` (a KITTI ``training`` directory) into LiDAR-frame points and boxes.
+
+    root: the directory holding ``velodyne/``, ``label_2/``, ``calib/``
+    frame_id: the frame's file stem, e.g. ``"000008"``
+    Boxes as :func:`read_kitti_labels` (OpenPCDet's camera-to-LiDAR conversion). The scan's
+    reflectance column is returned as stored (KITTI's is in [0, 1]); a ``.bin`` whose size is not
+    a multiple of 4 float32 is a ``ValueError``.
+
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from simfuse.synthetic import Scene
+    >>> from simfuse.io import write_kitti_dataset
+    >>> box = [10, 0, -1.05, 4.4, 1.8, 1.5, 0.3]
+    >>> scene = Scene(np.float32([[10, 0, -1, 0.5]]), [box], [1], [1], np.zeros(3), "vehicle", "f0", 1.8, 0, 0)
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     f = read_kitti_frame(write_kitti_dataset([scene], d), "000000")
+    >>> f.points.tolist(), f.names, bool(np.allclose(f.boxes, [box], atol=1e-6))
+    ([[10.0, 0.0, -1.0, 0.5]], ['Car'], True)
+    """
+    base = as_path(root, "root")
+    if not isinstance(frame_id, str) or not frame_id or "/" in frame_id:
+        raise ValueError(f"frame_id: expected a file stem like '000008', got {frame_id!r}")
+    velo = base / "velodyne" / f"{frame_id}.bin"
+    if not velo.is_file():
+        raise ValueError(f"root: no scan {velo} (expected velodyne/, label_2/, calib/ under {base})")
+    raw = np.fromfile(velo, dtype=np.float32)
+    if raw.size % 4:
+        raise ValueError(f"root: {velo}: expected float32 x y z reflectance rows (a multiple of 4 values), "
+                         f"got {raw.size} values")
+    obj = read_kitti_objects(base / "label_2" / f"{frame_id}.txt", base / "calib" / f"{frame_id}.txt")
+    return KittiFrame(frame_id, raw.reshape(-1, 4), obj.boxes, obj.names)

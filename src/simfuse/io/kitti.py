@@ -57,7 +57,8 @@ from .._validation import check_boxes, check_points
 from ..synthetic.scene import Scene
 from .._atomic import PathLike, _batch, as_path
 from ._kitti_read import (KittiLabels, KittiObjects, _camera_boxes_to_lidar, _lidar_to_cam, _velo_to_rect,  # noqa: F401
-                          _wrap, read_kitti_calibration, read_kitti_labels, read_kitti_objects)
+                          _wrap, KittiFrame, read_kitti_calibration, read_kitti_frame, read_kitti_labels,
+                          read_kitti_objects)
 
 __all__ = [
     "KittiLabels",
@@ -68,6 +69,8 @@ __all__ = [
     "write_kitti_dataset",
     "read_kitti_labels",
     "read_kitti_calibration",
+    "KittiFrame",
+    "read_kitti_frame",
 ]
 
 #: (width, height) of the image the placeholder 2D boxes are clipped to (KITTI's 1242 x 375).
