@@ -15,7 +15,11 @@ replacement box, one point where that ray would first meet the posed source surf
    (perpendicular distance); the inserted point lies on the ray at that depth and takes that
    source point's features;
 4. occlusion: a ray whose real return (a raw point that stays in the scan, i.e. outside the
-   cleared boxes) lies more than ``depth_margin`` in front of that depth inserts nothing.
+   cleared boxes) lies more than ``depth_margin`` in front of that depth inserts nothing;
+5. in-box crop (:func:`crop_to_box`, docs/decisions.md D-25.2): a ray that enters the box can meet
+   the surface tolerance of a posed point near a face at a depth outside the box (up to ``tol``
+   beyond it); such a point is dropped, as method.md §3 step 8 crops the posed source, so every
+   inserted point passes the in-box test of its replacement box.
 
 Rays that returned nothing (sky, dropout, beyond max range) are unknown to the scan, so no point is
 inserted there; a real sensor would have hit the object there, so the result can be slightly
@@ -29,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._rays import ScanRays, scan_rays, slab, surface_tolerance
+from ..boxes import _points_in_boxes_mask_checked
 from .._validation import check_int, check_positive
 
 __all__ = ["Resample", "ScanRays", "scan_rays", "resample_to_scan", "resample_to_scan_naive"]
@@ -105,7 +110,7 @@ def _resample(points: np.ndarray, box: np.ndarray, rays: ScanRays, config: Resam
     keep = np.isfinite(t) & ~(occ & (rr < t - config.depth_margin))
     out = np.array(points[src[keep]], dtype=np.float32, copy=True)
     out[:, :3] = (t[keep, None] * d[keep] + rays.origin).astype(np.float32)
-    return out
+    return crop_to_box(out, box)
 
 
 def resample_to_scan_naive(points: np.ndarray, box: np.ndarray, rays: ScanRays,
@@ -136,4 +141,21 @@ def resample_to_scan_naive(points: np.ndarray, box: np.ndarray, rays: ScanRays,
         p = np.array(points[best_j], dtype=np.float32, copy=True)
         p[:3] = (best_t * d + rays.origin).astype(np.float32)
         out.append(p)
-    return np.asarray(out, np.float32).reshape(-1, points.shape[1])
+    return crop_to_box(np.asarray(out, np.float32).reshape(-1, points.shape[1]), box)
+
+
+def crop_to_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The rows of ``points`` inside ``box`` (the closed in-box test of method.md §1 on the
+    float32 points returned, as step 8 crops the posed source): the resampling's last step
+    (docs/decisions.md D-25.2).
+
+    points: (P, 3+C) float32 — resampled points (features kept); box: (7,) float — the replacement box.
+    Returns (P', 3+C) float32, P' <= P.
+
+    >>> pts = np.float32([[10.0, 0, 0, 1], [10.25, 0, 0, 2]])  # the 2nd lies 0.15 m beyond the face
+    >>> crop_to_box(pts, np.array([10.0, 0, 0, 0.2, 2.0, 1.0, 0]))[:, 3].tolist()
+    [1.0]
+    """
+    if points.shape[0] == 0:
+        return points
+    return points[_points_in_boxes_mask_checked(points, np.asarray(box, np.float64)[None])[0]]
