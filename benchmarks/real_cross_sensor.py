@@ -59,6 +59,7 @@ DIRECTIONS = ("kitti:aimotive", "aimotive:kitti")
 SELECTION = "kitti:aimotive"
 CONFIGS = {"paper": RepairConfig.paper, "default": RepairConfig}
 OUTSIDE_TOL = 0.01  # metres: the issue's goal, no inserted point more than 1 cm outside its box
+#: D-11.7's real-frame teacher: every clutter object yields a false-positive candidate
 TEACHER = TeacherConfig(fp_prob=1.0)
 
 
@@ -200,10 +201,11 @@ def goals(s: dict) -> Dict[str, bool]:
             "no_point_>1cm_outside": s["outside_1cm_share"] == 0.0}
 
 
-def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool) -> Dict[str, dict]:
+def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool,
+                  teacher: TeacherConfig = TEACHER) -> Dict[str, dict]:
     memory = ObjectMemory.build(instances_from_scenes(source), progress=progress)
     memory = memory.calibrate(source, seed=seed, progress=progress)  # source labels only
-    frames = [(s, emulate_teacher(s, seed=seed + i, config=TEACHER)) for i, s in enumerate(target)]
+    frames = [(s, emulate_teacher(s, seed=seed + i, config=teacher)) for i, s in enumerate(target)]
     out = {}
     for name, make in CONFIGS.items():
         cfg = make()
@@ -224,18 +226,24 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder of the JSON results (default: %(default)s)")
     ap.add_argument("--tag", default="", help="suffix of the result file name (e.g. a variant being compared)")
+    ap.add_argument("--fp-prob", type=float, default=TEACHER.fp_prob,
+                    help="the teacher's false-positive probability per clutter object (default %(default)s, D-25.1; "
+                         "the synthetic teacher's own default is 0.08)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
+    if not 0.0 <= a.fp_prob <= 1.0:
+        ap.error(f"--fp-prob: expected a probability in [0, 1], got {a.fp_prob}")
+    teacher = TeacherConfig(fp_prob=a.fp_prob)
     if not (SHARED / "data" / "kitti_tiny30").is_dir() or not (SHARED / "data" / "aimotive_pandar64").is_dir():
         print(f"real_cross_sensor: the real sets are not under {SHARED / 'data'} (set SIMFUSE_SHARED)", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     sets = {"kitti": kitti_scenes(SHARED), "aimotive": aimotive_scenes(SHARED)}
-    result = {"seed": a.seed, "selection_direction": SELECTION, "teacher": {"fp_prob": TEACHER.fp_prob},
+    result = {"seed": a.seed, "selection_direction": SELECTION, "teacher": {"fp_prob": teacher.fp_prob},
               "directions": {}}
     for d in a.directions:
         src, tgt = d.split(":")
-        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress)
+        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress, teacher)
         res["held_out"] = d != SELECTION
         res["goals_default"] = goals(res["default"]["summary"])
         result["directions"][d] = res
@@ -250,7 +258,7 @@ def main(argv=None) -> int:
                   f"{s['replaced_ioubev_before']}->{s['replaced_ioubev_after']}  dims replaced "
                   f"{s['replaced_dims_before']}->{s['replaced_dims_after']}  ins/rec {s['inserted_over_recorded_median']} "
                   f"chamfer {s['chamfer_median']}  outside {s['outside_share']} (>1cm {s['outside_1cm_share']}, "
-                  f"max {s['outside_max_m']} m)")
+                  f"max {s['outside_max_m']} m)  replaced fp on {s['replaced_fp_on']}")
         print("  goals (default):", res["goals_default"])
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"real_cross_sensor_seed{a.seed}{('_' + a.tag) if a.tag else ''}.json"
