@@ -25,7 +25,7 @@ from simfuse.simulation import Resample, resample_to_scan, scan_rays
 from simfuse.simulation._resample import resample_to_scan_naive
 from simfuse.synthetic import TeacherConfig, emulate_teacher
 
-from .helpers import hand_scene, in_box_literal
+from .helpers import eq6_literal, hand_scene, in_box_literal
 
 SHARED = Path(os.environ.get("SIMFUSE_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 TOL = 0.01  # metres: the issue's bound (the crop makes it 0 on simfuse's own in-box test)
@@ -41,9 +41,13 @@ def outside_distance(points: np.ndarray, box: np.ndarray) -> np.ndarray:
 
 def assert_edit_in_boxes(scan: np.ndarray, out, where: str) -> int:
     """Every inserted point of ``out.edit`` within TOL of its replacement box, and passing the
-    literal closed in-box test; the replay reproduces the repaired scan. Returns the points checked."""
+    literal closed in-box test; the replay and Eq. 6 written out reproduce the repaired scan.
+    Returns the points checked."""
     e = out.edit
     assert np.array_equal(apply_edit(scan, e), out.points), where
+    # Eq. 6 written out: the raw rows outside every cleared (pseudo) box, then the inserted points
+    assert e.clear_regions is None and np.array_equal(eq6_literal(scan, e.clear_boxes, e.points), out.points), where
+    assert np.all(out.simulated[e.rows]) and int(out.simulated.sum()) == e.n_objects, where
     for k in range(e.n_objects):
         ins = e.points[e.offsets[k]:e.offsets[k + 1]]
         d = outside_distance(ins, e.boxes[k])
