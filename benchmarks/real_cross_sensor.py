@@ -220,6 +220,36 @@ def run_direction(source: List[Scene], target: List[Scene], seed: int, progress:
     return out
 
 
+def plot(result: dict, path: Path) -> Path:
+    """IoU_3D before -> after of every replaced pseudo object with a GT car, per direction and
+    repair (the diagonal: unchanged), false positives counted in the title."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dirs = list(result["directions"])
+    fig = Figure(figsize=(4.2 * len(CONFIGS), 4.0 * len(dirs)))
+    FigureCanvasAgg(fig)
+    for i, d in enumerate(dirs):
+        for j, name in enumerate(CONFIGS):
+            ax = fig.add_subplot(len(dirs), len(CONFIGS), i * len(CONFIGS) + j + 1)
+            rows = [r for r in result["directions"][d][name]["frames"] if r["replaced"]]
+            for cat, colour in (("well", "tab:green"), ("poor", "tab:orange")):
+                sel = [r for r in rows if r["cat"] == cat]
+                ax.scatter([r["iou3d_before"] for r in sel], [r["iou3d_after"] for r in sel], s=12, c=colour,
+                           label=f"{cat} ({len(sel)})")
+            ax.plot([0, 1], [0, 1], "k--", lw=0.8)
+            ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="IoU_3D before", ylabel="IoU_3D after")
+            held = " (held out)" if result["directions"][d].get("held_out") else ""
+            n_fp = sum(r["cat"] == "fp" for r in rows)
+            ax.set_title(f"{d.replace(':', ' -> ')}{held}: {name}\n{len(rows)} replaced, {n_fp} false positives",
+                         fontsize=9)
+            ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--directions", nargs="+", default=list(DIRECTIONS), choices=DIRECTIONS)
@@ -230,10 +260,19 @@ def main(argv=None) -> int:
                     help="the teacher's false-positive probability per clutter object (default %(default)s, D-25.1; "
                          "the synthetic teacher's own default is 0.08)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="also draw IoU_3D before -> after of the replaced objects to this PNG")
+    ap.add_argument("--plot-only", type=Path, default=None, metavar="JSON",
+                    help="draw --plot from an existing result JSON instead of running")
     a = ap.parse_args(argv)
     if not 0.0 <= a.fp_prob <= 1.0:
         ap.error(f"--fp-prob: expected a probability in [0, 1], got {a.fp_prob}")
     teacher = TeacherConfig(fp_prob=a.fp_prob)
+    if a.plot_only is not None:
+        if a.plot is None:
+            ap.error("--plot-only: needs --plot PNG")
+        print(f"wrote {plot(json.loads(a.plot_only.read_text()), a.plot)}")
+        return 0
     if not (SHARED / "data" / "kitti_tiny30").is_dir() or not (SHARED / "data" / "aimotive_pandar64").is_dir():
         print(f"real_cross_sensor: the real sets are not under {SHARED / 'data'} (set SIMFUSE_SHARED)", file=sys.stderr)
         return 2
@@ -266,6 +305,8 @@ def main(argv=None) -> int:
     tmp.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     tmp.replace(path)
     print(f"wrote {path}")
+    if a.plot is not None:
+        print(f"wrote {plot(result, a.plot)}")
     return 0
 
 
