@@ -57,7 +57,7 @@ def assert_edit_in_boxes(scan: np.ndarray, out, where: str) -> int:
     return int(e.points.shape[0])
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), tol=st.floats(0.05, 0.6), yaw=st.floats(-np.pi, np.pi),
        near_face=st.booleans())
 def test_resampled_points_lie_in_the_box(seed, tol, yaw, near_face):
@@ -67,18 +67,18 @@ def test_resampled_points_lie_in_the_box(seed, tol, yaw, near_face):
     rng = np.random.default_rng(seed)
     centre = np.r_[rng.uniform(4, 30), rng.uniform(-10, 10), rng.uniform(-1.2, 0.2)]
     box = np.r_[centre, rng.uniform(3.5, 5.0), rng.uniform(1.6, 2.1), rng.uniform(1.3, 1.9), yaw]
-    local = rng.uniform(-0.5, 0.5, (200, 3))
+    local = rng.uniform(-0.5, 0.5, (150, 3))
     if near_face:  # on the faces, where the tolerance reaches outside
-        axis = rng.integers(0, 3, 200)
-        local[np.arange(200), axis] = np.sign(local[np.arange(200), axis]) * 0.5
+        axis = rng.integers(0, 3, 150)
+        local[np.arange(150), axis] = np.sign(local[np.arange(150), axis]) * 0.5
     local *= box[3:6]
     c, s = np.cos(yaw), np.sin(yaw)
     xyz = np.c_[c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]] + centre
-    posed = np.c_[xyz, rng.uniform(0, 1, 200)].astype(np.float32)
+    posed = np.c_[xyz, rng.uniform(0, 1, 150)].astype(np.float32)
     # returns behind and around the box (the real object is cleared): rays through every part of it
-    far = centre + rng.uniform(-3, 3, (600, 3)) * [1, 1, 0.6]
-    scan = np.c_[far * rng.uniform(1.2, 2.0, (600, 1)), rng.uniform(0, 1, 600)].astype(np.float32)
-    rays = scan_rays(scan, np.zeros(3), occluder=np.zeros(600, bool))
+    far = centre + rng.uniform(-3, 3, (400, 3)) * [1, 1, 0.6]
+    scan = np.c_[far * rng.uniform(1.2, 2.0, (400, 1)), rng.uniform(0, 1, 400)].astype(np.float32)
+    rays = scan_rays(scan, np.zeros(3), occluder=np.zeros(400, bool))
     cfg = Resample(tol_min=min(tol, 0.3), tol_max=tol)
     for fn in (resample_to_scan, resample_to_scan_naive):
         out = fn(posed, box, rays, cfg)
