@@ -132,3 +132,22 @@ def test_every_real_frame_inserts_inside_its_boxes():
                 out = repair_scan(scene.points, pl.boxes, pl.labels, pl.scores, memory, origin=scene.origin)
             checked += assert_edit_in_boxes(scene.points, out, f"{src}->{tgt} {scene.frame_id}")
     assert checked > 20_000  # the check saw the inserted objects
+
+
+def test_a_surface_on_the_face_keeps_one_point_per_ray():
+    """A posed wall lying on the box's front face (a tight label), rays crossing it obliquely: the
+    earliest posed point within the tolerance of a ray has its foot in front of the face, outside
+    the box. D-25.2 clamps that depth onto the face (1 mm inside) instead of dropping the point, so
+    every ray keeps its point, as the sampling density of the target asks (D-11.4)."""
+    box = np.array([10.0, 0, 0, 0.2, 4.2, 1.2, 0])  # front face at x = 9.9
+    wall = np.array([[9.9, y, z, 0.5] for y in np.linspace(-2, 2, 81) for z in np.linspace(-0.5, 0.5, 21)],
+                    np.float32)
+    ys, zs = np.linspace(-3.6, 3.6, 9), np.linspace(-1.0, 1.0, 5)
+    scan = np.array([[20.0, y, z, 0.1] for y in ys for z in zs], np.float32)  # returns behind the wall
+    rays = scan_rays(scan, np.zeros(3), occluder=np.zeros(scan.shape[0], bool))
+    cfg = Resample(tol_min=0.2, tol_max=0.3)
+    for fn in (resample_to_scan, resample_to_scan_naive):
+        out = fn(wall, box, rays, cfg)
+        assert out.shape[0] == scan.shape[0], fn.__name__  # every ray crosses the wall
+        assert in_box_literal(out, box).all()
+        np.testing.assert_allclose(out[:, 0], 9.901, atol=2e-4)  # on the face, FACE_MARGIN inside

@@ -87,6 +87,13 @@ def scan_rays_naive(points: np.ndarray, origin: np.ndarray, occluder: Optional[n
 
 def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
     """Entry/exit distances of rays through an oriented box; (hit (R,) bool, t_in (R,))."""
+    t_in, t_out = slab_span(dirs, origin, box)
+    return (t_out >= np.maximum(t_in, 0.0)), np.maximum(t_in, 0.0)
+
+
+def slab_span(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
+    """(t_in (R,), t_out (R,)) float64: where each line ``origin + t * dir`` enters and leaves an
+    oriented box (t_in > t_out: it misses; t_in may be negative: the origin is past the entry)."""
     c, s = np.cos(box[6]), np.sin(box[6])
     o = origin - box[:3]
     ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1], o[2]])
@@ -102,8 +109,7 @@ def slab(dirs: np.ndarray, origin: np.ndarray, box: np.ndarray):
     inside = np.abs(ol) <= half
     lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
     hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
-    t_in, t_out = lo.max(axis=1), hi.min(axis=1)
-    return (t_out >= np.maximum(t_in, 0.0)), np.maximum(t_in, 0.0)
+    return lo.max(axis=1), hi.min(axis=1)
 
 
 def window(rays: ScanRays, box: np.ndarray) -> np.ndarray:

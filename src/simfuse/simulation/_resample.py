@@ -16,10 +16,12 @@ replacement box, one point where that ray would first meet the posed source surf
    source point's features;
 4. occlusion: a ray whose real return (a raw point that stays in the scan, i.e. outside the
    cleared boxes) lies more than ``depth_margin`` in front of that depth inserts nothing;
-5. in-box crop (:func:`crop_to_box`, docs/decisions.md D-25.2): a ray that enters the box can meet
-   the surface tolerance of a posed point near a face at a depth outside the box (up to ``tol``
-   beyond it); such a point is dropped, as method.md §3 step 8 crops the posed source, so every
-   inserted point passes the in-box test of its replacement box.
+5. in the box (docs/decisions.md D-25.2): a ray that enters the box can meet the surface
+   tolerance of a posed point near a face at a depth outside the box (up to ``tol`` beyond it);
+   that depth is clamped to the ray's segment inside the box shrunk by ``FACE_MARGIN``
+   (:func:`clamp_depth`), and a point that still fails the in-box test (a ray that only grazes
+   an edge) is dropped (:func:`crop_to_box`, method.md §3 step 8's crop), so every inserted point
+   passes the in-box test of its replacement box.
 
 Rays that returned nothing (sky, dropout, beyond max range) are unknown to the scan, so no point is
 inserted there; a real sensor would have hit the object there, so the result can be slightly
@@ -32,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._rays import ScanRays, scan_rays, slab, surface_tolerance
+from .._rays import ScanRays, scan_rays, slab, slab_span, surface_tolerance
 from ..boxes import _points_in_boxes_mask_checked
 from .._validation import check_int, check_positive
 
@@ -107,6 +109,7 @@ def _resample(points: np.ndarray, box: np.ndarray, rays: ScanRays, config: Resam
     tol = (r.surface_tolerance_naive if naive else r.surface_tolerance)(
         points[:, :3].astype(np.float64), config.neighbours, config.tol_min, config.tol_max)
     t, src = (r.surface_depth_naive if naive else r.surface_depth)(points[:, :3], d, rays.origin, tol)
+    t = clamp_depth(t, d, rays.origin, box)
     keep = np.isfinite(t) & ~(occ & (rr < t - config.depth_margin))
     out = np.array(points[src[keep]], dtype=np.float32, copy=True)
     out[:, :3] = (t[keep, None] * d[keep] + rays.origin).astype(np.float32)
@@ -136,6 +139,8 @@ def resample_to_scan_naive(points: np.ndarray, box: np.ndarray, rays: ScanRays,
                 continue
             if float(pv[j] @ pv[j]) - t * t <= tol * tol and t < best_t:
                 best_t, best_j = t, j
+        if best_j >= 0:
+            best_t = float(clamp_depth(np.array([best_t]), d[None], rays.origin, box)[0])
         if best_j < 0 or (rays.occluder[r] and rays.ranges[r] < best_t - config.depth_margin):
             continue
         p = np.array(points[best_j], dtype=np.float32, copy=True)
@@ -144,10 +149,36 @@ def resample_to_scan_naive(points: np.ndarray, box: np.ndarray, rays: ScanRays,
     return crop_to_box(np.asarray(out, np.float32).reshape(-1, points.shape[1]), box)
 
 
+#: Metres: resampled depths are clamped into the replacement box shrunk by this much on every side,
+#: so that the float32 point on the ray still passes the in-box test (float32 spacing at 200 m is
+#: 1.5e-5 m) (docs/decisions.md D-25.2).
+FACE_MARGIN = 1e-3
+
+
+def clamp_depth(t: np.ndarray, dirs: np.ndarray, origin: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Depths along rays clamped to each ray's segment inside ``box`` shrunk by ``FACE_MARGIN``
+    (docs/decisions.md D-25.2); an infinite depth (no surface met) and a ray that misses the
+    shrunk box keep theirs.
+
+    t: (R,) float64 — depths in metres; dirs: (R, 3) float64 — unit ray directions;
+    origin: (3,) float64 — the scan origin; box: (7,) float64 — the replacement box.
+
+    >>> box = np.array([10.0, 0, 0, 2.0, 2.0, 2.0, 0])  # faces at x = 9 and 11
+    >>> clamp_depth(np.array([8.9, 10.0, 11.2, np.inf]), np.tile([1.0, 0, 0], (4, 1)), np.zeros(3), box).tolist()
+    [9.001, 10.0, 10.999, inf]
+    """
+    inner = np.array(box, np.float64, copy=True)
+    inner[3:6] = np.maximum(inner[3:6] - 2.0 * FACE_MARGIN, 0.0)
+    t_in, t_out = slab_span(dirs, origin, inner)
+    t_in = np.maximum(t_in, 0.0)
+    ok = np.isfinite(t) & (t_in <= t_out)
+    return np.where(ok, np.clip(t, t_in, t_out), t)
+
+
 def crop_to_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
     """The rows of ``points`` inside ``box`` (the closed in-box test of method.md §1 on the
-    float32 points returned, as step 8 crops the posed source): the resampling's last step
-    (docs/decisions.md D-25.2).
+    float32 points returned, as step 8 crops the posed source): the resampling's last step, after
+    :func:`clamp_depth` (docs/decisions.md D-25.2).
 
     points: (P, 3+C) float32 — resampled points (features kept); box: (7,) float — the replacement box.
     Returns (P', 3+C) float32, P' <= P.
