@@ -160,3 +160,35 @@ def test_read_kitti_frame_refuses_a_scan_of_the_wrong_size(tmp_path):
         read_kitti_frame(tmp_path, "000000")
     with pytest.raises(ValueError, match="no scan"):
         read_kitti_frame(tmp_path, "000001")
+
+
+def test_aimotive_reader_on_a_written_frame_and_its_refusals(tmp_path):
+    """A frame written here: centre, extents and the quaternion's yaw come back as boxes, intensity
+    is scaled to [0, 1]; a points file of the wrong shape or range is refused naming the frame."""
+    import json
+
+    for d in ("points", "boxes", "calibration"):
+        (tmp_path / d).mkdir()
+    rt = np.eye(4)
+    rt[:3, 3] = [1.0, 0.0, 1.5]
+    (tmp_path / "calibration" / "extrinsic_matrices.json").write_text(json.dumps({"RT_body_from_M_LIDAR_M": rt.tolist()}))
+    yaw = 0.7
+    obj = {"BoundingBox3D Origin X": 12.0, "BoundingBox3D Origin Y": -3.0, "BoundingBox3D Origin Z": 0.8,
+           "BoundingBox3D Extent X": 4.5, "BoundingBox3D Extent Y": 1.9, "BoundingBox3D Extent Z": 1.5,
+           "BoundingBox3D Orientation Quat W": np.cos(yaw / 2), "BoundingBox3D Orientation Quat X": 0.0,
+           "BoundingBox3D Orientation Quat Y": 0.0, "BoundingBox3D Orientation Quat Z": np.sin(yaw / 2),
+           "ObjectType": "CAR", "ObjectId": 7}
+    (tmp_path / "boxes" / "frame_1.json").write_text(json.dumps({"CapturedObjects": [obj]}))
+    np.save(tmp_path / "points" / "frame_1.npy", np.float32([[12.0, -3.0, 0.8, 255.0], [5.0, 0.0, 0.0, 51.0]]))
+    assert aimotive_frame_ids(tmp_path) == ["frame_1"]
+    f = read_aimotive_frame(tmp_path, "frame_1")
+    np.testing.assert_allclose(f.boxes, [[12.0, -3.0, 0.8, 4.5, 1.9, 1.5, yaw]], atol=1e-12)
+    np.testing.assert_allclose(f.points[:, 3], [1.0, 0.2], atol=1e-7)
+    np.testing.assert_allclose(f.origin, [1.0, 0.0, 1.5])
+    assert f.names == ["CAR"] and f.track_ids.tolist() == [7]
+    np.save(tmp_path / "points" / "frame_1.npy", np.float32([[1.0, 2.0, 3.0]]))
+    with pytest.raises(ValueError, match="frame_1.*N, 4"):
+        read_aimotive_frame(tmp_path, "frame_1")
+    np.save(tmp_path / "points" / "frame_1.npy", np.float32([[1.0, 2.0, 3.0, 300.0]]))
+    with pytest.raises(ValueError, match="frame_1.*0-255"):
+        read_aimotive_frame(tmp_path, "frame_1")
