@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.gate import VerifiedGate, VerifyConfig
+from simfuse.gate import VerifiedGate
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.metrics import APGroundTruth, APPredictions, average_precision
 from simfuse.repair import ClearReplacement, RepairConfig, clear_regions, repair_scan
@@ -101,7 +101,7 @@ def test_size_consistency_is_per_axis_and_closed_at_the_tolerance():
     pts = _scan(rng, [pseudo], origin)
     tol = float(np.log(2.0))
     assert abs(np.log(8.0 / 4.0)) == tol and abs(np.log(1.0 / 2.0)) == tol  # the boundary really is exact
-    res = memory.query_verified(pts, pseudo[None], origin=origin, config=VerifyConfig(thresholds=OPEN, size_tol=tol))
+    res = VerifiedGate(thresholds=OPEN, size_tol=tol).query(memory, pts, pseudo[None], origin=origin)
     assert sorted(res.neighbours[0][res.neighbours[0] >= 0].tolist()) == [0, 1, 2, 3]
     # the library default (0.25): a 6.0 m entry is no candidate for a 4.2 m box, however close its
     # other axes; the 4.2 m one is
@@ -109,7 +109,7 @@ def test_size_consistency_is_per_axis_and_closed_at_the_tolerance():
     entries = [(b, lab, _surface(rng, b)) for b, lab, _ in entries]
     memory = _memory(entries, k=2, delta_n=-1.0)
     car = np.array([14.0, 3.0, -0.9, 4.2, 1.8, 1.5, 0.5])
-    res = memory.query_verified(_scan(rng, [car], origin), car[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, _scan(rng, [car], origin), car[None], origin=origin)
     assert res.neighbours[0].tolist() == [0, -1] and res.index.tolist() == [0] and res.accepted.tolist() == [True]
 
 
@@ -121,7 +121,7 @@ def one_car():
     car = np.array([12.0, 2.0, -0.9, 4.2, 1.8, 1.5, 0.3])
     origin = np.array([1.5, -0.5, 0.3])
     pts = _scan(rng, [car], origin)
-    res = memory.query_verified(pts, car[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, pts, car[None], origin=origin)
     assert res.accepted.tolist() == [True] and 0 < res.coverage[0] and 0 < res.free_space[0] <= 1
     return memory, pts, car, origin, res
 
@@ -131,13 +131,13 @@ def test_each_threshold_is_closed_and_a_rejection_clears_index_and_label(one_car
     """Step 5: accept iff coverage >= t_cov, free_space <= t_fs, cosine >= t_cos (each on its own);
     a rejected row has index -1 and label 0 (VerifiedMatch)."""
     memory, pts, car, origin, res = one_car
-    b = int(VerifyConfig().bin_of(res.support)[0])
+    b = int(VerifiedGate().bin_of(res.support)[0])
     value = float(getattr(res, signal)[0])  # float32 -> float64 exactly: the gate compares this value
     beyond = np.nextafter(value, -np.inf if column == 1 else np.inf)
     for t, accepted in ((value, True), (beyond, False)):
         thr = [list(r) for r in OPEN]
         thr[b][column] = t
-        got = memory.query_verified(pts, car[None], origin=origin, config=VerifyConfig(thresholds=thr))
+        got = VerifiedGate(thresholds=thr).query(memory, pts, car[None], origin=origin)
         assert got.accepted.tolist() == [accepted], (signal, t)
         assert got.index.tolist() == ([int(res.index[0])] if accepted else [-1])
         assert got.label.tolist() == ([1] if accepted else [0])
@@ -148,7 +148,7 @@ def test_a_verified_candidate_without_a_voted_class_is_rejected(one_car):
     cosine >= delta_n) found a class; coverage > 0 alone does not do."""
     memory, pts, car, origin, res = one_car
     strict = memory.with_config(delta_n=1.0)  # no entry is that similar: nobody votes
-    got = strict.query_verified(pts, car[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    got = VerifiedGate(thresholds=OPEN).query(strict, pts, car[None], origin=origin)
     assert got.coverage[0] > 0 and (got.neighbours[0] == -1).all()
     assert got.accepted.tolist() == [False] and got.label.tolist() == [0] and got.index.tolist() == [-1]
 
@@ -171,7 +171,7 @@ def test_coverage_counts_non_ground_points_posed_by_the_flip_seen_from_the_targe
     g = rng.uniform(-0.45, 0.45, (60, 3)) * box[3:6]
     g[:, 2] = -box[5] / 2 + 0.05  # inside the box, within the ground margin of its bottom face
     pts = np.concatenate([seen, _world(g, box).astype(np.float32)])
-    res = memory.query_verified(pts, box[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, pts, box[None], origin=origin)
     # the literal construction: box frame by hand, the pi turn, the bottom faces aligned (same heights)
     d = pts.astype(np.float64) - box[:3]
     c, s = math.cos(box[6]), math.sin(box[6])
@@ -219,7 +219,7 @@ def _hand_model(memory, feature, t):
     w = [0.0] * logistic.N_FEATURES
     w[feature] = 1.0
     row = tuple([0.0] + w + [t])
-    cal = GateCalibration(thresholds=OPEN, verify=VerifyConfig().signature(),
+    cal = GateCalibration(thresholds=OPEN, verify=VerifiedGate().signature(),
                           descriptor=memory.config.descriptor.to_dict(), logistic=(row,) * 4)
     return memory.with_calibration(cal)
 
@@ -230,15 +230,15 @@ def test_logistic_rule_accepts_at_its_threshold_on_each_feature(street, feature)
     space, 20 (cosine - 0.97), 20 (top-1 cosine - 0.97), log(1 + support) / 5). A model on one
     feature with t at one query's value: that query and every larger one accepted, the rest not."""
     memory, pts, boxes, origin = street
-    cfg = VerifyConfig(rule="logistic")
-    probe = _hand_model(memory, feature, 0.0).query_verified(pts, boxes, origin=origin, config=cfg)
+    cfg = VerifiedGate(rule="logistic")
+    probe = cfg.query(_hand_model(memory, feature, 0.0), pts, boxes, origin=origin)
     f = np.c_[probe.coverage.astype(np.float64), probe.free_space.astype(np.float64),
               20.0 * (probe.similarity.astype(np.float64) - 0.97), 20.0 * (probe.top1_similarity.astype(np.float64) - 0.97),
               np.log1p(probe.support.astype(np.float64)) / 5.0][:, feature]
     verified = (probe.coverage > 0) & (probe.neighbours >= 0).any(axis=1)
     assert verified.sum() >= 5
     t = float(np.sort(f[verified])[verified.sum() // 2])  # a value some verified query has exactly
-    res = _hand_model(memory, feature, t).query_verified(pts, boxes, origin=origin, config=cfg)
+    res = cfg.query(_hand_model(memory, feature, t), pts, boxes, origin=origin)
     want = verified & (f >= t)
     assert res.accepted.tolist() == want.tolist()
     assert 0 < want.sum() < verified.sum()
@@ -449,6 +449,6 @@ def test_registration_reaches_an_object_a_full_search_away():
     end = np.c_[np.full(200, 2.08), rng.uniform(-0.88, 0.88, 200), rng.uniform(-0.5, 0.74, 200)]
     side = np.c_[rng.uniform(-0.5, 0.5, 100), np.full(100, 0.88), rng.uniform(-0.5, 0.74, 100)]
     pts = _world(np.vstack([end, side]), car).astype(np.float32)
-    res = memory.query_verified(pts, pseudo[None], origin=origin, config=VerifyConfig(thresholds=OPEN))
+    res = VerifiedGate(thresholds=OPEN).query(memory, pts, pseudo[None], origin=origin)
     assert res.accepted.tolist() == [True]
     assert np.abs(res.shift[0] - [0.6, 0.0]).max() <= 0.051

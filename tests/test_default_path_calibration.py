@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.gate import VerifiedMatch, VerifyConfig
+from simfuse.gate import VerifiedGate, VerifiedMatch, calibrate
 from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 
 # private modules: one import each (re-point here when they move)
@@ -61,7 +61,7 @@ def _calibrate(monkeypatch, per_bin, min_positives=3):
     inst = [SourceInstance((rng.uniform(-0.6, 0.6, (40, 4)) + [10.0 + 5 * j, 0, 0, 0]).astype(np.float32),
                            np.array([10.0 + 5 * j, 0, 0, 4, 2, 1.5, 0]), 1, np.zeros(3), f"s{j}", 0) for j in range(2)]
     memory = ObjectMemory.build(inst, MemoryConfig(descriptor=TINY, index="exact"), progress=False)
-    return memory.calibrate([_Frame(0)], progress=False, min_positives=min_positives).calibration
+    return calibrate(memory, [_Frame(0)], progress=False, min_positives=min_positives).calibration
 
 
 # per bin: positives, negatives as (coverage, free space, cosine, count); w = 0.5, min_positives = 3

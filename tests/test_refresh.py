@@ -7,7 +7,7 @@ import pytest
 
 from simfuse.repair.edit_store import EditStore, EditStoreError, memory_fingerprint
 from simfuse.repair.frames import Frame, repair_frames
-from simfuse.gate import VerifyConfig
+from simfuse.gate import VerifiedGate
 from simfuse.repair import RepairConfig, ScanEdit, apply_edit, repair_scan
 
 from .helpers import eq6_literal
@@ -163,7 +163,7 @@ def test_a_worker_process_that_dies_is_an_error_not_a_hang(memory, monkeypatch):
         repair_frames(_frames(3), memory, config=WIDE, progress=False, processes=2)
 
 
-VERIFIED = RepairConfig.verified(verify=VerifyConfig(thresholds=((-1.0, 1.0, -1.0),) * 4))  # open thresholds
+VERIFIED = RepairConfig.verified(gate=VerifiedGate(thresholds=((-1.0, 1.0, -1.0),) * 4))  # open thresholds
 
 
 @pytest.fixture(scope="module")

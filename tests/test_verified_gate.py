@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from simfuse._rays import scan_rays
-from simfuse.gate import BUILTIN_THRESHOLDS, PaperGate, VerifiedGate, VerifiedMatch, VerifyConfig, calibrate
+from simfuse.gate import BUILTIN_THRESHOLDS, PaperGate, VerifiedGate, VerifiedMatch, calibrate
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.gate._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
                                     from_box_frame, pose_in_box_frame, register_bev, register_bev_naive, to_box_frame,
@@ -319,7 +319,7 @@ def test_calibrate_fits_stores_and_checks(tmp_path, monkeypatch):
     # the thresholds are the documented fit of the gate's own signals on these queries, worked out
     # independently (a brute force of the docstring's rule), inherited bins the nearest fitted one's
     cov, fs, cos, sup, pos = calibration_signals(seen)
-    bins = VerifyConfig().bin_of(sup)
+    bins = VerifiedGate().bin_of(sup)
     assert [(int((pos & (bins == b)).sum()), int((~pos & (bins == b)).sum())) for b in range(4)] == list(cal.counts)
     fitted = [b for b in range(4) if cal.counts[b][0] >= 3]
     assert fitted and list(cal.inherited) == [b not in fitted for b in range(4)]

@@ -134,7 +134,7 @@ def test_calibration_fits_stores_and_the_gate_applies_the_logistic_model(tmp_pat
     raised = back.with_calibration(dataclasses.replace(cal, logistic=tuple(r[:-1] + (t,) for r in cal.logistic)))
     n_acc = n_rej = 0
     for f, valid, score in scored:
-        got = raised.query_verified(f.points, f.boxes, config=cfg).accepted
+        got = cfg.query(raised, f.points, f.boxes).accepted
         assert got.tolist() == (valid & (score >= t)).tolist()
         n_acc, n_rej = n_acc + int(got.sum()), n_rej + int((valid & ~got).sum())
     assert n_acc > 0 and n_rej > 0
