@@ -3,7 +3,7 @@
 An implementation of SimFuse3D — Object Memory (gated retrieval of labeled source objects by a
 non-parametric Point-NN descriptor), Target Simulation (view-aligned source geometry replacing
 unreliable pseudo-object points) and CMLR (confidence-based weights for box regression). Every
-convention is fixed in the project's method spec (``method.md``), cited by section in the
+convention is fixed in the project's method spec (``docs/method.md``), cited by section in the
 docstrings; the box convention is documented once in :mod:`simfuse.boxes`.
 
 The usual loop, at each pseudo-label refresh::
@@ -43,7 +43,7 @@ __all__ = [
     "iou_3d",
     "farthest_point_sampling",
     "fixed_size_indices",
-    # Object Memory (method.md §2)
+    # Object Memory (docs/method.md §2)
     "DescriptorConfig",
     "EncodedCrops",
     "encode",
@@ -54,10 +54,10 @@ __all__ = [
     "ObjectMemory",
     "QueryResult",
     "MemoryFormatError",
-    # the gate (method.md §2.4; issue 11)
+    # the gate (docs/method.md §2.4; issue 11)
     "PaperGate",
     "VerifiedGate",
-    # Target Simulation and repair (method.md §3)
+    # Target Simulation and repair (docs/method.md §3)
     "SimulationConfig",
     "SimulatedObject",
     "simulate_target",
@@ -75,7 +75,7 @@ __all__ = [
     "EditStore",
     "EditStoreError",
     "memory_fingerprint",
-    # CMLR (method.md §4)
+    # CMLR (docs/method.md §4)
     "CMLRConfig",
     "cmlr_weights",
     "weighted_loss",

@@ -1,4 +1,4 @@
-"""Angle wrapping (method.md §1: angles in radians, differences wrapped to ``(-pi, pi]``): the one
+"""Angle wrapping (docs/method.md §1: angles in radians, differences wrapped to ``(-pi, pi]``): the one
 implementation every module uses (private foundation; :func:`simfuse.simulation.wrap_angle` and
 :func:`simfuse.boxes.wrap_angle` re-export it; issue 26)."""
 
@@ -13,7 +13,7 @@ __all__ = ["wrap_angle", "wrap_angle1"]
 
 
 def wrap_angle(a: Any) -> Any:
-    """Wrap angles (radians) to ``(-pi, pi]`` (method.md §1).
+    """Wrap angles (radians) to ``(-pi, pi]`` (docs/method.md §1).
 
     a: array-like float — angles in radians, any shape. Returns float64 of the same shape.
 

@@ -1,4 +1,4 @@
-"""IoU of rotated 3D boxes (box convention: :mod:`simfuse.boxes`, method.md §1).
+"""IoU of rotated 3D boxes (box convention: :mod:`simfuse.boxes`, docs/method.md §1).
 
 BEV IoU is exact up to float64 rounding: the rectangle of box ``a`` is expressed in the local
 frame of box ``b`` (where ``b`` is the axis-aligned ``[-dx/2, dx/2] x [-dy/2, dy/2]``) and clipped
@@ -139,7 +139,7 @@ def _pair_inputs(a: Any, b: Any):
 def iou_bev(a: Any, b: Any) -> Any:
     """Pairwise bird's-eye-view IoU of rotated boxes (exact polygon intersection).
 
-    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1 (z, dz ignored).
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1 (z, dz ignored).
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1] (torch ``a`` -> torch out on ``a``'s device).
 
@@ -156,7 +156,7 @@ def iou_bev(a: Any, b: Any) -> Any:
 def iou_3d(a: Any, b: Any) -> Any:
     """Pairwise 3D IoU of rotated boxes: BEV intersection x z-overlap / union of volumes.
 
-    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1] (torch ``a`` -> torch out on ``a``'s device).
 
@@ -243,7 +243,7 @@ def _iou_naive(a: Any, b: Any, three_d: bool) -> Any:
 def iou_bev_naive(a: Any, b: Any) -> Any:
     """Slow pure-Python reference of :func:`iou_bev` (a different intersection algorithm).
 
-    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1 (z, dz ignored).
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1 (z, dz ignored).
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1].
 
@@ -258,7 +258,7 @@ def iou_bev_naive(a: Any, b: Any) -> Any:
 def iou_3d_naive(a: Any, b: Any) -> Any:
     """Slow pure-Python reference of :func:`iou_3d` (a different intersection algorithm).
 
-    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    a: (M, 7) float — boxes ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     b: (K, 7) float — boxes, same convention.
     Returns (M, K) float64 in [0, 1].
 

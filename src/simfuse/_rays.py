@@ -1,6 +1,6 @@
 """Rays of a LiDAR scan and where they meet a posed point surface (private foundation; used by
 :mod:`simfuse.simulation._resample` (faithful resampling) and :mod:`simfuse.gate._verify`
-(free-space verification)). Angles follow method.md §1.
+(free-space verification)). Angles follow docs/method.md §1.
 
 The searches run as numba kernels (:mod:`simfuse._rays_kernels`); each has its numpy/scipy
 reference beside it (``*_naive``, the code they replaced), and the two agree exactly (tests;

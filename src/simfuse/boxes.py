@@ -1,6 +1,6 @@
 """3D boxes: the box convention, corners, points in boxes, enlargement, box frames, IoU.
 
-The box convention (method.md §1), documented here once; every other module refers to it.
+The box convention (docs/method.md §1), documented here once; every other module refers to it.
 
 - A box is ``(7,) float64`` ``[x, y, z, dx, dy, dz, yaw]`` (OpenPCDet LiDAR convention).
   ``(x, y, z)`` is the box *centre* (z too: the middle of the box, not its bottom), in metres.
@@ -75,7 +75,7 @@ _CORNER_SIGNS = np.array(
 def box_corners(boxes: Any) -> Any:
     """The 8 corners of each box (order in the module docstring).
 
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (M, 8, 3) float64 — world xyz of each corner (torch in -> torch out).
 
     >>> import numpy as np
@@ -199,10 +199,10 @@ def _points_in_boxes_mask_kernel(x, y, z, cx, cy, cz, cos, sin, hx, hy, hz):  # 
 
 
 def points_in_boxes(points: Any, boxes: Any) -> Any:
-    """For each point, the index of the box containing it (method.md §1 in-box test), else -1.
+    """For each point, the index of the box containing it (docs/method.md §1 in-box test), else -1.
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored); N may be 0.
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1; M may be 0.
     Returns (N,) int64 — where boxes overlap, the lowest index of the boxes containing the point.
     numpy in -> numpy out; torch ``points`` -> torch out on the same device.
 
@@ -217,10 +217,10 @@ def points_in_boxes(points: Any, boxes: Any) -> Any:
 
 
 def points_in_boxes_mask(points: Any, boxes: Any) -> Any:
-    """``mask[j, i]``: point i is inside box j (method.md §1 in-box test, closed intervals).
+    """``mask[j, i]``: point i is inside box j (docs/method.md §1 in-box test, closed intervals).
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored); N may be 0.
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1; M may be 0.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1; M may be 0.
     Returns (M, N) bool. numpy in -> numpy out; torch ``points`` -> torch out on the same device.
 
     >>> import numpy as np
@@ -237,7 +237,7 @@ def points_in_boxes_mask_naive(points: Any, boxes: Any) -> Any:
     arithmetic, bit-identical results). Memory ``O(M N)`` float64 temporaries.
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored).
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (M, N) bool.
 
     >>> import numpy as np
@@ -259,7 +259,7 @@ def points_in_boxes_naive(points: Any, boxes: Any) -> Any:
     """Plain numpy broadcasting reference of :func:`points_in_boxes`.
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored).
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (N,) int64 — lowest index of a containing box, else -1.
 
     >>> import numpy as np
@@ -281,9 +281,9 @@ def points_in_boxes_naive(points: Any, boxes: Any) -> Any:
 
 
 def enlarge_boxes(boxes: Any, margin: float) -> Any:
-    """Boxes grown by ``margin`` on every side: dx, dy, dz each + 2*margin (method.md §2.1).
+    """Boxes grown by ``margin`` on every side: dx, dy, dz each + 2*margin (docs/method.md §2.1).
 
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     margin: metres, finite, ``>= 0``.
     Returns (M, 7) float64 — same centre and yaw (torch in -> torch out).
 
@@ -310,7 +310,7 @@ def points_to_box_frame(points: Any, box: Any) -> Any:
     """Box-local coordinates: xyz translated by ``-centre``, then rotated by ``-yaw`` about +z.
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (copied untouched).
-    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
     Inverse: :func:`points_from_box_frame`.
 
@@ -354,7 +354,7 @@ def points_from_box_frame(local: Any, box: Any) -> Any:
     """World coordinates of box-local points: inverse of :func:`points_to_box_frame`.
 
     local: (N, 3+C) float — box-local xyz in metres, then C feature columns (copied untouched).
-    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    box: (7,) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (N, 3+C), float32 (float64 for float64 input); computed in float64.
 
     >>> import numpy as np
@@ -397,7 +397,7 @@ def boxes_to_bottom_center(boxes: Any) -> Any:
 
 
 def boxes_from_bottom_center(boxes: Any) -> Any:
-    """MMDetection3D bottom-centre boxes -> OpenPCDet centre boxes (method.md §1).
+    """MMDetection3D bottom-centre boxes -> OpenPCDet centre boxes (docs/method.md §1).
 
     boxes: (M, 7) or (M, 9) float — ``[x, y, z_bottom, dx, dy, dz, yaw(, vx, vy)]``.
     Returns the same shape, float64, with ``z_bottom + dz/2``; other columns unchanged.

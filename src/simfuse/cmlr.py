@@ -1,4 +1,4 @@
-"""CMLR: confidence-guided localisation reweighting (method.md §4, paper §III-D).
+"""CMLR: confidence-guided localisation reweighting (docs/method.md §4, paper §III-D).
 
 - :func:`cmlr_weights` — per-object weights from pseudo-label scores:
   ``w~ = max(s**gamma, omega_min)``, ``w = beta * w~ + (1 - beta)``; simulated replacements and
@@ -11,7 +11,7 @@
 
 With every weight 1, ``weighted_loss(L, unit_weights(ones, assigned, positive))`` equals the
 detector's usual ``sum(L * positive) / max(1, #positive)`` (tests/test_cmlr.py). Classification
-losses are never reweighted (method.md §4).
+losses are never reweighted (docs/method.md §4).
 
 Every function here is "numpy in -> numpy out, torch in -> torch out on the same device"; torch is
 imported only when a tensor is passed. :func:`weighted_loss` is autograd-safe.
@@ -31,7 +31,7 @@ __all__ = ["CMLRConfig", "cmlr_weights", "weighted_loss", "unit_weights",
 
 DEFAULT_GAMMA = 1.0
 """Score exponent: the weight follows the score linearly. The paper gives no value; kept after
-the self-training sweep of docs/decisions.md D-14.8 (method.md §4)."""
+the self-training sweep of docs/decisions.md D-14.8 (docs/method.md §4)."""
 DEFAULT_OMEGA_MIN = 0.1
 """Weight floor before blending: binds only for scores below 0.1, so low-score rows kept by a low
 score threshold never lose all localisation supervision (docs/decisions.md D7, D-14.8)."""
@@ -46,7 +46,7 @@ def _check_params(gamma: Any, omega_min: Any, beta: Any) -> tuple:
 
 @dataclass(frozen=True)
 class CMLRConfig:
-    """Parameters of :func:`cmlr_weights` (method.md §4). Frozen; validated on construction.
+    """Parameters of :func:`cmlr_weights` (docs/method.md §4). Frozen; validated on construction.
 
     >>> cfg = CMLRConfig(beta=1.0)
     >>> cfg.gamma, cfg.omega_min, cfg.weights([0.05, 0.8]).tolist()
@@ -75,7 +75,7 @@ class CMLRConfig:
 # ---------------------------------------------------------------------------------------------
 def cmlr_weights(scores: Any, *, simulated: Any = None, gamma: float = DEFAULT_GAMMA,
                  omega_min: float = DEFAULT_OMEGA_MIN, beta: float = DEFAULT_BETA) -> Any:
-    """Per-object localisation weights from pseudo-label scores (method.md §4).
+    """Per-object localisation weights from pseudo-label scores (docs/method.md §4).
 
     scores: (...) float — pseudo-label scores in [0, 1] (any shape, e.g. (M,) or padded (B, G))
     simulated: optional (...) bool, same shape — objects whose weight is 1: simulated
@@ -142,7 +142,7 @@ def _check_weight_shape(w_shape: tuple, l_shape: tuple) -> None:
 
 
 def weighted_loss(losses: Any, weights: Any, *, validate: bool = True) -> Any:
-    """``sum_i w_i L_i / max(1, sum_i w_i)`` (method.md §4).
+    """``sum_i w_i L_i / max(1, sum_i w_i)`` (docs/method.md §4).
 
     losses: (U,) or (U, C) float — per-unit losses (C e.g. box-code components); any shape whose
         leading dimensions are ``weights``' shape, e.g. (B, U, C) with (B, U) weights

@@ -1,8 +1,8 @@
-"""Farthest-point sampling and the fixed-size resampler (method.md §2.1 step 4, §2.2 stage step 1).
+"""Farthest-point sampling and the fixed-size resampler (docs/method.md §2.1 step 4, §2.2 stage step 1).
 
 FPS, exactly as defined here (fast kernels and ``*_naive`` references agree bit for bit):
 
-- Coordinates are the first three columns of ``points``, converted to float32 (method.md §1).
+- Coordinates are the first three columns of ``points``, converted to float32 (docs/method.md §1).
 - The first pick is index 0. ``min_d[i]`` is the running minimum of the squared distance from
   point i to the picked set; each next pick is the point with the largest ``min_d``, ties going to
   the lowest index (the first maximum, as ``np.argmax``).
@@ -18,7 +18,7 @@ The fast kernel takes the maximum over the int32 bit patterns of ``min_d`` (non-
 values order like their bit patterns), which lets the max vectorise; a second pass finds the
 first index holding it. The result is identical to a float comparison.
 
-The fixed-size resampler (method.md §2.1 step 4) maps a crop of n points to ``size`` local indices:
+The fixed-size resampler (docs/method.md §2.1 step 4) maps a crop of n points to ``size`` local indices:
 ``n > size``: FPS down to ``size``; ``n == size``: ``arange(size)``; ``0 < n < size``:
 ``arange(size) % n`` (cyclic repeat); ``n == 0``: a row of -1 (such a crop cannot be encoded).
 
@@ -113,7 +113,7 @@ def _fps_packed_kernel(xs, ys, zs, offsets, n_samples, out, work, n_threads):
 
 @numba.njit(cache=True, parallel=True, nogil=True)
 def _fixed_size_kernel(xs, ys, zs, offsets, size, out, work, n_threads):
-    """The method.md §2.1 resampler per packed crop into ``out: (B, size) int64``."""
+    """The docs/method.md §2.1 resampler per packed crop into ``out: (B, size) int64``."""
     n_crops = offsets.shape[0] - 1
     for t in numba.prange(n_threads):
         for b in range(t, n_crops, n_threads):
@@ -179,7 +179,7 @@ def _check_n_samples(n_samples: Any, n_points: int) -> int:
 
 
 def farthest_point_sampling(points: Any, n_samples: int) -> Any:
-    """Farthest-point sampling of one crop (method.md §2.1: start at index 0, ties to lowest index).
+    """Farthest-point sampling of one crop (docs/method.md §2.1: start at index 0, ties to lowest index).
 
     points: (N, 3+C) float32 — xyz in metres, then C feature columns (only xyz is used).
     n_samples: int, 1 <= n_samples <= N.
@@ -235,11 +235,11 @@ def farthest_point_sampling_packed(points: Any, offsets: Any, n_samples: int) ->
 
 
 def fixed_size_indices(points: Any, offsets: Any, size: int = 256) -> Any:
-    """The fixed-size resampler of method.md §2.1 step 4, per packed crop, in one numba call.
+    """The fixed-size resampler of docs/method.md §2.1 step 4, per packed crop, in one numba call.
 
     points: (N, 3+C) float32 — all crops' points concatenated (xyz used).
     offsets: (B+1,) int64 — crop b is ``points[offsets[b]:offsets[b+1]]`` (empty crops allowed).
-    size: int >= 1 — points per crop after resampling (method.md §2.1: 256).
+    size: int >= 1 — points per crop after resampling (docs/method.md §2.1: 256).
     Returns ``(B, size) int64`` LOCAL indices: n > size -> FPS down to size; n == size -> arange;
     0 < n < size -> ``arange(size) % n``; n == 0 -> all -1 (the crop cannot be encoded).
 

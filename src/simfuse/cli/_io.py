@@ -209,7 +209,7 @@ def read_ground_truth(path: Path, classes: Optional[Sequence[str]] = None) -> Di
 
 def read_ground_truth_classes(path: Path, classes: Optional[Sequence[str]] = None
                               ) -> Tuple[Dict[str, np.ndarray], Set[str]]:
-    """``(frame_id -> (G, 7) float64 GT boxes (method.md §1), the class names the file has)`` from
+    """``(frame_id -> (G, 7) float64 GT boxes (docs/method.md §1), the class names the file has)`` from
     ``path`` (module docstring), keeping only the boxes of ``classes`` when given.
 
     >>> import tempfile

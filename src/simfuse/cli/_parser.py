@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     mem = sub.add_parser("memory", help="build, calibrate, name or inspect an Object Memory", epilog=_MEMORY_EXAMPLE,
-                         description="Build, calibrate or inspect an Object Memory (method.md §2).",
+                         description="Build, calibrate or inspect an Object Memory (docs/method.md §2).",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     _quiet(mem)
     mem_sub = mem.add_subparsers(dest="memory_command", metavar="ACTION")
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = _sub(sub, "repair", "repair ST3D / OpenPCDet pseudo labels with an Object Memory", _REPAIR_EXAMPLE,
              "Repair an ST3D pseudo-label pkl (rows with label > 0) against an Object Memory: gated retrieval "
-             "and Target Simulation (method.md §2.4, §3; the verified gate by default, docs/decisions.md "
+             "and Target Simulation (docs/method.md §2.4, §3; the verified gate by default, docs/decisions.md "
              "D-11.18). Writes the repaired records and the edit store.")
     r.add_argument("--pseudo-labels", required=True, type=Path, metavar="PKL", help="ST3D ps_label_e{E}.pkl")
     r.add_argument("--points", required=True, type=Path, metavar="DIR",
@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output directory: repaired_ps_label_e{E}.pkl and simfuse_e{E}.npz")
     r.add_argument("--gate", choices=("verified", "paper"), default="verified",
                    help="verified (default): RepairConfig(), wants a calibrated memory (`simfuse memory calibrate`), "
-                        "else a warning and built-in thresholds; paper: RepairConfig.paper(), method.md §2.4")
+                        "else a warning and built-in thresholds; paper: RepairConfig.paper(), docs/method.md §2.4")
     r.add_argument("--preset", default=None, metavar="SOURCE:TARGET",
                    help="with --gate paper: Target Simulation preset of a platform pair, e.g. vehicle:drone "
                         "(default: SimulationConfig())")

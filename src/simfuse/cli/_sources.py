@@ -1,6 +1,6 @@
 """Labelled source frames for ``simfuse memory calibrate`` (private; docs/decisions.md D-23.13): the
 infos of OpenPCDet's KITTI, nuScenes and Waymo datasets and MMDetection3D's v2 ``data_list`` infos,
-each with its point files, as :class:`SourceInfo` records (GT boxes in method.md §1's centre
+each with its point files, as :class:`SourceInfo` records (GT boxes in docs/method.md §1's centre
 convention, class names, and how to read the frame's scan). Infos hold only boxes and names; a
 scan is read when its frame is reached.
 
@@ -47,7 +47,7 @@ class SourceInfo(NamedTuple):
 
     frame_id: str
     boxes: np.ndarray
-    """(M, 7) float64 — GT boxes, method.md §1 (centre z)."""
+    """(M, 7) float64 — GT boxes, docs/method.md §1 (centre z)."""
     names: List[str]
     """M class names."""
     scan: Path

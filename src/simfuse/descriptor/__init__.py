@@ -1,5 +1,5 @@
-"""The object descriptor g: Point-NN's non-parametric encoder, 256 points -> 2,304 dims (method.md §2.2),
-and the crop step that feeds it (method.md §2.1).
+"""The object descriptor g: Point-NN's non-parametric encoder, 256 points -> 2,304 dims (docs/method.md §2.2),
+and the crop step that feeds it (docs/method.md §2.1).
 
 - :func:`encode` — ``(B, n_points, 3)`` centred point sets -> ``(B, D)`` float32 unit vectors.
   numpy input runs the fused numba kernel (:mod:`simfuse.descriptor._kernels`, parallel over
@@ -11,7 +11,7 @@ and the crop step that feeds it (method.md §2.1).
 
 All implementations make the same discrete choices (FPS centres, kNN sets with ties to the lowest
 index: both depend only on the float32 xyz) and differ only by float32 rounding; a descriptor
-never depends on its batch-mates (per-object std's, method.md §2.2 step 3).
+never depends on its batch-mates (per-object std's, docs/method.md §2.2 step 3).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ BACKENDS = ("auto", "numba", "torch")
 
 @dataclass(frozen=True)
 class DescriptorConfig:
-    """Descriptor and crop settings (method.md §2.1, §2.2). Frozen; validated on construction.
+    """Descriptor and crop settings (docs/method.md §2.1, §2.2). Frozen; validated on construction.
 
     >>> cfg = DescriptorConfig()
     >>> cfg.n_points, cfg.dim
@@ -29,24 +29,24 @@ class DescriptorConfig:
     """
 
     n_points: int = 256
-    """Points per object after resampling: method.md §2.1 step 4 (paper: 256)."""
+    """Points per object after resampling: docs/method.md §2.1 step 4 (paper: 256)."""
     embed_dim: int = 144
-    """Raw PosE channels, a multiple of 6: method.md §2.2 (gives the paper's 2,304 dims)."""
+    """Raw PosE channels, a multiple of 6: docs/method.md §2.2 (gives the paper's 2,304 dims)."""
     n_stages: int = 4
-    """Point-NN stages, each halving the points and doubling the channels: method.md §2.2."""
+    """Point-NN stages, each halving the points and doubling the channels: docs/method.md §2.2."""
     k: int = 24
-    """Neighbours per centre (``min(k, n)`` are used): method.md §2.2."""
+    """Neighbours per centre (``min(k, n)`` are used): docs/method.md §2.2."""
     alpha: float = 1000.0
-    """PosE frequency base, ``a = beta * u / alpha**(i/F)``: method.md §2.2 (Point-NN default)."""
+    """PosE frequency base, ``a = beta * u / alpha**(i/F)``: docs/method.md §2.2 (Point-NN default)."""
     beta: float = 100.0
-    """PosE scale: method.md §2.2 (Point-NN default)."""
+    """PosE scale: docs/method.md §2.2 (Point-NN default)."""
     sparse_threshold: int = 32
-    """Crops with fewer points are re-cropped from the enlarged box: method.md §2.1 step 2."""
+    """Crops with fewer points are re-cropped from the enlarged box: docs/method.md §2.1 step 2."""
     sparse_margin: float = 0.3
-    """Metres added on every side of a sparse crop's box: method.md §2.1 step 2."""
+    """Metres added on every side of a sparse crop's box: docs/method.md §2.1 step 2."""
     frame: str = "box_center"
     """``"box_center"`` (translate by the box centre, paper default) or ``"ray"`` (also rotate
-    about z by ``-azimuth(centre - origin)``): method.md §2.1 step 3."""
+    about z by ``-azimuth(centre - origin)``): docs/method.md §2.1 step 3."""
 
     def __post_init__(self) -> None:
         for name in ("n_points", "embed_dim", "n_stages", "k"):

@@ -1,6 +1,6 @@
 """Encoding and cropping of :mod:`simfuse.descriptor` (private; re-exported there): :func:`encode`,
 :func:`encode_naive`, :func:`encode_crops`, :func:`encode_crops_packed` and their result
-:class:`EncodedCrops` (method.md §2.1, §2.2)."""
+:class:`EncodedCrops` (docs/method.md §2.1, §2.2)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ class EncodedCrops(NamedTuple):
     descriptors: Any
     """(M, D) float32 — unit descriptors; rows of invalid crops are zeros."""
     valid: Any
-    """(M,) bool — False for an empty crop, which cannot be encoded (method.md §2.1 step 4)."""
+    """(M,) bool — False for an empty crop, which cannot be encoded (docs/method.md §2.1 step 4)."""
     n_points: Any
     """(M,) int64 — points in the crop actually used (after the sparse enlargement)."""
 
@@ -89,9 +89,9 @@ def _check_torch_points(points: Any, config: DescriptorConfig) -> Any:
 
 def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backend: str = "auto",
            _chunk: Any = None) -> Any:
-    """Descriptors of B already-centred point sets (method.md §2.2).
+    """Descriptors of B already-centred point sets (docs/method.md §2.2).
 
-    points: (B, n_points, 3) float — each object's xyz in metres, centred (method.md §2.1 step 3);
+    points: (B, n_points, 3) float — each object's xyz in metres, centred (docs/method.md §2.1 step 3);
       numpy array or torch tensor.
     config: :class:`DescriptorConfig` (``n_points``, ``embed_dim``, ``n_stages``, ``k``, ``alpha``,
       ``beta`` are used).
@@ -129,7 +129,7 @@ def encode(points: Any, *, config: DescriptorConfig = DescriptorConfig(), backen
 
 
 def encode_naive(points: Any, config: DescriptorConfig = DescriptorConfig(), *, dtype: Any = np.float32) -> Any:
-    """The literal reference of :func:`encode`: plain numpy, one object at a time, method.md §2.2
+    """The literal reference of :func:`encode`: plain numpy, one object at a time, docs/method.md §2.2
     word by word (see :mod:`simfuse.descriptor._naive` for its arithmetic). Slow (it materialises
     every (G, K, 2C) tensor); for tests and benchmarks.
 
@@ -215,11 +215,11 @@ def _device_of(points: Any) -> Any:
 
 def encode_crops(points: Any, boxes: Any, *, origin: Any = None,
                  config: DescriptorConfig = DescriptorConfig()) -> EncodedCrops:
-    """Crop and encode every box of one scan (method.md §2.1 then §2.2), all boxes at once.
+    """Crop and encode every box of one scan (docs/method.md §2.1 then §2.2), all boxes at once.
 
     points: (N, 3+C) float32 — the scan, xyz in metres in the sensor frame, then C feature columns
-      (ignored). Coordinates are rounded to float32 first (method.md §1).
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+      (ignored). Coordinates are rounded to float32 first (docs/method.md §1).
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     origin: (3,) float — sensor position (only the "ray" frame uses it); default zeros.
     config: :class:`DescriptorConfig`.
     Per box: the points inside it (closed in-box test, :func:`simfuse.boxes.points_in_boxes_mask`,
@@ -310,7 +310,7 @@ def encode_crops_packed(points: Any, offsets: Any, boxes: Any, *, origin: Any = 
 
     points: (N, 3+C) float32 — all boxes' candidate points concatenated (xyz used).
     offsets: (M+1,) int64 — box b's candidates are ``points[offsets[b]:offsets[b+1]]``.
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     origin: (3,) or (M, 3) float — sensor position(s) ("ray" frame only); default zeros.
     config: :class:`DescriptorConfig`.
     Box b's crop is taken from its own candidates only (in-box test, then the sparse enlargement),

@@ -1,4 +1,4 @@
-"""Fused numba kernel of the Point-NN descriptor (method.md §2.2); private, pure.
+"""Fused numba kernel of the Point-NN descriptor (docs/method.md §2.2); private, pure.
 
 One object is encoded by one thread, start to finish; the ``(G, K, C)`` tensors of a stage are
 never written to memory. Three ideas make it fast:
@@ -17,7 +17,7 @@ never written to memory. Three ideas make it fast:
    (``[f_0, f_2, ..., f_{C-2}, f_1, f_3, ...]``). With that layout, PosE channel ``2m`` (sin of
    frequency m) and ``2m+1`` (cos) of every stage, the feature channels they weigh and the output
    channels they pool into are all contiguous ranges, so every loop is unit-stride and vectorises.
-   The final descriptor is put back in method.md's layout.
+   The final descriptor is put back in docs/method.md's layout.
 
 Transcendentals (sin/cos, the exact GELU's erf) are the vectorisable float32 polynomials of
 :mod:`simfuse.descriptor._math`.
@@ -41,7 +41,7 @@ __all__: list = []
 
 @numba.njit(cache=True, fastmath=_CONTRACT, error_model="numpy")
 def _pool(f, ctr, nb, s_tab, c_tab, inv_sf, y):
-    """Weigh and pool (method.md §2.2 steps 4-6) into ``y: (G, 2C)``, even/odd layout.
+    """Weigh and pool (docs/method.md §2.2 steps 4-6) into ``y: (G, 2C)``, even/odd layout.
 
     f: (n, C) float32, even/odd layout (h = C/2: ``f[:, :h]`` spec channels 0, 2, ...,
     ``f[:, h:]`` channels 1, 3, ...). Spec output channel 2m (sin of PosE frequency m, m < C)

@@ -1,4 +1,4 @@
-"""Vectorisable float32 transcendentals for the descriptor kernel (method.md §2.2); private.
+"""Vectorisable float32 transcendentals for the descriptor kernel (docs/method.md §2.2); private.
 
 numba here has no SVML, so ``np.sin`` / ``math.erf`` in a loop are libm calls that block
 vectorisation (~6-9 ns per sin+cos pair). These are branch-free polynomials instead:

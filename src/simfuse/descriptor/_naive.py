@@ -1,10 +1,10 @@
-"""The literal, slow reference of the Point-NN descriptor (method.md §2.2), one object at a time.
+"""The literal, slow reference of the Point-NN descriptor (docs/method.md §2.2), one object at a time.
 
-Plain numpy, written to be read next to method.md §2.2, line by line. It is the yardstick the
+Plain numpy, written to be read next to docs/method.md §2.2, line by line. It is the yardstick the
 fast paths (:mod:`simfuse.descriptor._kernels`, :mod:`simfuse.descriptor._torch`) are tested
 against (cosine >= 0.99999), so it favours the obvious over the fast:
 
-- Arithmetic is float32 (method.md §2.2 "float32 throughout"), except the two standard
+- Arithmetic is float32 (docs/method.md §2.2 "float32 throughout"), except the two standard
   deviations, whose sums run in float64 (``np.std(..., dtype=np.float64)``) before the result is
   rounded to float32, and the GELU's ``erf``, taken from :func:`math.erf` (float64) on the float32
   value and rounded back. ``dtype=np.float64`` runs every step in float64 instead (the tests use it
@@ -29,7 +29,7 @@ _ERF = np.vectorize(math.erf, otypes=[np.float64])
 
 
 def pose_naive(u: np.ndarray, channels: int, alpha: float, beta: float, dtype=np.float32) -> np.ndarray:
-    """PosE(u, C) of method.md §2.2: ``(..., 3) -> (..., C)``.
+    """PosE(u, C) of docs/method.md §2.2: ``(..., 3) -> (..., C)``.
 
     u: (..., 3) float — coordinates (raw xyz or normalised offsets x^).
     channels: C, a multiple of 6; ``F = C // 6`` frequencies per coordinate.
@@ -68,7 +68,7 @@ def _gelu(x: np.ndarray, dtype) -> np.ndarray:
 
 def encode_one_naive(xyz: np.ndarray, embed_dim: int, n_stages: int, k: int, alpha: float, beta: float,
                      dtype=np.float32) -> np.ndarray:
-    """Descriptor of one object, literally method.md §2.2.
+    """Descriptor of one object, literally docs/method.md §2.2.
 
     xyz: (n, 3) float32 — the object's points, already centred; n divisible by 2**n_stages.
     Returns (embed_dim * 2**n_stages,) ``dtype`` — the L2-normalised descriptor.

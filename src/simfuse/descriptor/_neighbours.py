@@ -1,4 +1,4 @@
-"""Numba kernels of one Point-NN stage's grouping (private, pure; method.md §2.2): :func:`_knn`,
+"""Numba kernels of one Point-NN stage's grouping (private, pure; docs/method.md §2.2): :func:`_knn`,
 the ``k`` nearest points of each centre (ties to the lowest index, squared distances without
 fastmath, as in :mod:`simfuse.sampling` and the numpy reference), and :func:`_stds`, the
 per-object standard deviations of a stage's relative coordinates and features. Called by the
@@ -85,7 +85,7 @@ def _knn(xs, ys, zs, ctr, kk, nb, dist):
 @numba.njit(cache=True, fastmath=_CONTRACT, error_model="numpy")
 def _stds(xs, ys, zs, f, ctr, nb):
     """Unbiased std's of ``x_nb - x_ctr`` and ``f_nb - f_ctr`` over all (centre, neighbour,
-    channel) of the object (method.md §2.2 step 3), float64 sums; returns (sx, sf) float32.
+    channel) of the object (docs/method.md §2.2 step 3), float64 sums; returns (sx, sf) float32.
 
     Per centre the K neighbours are summed per channel in float32, then added in float64.
     """

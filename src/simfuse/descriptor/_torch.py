@@ -1,4 +1,4 @@
-"""Chunked torch implementation of the Point-NN descriptor (method.md §2.2); private.
+"""Chunked torch implementation of the Point-NN descriptor (docs/method.md §2.2); private.
 
 Runs on the input tensor's device (CUDA included), a chunk of objects at a time, so that the
 ``(chunk, G, K, C)`` intermediates stay bounded. Same arithmetic choices as the numpy reference
@@ -28,7 +28,7 @@ def default_chunk(device: "torch.device") -> int:
 
 def _pose_split(u: torch.Tensor, nf: int, alpha: float, beta: float):
     """PosE(u, 6F) split into its sin and cos channels: ``(..., 3) -> ((..., 3F), (..., 3F))``;
-    entry ``m = c*F + i`` of each is spec channel ``2m`` (sin) / ``2m + 1`` (cos) (method.md §2.2)."""
+    entry ``m = c*F + i`` of each is spec channel ``2m`` (sin) / ``2m + 1`` (cos) (docs/method.md §2.2)."""
     i = torch.arange(nf, dtype=torch.float32, device=u.device)
     dim = torch.tensor(alpha, dtype=torch.float32, device=u.device) ** (i / nf)
     a = ((beta * u).unsqueeze(-1) / dim).reshape(u.shape[:-1] + (3 * nf,))  # (..., 3F)

@@ -1,6 +1,6 @@
-"""The gate: which pseudo objects the Object Memory may replace (method.md §2.4 and beyond).
+"""The gate: which pseudo objects the Object Memory may replace (docs/method.md §2.4 and beyond).
 
-- :class:`PaperGate` — the paper's gate (method.md §2.4): top-1 cosine and the class vote.
+- :class:`PaperGate` — the paper's gate (docs/method.md §2.4): top-1 cosine and the class vote.
 - :class:`VerifiedGate` — the verified gate (issue 11, docs/decisions.md D-11.2, the default of
   :class:`~simfuse.repair.RepairConfig` since D-11.18): size-consistent candidates posed at the
   pseudo box, scored by coverage and free space, thresholds per point-support bin, BEV registration.

@@ -1,5 +1,5 @@
 """The two gates as objects (private; re-exported by :mod:`simfuse.gate`): :class:`PaperGate`
-(method.md §2.4) and :class:`VerifiedGate` (beyond the paper, issue 11, docs/decisions.md D-11.2,
+(docs/method.md §2.4) and :class:`VerifiedGate` (beyond the paper, issue 11, docs/decisions.md D-11.2,
 D-11.18). A :class:`~simfuse.repair.RepairConfig` holds one (``gate=``) and the repair asks it
 what to do (:meth:`chunk_query`, :meth:`resolve`, :meth:`poses`, :meth:`match`), so that no
 caller compares strings or checks result types to pick a gate (D-26.2).
@@ -27,7 +27,7 @@ FOOTPRINTS = ("source", "mean", "pseudo")
 
 def default_footprint() -> str:
     """The footprint of a :class:`VerifiedGate` queried outside a repair: ``SimulationConfig()``'s
-    ``box_dims`` (method.md §3 step 6), the one place the default is defined (D-26.3).
+    ``box_dims`` (docs/method.md §3 step 6), the one place the default is defined (D-26.3).
 
     >>> default_footprint()
     'source'
@@ -37,7 +37,7 @@ def default_footprint() -> str:
 
 @dataclass(frozen=True)
 class PaperGate:
-    """The paper's gate (method.md §2.4): top-1 cosine ``>= delta_1`` and the ``delta_n`` vote over
+    """The paper's gate (docs/method.md §2.4): top-1 cosine ``>= delta_1`` and the ``delta_n`` vote over
     the top ``K``, with the thresholds of the memory's :class:`~simfuse.memory.MemoryConfig`. No
     settings of its own; needs no calibration.
 
@@ -182,7 +182,7 @@ class VerifiedGate:
     def query(self, memory: Any, points: Any, boxes: Any, *, origin: Any = None, _depth: int = 0) -> VerifiedMatch:
         """The verified gate for Q boxes of one scan.
 
-        points: (N, 3+C) float32 — the target scan, metres; boxes: (Q, 7) float (method.md §1);
+        points: (N, 3+C) float32 — the target scan, metres; boxes: (Q, 7) float (docs/method.md §1);
         origin: (3,) float — the sensor position (default zeros). Returns a :class:`VerifiedMatch`.
         """
         from ._verified import resolve_rule, verified_query

@@ -41,7 +41,7 @@ def _local(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
 
 def _pose_world(src: Any, box: np.ndarray, tgt: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """(P, 3) float64 — the source entry posed at ``box`` by ``heading="pseudo"`` Target Simulation
-    with the source's size (method.md §3 steps 1-6, Eq. 5 with pitch 0): rotated about its box centre
+    with the source's size (docs/method.md §3 steps 1-6, Eq. 5 with pitch 0): rotated about its box centre
     by the pseudo heading turn, its box's bottom face on the pseudo box's."""
     pts = np.asarray(src.points, np.float64)[:, :3]
     sbox = np.asarray(src.box, np.float64)

@@ -1,14 +1,14 @@
 """The verified gate: size-consistent candidates, posed at the pseudo box and scored by how much
 of the observed object they explain (private; public names re-exported by :mod:`simfuse.gate`).
 
-Beyond the paper (issue 11; docs/decisions.md D-11.2). The paper's gate (method.md §2.4) accepts on
+Beyond the paper (issue 11; docs/decisions.md D-11.2). The paper's gate (docs/method.md §2.4) accepts on
 descriptor cosine alone, which on our transfers barely separates good, poorly localised and false
 pseudo objects (D-11.2). This gate, in the spirit of spatial verification in image retrieval:
 
 1. **Candidates**: the ``pool`` best entries by exact cosine (the §2.4 re-rank, ``K' = 32``).
 2. **Size consistency**: an entry whose box differs from the pseudo box by more than ``size_tol``
    in ``|log(dim_source / dim_pseudo)|`` on any of (dx, dy, dz) is dropped (its size would be
-   imposed on the replacement box, method.md §3 step 6).
+   imposed on the replacement box, docs/method.md §3 step 6).
 3. **Geometric verification**: the first ``candidates`` size-consistent entries are posed at the
    pseudo box exactly as Target Simulation with ``heading="pseudo"`` poses them (bottom faces
    aligned, turned onto the pseudo heading by the flip closer to the ray alignment), and scored by
@@ -18,7 +18,7 @@ pseudo objects (D-11.2). This gate, in the spirit of spatial verification in ima
    surface, the fraction whose real return lies beyond it (:func:`free_space`): the target sensor
    saw through the posed object.
 5. **Thresholds per point-support bin** (support = points inside the pseudo box, the crop of
-   method.md §2.1): accept iff ``coverage >= t_cov``, ``free_space <= t_fs`` and
+   docs/method.md §2.1): accept iff ``coverage >= t_cov``, ``free_space <= t_fs`` and
    ``cosine >= t_cos`` of its bin, with the
    thresholds from :func:`simfuse.gate.calibrate` (source data only), given explicitly, or the
    documented built-in fallback :data:`BUILTIN_THRESHOLDS`.
@@ -99,7 +99,7 @@ from_box_frame = _xyz_from_box_frame
 def view_flip(source_points: np.ndarray, source_box: np.ndarray, source_origin: np.ndarray,
               target_median: np.ndarray, box: np.ndarray, origin: np.ndarray) -> bool:
     """True when ``heading="pseudo"`` Target Simulation turns the source by ``yaw_t - yaw_s + pi``
-    rather than ``yaw_t - yaw_s`` (the flip closer to the ray alignment ``d_yaw``, method.md §3
+    rather than ``yaw_t - yaw_s`` (the flip closer to the ray alignment ``d_yaw``, docs/method.md §3
     steps 1-2): :func:`simfuse.simulation.viewpoint_angles` and
     :func:`simfuse.simulation.pseudo_heading_turn`, the simulation's own rule.
 
@@ -114,7 +114,7 @@ def view_flip(source_points: np.ndarray, source_box: np.ndarray, source_origin: 
 def pose_in_box_frame(source_points: np.ndarray, source_box: np.ndarray, flip: bool, box: np.ndarray) -> np.ndarray:
     """(P, 3) float64 — source points posed at ``box`` as ``heading="pseudo"`` Target Simulation
     poses them (pitch 0), expressed in ``box``'s frame: the source box frame, turned by pi when
-    ``flip``, lifted so that the bottom faces meet (method.md §3 step 4).
+    ``flip``, lifted so that the bottom faces meet (docs/method.md §3 step 4).
 
     >>> pts = np.array([[5.0, 1.0, -1.0]])
     >>> pose_in_box_frame(pts, np.array([5.0, 0, -1, 4, 2, 1.6, 0]), True, np.array([0, 0, 0, 4, 2, 1.4, 0])).tolist()

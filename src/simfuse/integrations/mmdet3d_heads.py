@@ -1,4 +1,4 @@
-"""MMDetection3D heads whose box-regression losses take CMLR weights (method.md §4; integration
+"""MMDetection3D heads whose box-regression losses take CMLR weights (docs/method.md §4; integration
 notes §4), and nothing else.
 
 Needs ``mmdet3d`` (1.x): importing this module registers, in mmdet3d's ``MODELS``,

@@ -32,7 +32,7 @@ __all__ = ["SimFuseRefreshHook", "LidarFileLoader", "dataset_lidar_path", "check
 
 
 class SimFuseRefreshHook(Hook):
-    """Refresh the target pseudo labels with the current model and repair them (method.md §2-§4)
+    """Refresh the target pseudo labels with the current model and repair them (docs/method.md §2-§4)
     at ``before_train_epoch`` on a schedule; publish them to :class:`ApplySimFuseEdits`.
 
     memory_dir: the Object Memory directory (``ObjectMemory.save``); each rank opens it

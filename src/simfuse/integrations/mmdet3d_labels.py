@@ -4,7 +4,7 @@
 Part of :mod:`simfuse.integrations.mmdet3d` (import from there). Pure numpy; torch tensors are
 accepted where documented and never required; neither mmdet3d nor mmengine is imported here.
 
-MMDetection3D conventions translated here (integration notes §3.2, §4; method.md §1):
+MMDetection3D conventions translated here (integration notes §3.2, §4; docs/method.md §1):
 
 - boxes ``bboxes_3d`` / ``gt_bboxes_3d`` are ``LiDARInstance3DBoxes``: ``(M, 7)``
   ``[x, y, z_bottom, dx, dy, dz, yaw]`` or ``(M, 9)`` with ``(vx, vy)`` (nuScenes) — the *bottom*
@@ -204,7 +204,7 @@ def repair_predictions(
     group: Any = None,
     processes: int = 0,
 ) -> Mmdet3dRefresh:
-    """Repair one refresh's mmdet3d predictions (method.md §2.4, §3), sharded over the ranks of a
+    """Repair one refresh's mmdet3d predictions (docs/method.md §2.4, §3), sharded over the ranks of a
     ``torch.distributed`` group when one is initialised (:mod:`simfuse.repair.distributed`).
 
     predictions: ``sample_idx -> (bboxes_3d (M, 7|9) bottom centre, scores_3d (M,), labels_3d

@@ -1,4 +1,4 @@
-"""CMLR ``bbox_weights`` recipe for MMDetection3D's anchor and R-CNN heads (method.md §4;
+"""CMLR ``bbox_weights`` recipe for MMDetection3D's anchor and R-CNN heads (docs/method.md §4;
 integration notes §4).
 
 Part of :mod:`simfuse.integrations.mmdet3d` (import from there). Pure torch, imported when a
@@ -12,7 +12,7 @@ helper is called. G = gt boxes of one sample (``gt_instances_3d.weights_3d``, fr
   :func:`anchor_avg_factor` of the batch's ``bbox_weights`` as ``num_total_samples``:
   ``sum_a w_a L_a / max(1, sum_a w_a)``. With all weights 1 this is upstream's
   ``num_total_pos`` whenever every sample has a positive anchor (upstream counts a sample with
-  none as 1, ``max(num_pos, 1)`` per sample; method.md §4 normalises once per batch).
+  none as 1, ``max(num_pos, 1)`` per sample; docs/method.md §4 normalises once per batch).
 - PartA2 / PV-RCNN / PointRCNN bbox heads: :func:`rcnn_bbox_weights` replaces the ``bbox_weights``
   of ``get_targets`` — per sample ``reg_mask`` rows get the weight of their gt, then
   ``bbox_weights /= clamp(bbox_weights.sum(), 1)`` over the batch, exactly upstream's formula

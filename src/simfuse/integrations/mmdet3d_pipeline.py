@@ -1,5 +1,5 @@
 """MMDetection3D pipeline transforms that keep ``gt_weights_3d`` aligned with ``gt_bboxes_3d``
-(method.md §4; integration notes §4).
+(docs/method.md §4; integration notes §4).
 
 Needs ``mmdet3d`` (1.x): importing this module registers, in mmdet3d's ``TRANSFORMS``,
 
@@ -87,7 +87,7 @@ def _mask_numpy(mask: Any) -> np.ndarray:
 class ObjectSampleWithWeights(ObjectSample):
     """``ObjectSample`` that keeps ``gt_weights_3d`` aligned: upstream keeps every existing box
     in order and appends the pasted database objects, which are source ground truth and weigh 1
-    (method.md §4).
+    (docs/method.md §4).
 
     Also works around mmdet3d 1.4.0's ``DataBaseSampler.sample_all``, which builds the sampled
     labels with ``dtype=np.long`` — an alias numpy 1.24-1.26 removed (``AttributeError``); when

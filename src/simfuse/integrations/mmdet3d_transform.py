@@ -60,7 +60,7 @@ def _check_position(results: dict) -> None:
 
 class ApplySimFuseEdits:
     """Replace a sample's annotations by the current refresh's repaired pseudo labels and its
-    points by the repaired scan (method.md §3 Eq. 6), and add CMLR weights (method.md §4).
+    points by the repaired scan (docs/method.md §3 Eq. 6), and add CMLR weights (docs/method.md §4).
 
     Insert right after ``LoadAnnotations3D`` (before any filter or augmentation), in the *target*
     training pipeline.

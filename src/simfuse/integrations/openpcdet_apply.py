@@ -1,6 +1,6 @@
 """ST3D / OpenPCDet at load time: :func:`apply_edits` applies a refresh's edits to one frame's
 record and points in ``DatasetTemplate.fill_pseudo_labels`` and adds the CMLR ``gt_weights``
-(method.md §4); an edit whose original box is gone from the record is stale
+(docs/method.md §4); an edit whose original box is gone from the record is stale
 (:class:`StaleEditWarning` / :class:`StaleEditError`). The workflow and the matching rule:
 :mod:`simfuse.integrations.openpcdet_labels` (which re-exports these names).
 """
@@ -93,7 +93,7 @@ def apply_edits(
         ``gt_scores`` (M,) in [0, 1]; optional ``gt_names`` (M,) str
     store: the refresh's :class:`~simfuse.repair.edit_store.EditStore`, or ``None`` (weights only); a
         frame the store does not hold gets no edit
-    weights_config: CMLR parameters (method.md §4)
+    weights_config: CMLR parameters (docs/method.md §4)
     class_names: the dataset's class names; needed only when a voted class changes an edited
         row's class (then ``gt_names`` of that row is rewritten)
     on_mismatch: ``"warn"`` (skip stale objects, :class:`StaleEditWarning`), ``"raise"``

@@ -21,7 +21,7 @@ Workflow (examples/openpcdet/README.md has the patch):
    that the store was made from exactly these pseudo labels).
 3. load time: :func:`apply_edits` in ``DatasetTemplate.fill_pseudo_labels`` (before augmentation)
    replaces the points, writes the repaired boxes into their rows and adds the aligned side key
-   ``gt_weights`` (CMLR, method.md §4). Weights never ride in ``gt_boxes`` columns: the
+   ``gt_weights`` (CMLR, docs/method.md §4). Weights never ride in ``gt_boxes`` columns: the
    augmentors read columns 7-8 as velocity and the assigners read the class from the last column.
 
 Ensemble robustness (decision): edits are tied to the *original box* of each edited row
@@ -86,7 +86,7 @@ def repair_pseudo_labels(
     group: Any = None,
     processes: int = 0,
 ) -> PseudoLabelRepair:
-    """Repair ST3D pseudo labels after a refresh (method.md §2.4, §3; integration notes §1.7).
+    """Repair ST3D pseudo labels after a refresh (docs/method.md §2.4, §3; integration notes §1.7).
 
     ps_dict: frame id -> ST3D record (validated first, :func:`check_pseudo_labels`); not modified
     load_points: ``frame_id -> (N, 3+C) float32`` — the scan exactly as ``fill_pseudo_labels``

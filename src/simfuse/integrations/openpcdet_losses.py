@@ -1,4 +1,4 @@
-"""CMLR weight hooks for OpenPCDet's box-regression losses (method.md §4; integration notes §2).
+"""CMLR weight hooks for OpenPCDet's box-regression losses (docs/method.md §4; integration notes §2).
 
 Pure torch functions, called from a patched head (examples/openpcdet/README.md). Shapes are
 OpenPCDet's: B samples, A anchors per sample, R sampled RoIs per sample (``ROI_PER_IMAGE``),
@@ -115,7 +115,7 @@ def anchor_reg_weights(box_cls_labels: Any, anchor_gt_index: Any, gt_weights: An
     anchor_gt_index: (B, A) int — each anchor's gt row (:func:`anchor_gt_index` +
         :func:`remap_gt_index`, concatenated like ``box_cls_labels``), anything where not positive
     gt_weights: (B, G) float — collated ``gt_weights``
-    normalize: ``"unit"`` (default, method.md §4): ``w_a / max(1, sum_a w_a)`` per sample — with
+    normalize: ``"unit"`` (default, docs/method.md §4): ``w_a / max(1, sum_a w_a)`` per sample — with
         all weights 1 exactly upstream's ``positives / clamp(positives.sum(1), min=1)``.
         ``"object"``: strict object-level variant, each matched object counts once:
         ``w_i / n_i / max(1, sum_i w_i)`` (n_i = its positive anchors, the sum over matched

@@ -182,7 +182,7 @@ def mask_gt_weights(data_dict: Mapping[str, Any], mask: Any) -> Dict[str, np.nda
 
 def append_gt_weights(data_dict: Mapping[str, Any], n_new: int, weight: float = 1.0) -> Dict[str, np.ndarray]:
     """``{'gt_weights': concat(gt_weights, [weight] * n_new)}`` for gt_sampling's appended source
-    objects (source objects weigh 1, method.md §4); ``{}`` when the dict has no weights.
+    objects (source objects weigh 1, docs/method.md §4); ``{}`` when the dict has no weights.
 
     >>> import numpy as np
     >>> append_gt_weights({"gt_weights": np.float32([1.0, 0.5])}, 2)["gt_weights"].tolist()  # 2 sampled

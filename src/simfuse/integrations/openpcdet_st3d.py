@@ -14,9 +14,9 @@ checked against the target's ``CLASS_NAMES``. The yaml key names stay here, the 
         MEMORY: /path/to/memory         # ObjectMemory.save() directory of the source gt database
         REPAIR: True                    # False: CMLR weights only, no point replacement
         MEMORY_QUERY: {K: 8, DELTA_1: 0.8, DELTA_N: 0.6}   # query-time overrides (ObjectMemory.with_config)
-        CMLR: {GAMMA: 1.0, OMEGA_MIN: 0.1, BETA: 0.5}     # simfuse.CMLRConfig (method.md §4)
+        CMLR: {GAMMA: 1.0, OMEGA_MIN: 0.1, BETA: 0.5}     # simfuse.CMLRConfig (docs/method.md §4)
         REPAIR_CONFIG:                  # simfuse.RepairConfig; every key optional, defaults RepairConfig()
-            GATE: verified              # verified (default): RepairConfig() | paper: RepairConfig.paper(), method.md §2.4
+            GATE: verified              # verified (default): RepairConfig() | paper: RepairConfig.paper(), docs/method.md §2.4
             PRESET: [vehicle, drone]    # GATE: paper only: RepairConfig.paper(simulation=simulation_preset(source, target))
             CLEAR_REPLACEMENT: False    # True: Eq. 6 also clears raw non-ground points in the new box
         ON_MISMATCH: warn               # apply_edits (stale edits; a scan with more/fewer points): warn | raise | ignore
@@ -63,9 +63,9 @@ class ST3DSettings:
     """The :class:`~simfuse.memory.ObjectMemory` (memory-mapped), query overrides applied; ``None``
     only with ``repair=False``."""
     repair: bool = True
-    """Replace unreliable pseudo objects (method.md §2-§3); ``False``: CMLR weights only."""
+    """Replace unreliable pseudo objects (docs/method.md §2-§3); ``False``: CMLR weights only."""
     weights: CMLRConfig = CMLRConfig()
-    """CMLR parameters (method.md §4; defaults: :class:`~simfuse.cmlr.CMLRConfig`)."""
+    """CMLR parameters (docs/method.md §4; defaults: :class:`~simfuse.cmlr.CMLRConfig`)."""
     repair_config: RepairConfig = RepairConfig()
     """Repair parameters (defaults: :class:`~simfuse.repair.RepairConfig`)."""
     on_mismatch: str = "warn"

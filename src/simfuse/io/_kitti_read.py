@@ -1,4 +1,4 @@
-"""Reading KITTI object labels and calib files into LiDAR boxes (method.md §1); the writers and the
+"""Reading KITTI object labels and calib files into LiDAR boxes (docs/method.md §1); the writers and the
 on-disk layout are in :mod:`simfuse.io.kitti`, which re-exports every public name of this module.
 
 Label line (KITTI devkit order)::
@@ -27,7 +27,7 @@ __all__ = ["KittiLabels", "KittiObjects", "KittiFrame", "read_kitti_calibration"
 class KittiLabels(NamedTuple):
     """Boxes read back from a KITTI label file.
 
-    boxes: (M, 7) float64 — method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
+    boxes: (M, 7) float64 — docs/method.md §1 LiDAR boxes (centre z, dx along heading, yaw)
     names: list of M str — the label lines' ``type`` ("Car", ...); DontCare lines are skipped
 
     >>> import numpy as np
@@ -44,7 +44,7 @@ class KittiObjects(NamedTuple):
     """KITTI objects with the image fields the evaluation needs (:func:`read_kitti_objects`,
     :mod:`simfuse.io.kitti_eval`).
 
-    boxes: (M, 7) float64 — method.md §1 LiDAR boxes; names: list of M str (DontCare skipped)
+    boxes: (M, 7) float64 — docs/method.md §1 LiDAR boxes; names: list of M str (DontCare skipped)
     bbox: optional (M, 4) float64 — 2D box ``x1 y1 x2 y2`` in image pixels
     truncated: optional (M,) float64 in [0, 1]; occluded: optional (M,) int64 — levels 0..3
     score: optional (M,) float64 — the 16th field of detection files (None in GT files)
@@ -113,7 +113,7 @@ def _lidar_to_cam(calib: dict) -> np.ndarray:
 
 
 def _camera_boxes_to_lidar(cam: np.ndarray, lidar2cam: np.ndarray) -> np.ndarray:
-    """KITTI camera boxes to LiDAR boxes (method.md §1).
+    """KITTI camera boxes to LiDAR boxes (docs/method.md §1).
 
     cam: (M, 7) float — ``[x, y, z, l, h, w, ry]``: bottom centre in the rectified camera frame
       (metres), sizes, rotation about the camera's y axis (KITTI labels; MMDetection3D's
@@ -129,7 +129,7 @@ def _camera_boxes_to_lidar(cam: np.ndarray, lidar2cam: np.ndarray) -> np.ndarray
 
 
 def read_kitti_labels(label_path: PathLike, calib_path: PathLike) -> KittiLabels:
-    """Read a KITTI label file into LiDAR boxes (method.md §1) using its calib file.
+    """Read a KITTI label file into LiDAR boxes (docs/method.md §1) using its calib file.
 
     label_path: a ``label_2/*.txt`` file (15 or 16 fields a line; DontCare lines skipped)
     calib_path: the matching ``calib/*.txt`` (``R0_rect`` and ``Tr_velo_to_cam`` are used)
@@ -202,7 +202,7 @@ class KittiFrame(NamedTuple):
 
     frame_id: str — the file stem ("000008")
     points: (N, 4) float32 — x, y, z in metres in the LiDAR frame (origin at the sensor), reflectance in [0, 1]
-    boxes: (M, 7) float64 — method.md §1 LiDAR boxes (geometric centre, dx along heading, yaw)
+    boxes: (M, 7) float64 — docs/method.md §1 LiDAR boxes (geometric centre, dx along heading, yaw)
     names: list of M str — the label lines' ``type`` ("Car", "Van", ...; DontCare skipped)
 
     >>> import numpy as np

@@ -1,6 +1,6 @@
 """Read ground-truth databases into :class:`simfuse.memory.SourceInstance` records.
 
-The Object Memory (method.md §2.3) is built from labeled source objects. Detection codebases
+The Object Memory (docs/method.md §2.3) is built from labeled source objects. Detection codebases
 already cut those objects out of their training scans into a *gt database*; these readers turn
 each record back into the points inside its box in the source sensor frame:
 
@@ -169,7 +169,7 @@ def iter_openpcdet_gt_database(
     root: directory the records' ``path`` is relative to (default: the pkl's directory)
     classes: class names to keep, in label order (label = position + 1); default all, sorted
     min_points: skip records with ``num_points_in_gt`` below this (at least 1: empty entries
-        cannot be encoded, method.md §2.1)
+        cannot be encoded, docs/method.md §2.1)
     num_point_features: columns per stored point (KITTI 4, nuScenes 5, Waymo 5/6)
     fakelidar: boxes are ST3D's old ``[x, y, z_bottom, w, l, h, r]`` layout
 
@@ -204,7 +204,7 @@ def iter_mmdet3d_gt_database(
     """Yield a ``SourceInstance`` per record of an MMDetection3D gt database.
 
     Same arguments as :func:`iter_openpcdet_gt_database`; boxes and points are stored relative to
-    the box bottom centre and converted here to the centre convention of method.md §1.
+    the box bottom centre and converted here to the centre convention of docs/method.md §1.
 
     >>> import tempfile
     >>> import numpy as np
@@ -231,7 +231,7 @@ def instances_from_scenes(scenes: Iterable[Any], *, min_points: int = 1,
 
     context_margin: the whole scan is at hand, so each instance also carries ``context`` = the
         points inside its box enlarged by this margin, which the descriptor uses for sparse
-        entries exactly as for queries (method.md §2.1 step 2; default = ``sparse_margin``).
+        entries exactly as for queries (docs/method.md §2.1 step 2; default = ``sparse_margin``).
         ``None`` leaves ``context`` unset (the behaviour of gt-database imports).
 
     >>> import numpy as np

@@ -1,6 +1,6 @@
 """KITTI ground truth and detections as inputs of :func:`simfuse.metrics.average_precision`.
 
-Readers return ``frame id -> KittiObjects`` (boxes in method.md §1, names, 2D boxes, truncation,
+Readers return ``frame id -> KittiObjects`` (boxes in docs/method.md §1, names, 2D boxes, truncation,
 occlusion, scores), from
 
 - OpenPCDet's KITTI infos (``kitti_infos_{train,val}.pkl``, written by ``create_kitti_infos``):
@@ -62,7 +62,7 @@ def kitti_image_boxes(boxes: Any, calib: Mapping[str, np.ndarray], image_shape: 
     the difficulty levels read): the 8 corners through ``R0_rect @ Tr_velo_to_cam`` and ``P2``,
     divided by the rectified depth, min / max, clipped to ``[0, w - 1] x [0, h - 1]``.
 
-    boxes: (M, 7) float — method.md §1; calib: ``P2`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam``
+    boxes: (M, 7) float — docs/method.md §1; calib: ``P2`` (3, 4), ``R0_rect`` (3, 3), ``Tr_velo_to_cam``
     (3, 4) (e.g. :func:`simfuse.io.read_kitti_calibration`); image_shape: ``(height, width)``.
     Returns (M, 4) float64 ``x1 y1 x2 y2``.
 
@@ -87,7 +87,7 @@ def kitti_image_boxes(boxes: Any, calib: Mapping[str, np.ndarray], image_shape: 
 def read_openpcdet_kitti_infos(path: PathLike) -> Dict[str, KittiObjects]:
     """``frame id -> KittiObjects`` from an OpenPCDet KITTI infos pkl (frame id =
     ``point_cloud.lidar_idx``; boxes = ``annos.gt_boxes_lidar``, which OpenPCDet's own
-    ``boxes3d_kitti_camera_to_lidar`` put in the centre-z convention of method.md §1; DontCare
+    ``boxes3d_kitti_camera_to_lidar`` put in the centre-z convention of docs/method.md §1; DontCare
     rows, which OpenPCDet stores last, dropped).
 
     >>> import tempfile, pickle

@@ -13,7 +13,7 @@ mmdet3d's converter. Layout::
 
 MMDetection3D boxes (``LiDARInstance3DBoxes``) store the *bottom* centre, so the points of box i
 are stored relative to the bottom centre ``(x, y, z - dz/2)`` (not rotated), and ``box3d_lidar``
-is bottom-centre (method.md §1: adapters convert at the edge). Point columns: ``prefix="kitti"``
+is bottom-centre (docs/method.md §1: adapters convert at the edge). Point columns: ``prefix="kitti"``
 4 (x y z intensity), ``prefix="nuscenes"`` 5 (x y z intensity * 255, time lag 0). Frames are
 numbered by their position in ``scenes``.
 
@@ -32,7 +32,7 @@ group_id            int, a running counter over all records (one group per objec
                     MMDetection3D assigns when the annotations carry no ``group_ids``)
 ==================  ==============================================================================
 
-Points are those inside the box by the closed in-box test of method.md §1; the offsets are
+Points are those inside the box by the closed in-box test of docs/method.md §1; the offsets are
 computed in float64 from the float32 stored box, so ``points + box3d_lidar[:3]`` gives back the
 scan points to float32 rounding.
 """

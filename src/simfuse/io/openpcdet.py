@@ -27,14 +27,14 @@ name                 str ``"Car"`` / ``"Truck"``                str ``"car"`` / 
 path                 str, relative to root                      str, relative to root
 image_idx            str ``"000123"``                           int ``123``
 gt_idx               int, the box's row in ``scene.boxes``      int
-box3d_lidar          (7,) float64, method.md §1 (centre z)      (9,) float64, + vx = vy = 0
+box3d_lidar          (7,) float64, docs/method.md §1 (centre z)      (9,) float64, + vx = vy = 0
 num_points_in_gt     int                                        int
 difficulty           int 0 (see below)                          — (absent)
 bbox                 (4,) float64, placeholder 2D box           — (absent)
 score                float -1.0 (GT)                            — (absent)
 ===================  =========================================  ==========================
 
-Points of box i are the scan points inside it by the closed in-box test of method.md §1, all of
+Points of box i are the scan points inside it by the closed in-box test of docs/method.md §1, all of
 them (not FOV-cropped), translated by the box centre and not rotated. ``difficulty`` is 0 for
 every object: the synthetic world has no image, so KITTI's image-based difficulty does not
 exist, and 0 survives OpenPCDet's default ``filter_by_difficulty: [-1]``. ``bbox`` is the
@@ -64,7 +64,7 @@ OPENPCDET_LAYOUTS = {
 
 
 def _in_box_masks(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """``(M, N) bool``: point n inside box m (closed in-box test of method.md §1)."""
+    """``(M, N) bool``: point n inside box m (closed in-box test of docs/method.md §1)."""
     return np.asarray(points_in_boxes_mask(points, boxes), dtype=bool).reshape(boxes.shape[0], points.shape[0])
 
 

@@ -1,5 +1,5 @@
 """Object Memory: labelled source instances, their descriptors, and gated retrieval
-(method.md §2.3, §2.4; paper §III-B).
+(docs/method.md §2.3, §2.4; paper §III-B).
 
 - :class:`MemoryConfig` — frozen, validated settings (descriptor, ``k``, ``delta_1``, ``delta_n``, index,
   storage, threads); the index / storage tuning grouped in its ``tuning`` (:class:`IndexConfig`).
@@ -12,7 +12,7 @@
 - :func:`similarity_study` / :func:`apply_gate` — threshold studies on a memory
   (:mod:`simfuse.memory.thresholds`).
 
-Retrieval (method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
+Retrieval (docs/method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
 of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
 blocked numpy brute force (``"exact"``, and ``exact=True`` on any query), then exact full-dimension
 cosine re-ranking (float32 values, float64 accumulation; ties to the smaller entry index) and the
@@ -26,7 +26,7 @@ gate's calibration record in :mod:`simfuse.memory._verified_api` (the gate itsel
 :mod:`simfuse.gate`).
 
 "No match" (``accepted=False, index=-1, label=0, similarity=-1.0, neighbours all -1``): a query
-crop with no points (method.md §2.1 step 4), and every query to an empty memory. An empty memory
+crop with no points (docs/method.md §2.1 step 4), and every query to an empty memory. An empty memory
 is legal (built from no encodable instance; it saves and loads).
 """
 

@@ -1,6 +1,6 @@
 """The body of :meth:`simfuse.ObjectMemory.build` (private): validate and encode instances chunk by
 chunk, pack them (in RAM or streamed to a staging directory), then fit the index projection, build
-the HNSW shards and, for ``storage="compact"``, the code book and codes (method.md §2.3;
+the HNSW shards and, for ``storage="compact"``, the code book and codes (docs/method.md §2.3;
 docs/decisions.md D-15.3, D-15.5)."""
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def assemble(instances: Iterable[Any], config: MemoryConfig, given: Optional[np.
                 raise ValueError(f"instances[{i}] (frame {checked[4]!r}).label: expected a class id in "
                                  f"1..{len(class_names)} (class_names {list(class_names)}), got {checked[2]}")
             packer.check_features(checked[0], f"instances[{i}] (frame {checked[4]!r})")
-            # Queries re-crop sparse boxes from the whole scan (method.md §2.1 step 2); an entry
+            # Queries re-crop sparse boxes from the whole scan (docs/method.md §2.1 step 2); an entry
             # can only do so when it carries its neighbourhood in `context`.
             if given is None and checked[6] is None and 0 < checked[0].shape[0] < config.descriptor.sparse_threshold:
                 n_sparse_no_ctx += 1
@@ -117,7 +117,7 @@ def assemble(instances: Iterable[Any], config: MemoryConfig, given: Optional[np.
             "sparse_without_context": n_sparse_no_ctx, "encode_seconds": t1 - t0, "index_seconds": t2 - t1}
     if n_sparse_no_ctx:
         _log.warning("ObjectMemory.build: %d sparse entries (< %d points) have no context, so unlike sparse "
-                     "queries they are encoded without the enlarged-box re-crop (method.md §2.1 step 2)",
+                     "queries they are encoded without the enlarged-box re-crop (docs/method.md §2.1 step 2)",
                      n_sparse_no_ctx, config.descriptor.sparse_threshold)
     _log.info("ObjectMemory.build: %d entries from %d instances (skipped %d empty, %d unencodable), "
               "%.1f s encoding, %.1f s indexing", n, n_seen, n_empty, n_unenc, t1 - t0, t2 - t1)

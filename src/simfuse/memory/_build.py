@@ -1,5 +1,5 @@
 """Building blocks of :meth:`simfuse.ObjectMemory.build` (private): per-instance validation and the
-accumulator that packs accepted entries into the arrays of method.md §2.3, in RAM or streamed into
+accumulator that packs accepted entries into the arrays of docs/method.md §2.3, in RAM or streamed into
 a staging directory (``build(..., path=...)``: bounded memory for a nuScenes-sized memory)."""
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def unit_rows(z: np.ndarray, name: str, *, allow_zero: bool) -> np.ndarray:
     bad = nonzero & (np.abs(norms - 1.0) > UNIT_TOL)
     if np.any(bad):
         r = int(np.nonzero(bad)[0][0])
-        raise ValueError(f"{name}: expected unit-norm rows (method.md §2.2: z = g / ||g||), row {r} has "
+        raise ValueError(f"{name}: expected unit-norm rows (docs/method.md §2.2: z = g / ||g||), row {r} has "
                          f"norm {norms[r]:.6g}")
     return nonzero
 

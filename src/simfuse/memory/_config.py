@@ -54,7 +54,7 @@ class IndexConfig:
     rows, and a query searches them all (D-15.5)."""
     index_candidates: int = 64
     """Entries the index returns per query for the exact re-rank, of which the best
-    ``K' = max(4K, 32)`` are kept (method.md §2.4; D-15.5). Query-time."""
+    ``K' = max(4K, 32)`` are kept (docs/method.md §2.4; D-15.5). Query-time."""
     seed: int = 0
     """Seeds the index build (hnswlib ``random_seed``) and the projection's fitting sample."""
     chunk_size: int = 512
@@ -91,14 +91,14 @@ class MemoryConfig:
     """
 
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
-    """Crop and descriptor settings, shared by entries and queries (method.md §2.1, §2.2)."""
+    """Crop and descriptor settings, shared by entries and queries (docs/method.md §2.1, §2.2)."""
     k: int = 5
     """Neighbours K voting in the gate: paper §IV ("Object Memory retrieves K = 5 neighbors")."""
     delta_1: float = 0.98
-    """Top-1 acceptance threshold of the gate (method.md §2.4; the paper gives no value): the
+    """Top-1 acceptance threshold of the gate (docs/method.md §2.4; the paper gives no value): the
     Youden-optimal cut between real cars and false positives, floored (docs/decisions.md D10)."""
     delta_n: float = 0.95
-    """Minimum similarity of a voting neighbour (method.md §2.4): the 5 % quantile of the K-th
+    """Minimum similarity of a voting neighbour (docs/method.md §2.4): the 5 % quantile of the K-th
     leave-one-out neighbour's similarity, floored (docs/decisions.md D10)."""
     index: str = "hnsw_pca"
     """Candidate search: ``"hnsw_pca"`` (HNSW on a ``tuning.pca_dim`` projection, then the exact
@@ -208,7 +208,7 @@ def replace_flat(config: MemoryConfig, changes: Mapping[str, Any]) -> MemoryConf
 
 
 class SourceInstance(NamedTuple):
-    """One labelled source object (method.md §2.3).
+    """One labelled source object (docs/method.md §2.3).
 
     >>> import numpy as np
     >>> inst = SourceInstance(np.zeros((5, 4), np.float32), np.array([10.0, 0, 0, 4, 2, 1.5, 0]), 1,
@@ -220,7 +220,7 @@ class SourceInstance(NamedTuple):
     points: Any
     """(P, 3+C) float32 — all points inside the source box, source sensor frame, then C features."""
     box: Any
-    """(7,) float — the source GT box ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1)."""
+    """(7,) float — the source GT box ``[x, y, z, dx, dy, dz, yaw]`` (docs/method.md §1)."""
     label: int
     """Class id >= 1."""
     origin: Any
@@ -231,7 +231,7 @@ class SourceInstance(NamedTuple):
     """Index of the box in its frame's GT."""
     context: Any = None
     """Optional (P', 3+C) float32 — candidate points for the descriptor crop, e.g. the points in the
-    box grown by ``sparse_margin``. Only a sparse crop (method.md §2.1 step 2) looks past the box; with
+    box grown by ``sparse_margin``. Only a sparse crop (docs/method.md §2.1 step 2) looks past the box; with
     ``None`` it is encoded from ``points`` alone (queries are cropped from the whole scan). Not
     stored. Always ``None`` on instances returned by :meth:`ObjectMemory.instance`."""
 

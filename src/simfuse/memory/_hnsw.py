@@ -1,4 +1,4 @@
-"""The approximate candidate index of an Object Memory (private; method.md §2.4, docs/decisions.md
+"""The approximate candidate index of an Object Memory (private; docs/method.md §2.4, docs/decisions.md
 D12 and D-15.5): :class:`HnswIndex`, HNSW graphs over round-robin shards of the entries
 (:func:`shard_count`, :func:`shard_rows`). Re-exported by :mod:`simfuse.memory._retrieval`, the
 step of the query it serves."""

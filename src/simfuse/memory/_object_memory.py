@@ -29,7 +29,7 @@ def _moved(old: str, new: str) -> None:
 
 
 class ObjectMemory(QueryMethods, ClassNamesMethods, VerifiedGateMethods):
-    """The Object Memory of method.md §2.3-§2.4. Make one with :meth:`build`, :meth:`from_descriptors`
+    """The Object Memory of docs/method.md §2.3-§2.4. Make one with :meth:`build`, :meth:`from_descriptors`
     or :meth:`load`; it is immutable afterwards.
 
     Example (a tiny descriptor and brute-force index, to stay fast):

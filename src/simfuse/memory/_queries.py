@@ -1,4 +1,4 @@
-"""The §2.4 queries of an :class:`~simfuse.memory.ObjectMemory` (private; method.md §2.3-§2.4).
+"""The §2.4 queries of an :class:`~simfuse.memory.ObjectMemory` (private; docs/method.md §2.3-§2.4).
 
 :class:`QueryMethods` is a base of ``ObjectMemory``: users call ``memory.query(...)``,
 ``memory.query_descriptors(...)`` and ``memory.search(...)`` there (the threshold studies are
@@ -126,10 +126,10 @@ class QueryMethods:
         return QueryResult(*(restore(a) for a in g))
 
     def query(self, points: Any, boxes: Any, *, origin: Any = None, exact: bool = False) -> QueryResult:
-        """Crop, encode (``config.descriptor``, method.md §2.1-§2.2) and gate (§2.4) Q boxes of one scan.
+        """Crop, encode (``config.descriptor``, docs/method.md §2.1-§2.2) and gate (§2.4) Q boxes of one scan.
 
         points: (N, 3+C) float32 — the target scan, xyz in metres in its sensor frame, then C features.
-        boxes: (Q, 7) float — pseudo boxes ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1).
+        boxes: (Q, 7) float — pseudo boxes ``[x, y, z, dx, dy, dz, yaw]`` (docs/method.md §1).
         origin: (3,) float — the scan's sensor position (default zeros; used by ``frame="ray"``).
         A box whose crop has no points is "no match". numpy in -> numpy out, torch in -> torch out.
         """

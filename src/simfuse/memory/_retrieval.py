@@ -1,4 +1,4 @@
-"""Candidate search, exact re-ranking and the retrieval gate of method.md §2.4 (private).
+"""Candidate search, exact re-ranking and the retrieval gate of docs/method.md §2.4 (private).
 
 The pieces, in the order a query meets them:
 
@@ -54,7 +54,7 @@ _EXACT_BUDGET = 1 << 23  # float32 scores per brute-force block (32 MB)
 
 
 def candidate_count(k: int) -> int:
-    """``K' = max(4K, 32)`` candidates per query (method.md §2.4)."""
+    """``K' = max(4K, 32)`` candidates per query (docs/method.md §2.4)."""
     return max(4 * int(k), 32)
 
 
@@ -261,7 +261,7 @@ class GateResult(NamedTuple):
 
 def gate(index: np.ndarray, similarity: np.ndarray, entry_labels: np.ndarray, k: int,
          delta_1: float, delta_n: float) -> GateResult:
-    """The gate of method.md §2.4 on re-ranked candidates (vectorised).
+    """The gate of docs/method.md §2.4 on re-ranked candidates (vectorised).
 
     index: (Q, C) int64 — re-ranked entries, best first, ``-1`` padding last
     similarity: (Q, C) float64 — their exact cosines (``-inf`` for padding)

@@ -26,7 +26,7 @@ class TinyMemory(NamedTuple):
     memory: "ObjectMemory"  # noqa: F821  (imported lazily: memory/__init__ imports this package)
     """An :class:`~simfuse.memory.ObjectMemory` of one entry (class 1, frame ``"src"``, origin 0)."""
     box: np.ndarray
-    """(7,) float64 — the entry's box ``[x, y, z, dx, dy, dz, yaw]`` in metres / radians (method.md §1)."""
+    """(7,) float64 — the entry's box ``[x, y, z, dx, dy, dz, yaw]`` in metres / radians (docs/method.md §1)."""
     points: np.ndarray
     """(50, 3) float32 — xyz in metres, uniform inside ``box`` (seed 0)."""
 

@@ -1,4 +1,4 @@
-"""Studies of the §2.4 gate's thresholds on an :class:`~simfuse.memory.ObjectMemory` (method.md §2.4;
+"""Studies of the §2.4 gate's thresholds on an :class:`~simfuse.memory.ObjectMemory` (docs/method.md §2.4;
 how the defaults were set: docs/decisions.md D10).
 
 - :func:`similarity_study` — leave-one-out similarities of a memory against itself, the
@@ -75,7 +75,7 @@ def similarity_study(memory: Any, n_queries: int = 2000, *, seed: Any = 0, exclu
     """Leave-one-out similarities of ``memory`` against itself: ``n_queries`` seeded entries, each
     against all entries except itself and (``exclude_same_frame``) the entries of its own frame,
     exact brute force (``O(n_queries N D)``), top ``memory.config.k``. The calibration input for
-    ``delta_1`` / ``delta_n`` (method.md §2.4, docs/decisions.md D10).
+    ``delta_1`` / ``delta_n`` (docs/method.md §2.4, docs/decisions.md D10).
 
     >>> import numpy as np
     >>> from simfuse.descriptor import DescriptorConfig

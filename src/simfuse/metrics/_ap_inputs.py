@@ -26,7 +26,7 @@ class APGroundTruth(NamedTuple):
     """One frame of ground truth for :func:`~simfuse.metrics.average_precision` (a plain tuple or any object with
     these attributes works too).
 
-    boxes: (G, 7) float — method.md §1 boxes; labels: (G,) int >= 1
+    boxes: (G, 7) float — docs/method.md §1 boxes; labels: (G,) int >= 1
     ignore: optional (G,) bool — GTs that absorb a detection but are not counted
     bbox_height: optional (G,) float — 2D box height in image pixels (KITTI ``y2 - y1``)
     occluded: optional (G,) int — KITTI occlusion level 0..3; truncated: optional (G,) float in [0, 1]

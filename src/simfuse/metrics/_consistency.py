@@ -1,6 +1,6 @@
 """Box–point consistency: how much of what the sensor should see of a box is actually observed.
 
-Definition (docs/decisions.md "Repair-quality metrics"). For a box (method.md §1) and a sensor at
+Definition (docs/decisions.md "Repair-quality metrics"). For a box (docs/method.md §1) and a sensor at
 ``origin``:
 
 1. A face of the box is *sensor-facing* when the origin lies strictly on the outer side of the
@@ -142,7 +142,7 @@ def box_point_consistency(points: Any, boxes: Any, *, origin: Any = (0.0, 0.0, 0
     """Fraction of each box's sensor-facing surface covered by points (module docstring).
 
     points: (N, 3+C) float — xyz in metres in the sensor frame, then C feature columns (ignored).
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     origin: (3,) float — the sensor position in the frame of ``points``.
     cell: metres, > 0 — the largest side of a surface cell.
     band: metres, >= 0 — how far from a face plane (either side) a point still lies "on" it:
@@ -169,7 +169,7 @@ def box_point_consistency_naive(points: Any, boxes: Any, *, origin: Any = (0.0, 
     """Slow cell-centric reference of :func:`box_point_consistency` (same definition).
 
     points: (N, 3+C) float — xyz in metres in the sensor frame, then C feature columns (ignored).
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     Returns (M,) float64 in [0, 1].
 
     >>> import numpy as np

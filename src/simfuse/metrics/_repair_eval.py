@@ -92,7 +92,7 @@ class RepairEvaluation:
             simulated: Any, points_before: Any, points_after: Any, *, origin: Any = (0.0, 0.0, 0.0)) -> None:
         """Add one frame.
 
-        gt_boxes: (G, 7) float; pseudo_boxes, repaired_boxes: (M, 7) float (method.md §1)
+        gt_boxes: (G, 7) float; pseudo_boxes, repaired_boxes: (M, 7) float (docs/method.md §1)
         pseudo_scores, repaired_scores: (M,) float in [0, 1]; simulated: (M,) bool
         points_before, points_after: (N, 3+C), (N', 3+C) float32 — the raw and repaired scans
         origin: (3,) float — the sensor position
@@ -137,7 +137,7 @@ class RepairEvaluation:
 
     def weights(self) -> Dict[str, np.ndarray]:
         """CMLR weights ``{"before": (M,), "after": (M,)}``: teacher scores, and repaired scores
-        with simulated rows at 1 (method.md §4)."""
+        with simulated rows at 1 (docs/method.md §4)."""
         sim = self._cat("simulated").astype(bool)
         return {"before": np.asarray(self._cmlr.weights(self._cat("score_before"))),
                 "after": np.asarray(self._cmlr.weights(self._cat("score_after"), simulated=sim))}

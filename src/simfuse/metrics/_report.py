@@ -38,7 +38,7 @@ def match_to_gt(boxes: Any, gt_boxes: Any, *, iou: str = "3d", labels: Any = Non
                 gt_labels: Any = None) -> MatchResult:
     """Best-IoU ground-truth box of every box (not one-to-one: two boxes may share a GT).
 
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, method.md §1.
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]``, docs/method.md §1.
     gt_boxes: (G, 7) float — ground truth, same convention.
     iou: ``"3d"`` or ``"bev"``.
     labels, gt_labels: optional (M,), (G,) int — when both are given only same-class pairs match.
@@ -77,8 +77,8 @@ def match_to_gt(boxes: Any, gt_boxes: Any, *, iou: str = "3d", labels: Any = Non
 def yaw_error(boxes: Any, gt_boxes: Any, *, flip_invariant: bool = False) -> Any:
     """Absolute yaw error of each box against the GT box in the same row.
 
-    boxes, gt_boxes: (M, 7) float — method.md §1 boxes, row i is compared with row i.
-    flip_invariant: False — the heading error, the difference wrapped to (-pi, pi] (method.md §1)
+    boxes, gt_boxes: (M, 7) float — docs/method.md §1 boxes, row i is compared with row i.
+    flip_invariant: False — the heading error, the difference wrapped to (-pi, pi] (docs/method.md §1)
         then absolute, in [0, pi]; True — the axis error, ``min(e, pi - e)`` in [0, pi/2]
         (``yaw`` and ``yaw + pi`` are the same solid).
     Returns (M,) float64 radians (torch ``boxes`` -> torch out).
@@ -297,7 +297,7 @@ def repair_report(gt_boxes: Any, pseudo_boxes: Any, repaired_boxes: Any, simulat
                   band: float = 0.2) -> RepairReport:
     """Repair quality of one frame; for many frames use :class:`RepairAccumulator` (or pass lists).
 
-    gt_boxes: (G, 7) float — ground truth (method.md §1).
+    gt_boxes: (G, 7) float — ground truth (docs/method.md §1).
     pseudo_boxes: (M, 7) float — pseudo boxes before repair.
     repaired_boxes: (M, 7) float — after repair (``RepairedScan.boxes``: replacements where simulated).
     simulated: (M,) bool — rows replaced by Target Simulation (``RepairedScan.simulated``).

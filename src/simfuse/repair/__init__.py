@@ -1,4 +1,4 @@
-"""Repair of target scans at a pseudo-label refresh (method.md §2.4 + §3, Eq. 6).
+"""Repair of target scans at a pseudo-label refresh (docs/method.md §2.4 + §3, Eq. 6).
 
 - :func:`repair_scan` / :func:`apply_edit` / :class:`ScanEdit` — one scan (``_scan``).
 - :func:`scan_stamp` / :func:`check_scan` — what scan an edit was made on (``_stamp``).

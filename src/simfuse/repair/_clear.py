@@ -1,7 +1,7 @@
 """Clearing the raw non-ground points inside the replacement box (beyond Eq. 6; issue 11 item 3,
 docs/decisions.md D-11.8).
 
-method.md §3 step 9 (Eq. 6) removes only the raw points inside the *pseudo* box. The replacement
+docs/method.md §3 step 9 (Eq. 6) removes only the raw points inside the *pseudo* box. The replacement
 box takes the source object's size (step 6) and, with the verified gate, a registered centre, so
 it often reaches past the pseudo box: the raw points of a neighbour, of clutter, or of the real
 object's own part the pseudo box missed then stay inside the new label box beside the inserted
@@ -13,7 +13,7 @@ The ground under a replacement box is the scan's own: a low quantile (``ground_q
 heights of the raw points in the box's footprint grown by ``grow`` on every side, from ``grow``
 below the box's bottom face up to its top — the same estimator :func:`simfuse.gate.calibrate`
 seeds its background boxes with. Fewer than ``min_points`` points there: the box's bottom face
-(the teacher's, method.md §3 step 4) is the ground. Each edited object records its region as
+(the teacher's, docs/method.md §3 step 4) is the ground. Each edited object records its region as
 ``(box, floor)`` (:attr:`ScanEdit.clear_regions`), so a training loop replays exactly the points
 the refresh removed, without re-estimating anything.
 """
@@ -68,7 +68,7 @@ def clear_regions(points: Any, boxes: Any, config: ClearReplacement = ClearRepla
     """The clear region of each replacement box: the box and the floor above which raw points go.
 
     points: (N, 3+C) float32 — the raw target scan (before any clearing)
-    boxes: (E, 7) float — replacement boxes (method.md §1)
+    boxes: (E, 7) float — replacement boxes (docs/method.md §1)
     returns (E, 8) float64 — each box's 7 values, then its floor z (ground estimate + margin)
 
     >>> import numpy as np
@@ -109,7 +109,7 @@ def clear_mask(points: Any, regions: Any) -> np.ndarray:
     """Which raw points a set of clear regions removes: inside a region's box and above its floor.
 
     points: (N, 3+C) float — xyz in metres, then C feature columns (ignored)
-    regions: (E, 8) float — boxes (method.md §1) then floor z, as :func:`clear_regions` returns
+    regions: (E, 8) float — boxes (docs/method.md §1) then floor z, as :func:`clear_regions` returns
     returns (N,) bool — True where some region removes the point
 
     >>> import numpy as np
@@ -128,7 +128,7 @@ def clear_mask(points: Any, regions: Any) -> np.ndarray:
 
 
 def clear_mask_naive(points: Any, regions: Any) -> np.ndarray:
-    """Reference for :func:`clear_mask`: one point and one region at a time (method.md §1 in-box
+    """Reference for :func:`clear_mask`: one point and one region at a time (docs/method.md §1 in-box
     test written out, same float64 operation order, so results are identical).
 
     points: (N, 3+C) float; regions: (E, 8) float. Returns (N,) bool.

@@ -1,7 +1,7 @@
 """Settings of a scan repair: :class:`RepairConfig` (private; re-exported by :mod:`simfuse.repair`).
 
 The defaults are the verified configuration of issue 11 (docs/decisions.md D-11.18),
-:meth:`RepairConfig.paper` the paper's repair (method.md §2.4, §3); :meth:`RepairConfig.fingerprint`
+:meth:`RepairConfig.paper` the paper's repair (docs/method.md §2.4, §3); :meth:`RepairConfig.fingerprint`
 names every setting for the edit stores (:mod:`simfuse.repair.edit_store`).
 """
 
@@ -35,7 +35,7 @@ class RepairConfig:
     It wants a calibrated memory (:func:`simfuse.gate.calibrate`): without one the query warns once
     and uses built-in thresholds.
 
-    **The paper's behaviour** (method.md §2.4 gate, method.md §3 simulation ``SimulationConfig()``,
+    **The paper's behaviour** (docs/method.md §2.4 gate, docs/method.md §3 simulation ``SimulationConfig()``,
     no resampling) is :meth:`paper`. Overriding single fields keeps the *other* defaults:
     ``RepairConfig(gate=PaperGate())`` is the paper's gate on the verified configuration's simulation and
     resampling, not the paper's repair; ``RepairConfig(simulation=simulation_preset(s, t))`` keeps
@@ -51,10 +51,10 @@ class RepairConfig:
 
     simulation: SimulationConfig = field(
         default_factory=lambda: SimulationConfig(heading="pseudo", cone="box", box_dims="mean"))
-    """Target Simulation parameters (method.md §3). Default: the pseudo box's heading, the box-extent
+    """Target Simulation parameters (docs/method.md §3). Default: the pseudo box's heading, the box-extent
     angular window and a replacement size halfway (in log space) between the source's and the pseudo
     box's — measured best of source / pseudo / mean on every transfer (docs/decisions.md D-11.12).
-    :meth:`paper` uses ``SimulationConfig()`` (method.md §3 as written)."""
+    :meth:`paper` uses ``SimulationConfig()`` (docs/method.md §3 as written)."""
     feature_scale: Optional[Tuple[float, ...]] = None
     """Optional per-feature-column multipliers applied to inserted points *after* the column
     policy (one value per target feature column), e.g. ``(1/255, 0.0)`` to bring nuScenes
@@ -67,7 +67,7 @@ class RepairConfig:
     (angular z-buffer, :mod:`simfuse.simulation.view_filters`). Measured in studies/repair_quality/repair_quality.py."""
     gate: Any = field(default_factory=VerifiedGate)
     """Which gate accepts a pseudo object, and its settings: :class:`~simfuse.gate.VerifiedGate`
-    (default, D-11.18; beyond the paper, D-11.2) or :class:`~simfuse.gate.PaperGate` (method.md
+    (default, D-11.18; beyond the paper, D-11.2) or :class:`~simfuse.gate.PaperGate` (docs/method.md
     §2.4; :meth:`paper`). The gate object decides how the repair queries (D-26.2). A verified gate's
     ``footprint`` must be None (follows ``simulation.box_dims``) or equal to it (D-26.3). The old
     spellings ``gate="verified"`` / ``gate="paper"`` work until 0.3 with a ``DeprecationWarning``."""
@@ -82,7 +82,7 @@ class RepairConfig:
     clear_replacement: Optional[ClearReplacement] = None
     """Beyond the paper: also remove the raw *non-ground* points inside each replacement box, not
     only those inside the pseudo box (:mod:`simfuse.repair._clear`; docs/decisions.md D-11.8).
-    None (default): method.md §3 step 9 (Eq. 6) exactly as the paper writes it."""
+    None (default): docs/method.md §3 step 9 (Eq. 6) exactly as the paper writes it."""
 
     @classmethod
     def verified(cls, **changes: Any) -> "RepairConfig":
@@ -105,8 +105,8 @@ class RepairConfig:
 
     @classmethod
     def paper(cls, **changes: Any) -> "RepairConfig":
-        """The paper's repair, the default before D-11.18: the method.md §2.4 gate
-        (:class:`~simfuse.gate.PaperGate`), method.md §3's Target Simulation as written
+        """The paper's repair, the default before D-11.18: the docs/method.md §2.4 gate
+        (:class:`~simfuse.gate.PaperGate`), docs/method.md §3's Target Simulation as written
         (``SimulationConfig()``), no resampling; any field can be overridden, e.g.
         ``RepairConfig.paper(simulation=simulation_preset("vehicle", "drone"))`` (the measured
         presets are for this gate and its fixed cone). Needs no calibration. Its fingerprint equals

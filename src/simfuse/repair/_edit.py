@@ -1,5 +1,5 @@
 """The record of one scan's repair: :class:`ScanEdit`, its validation and its replay (private;
-re-exported by :mod:`simfuse.repair`; method.md §3 step 9, Eq. 6).
+re-exported by :mod:`simfuse.repair`; docs/method.md §3 step 9, Eq. 6).
 
 :func:`apply_edit` replays an edit on the raw scan: the points inside the cleared boxes (and
 regions) go, the inserted points are appended; an edit that records its scan (``ScanEdit.scan``,
@@ -39,9 +39,9 @@ class ScanEdit(NamedTuple):
     clear_boxes: np.ndarray
     """(E, 7) float64 — the original pseudo boxes: raw points inside any of them are removed."""
     boxes: np.ndarray
-    """(E, 7) float64 — the replacement boxes (method.md §3 step 6)."""
+    """(E, 7) float64 — the replacement boxes (docs/method.md §3 step 6)."""
     labels: np.ndarray
-    """(E,) int64 — the voted classes (method.md §2.4)."""
+    """(E,) int64 — the voted classes (docs/method.md §2.4)."""
     memory_index: np.ndarray
     """(E,) int64 — the memory entry simulated for each edited object."""
     points: np.ndarray
@@ -50,7 +50,7 @@ class ScanEdit(NamedTuple):
     """(E+1,) int64 — object e's points are ``points[offsets[e]:offsets[e+1]]``."""
     clear_regions: Optional[np.ndarray] = None
     """(E, 8) float64 or None — beyond Eq. 6 (``RepairConfig.clear_replacement``): per object a
-    box (7 values, method.md §1: its replacement box) and a floor z; raw points inside the box
+    box (7 values, docs/method.md §1: its replacement box) and a floor z; raw points inside the box
     and above the floor are removed too. None: only the ``clear_boxes`` (the paper; every edit
     store of format version 1)."""
     scan: Optional[np.ndarray] = None

@@ -1,4 +1,4 @@
-"""Refresh-time repair of whole scans (method.md §2.4 + §3, Eq. 6).
+"""Refresh-time repair of whole scans (docs/method.md §2.4 + §3, Eq. 6).
 
 :func:`repair_scan` crops every pseudo box of one scan, queries the Object Memory once for all of
 them, runs Target Simulation on every accepted match and replaces the points (Eq. 6):
@@ -110,10 +110,10 @@ def repair_scan(
     config: RepairConfig = RepairConfig(),
     query: Any = None,
 ) -> RepairedScan:
-    """Repair the pseudo labels of one scan (method.md §2.4, §3, Eq. 6).
+    """Repair the pseudo labels of one scan (docs/method.md §2.4, §3, Eq. 6).
 
     points: (N, 3+C) float32 — the target scan, xyz in metres in its sensor frame, then C features
-    boxes: (M, 7) float — pseudo boxes (method.md §1); rows to leave alone should not be passed
+    boxes: (M, 7) float — pseudo boxes (docs/method.md §1); rows to leave alone should not be passed
     labels: (M,) int — pseudo-label classes, >= 1
     scores: (M,) float — teacher scores in [0, 1]
     memory: an :class:`~simfuse.memory.ObjectMemory`

@@ -44,7 +44,7 @@ class Frame(NamedTuple):
     points: Any
     """(N, 3+C) float32 — the scan, xyz in metres in its sensor frame, then C features."""
     boxes: Any
-    """(M, 7) float — pseudo boxes (method.md §1)."""
+    """(M, 7) float — pseudo boxes (docs/method.md §1)."""
     labels: Any
     """(M,) int — classes >= 1."""
     scores: Any

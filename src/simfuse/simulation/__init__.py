@@ -1,11 +1,11 @@
 """Target Simulation: pose a retrieved source object as the target sensor would have seen it.
 
-method.md §3 steps 1-8 (paper §III-C). Given a target pseudo box, its crop and a source entry of
+docs/method.md §3 steps 1-8 (paper §III-C). Given a target pseudo box, its crop and a source entry of
 the Object Memory, :func:`simulate_target` returns the aligned, view-filtered, cropped source
 points and the replacement box. The scan-level replacement (step 9, Eq. 6) lives in
 :mod:`simfuse.repair`.
 
-Conventions: angles in radians (method.md §1); azimuth ``atan2(v_y, v_x)``, elevation
+Conventions: angles in radians (docs/method.md §1); azimuth ``atan2(v_y, v_x)``, elevation
 ``atan2(v_z, hypot(v_x, v_y))``; angle differences wrapped to ``(-pi, pi]``.
 
 The implementation lives by concern in private modules: :mod:`._config` (settings, presets, the

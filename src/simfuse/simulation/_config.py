@@ -17,10 +17,10 @@ __all__ = ["SimulationConfig", "SIMULATION_PRESETS", "simulation_preset", "Simul
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    """Parameters of Target Simulation (method.md §3). Radians and points; frozen, validated.
+    """Parameters of Target Simulation (docs/method.md §3). Radians and points; frozen, validated.
 
     The paper calls the four filter parameters task-specific and gives no values; the defaults
-    change as little as possible (a wide cone, the cross-dataset ``phi_max = 0``, method.md §3), the
+    change as little as possible (a wide cone, the cross-dataset ``phi_max = 0``, docs/method.md §3), the
     measured per-pair values are :data:`SIMULATION_PRESETS` (D11).
 
     >>> import numpy as np
@@ -31,21 +31,21 @@ class SimulationConfig:
 
     tau_az: float = float(np.deg2rad(15.0))
     """Azimuth half-width of the kept cone around the centre ray (step 7), radians; wider than a
-    5 m car seen from 10 m, so the filter trims only stray points (method.md §3)."""
+    5 m car seen from 10 m, so the filter trims only stray points (docs/method.md §3)."""
     tau_el: float = float(np.deg2rad(15.0))
     """Elevation half-width of the kept cone (step 7), radians; as ``tau_az``."""
     n_min: int = 8
     """Fewer survivors than this and the filter is skipped, all aligned points are kept (step 7)."""
     phi_max: float = 0.0
     """Bound of the pitch correction ``d_pitch`` (step 3); 0 disables it, the cross-dataset default
-    of method.md §3. Cross-platform presets set it."""
+    of docs/method.md §3. Cross-platform presets set it."""
     cone: str = "fixed"
-    """How wide the angular filter of step 7 is. ``"fixed"`` (method.md §3, the paper): half-widths
+    """How wide the angular filter of step 7 is. ``"fixed"`` (docs/method.md §3, the paper): half-widths
     ``tau_az`` / ``tau_el``. ``"box"`` (beyond the paper, issue 11 item 5): each half-width grows
     to at least the replacement box's own angular half-extent seen from the target origin, plus
     1 deg, so a near object is not cut to its middle (D-11.4)."""
     heading: str = "aligned"
-    """Where the replacement heading comes from. ``"aligned"`` (method.md §3 steps 2, 5, 6, the
+    """Where the replacement heading comes from. ``"aligned"`` (docs/method.md §3 steps 2, 5, 6, the
     paper): the source heading rotated by the ray azimuth difference, ``yaw_s + d_yaw``.
     ``"pseudo"`` (beyond the paper, off by default): the replacement box takes the pseudo box's own
     heading; the source points are rotated by ``yaw_t - yaw_s`` or ``yaw_t - yaw_s + pi``,
@@ -54,7 +54,7 @@ class SimulationConfig:
     Measured: docs/decisions.md D10."""
 
     box_dims: str = "source"
-    """The replacement box's size (step 6). ``"source"`` (method.md §3 step 6, the paper): the
+    """The replacement box's size (step 6). ``"source"`` (docs/method.md §3 step 6, the paper): the
     retrieved source box's ``(dx, dy, dz)``. ``"pseudo"`` (beyond the paper, issue 11): the pseudo
     box's own size; ``"mean"``: the per-axis geometric mean of the two. With either, the source
     points are fitted to the kept size as ``fit`` says (:func:`replacement_dims`; D-11.12). The

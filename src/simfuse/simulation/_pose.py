@@ -1,4 +1,4 @@
-"""Target Simulation of one pseudo object, method.md §3 steps 1-8 (private; re-exported by
+"""Target Simulation of one pseudo object, docs/method.md §3 steps 1-8 (private; re-exported by
 :mod:`simfuse.simulation`).
 """
 
@@ -36,9 +36,9 @@ def simulate_target(
     target_points: Any = None,
     config: SimulationConfig = SimulationConfig(),
 ) -> SimulatedObject:
-    """Target Simulation of one pseudo object (method.md §3 steps 1-8, Eq. 4-5).
+    """Target Simulation of one pseudo object (docs/method.md §3 steps 1-8, Eq. 4-5).
 
-    box: (7,) float — the target pseudo box ``b_t`` (method.md §1 convention)
+    box: (7,) float — the target pseudo box ``b_t`` (docs/method.md §1 convention)
     source_instance: a :class:`~simfuse.memory.SourceInstance` (or anything with ``points (P, 3+C)``
         — the points inside the source box, source sensor frame — and ``box (7,)``)
     origins: ``(source_origin, target_origin)``, each (3,) float — the sensor positions in the

@@ -20,7 +20,7 @@ replacement box, one point where that ray would first meet the posed source surf
    tolerance of a posed point near a face at a depth outside the box (up to ``tol`` beyond it);
    that depth is clamped to the ray's segment inside the box shrunk by ``FACE_MARGIN``
    (:func:`clamp_depth`), and a point that still fails the in-box test (a ray that only grazes
-   an edge) is dropped (:func:`crop_to_box`, method.md §3 step 8's crop), so every inserted point
+   an edge) is dropped (:func:`crop_to_box`, docs/method.md §3 step 8's crop), so every inserted point
    passes the in-box test of its replacement box.
 
 Rays that returned nothing (sky, dropout, beyond max range) are unknown to the scan, so no point is
@@ -176,7 +176,7 @@ def clamp_depth(t: np.ndarray, dirs: np.ndarray, origin: np.ndarray, box: np.nda
 
 
 def crop_to_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """The rows of ``points`` inside ``box`` (the closed in-box test of method.md §1 on the
+    """The rows of ``points`` inside ``box`` (the closed in-box test of docs/method.md §1 on the
     float32 points returned, as step 8 crops the posed source): the resampling's last step, after
     :func:`clamp_depth` (docs/decisions.md D-25.2).
 

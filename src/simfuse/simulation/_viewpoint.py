@@ -1,6 +1,6 @@
 """Angles of Target Simulation (private; re-exported by :mod:`simfuse.simulation`): ray azimuth and
-elevation, the viewpoint alignment of method.md §3 steps 1-3, the ``heading="pseudo"`` turn, the
-replacement size of step 6 and a box's angular extent (method.md §1 conventions).
+elevation, the viewpoint alignment of docs/method.md §3 steps 1-3, the ``heading="pseudo"`` turn, the
+replacement size of step 6 and a box's angular extent (docs/method.md §1 conventions).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def elevation(v: Any) -> Any:
 
 def box_angular_extent(box: np.ndarray, centre: np.ndarray, origin: np.ndarray) -> Tuple[float, float]:
     """Largest ``|azimuth|`` and ``|elevation|`` offset (radians) of a box's 8 corners from the ray
-    to ``centre``, seen from ``origin`` (method.md §1 angle conventions); ``(pi, pi/2)`` when the
+    to ``centre``, seen from ``origin`` (docs/method.md §1 angle conventions); ``(pi, pi/2)`` when the
     origin lies inside the box's footprint.
 
     >>> ext = box_angular_extent(np.array([10.0, 0, 0, 2, 2, 2, 0]), np.array([10.0, 0, 0]), np.zeros(3))
@@ -70,7 +70,7 @@ def _box_angular_extent(corners: np.ndarray, box: np.ndarray, centre: np.ndarray
 
 def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, target_points: Optional[np.ndarray],
                      target_box: np.ndarray, target_origin: np.ndarray, phi_max: float) -> Tuple[float, float]:
-    """``(d_yaw, d_pitch)`` of method.md §3 steps 1-3 (all arrays already validated, xyz only).
+    """``(d_yaw, d_pitch)`` of docs/method.md §3 steps 1-3 (all arrays already validated, xyz only).
 
     ``mu_s`` = coordinate-wise median of the source points, ``mu_t`` = that of the target crop or
     the target box centre when the crop is empty or absent.
@@ -100,7 +100,7 @@ def viewpoint_angles(source_points: np.ndarray, source_origin: np.ndarray, targe
 
 
 def pseudo_heading_turn(yaw_t: float, yaw_s: float, d_yaw: float) -> Tuple[float, bool]:
-    """``(rotation, flipped)`` of ``heading="pseudo"`` (method.md §3 steps 1-2, D10): the source is
+    """``(rotation, flipped)`` of ``heading="pseudo"`` (docs/method.md §3 steps 1-2, D10): the source is
     turned by ``yaw_t - yaw_s`` or by ``yaw_t - yaw_s + pi``, whichever is closer to the ray
     alignment ``d_yaw`` (ties: the unflipped turn); ``flipped`` says it was the latter. Radians,
     wrapped to ``(-pi, pi]``.
@@ -118,7 +118,7 @@ def pseudo_heading_turn(yaw_t: float, yaw_s: float, d_yaw: float) -> Tuple[float
 
 def replacement_dims(source: np.ndarray, pseudo: np.ndarray, box_dims: str) -> np.ndarray:
     """(3,) float64 — the replacement box's ``(dx, dy, dz)`` by ``SimulationConfig.box_dims``
-    (method.md §3 step 6, D-11.12): ``"source"``, ``"pseudo"`` or ``"mean"`` (per axis
+    (docs/method.md §3 step 6, D-11.12): ``"source"``, ``"pseudo"`` or ``"mean"`` (per axis
     ``sqrt(source * pseudo)``). source, pseudo: (3,) float, metres. Always a new array.
 
     >>> replacement_dims(np.array([4.0, 2.0, 1.0]), np.array([1.0, 2.0, 4.0]), "mean").tolist()

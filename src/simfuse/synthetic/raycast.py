@@ -5,7 +5,7 @@ The kernel behind :func:`simfuse.synthetic.generate_scene`; see docs/synthetic_w
 A *primitive* is one row of ``prims: (P, 8) float64`` —
 ``[x, y, z, a, b, c, yaw, kind]``: centre in metres (sensor frame), then for ``kind == 0``
 (:data:`BOX`) the full sizes ``dx, dy, dz`` of an upright box rotated by ``yaw`` about +z
-(method.md §1), for ``kind == 1`` (:data:`ELLIPSOID`) the semi-axes along the yawed local x, y, z.
+(docs/method.md §1), for ``kind == 1`` (:data:`ELLIPSOID`) the semi-axes along the yawed local x, y, z.
 The ground is the plane ``z = ground_z`` (facing up). Rays start at the origin ``(0, 0, 0)``.
 
 Every ray is independent, so the parallel kernel is bit-identical to a 1-thread run and to

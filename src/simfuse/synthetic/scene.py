@@ -3,7 +3,7 @@
 Frame: the *sensor frame, gravity-aligned* — origin at the sensor (so ``origin`` is zeros), +z up,
 +x along the platform's heading, ground at ``z = -sensor_height``. The sensor's own roll/pitch
 (platform jitter, a drone's downward tilt) changes which directions its beams point, not the axes
-of this frame, so every car stays an upright 7-DoF box (method.md §1). See docs/decisions.md.
+of this frame, so every car stays an upright 7-DoF box (docs/method.md §1). See docs/decisions.md.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ class Scene:
     """One synthetic sweep.
 
     points: (N, 4) float32 — x, y, z in metres (sensor frame), intensity in [0, 1]
-    boxes: (M, 7) float64 — GT car boxes, method.md §1 convention (centre, dx along heading, yaw)
+    boxes: (M, 7) float64 — GT car boxes, docs/method.md §1 convention (centre, dx along heading, yaw)
     labels: (M,) int64 — class ids (1 = car, 2 = truck / bus; only the ``"hard"`` world has 2)
-    num_points: (M,) int64 — points inside each GT box (closed in-box test of method.md §1)
+    num_points: (M,) int64 — points inside each GT box (closed in-box test of docs/method.md §1)
     origin: (3,) float64 — sensor position in the frame of ``points`` (zeros)
     platform: preset name (``"vehicle"``, ``"drone"``, ...)
     frame_id: unique id string, e.g. ``"vehicle_000042"``

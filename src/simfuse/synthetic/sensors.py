@@ -3,7 +3,7 @@
 A :class:`SensorConfig` fixes the beam pattern of a spinning LiDAR (beam elevations, azimuth
 steps), its noise (range noise, dropout, range limits) and how it is mounted on its platform
 (height above the ground, mount pitch, per-frame roll/pitch jitter). Angles are radians in the API
-(method.md §1); this docstring and docs/synthetic_world.md quote degrees.
+(docs/method.md §1); this docstring and docs/synthetic_world.md quote degrees.
 
 The cross-platform presets are modelled on Pi3DET (Liang et al., "Perspective-Invariant 3D
 Object Detection", ICCV 2025): vehicle, quadruped and drone all carry one Ouster OS1-64 (64 beams

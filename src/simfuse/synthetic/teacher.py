@@ -156,7 +156,7 @@ class TeacherConfig:
 class PseudoLabels(NamedTuple):
     """Pseudo labels of one scene, sorted by descending score.
 
-    boxes: (P, 7) float64 — method.md §1 boxes, yaw wrapped to (-pi, pi]
+    boxes: (P, 7) float64 — docs/method.md §1 boxes, yaw wrapped to (-pi, pi]
     labels: (P,) int64 — class ids (>= 1)
     scores: (P,) float64 — confidences in [0, 1]
     gt_index: (P,) int64 — row of the GT box in ``scene.boxes`` each came from, -1 for a false

@@ -200,7 +200,7 @@ def generate_scene_from_boxes(sensor: Union[str, SensorConfig], boxes: Any, seed
                               world: Union[str, WorldConfig] = WorldConfig(), frame_id: Optional[str] = None) -> Scene:
     """A scene of exactly the given cars (no clutter), e.g. to re-create a real frame's cars.
 
-    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` (method.md §1); only x, y, sizes and yaw
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` (docs/method.md §1); only x, y, sizes and yaw
         are used: every car stands on the ground, so ``Scene.boxes`` has ``z = -height + dz/2``.
         Each car is built from 2-3 boxes like a generated car (SUV shape when taller than 1.75 m);
         overlaps are the caller's business.
@@ -274,7 +274,7 @@ class ElevationStats(NamedTuple):
 
 
 def elevation_stats(scenes: Sequence[Scene], *, min_points: int = VISIBLE_MIN_POINTS) -> ElevationStats:
-    """Mean box elevation angle (``atan2(z, hypot(x, y))`` of box centres minus origin, method.md §1)
+    """Mean box elevation angle (``atan2(z, hypot(x, y))`` of box centres minus origin, docs/method.md §1)
     over cars with at least ``min_points`` points, and roll/pitch variances over the scenes.
 
     scenes: sequence of :class:`~simfuse.synthetic.Scene`. Returns :class:`ElevationStats`.
