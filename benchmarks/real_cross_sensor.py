@@ -46,6 +46,7 @@ if str(ROOT) not in sys.path:  # `python benchmarks/real_cross_sensor.py` from t
 
 from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame  # noqa: E402
 from simfuse.io import instances_from_scenes, read_kitti_frame  # noqa: E402
+from simfuse.gate import VerifiedGate  # noqa: E402
 from simfuse.memory import ObjectMemory  # noqa: E402
 from simfuse.repair import RepairConfig, repair_scan  # noqa: E402
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher  # noqa: E402
@@ -202,12 +203,12 @@ def goals(s: dict) -> Dict[str, bool]:
 
 
 def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool,
-                  teacher: TeacherConfig = TEACHER) -> Dict[str, dict]:
+                  teacher: TeacherConfig = TEACHER, configs=None) -> Dict[str, dict]:
     memory = ObjectMemory.build(instances_from_scenes(source), progress=progress)
     memory = memory.calibrate(source, seed=seed, progress=progress)  # source labels only
     frames = [(s, emulate_teacher(s, seed=seed + i, config=teacher)) for i, s in enumerate(target)]
     out = {}
-    for name, make in CONFIGS.items():
+    for name, make in (CONFIGS if configs is None else configs).items():
         cfg = make()
         it = frames
         if progress:
@@ -259,6 +260,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fp-prob", type=float, default=TEACHER.fp_prob,
                     help="the teacher's false-positive probability per clutter object (default %(default)s, D-25.1; "
                          "the synthetic teacher's own default is 0.08)")
+    ap.add_argument("--max-overflow", type=float, default=None, metavar="SHARE",
+                    help="also run the default repair with VerifiedGate(max_overflow=SHARE) as 'overflow' (D-25.10)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plot", type=Path, default=None,
                     help="also draw IoU_3D before -> after of the replaced objects to this PNG")
@@ -268,6 +271,11 @@ def main(argv=None) -> int:
     if not 0.0 <= a.fp_prob <= 1.0:
         ap.error(f"--fp-prob: expected a probability in [0, 1], got {a.fp_prob}")
     teacher = TeacherConfig(fp_prob=a.fp_prob)
+    configs = dict(CONFIGS)
+    if a.max_overflow is not None:
+        if not 0.0 <= a.max_overflow <= 1.0:
+            ap.error(f"--max-overflow: expected a share in [0, 1], got {a.max_overflow}")
+        configs["overflow"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow))
     if a.plot_only is not None:
         if a.plot is None:
             ap.error("--plot-only: needs --plot PNG")
@@ -282,13 +290,16 @@ def main(argv=None) -> int:
               "directions": {}}
     for d in a.directions:
         src, tgt = d.split(":")
-        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress, teacher)
+        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress, teacher, configs)
         res["held_out"] = d != SELECTION
         res["goals_default"] = goals(res["default"]["summary"])
+        if "overflow" in res:
+            res["goals_overflow"] = goals(res["overflow"]["summary"])
+            res["max_overflow"] = a.max_overflow
         result["directions"][d] = res
         print(f"{d} ({'held out' if d != SELECTION else 'selection'}; {res['memory_entries']} memory entries, "
               f"{time.perf_counter() - t0:.0f} s)")
-        for name in CONFIGS:
+        for name in configs:
             s = res[name]["summary"]
             print(f"  {name:<8} accept well/poor/fp {s['accept_well']}/{s['accept_poor']}/{s['accept_fp']}  "
                   f"replaced {s['n_replaced']} (fp {s['fp_share_of_replaced']})  "
@@ -299,6 +310,8 @@ def main(argv=None) -> int:
                   f"chamfer {s['chamfer_median']}  outside {s['outside_share']} (>1cm {s['outside_1cm_share']}, "
                   f"max {s['outside_max_m']} m)  replaced fp on {s['replaced_fp_on']}")
         print("  goals (default):", res["goals_default"])
+        if "overflow" in res:
+            print(f"  goals (overflow {a.max_overflow}):", res["goals_overflow"])
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"real_cross_sensor_seed{a.seed}{('_' + a.tag) if a.tag else ''}.json"
     tmp = path.with_suffix(".json.tmp")

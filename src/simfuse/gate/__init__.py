@@ -7,6 +7,8 @@
 - :func:`calibrate` — fit the verified gate's thresholds and logistic model on labelled source
   frames and attach them to a memory (:class:`~simfuse.memory.GateCalibration`).
 - :class:`VerifiedMatch` — the verified gate's answer for Q boxes.
+- :func:`overflow_share` — the share of a box's column that lies above it (the opt-in
+  ``VerifiedGate.max_overflow`` test against car-sized boxes on vans and trucks, D-25.10).
 
 Layers (docs/architecture.md): ``gate/`` imports ``memory/`` and ``simulation/``; ``memory/`` keeps
 only the calibration *record* a memory carries (D-26.1).
@@ -17,7 +19,7 @@ from __future__ import annotations
 from ..memory import GateCalibration
 from ._gates import FOOTPRINTS, PaperGate, VerifiedGate, VerifyConfig, calibrate, default_footprint
 from ._logistic import BUILTIN_LOGISTIC
-from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch
+from ._verify import BUILTIN_THRESHOLDS, OVERFLOW_BAND, VerifiedMatch, overflow_share
 
 __all__ = ["PaperGate", "VerifiedGate", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
-           "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig"]
+           "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig", "overflow_share", "OVERFLOW_BAND"]

@@ -258,7 +258,8 @@ def fit_calibration(memory: Any, frames: Iterable[Any], *, config: Any = None, s
                          f"{positives_needed(w)} positives per bin let it trade one for a tenth of the negatives")
     per_frame = check_int(per_frame, "per_frame", minimum=1)
     rng = make_rng(seed)
-    open_cfg = dataclasses.replace(config, register=False, rule="thresholds",
+    # max_overflow is a post-filter outside the calibration (D-25.10): the signals are fitted without it
+    open_cfg = dataclasses.replace(config, register=False, rule="thresholds", max_overflow=None,
                                    thresholds=tuple((-1.0, 1.0, -1.0) for _ in range(config.n_bins)))
     dims = np.median(np.asarray(memory.boxes)[:, 3:6], axis=0)
     fid_to_group = {}

@@ -13,7 +13,7 @@ from typing import Any, ClassVar, Iterable, Optional, Tuple, Union
 
 import numpy as np
 
-from .._validation import check_boxes, check_int, check_points, check_positive, check_vector
+from .._validation import check_boxes, check_fraction, check_int, check_points, check_positive, check_vector
 from ..memory import QueryResult, SearchResult
 from ..memory._calibration import check_thresholds
 from ..simulation import SimulationConfig
@@ -130,6 +130,13 @@ class VerifiedGate:
     """``"thresholds"``: per-bin thresholds on coverage, free space and cosine. ``"logistic"``: a
     per-bin logistic model fitted by :func:`calibrate` (:mod:`simfuse.gate._logistic`, D-11.13);
     ``thresholds`` must then stay ``"auto"`` or ``"calibration"``."""
+    max_overflow: Optional[float] = None
+    """Opt-in (None, the default: off; D-25.10): reject a query whose column above the pseudo box
+    holds more than this share of the column's points — :func:`simfuse.gate.overflow_share`, the
+    points within the box's footprint up to :data:`OVERFLOW_BAND` m above its top over those plus
+    the box's non-ground points. A car-sized box on a van or truck has the vehicle's body above its
+    roof; a box on a car has sky. Applied after the acceptance rule, outside the calibration (which
+    neither uses nor stores it), so a calibrated memory serves any value; a value in ``[0, 1]``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
@@ -153,6 +160,8 @@ class VerifiedGate:
             raise ValueError(f"config.footprint: expected None, 'source', 'mean' or 'pseudo', got {self.footprint!r}")
         if self.rule not in ("thresholds", "logistic"):
             raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
+        if self.max_overflow is not None:
+            object.__setattr__(self, "max_overflow", check_fraction(self.max_overflow, "config.max_overflow"))
         t = self.thresholds
         if self.rule == "logistic" and not isinstance(t, str):
             raise ValueError("config.thresholds: explicit thresholds apply to rule='thresholds'; rule='logistic' "

@@ -15,7 +15,7 @@ from ..memory import _retrieval as _r
 from ._gates import VerifiedGate, default_footprint
 from ._logistic import BUILTIN_LOGISTIC, features as logistic_features
 from ._register import footprint_dims, register_bev
-from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, free_space, from_box_frame, to_box_frame
+from ._verify import BUILTIN_THRESHOLDS, VerifiedMatch, free_space, from_box_frame, overflow_share, to_box_frame
 from ._verify_kernels import _pose_cover_kernel
 from .._median import median
 from ..boxes import _points_in_boxes_mask_checked
@@ -255,6 +255,9 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     voted, neighbours = _vote(cons_idx, cons_sim, labels, k, memory.config.delta_n)
     bins = config.bin_of(support)
     accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
+    if config.max_overflow is not None and accepted.any():  # D-25.10: a vehicle's body above the box
+        rows = np.nonzero(accepted)[0]
+        accepted[rows] = overflow_share(points, boxes[rows], config.ground_margin) <= config.max_overflow
     if config.register:
         footprint = default_footprint() if config.footprint is None else config.footprint
         for i in np.nonzero(accepted)[0]:

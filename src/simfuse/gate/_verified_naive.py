@@ -25,7 +25,7 @@ from ..memory._retrieval import gate_naive
 from ..simulation import pseudo_heading_turn, viewpoint_angles
 from ._gates import VerifiedGate, default_footprint
 from ._register import _register_bev_numpy, footprint_dims
-from ._verify import VerifiedMatch, _coverage_kdtree, _free_space
+from ._verify import OVERFLOW_BAND, VerifiedMatch, _coverage_kdtree, _free_space
 
 __all__ = ["verified_query_naive"]
 
@@ -135,6 +135,13 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
         if not ok:
             out["index"][i] = -1
             continue
+        if config.max_overflow is not None:  # D-25.10, in this reference's own box frame
+            column = np.all(np.abs(loc[:, :2]) <= half[:2], axis=1)
+            n_above = int(np.sum(column & (loc[:, 2] > half[2]) & (loc[:, 2] <= half[2] + OVERFLOW_BAND)))
+            n_body = len(observed)
+            if n_above + n_body and n_above / (n_above + n_body) > config.max_overflow:
+                out["index"][i] = -1
+                continue
         out["accepted"][i], out["label"][i] = True, voted
         if config.register:
             grown = half + [config.search + _GROW, config.search + _GROW, 0.0]

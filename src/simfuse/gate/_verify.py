@@ -23,6 +23,8 @@ pseudo objects (D-11.2). This gate, in the spirit of spatial verification in ima
    thresholds from :func:`simfuse.gate.calibrate` (source data only), given explicitly, or the
    documented built-in fallback :data:`BUILTIN_THRESHOLDS`.
 6. **Class**: the §2.4 vote over the size-consistent candidates among the top ``K`` (``delta_n``).
+6b. **Overflow** (opt-in, ``max_overflow``; D-25.10): a query whose column above the pseudo box
+   holds more than ``max_overflow`` of the column's points is rejected (:func:`overflow_share`).
 7. **Registration** (accepted rows): the BEV translation, within ``+-search`` metres, that best
    fits the posed source to the observed non-ground points around the box, counted inside the
    ``footprint`` box (:func:`register_bev`, :func:`footprint_dims`); Target Simulation then poses
@@ -43,7 +45,7 @@ import numpy as np
 from ..boxes import _xyz_from_box_frame, _xyz_to_box_frame
 from ..simulation import pseudo_heading_turn, viewpoint_angles
 
-__all__ = ["VerifiedMatch", "BUILTIN_THRESHOLDS", "coverage", "coverage_naive",
+__all__ = ["VerifiedMatch", "BUILTIN_THRESHOLDS", "OVERFLOW_BAND", "overflow_share", "coverage", "coverage_naive",
            "free_space", "free_space_naive", "register_bev", "register_bev_naive", "footprint_dims",
            "pose_in_box_frame", "to_box_frame", "from_box_frame"]
 
@@ -226,6 +228,40 @@ def free_space_naive(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighb
             near += 1
     n = through + near
     return (through / n if n else 1.0), n
+
+
+#: Metres above a pseudo box's top that :func:`overflow_share` looks at: a van or truck stands
+#: 0.3-2.5 m above a car-sized box set on its floor; within 1 m a car's own roof (box-height noise)
+#: and not yet trees or signs (D-25.10).
+OVERFLOW_BAND = 1.0
+
+
+def overflow_share(points: np.ndarray, boxes: np.ndarray, ground_margin: float = 0.2,
+                   band: float = OVERFLOW_BAND) -> np.ndarray:
+    """(Q,) float64 — per box, the share of its column's points that lie above the box: points
+    within the box's footprint and ``(top, top + band]`` over those plus the box's non-ground points
+    (inside the closed box, more than ``ground_margin`` above its bottom face); 0 when both are empty.
+
+    points: (N, 3+C) float — xyz in metres; boxes: (Q, 7) float (method.md §1); ground_margin,
+    band: metres (:attr:`VerifiedGate.ground_margin`, :data:`OVERFLOW_BAND`). A car-sized pseudo box
+    on a van or a truck has the vehicle's body above it (D-25.10).
+
+    >>> pts = np.array([[0, 0, 0.5], [0, 0, 0.9], [0, 0, 1.5], [0, 0, 2.5]], np.float32)
+    >>> overflow_share(pts, np.array([[0, 0, 0.5, 4, 2, 1.0, 0]])).tolist()  # 2 in, 1 above, 1 too high
+    [0.3333333333333333]
+    """
+    xyz = np.asarray(points, np.float64)[:, :3]
+    bx = np.asarray(boxes, np.float64).reshape(-1, 7)
+    out = np.zeros(bx.shape[0])
+    for q in range(bx.shape[0]):
+        b = bx[q]
+        loc = to_box_frame(xyz, b)
+        foot = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2)
+        top = b[5] / 2
+        above = int(np.count_nonzero(foot & (loc[:, 2] > top) & (loc[:, 2] <= top + band)))
+        inside = int(np.count_nonzero(foot & (loc[:, 2] > -top + ground_margin) & (loc[:, 2] <= top)))
+        out[q] = above / (above + inside) if above + inside else 0.0
+    return out
 
 
 from ._register import footprint_dims, register_bev, register_bev_naive  # noqa: E402  (the gate's last step, split out)
