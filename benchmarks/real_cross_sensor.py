@@ -262,6 +262,8 @@ def main(argv=None) -> int:
                          "the synthetic teacher's own default is 0.08)")
     ap.add_argument("--max-overflow", type=float, default=None, metavar="SHARE",
                     help="also run the default repair with VerifiedGate(max_overflow=SHARE) as 'overflow' (D-25.10)")
+    ap.add_argument("--overflow-gap", type=float, default=0.0, metavar="M",
+                    help="with --max-overflow: VerifiedGate(overflow_gap=M) (default %(default)s; D-25.11)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plot", type=Path, default=None,
                     help="also draw IoU_3D before -> after of the replaced objects to this PNG")
@@ -275,7 +277,12 @@ def main(argv=None) -> int:
     if a.max_overflow is not None:
         if not 0.0 <= a.max_overflow <= 1.0:
             ap.error(f"--max-overflow: expected a share in [0, 1], got {a.max_overflow}")
-        configs["overflow"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow))
+        try:  # a bad value fails here, as one line, not mid-run
+            VerifiedGate(max_overflow=a.max_overflow, overflow_gap=a.overflow_gap)
+        except ValueError as e:
+            ap.error(f"--overflow-gap: {e}")
+        configs["overflow"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow,
+                                                                      overflow_gap=a.overflow_gap))
     if a.plot_only is not None:
         if a.plot is None:
             ap.error("--plot-only: needs --plot PNG")
@@ -295,7 +302,7 @@ def main(argv=None) -> int:
         res["goals_default"] = goals(res["default"]["summary"])
         if "overflow" in res:
             res["goals_overflow"] = goals(res["overflow"]["summary"])
-            res["max_overflow"] = a.max_overflow
+            res["max_overflow"], res["overflow_gap"] = a.max_overflow, a.overflow_gap
         result["directions"][d] = res
         print(f"{d} ({'held out' if d != SELECTION else 'selection'}; {res['memory_entries']} memory entries, "
               f"{time.perf_counter() - t0:.0f} s)")

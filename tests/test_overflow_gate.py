@@ -32,6 +32,14 @@ def test_overflow_share_hand_cases_at_the_boundaries():
     # exactly top + band: above (closed band); just beyond it: ignored
     assert overflow_share(_pts(1.0, 1.5 + OVERFLOW_BAND), BOX)[0] == pytest.approx(0.5)
     assert overflow_share(_pts(1.0, 1.5 + OVERFLOW_BAND + 1e-3), BOX).tolist() == [0.0]
+    # the car's own roof just above the top (a teacher's top-face error) does not count, up to the gap
+    assert overflow_share(_pts(1.0, 1.5 + 0.3 - 1e-3), BOX, gap=0.3).tolist() == [0.0]
+    assert overflow_share(_pts(1.0, 1.5 + 0.3 + 1e-3), BOX, gap=0.3)[0] == pytest.approx(0.5)
+    assert overflow_share(_pts(1.0, 1.75), BOX, gap=0.25).tolist() == [0.0]  # exactly top + gap: not above
+    assert overflow_share(_pts(1.0, 1.75), BOX)[0] == pytest.approx(0.5)  # default gap 0
+    for bad in (-0.1, OVERFLOW_BAND, OVERFLOW_BAND + 1):
+        with pytest.raises(ValueError, match="gap"):
+            overflow_share(_pts(1.0), BOX, gap=bad)
     # ground: at or below bottom + ground_margin the point is not the body
     assert overflow_share(_pts(0.2, 2.0), BOX).tolist() == [1.0]
     assert overflow_share(_pts(0.2001, 2.0), BOX)[0] == pytest.approx(0.5)
@@ -58,11 +66,18 @@ def test_max_overflow_validation_and_fingerprint():
             VerifiedGate(max_overflow=bad)
     with pytest.raises(TypeError, match="config.max_overflow"):
         VerifiedGate(max_overflow="0.1")
+    assert VerifiedGate().overflow_gap == 0.0 and VerifiedGate(overflow_gap=0.3).overflow_gap == 0.3
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="config.overflow_gap"):
+            VerifiedGate(max_overflow=0.1, overflow_gap=bad)
     # unset, it leaves the 0.1 fingerprint alone; set, it names a different repair
     assert RepairConfig(gate=VerifiedGate(max_overflow=None)).fingerprint() == RepairConfig().fingerprint()
     assert RepairConfig(gate=VerifiedGate(max_overflow=0.1)).fingerprint() != RepairConfig().fingerprint()
     assert (RepairConfig(gate=VerifiedGate(max_overflow=0.1)).fingerprint()
             != RepairConfig(gate=VerifiedGate(max_overflow=0.2)).fingerprint())
+    assert (RepairConfig(gate=VerifiedGate(max_overflow=0.1)).fingerprint()
+            != RepairConfig(gate=VerifiedGate(max_overflow=0.1, overflow_gap=0.3)).fingerprint())
+    assert RepairConfig(gate=VerifiedGate(overflow_gap=0.3)).fingerprint() == RepairConfig().fingerprint()  # unread
     # the calibration does not depend on it
     assert VerifiedGate(max_overflow=0.1).signature() == VerifiedGate().signature()
 
@@ -98,16 +113,17 @@ def test_max_overflow_rejects_the_box_on_a_van_and_keeps_the_car():
     assert at.accepted.tolist() == [True, True] and below.accepted.tolist() == [True, False]
 
 
+@pytest.mark.parametrize("gap", [0.0, 0.3])
 @pytest.mark.parametrize("limit", [0.0, 0.1, 0.5, 1.0])
-def test_max_overflow_fast_equals_naive(limit):
+def test_max_overflow_fast_equals_naive(limit, gap):
     memory, pts, boxes = _van_case(seed=3)
-    cfg = VerifiedGate(thresholds=OPEN, max_overflow=limit)
+    cfg = VerifiedGate(thresholds=OPEN, max_overflow=limit, overflow_gap=gap)
     fast = verified_query(memory, pts, boxes, np.zeros(3), cfg)
     naive = verified_query_naive(memory, pts, boxes, np.zeros(3), cfg)
     for f in ("accepted", "index", "label", "support"):
         np.testing.assert_array_equal(getattr(fast, f), getattr(naive, f), err_msg=f)
     np.testing.assert_allclose(fast.shift, naive.shift, atol=1e-9)
-    assert fast.accepted[0] and fast.accepted[1] == (limit >= overflow_share(pts, boxes[1:])[0])
+    assert fast.accepted[0] and fast.accepted[1] == (limit >= overflow_share(pts, boxes[1:], gap=gap)[0])
 
 
 def test_calibration_ignores_max_overflow_and_serves_any_value(monkeypatch):

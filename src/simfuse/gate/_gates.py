@@ -133,10 +133,15 @@ class VerifiedGate:
     max_overflow: Optional[float] = None
     """Opt-in (None, the default: off; D-25.10): reject a query whose column above the pseudo box
     holds more than this share of the column's points — :func:`simfuse.gate.overflow_share`, the
-    points within the box's footprint up to :data:`OVERFLOW_BAND` m above its top over those plus
-    the box's non-ground points. A car-sized box on a van or truck has the vehicle's body above its
+    points within the box's footprint from ``overflow_gap`` to :data:`OVERFLOW_BAND` m above its
+    top over those plus the box's non-ground points. A car-sized box on a van or truck has the vehicle's body above its
     roof; a box on a car has sky. Applied after the acceptance rule, outside the calibration (which
     neither uses nor stores it), so a calibrated memory serves any value; a value in ``[0, 1]``."""
+
+    overflow_gap: float = 0.0
+    """Metres above the pseudo box's top where ``max_overflow``'s column starts (``[0, 1)``; only
+    read with ``max_overflow`` set). 0 (D-25.10, chosen on KITTI -> aiMotive); 0.3 keeps a
+    car's own roof out when the teacher's top face errs low (synthetic teachers, D-25.11)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
@@ -162,6 +167,10 @@ class VerifiedGate:
             raise ValueError(f"config.rule: expected 'thresholds' or 'logistic', got {self.rule!r}")
         if self.max_overflow is not None:
             object.__setattr__(self, "max_overflow", check_fraction(self.max_overflow, "config.max_overflow"))
+        gap = check_positive(self.overflow_gap, "config.overflow_gap", allow_zero=True)
+        if gap >= 1.0:  # the column ends OVERFLOW_BAND = 1 m above the top
+            raise ValueError(f"config.overflow_gap: expected metres in [0, 1) (below the 1 m band), got {self.overflow_gap!r}")
+        object.__setattr__(self, "overflow_gap", gap)
         t = self.thresholds
         if self.rule == "logistic" and not isinstance(t, str):
             raise ValueError("config.thresholds: explicit thresholds apply to rule='thresholds'; rule='logistic' "

@@ -257,7 +257,8 @@ def verified_query(memory: Any, points: np.ndarray, boxes: np.ndarray, origin: n
     accepted = _accept(model, thr, bins, index, cov, fs, chosen_sim, top1, support, voted)
     if config.max_overflow is not None and accepted.any():  # D-25.10: a vehicle's body above the box
         rows = np.nonzero(accepted)[0]
-        accepted[rows] = overflow_share(points, boxes[rows], config.ground_margin) <= config.max_overflow
+        accepted[rows] = overflow_share(points, boxes[rows], config.ground_margin,
+                                        gap=config.overflow_gap) <= config.max_overflow
     if config.register:
         footprint = default_footprint() if config.footprint is None else config.footprint
         for i in np.nonzero(accepted)[0]:

@@ -137,7 +137,7 @@ def verified_query_naive(memory: Any, points: np.ndarray, boxes: np.ndarray, ori
             continue
         if config.max_overflow is not None:  # D-25.10, in this reference's own box frame
             column = np.all(np.abs(loc[:, :2]) <= half[:2], axis=1)
-            n_above = int(np.sum(column & (loc[:, 2] > half[2]) & (loc[:, 2] <= half[2] + OVERFLOW_BAND)))
+            n_above = int(np.sum(column & (loc[:, 2] > half[2] + config.overflow_gap) & (loc[:, 2] <= half[2] + OVERFLOW_BAND)))
             n_body = len(observed)
             if n_above + n_body and n_above / (n_above + n_body) > config.max_overflow:
                 out["index"][i] = -1

@@ -230,26 +230,29 @@ def free_space_naive(posed_world: np.ndarray, box: np.ndarray, rays: Any, neighb
     return (through / n if n else 1.0), n
 
 
-#: Metres above a pseudo box's top that :func:`overflow_share` looks at: a van or truck stands
-#: 0.3-2.5 m above a car-sized box set on its floor; within 1 m a car's own roof (box-height noise)
-#: and not yet trees or signs (D-25.10).
+#: Metres above a pseudo box's top where :func:`overflow_share`'s band ends: a van or truck stands
+#: 0.3-2.5 m above a car-sized box set on its floor; within 1 m, not yet trees or signs (D-25.10).
 OVERFLOW_BAND = 1.0
 
-
 def overflow_share(points: np.ndarray, boxes: np.ndarray, ground_margin: float = 0.2,
-                   band: float = OVERFLOW_BAND) -> np.ndarray:
-    """(Q,) float64 — per box, the share of its column's points that lie above the box: points
-    within the box's footprint and ``(top, top + band]`` over those plus the box's non-ground points
-    (inside the closed box, more than ``ground_margin`` above its bottom face); 0 when both are empty.
+                   band: float = OVERFLOW_BAND, gap: float = 0.0) -> np.ndarray:
+    """(Q,) float64 — per box, the share of its column's points that lie well above the box: points
+    within the box's footprint and ``(top + gap, top + band]`` over those plus the box's non-ground
+    points (inside the closed box, more than ``ground_margin`` above its bottom face); 0 when both
+    are empty.
 
     points: (N, 3+C) float — xyz in metres; boxes: (Q, 7) float (method.md §1); ground_margin,
-    band: metres (:attr:`VerifiedGate.ground_margin`, :data:`OVERFLOW_BAND`). A car-sized pseudo box
-    on a van or a truck has the vehicle's body above it (D-25.10).
+    band, gap: metres (:attr:`VerifiedGate.ground_margin`, :data:`OVERFLOW_BAND`,
+    :attr:`VerifiedGate.overflow_gap`; ``0 <= gap < band``). A car-sized pseudo box on a van or a truck has the
+    vehicle's body above it (D-25.10).
 
-    >>> pts = np.array([[0, 0, 0.5], [0, 0, 0.9], [0, 0, 1.5], [0, 0, 2.5]], np.float32)
-    >>> overflow_share(pts, np.array([[0, 0, 0.5, 4, 2, 1.0, 0]])).tolist()  # 2 in, 1 above, 1 too high
-    [0.3333333333333333]
+    >>> pts = np.array([[0, 0, 0.5], [0, 0, 0.9], [0, 0, 1.1], [0, 0, 1.5], [0, 0, 2.5]], np.float32)
+    >>> box = np.array([[0, 0, 0.5, 4, 2, 1.0, 0]])  # top at 1.0: 2 points in, 2 above, 1 beyond the band
+    >>> overflow_share(pts, box).tolist(), overflow_share(pts, box, gap=0.3).tolist()
+    ([0.5], [0.3333333333333333])
     """
+    if not 0.0 <= gap < band:
+        raise ValueError(f"gap: expected 0 <= gap < band ({band}), got {gap}")
     xyz = np.asarray(points, np.float64)[:, :3]
     bx = np.asarray(boxes, np.float64).reshape(-1, 7)
     out = np.zeros(bx.shape[0])
@@ -258,7 +261,7 @@ def overflow_share(points: np.ndarray, boxes: np.ndarray, ground_margin: float =
         loc = to_box_frame(xyz, b)
         foot = (np.abs(loc[:, 0]) <= b[3] / 2) & (np.abs(loc[:, 1]) <= b[4] / 2)
         top = b[5] / 2
-        above = int(np.count_nonzero(foot & (loc[:, 2] > top) & (loc[:, 2] <= top + band)))
+        above = int(np.count_nonzero(foot & (loc[:, 2] > top + gap) & (loc[:, 2] <= top + band)))
         inside = int(np.count_nonzero(foot & (loc[:, 2] > -top + ground_margin) & (loc[:, 2] <= top)))
         out[q] = above / (above + inside) if above + inside else 0.0
     return out
