@@ -593,7 +593,7 @@ def test_tiny_ablation_verified_repair(tmp_path, monkeypatch):
     run = tiny_config()
     src_ids = {f"vehicle_{i:06d}" for i in range(run.scene_seed, run.scene_seed + run.n_source_train)}
     assert res["repair"] == "verified" and res["repair_setup"]["gate"] == "verified"
-    assert res["repair_setup"]["config"]["verify"]["thresholds"] == "calibration"
+    assert res["repair_setup"]["config"]["gate"]["thresholds"] == "calibration"  # the gate object holds its settings (D-26.2)
     assert len(seen) == 1 and set(seen[0]) <= src_ids and res["repair_setup"]["calibration_frames"] == seen[0]
     assert len(seen[0]) == min(repair_modes.CALIBRATION_FRAMES, run.n_source_train)
     assert res["repair_setup"]["calibration"]["n_frames"] == len(seen[0]) and res["timings_s"]["calibration"] > 0
