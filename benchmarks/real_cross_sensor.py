@@ -46,7 +46,7 @@ if str(ROOT) not in sys.path:  # `python benchmarks/real_cross_sensor.py` from t
 
 from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame  # noqa: E402
 from simfuse.io import instances_from_scenes, read_kitti_frame  # noqa: E402
-from simfuse.gate import VerifiedGate  # noqa: E402
+from simfuse.gate import VerifiedGate, calibrate  # noqa: E402
 from simfuse.memory import ObjectMemory  # noqa: E402
 from simfuse.repair import RepairConfig, repair_scan  # noqa: E402
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher  # noqa: E402
@@ -205,7 +205,7 @@ def goals(s: dict) -> Dict[str, bool]:
 def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool,
                   teacher: TeacherConfig = TEACHER, configs=None) -> Dict[str, dict]:
     memory = ObjectMemory.build(instances_from_scenes(source), progress=progress)
-    memory = memory.calibrate(source, seed=seed, progress=progress)  # source labels only
+    memory = calibrate(memory, source, seed=seed, progress=progress)  # source labels only
     frames = [(s, emulate_teacher(s, seed=seed + i, config=teacher)) for i, s in enumerate(target)]
     out = {}
     for name, make in (CONFIGS if configs is None else configs).items():

@@ -38,6 +38,7 @@ from scipy import ndimage
 from simfuse.boxes import iou_3d, iou_bev
 from simfuse.memory import MemoryConfig, ObjectMemory
 from simfuse.gate import _verified as GV
+from simfuse.gate import calibrate
 from simfuse.gate import _register as R
 from simfuse.repair import RepairConfig, repair_scan
 
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
             scenes = G.real_scenes(RQ.SHARED)
             frames = G.real_frames(scenes, 0)
             syn, base, syn_scenes = RQ.source_memory(src, a.source_frames, 0, False, mcfg, with_scenes=True)
-            syn = syn.calibrate(syn_scenes[:12], progress=False)
+            syn = calibrate(syn, syn_scenes[:12], progress=False)
             sets[f"real, synthetic {src} memory ({a.real_world} world)"] = record(frames, syn, G.faithful(base))
             lofo = []
             for scene, pl in frames:
@@ -188,7 +189,7 @@ def main(argv=None) -> int:
             continue
         RQ.WORLD["world"] = "hard"
         memory, base, src_scenes = RQ.source_memory(src, a.source_frames, 0, False, mcfg, with_scenes=True)
-        cal = memory.calibrate(src_scenes[:12], progress=False)
+        cal = calibrate(memory, src_scenes[:12], progress=False)
         for name, offset in (("selection", 200_000), ("held-out", 300_000)):
             frames = RQ.target_frames(tgt, a.frames, 0, False, offset=offset)
             sets[f"{pair} {name}"] = record(frames, cal, G.faithful(base))
