@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from simfuse.descriptor import DescriptorConfig
-from simfuse.gate import VerifiedGate
+from simfuse.gate import VerifiedGate, VerifyTuning
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.metrics import APGroundTruth, APPredictions, average_precision
 from simfuse.repair import ClearReplacement, RepairConfig, clear_regions, repair_scan
@@ -101,7 +101,7 @@ def test_size_consistency_is_per_axis_and_closed_at_the_tolerance():
     pts = _scan(rng, [pseudo], origin)
     tol = float(np.log(2.0))
     assert abs(np.log(8.0 / 4.0)) == tol and abs(np.log(1.0 / 2.0)) == tol  # the boundary really is exact
-    res = VerifiedGate(thresholds=OPEN, size_tol=tol).query(memory, pts, pseudo[None], origin=origin)
+    res = VerifiedGate(thresholds=OPEN, tuning=VerifyTuning(size_tol=tol)).query(memory, pts, pseudo[None], origin=origin)
     assert sorted(res.neighbours[0][res.neighbours[0] >= 0].tolist()) == [0, 1, 2, 3]
     # the library default (0.25): a 6.0 m entry is no candidate for a 4.2 m box, however close its
     # other axes; the 4.2 m one is

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import simfuse
-from simfuse.gate import PaperGate, VerifiedGate, calibrate
+from simfuse.gate import PaperGate, VerifiedGate, VerifyTuning, calibrate
 from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.repair import RepairConfig, repair_scan
 from simfuse.simulation import SimulationConfig
@@ -50,7 +50,7 @@ def test_fingerprints_are_the_0_1_fingerprints():
     same = RepairConfig(gate=VerifiedGate(footprint="mean"))
     assert same == RepairConfig() and same.fingerprint() == FINGERPRINTS_0_1["default"]
     # and a setting that changes the repair changes the fingerprint
-    assert RepairConfig(gate=VerifiedGate(radius=0.3)).fingerprint() != FINGERPRINTS_0_1["default"]
+    assert RepairConfig(gate=VerifiedGate(tuning=VerifyTuning(radius=0.3))).fingerprint() != FINGERPRINTS_0_1["default"]
     assert RepairConfig(gate=VerifiedGate(register=False)).fingerprint() != FINGERPRINTS_0_1["default"]
 
 

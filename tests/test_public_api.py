@@ -80,7 +80,7 @@ MODULES = {
                        "ObjectMemory", "MemoryFormatError", "GateCalibration", "similarity_study", "apply_gate"},
     "simfuse.memory.thresholds": {"SimilarityStudy", "similarity_study", "apply_gate"},
     "simfuse.gate": {"PaperGate", "VerifiedGate", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
-                     "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig", "overflow_share",
+                     "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig", "VerifyTuning", "overflow_share",
                      "OVERFLOW_BAND"},
     "simfuse.memory.examples": {"TinyMemory", "tiny_memory"},
     "simfuse.repair.edit_store": {"EditStore", "EditStoreError", "ProvenanceWarning", "memory_fingerprint",

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from simfuse._rays import scan_rays
-from simfuse.gate import BUILTIN_THRESHOLDS, PaperGate, VerifiedGate, VerifiedMatch, calibrate
+from simfuse.gate import BUILTIN_THRESHOLDS, PaperGate, VerifiedGate, VerifiedMatch, VerifyTuning, calibrate
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.gate._verify import (coverage, coverage_naive, footprint_dims, free_space, free_space_naive,
                                     from_box_frame, pose_in_box_frame, register_bev, register_bev_naive, to_box_frame,
@@ -213,12 +213,12 @@ def test_pose_in_box_frame_matches_simulate_target():
 
 # -------------------------------------------------------------------------------- the config
 def test_verify_config_validation():
-    with pytest.raises(ValueError, match="config.size_tol"):
-        VerifiedGate(size_tol=0)
-    with pytest.raises(ValueError, match="config.pool"):
-        VerifiedGate(candidates=8, pool=4)
-    with pytest.raises(ValueError, match="config.bins"):
-        VerifiedGate(bins=(30, 10))
+    with pytest.raises(ValueError, match="config.tuning.size_tol"):
+        VerifiedGate(tuning=VerifyTuning(size_tol=0))
+    with pytest.raises(ValueError, match="config.tuning.pool"):
+        VerifyTuning(candidates=8, pool=4)
+    with pytest.raises(ValueError, match="config.tuning.bins"):
+        VerifyTuning(bins=(30, 10))
     with pytest.raises(ValueError, match="config.thresholds"):
         VerifiedGate(thresholds="sometimes")
     with pytest.raises(ValueError, match="config.footprint"):
@@ -290,7 +290,7 @@ def test_verified_gate_bad_input_and_fallbacks():
     with pytest.warns(UserWarning, match="built-in thresholds"):
         VerifiedGate().query(memory, pts, car[None])
     with pytest.raises(ValueError, match="bins"):
-        VerifiedGate(bins=(5, 50)).query(memory, pts, car[None])
+        VerifiedGate(tuning=VerifyTuning(bins=(5, 50))).query(memory, pts, car[None])
     with pytest.raises(TypeError, match="config.gate: expected PaperGate"):
         RepairConfig(gate=RepairConfig())
     empty = ObjectMemory.build([], MemoryConfig(descriptor=TINY, index="exact"), progress=False)
@@ -348,7 +348,7 @@ def test_calibrate_fits_stores_and_checks(tmp_path, monkeypatch):
         VerifiedGate().query(back, frames[0].points, frames[0].boxes)
     # a calibration fitted with other verify settings: a clear error, not a silent change
     with pytest.raises(ValueError, match="radius"):
-        VerifiedGate(radius=0.3).query(back, frames[0].points, frames[0].boxes)
+        VerifiedGate(tuning=VerifyTuning(radius=0.3)).query(back, frames[0].points, frames[0].boxes)
     # a calibration from another descriptor config
     other = ObjectMemory.build(inst, MemoryConfig(descriptor=dataclasses.replace(TINY, k=3), index="exact",
                                                   delta_n=0.5), progress=False)

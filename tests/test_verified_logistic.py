@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from simfuse.gate import VerifiedGate, calibrate
+from simfuse.gate import VerifiedGate, VerifyTuning, calibrate
 from simfuse.memory import GateCalibration, MemoryConfig, ObjectMemory, SourceInstance
 from simfuse.gate._logistic import (best_threshold, features, fit_bin_logistic, fit_logistic, fit_logistic_naive,
                                       logistic_scores)
@@ -180,7 +180,7 @@ def test_uncalibrated_memory_falls_back_to_the_builtin_model_with_a_warning():
     score = model[:, 0] + np.einsum("qd,qd->q", x, model[:, 1:6])
     assert not np.any(res.accepted & (score < model[:, 6]))
     with pytest.raises(ValueError, match="bins"):
-        VerifiedGate(rule="logistic", bins=(5, 50)).query(memory, f.points, f.boxes)
+        VerifiedGate(rule="logistic", tuning=VerifyTuning(bins=(5, 50))).query(memory, f.points, f.boxes)
 
 
 def test_fit_bins_inherits_pools_and_gives_up_clearly():

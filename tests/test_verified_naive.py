@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from simfuse.gate import VerifiedGate
+from simfuse.gate import VerifiedGate, VerifyTuning
 from simfuse.gate._verified import verified_query
 from simfuse.gate._verified_naive import verified_query_naive
 from simfuse.memory import MemoryConfig, ObjectMemory, SourceInstance
@@ -90,7 +90,7 @@ def test_one_axis_off_entry_is_no_candidate_in_either():
         assert set(m.neighbours[0].tolist()) <= {1, -1}, impl.__name__
     # with the tolerance opened past 0.3 the long entry becomes a voter in both
     for impl in (verified_query, verified_query_naive):
-        m = impl(memory, pts, car[None], origin, VerifiedGate(thresholds=OPEN, size_tol=0.31))
+        m = impl(memory, pts, car[None], origin, VerifiedGate(thresholds=OPEN, tuning=VerifyTuning(size_tol=0.31)))
         assert 0 in m.neighbours[0].tolist(), impl.__name__
 
 

@@ -4,6 +4,7 @@
 - :class:`VerifiedGate` — the verified gate (issue 11, docs/decisions.md D-11.2, the default of
   :class:`~simfuse.repair.RepairConfig` since D-11.18): size-consistent candidates posed at the
   pseudo box, scored by coverage and free space, thresholds per point-support bin, BEV registration.
+- :class:`VerifyTuning` — the verified gate's tuning (``VerifiedGate(tuning=...)``, D-26.40).
 - :func:`calibrate` — fit the verified gate's thresholds and logistic model on labelled source
   frames and attach them to a memory (:class:`~simfuse.memory.GateCalibration`).
 - :class:`VerifiedMatch` — the verified gate's answer for Q boxes.
@@ -17,9 +18,9 @@ only the calibration *record* a memory carries (D-26.1).
 from __future__ import annotations
 
 from ..memory import GateCalibration
-from ._gates import FOOTPRINTS, PaperGate, VerifiedGate, VerifyConfig, calibrate, default_footprint
+from ._gates import FOOTPRINTS, PaperGate, VerifiedGate, VerifyConfig, VerifyTuning, calibrate, default_footprint
 from ._logistic import BUILTIN_LOGISTIC
 from ._verify import BUILTIN_THRESHOLDS, OVERFLOW_BAND, VerifiedMatch, overflow_share
 
-__all__ = ["PaperGate", "VerifiedGate", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
+__all__ = ["PaperGate", "VerifiedGate", "VerifyTuning", "VerifiedMatch", "calibrate", "GateCalibration", "BUILTIN_THRESHOLDS",
            "BUILTIN_LOGISTIC", "FOOTPRINTS", "default_footprint", "VerifyConfig", "overflow_share", "OVERFLOW_BAND"]

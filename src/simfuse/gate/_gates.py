@@ -7,8 +7,9 @@ caller compares strings or checks result types to pick a gate (D-26.2).
 
 from __future__ import annotations
 
+import functools
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any, ClassVar, Iterable, Optional, Tuple, Union
 
 import numpy as np
@@ -19,7 +20,7 @@ from ..memory._calibration import check_thresholds
 from ..simulation import SimulationConfig
 from ._verify import VerifiedMatch
 
-__all__ = ["PaperGate", "VerifiedGate", "VerifyConfig", "calibrate", "FOOTPRINTS", "default_footprint"]
+__all__ = ["PaperGate", "VerifiedGate", "VerifyTuning", "VerifyConfig", "calibrate", "FOOTPRINTS", "default_footprint"]
 
 #: Registration footprints: the sizes a replacement box can take (``SimulationConfig.box_dims``).
 FOOTPRINTS = ("source", "mean", "pseudo")
@@ -86,19 +87,16 @@ class PaperGate:
 
 
 @dataclass(frozen=True)
-class VerifiedGate:
-    """The verified gate (:mod:`simfuse.gate._verify`; D-11.2): size-consistent candidates posed at
-    the pseudo box, scored by coverage and free space, accepted per point-support bin, registered
-    in BEV. Frozen; validated on construction. Defaults: D-11.2 unless a field says otherwise.
+class VerifyTuning:
+    """The verified gate's tuning (``VerifiedGate.tuning``; D-26.40): candidate search, scoring
+    geometry, support bins and the registration's search range. Frozen; validated on construction.
+    Defaults: D-11.2. A memory's calibration is fitted for these values (:meth:`VerifiedGate.signature`
+    holds all but ``search``).
 
-    >>> g = VerifiedGate()
-    >>> g.name, g.candidates, g.pool, round(g.radius, 2), g.bins, g.footprint
-    ('verified', 5, 32, 0.2, (10, 30, 100), None)
-    >>> g.bin_of([0, 9, 10, 99, 100, 5000]).tolist()
-    [0, 0, 1, 2, 3, 3]
+    >>> t = VerifyTuning()
+    >>> t.candidates, t.pool, t.size_tol, t.radius, t.ground_margin, t.bins, t.search
+    (5, 32, 0.25, 0.2, 0.2, (10, 30, 100), 0.6)
     """
-
-    name: ClassVar[str] = "verified"
 
     candidates: int = 5
     """Size-consistent candidates posed and scored per query (the paper's K)."""
@@ -113,10 +111,57 @@ class VerifiedGate:
     bins: Tuple[int, ...] = (10, 30, 100)
     """Support bin edges (points inside the pseudo box): ``[0,10), [10,30), [30,100), [100,inf)``,
     the point bins of the paper's Fig. 5, merged where they held few objects."""
-    register: bool = True
-    """Refine the BEV centre of accepted objects (:func:`simfuse.gate.register_bev`)."""
     search: float = 0.6
     """Metres: registration tries translations within ``+-search`` on both box axes."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "candidates", check_int(self.candidates, "config.tuning.candidates", minimum=1))
+        object.__setattr__(self, "pool", check_int(self.pool, "config.tuning.pool", minimum=1))
+        if self.pool < self.candidates:
+            raise ValueError(f"config.tuning.pool: expected >= config.tuning.candidates ({self.candidates}), "
+                             f"got {self.pool}")
+        for name in ("size_tol", "radius", "search"):
+            object.__setattr__(self, name, check_positive(getattr(self, name), f"config.tuning.{name}"))
+        object.__setattr__(self, "ground_margin",
+                           check_positive(self.ground_margin, "config.tuning.ground_margin", allow_zero=True))
+        try:
+            bins = tuple(int(b) for b in self.bins)
+        except (TypeError, ValueError):
+            raise TypeError(f"config.tuning.bins: expected increasing point counts, got {self.bins!r}") from None
+        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
+            raise ValueError(f"config.tuning.bins: expected strictly increasing positive point counts, "
+                             f"got {self.bins!r}")
+        object.__setattr__(self, "bins", bins)
+
+
+#: The 0.1 flat fields of ``VerifyConfig`` in their 0.1 order (the layout
+#: :meth:`RepairConfig.fingerprint` hashes and ``VerifyConfig`` still accepts, D-26.41).
+_TUNING = tuple(f.name for f in fields(VerifyTuning))
+_FLAT_0_1 = ("candidates", "pool", "size_tol", "radius", "ground_margin", "bins", "register", "search",
+             "footprint", "thresholds", "rule")
+
+
+@dataclass(frozen=True)
+class VerifiedGate:
+    """The verified gate (:mod:`simfuse.gate._verify`; D-11.2): size-consistent candidates posed at
+    the pseudo box, scored by coverage and free space, accepted per point-support bin, registered
+    in BEV. Frozen; validated on construction. The user-facing knobs are flat; the tuning is
+    grouped in ``tuning`` (:class:`VerifyTuning`, D-26.40), whose fields read through
+    (``gate.pool is gate.tuning.pool``). Defaults: D-11.2 unless a field says otherwise.
+
+    >>> g = VerifiedGate()
+    >>> g.name, g.candidates, g.pool, round(g.radius, 2), g.bins, g.footprint
+    ('verified', 5, 32, 0.2, (10, 30, 100), None)
+    >>> VerifiedGate(tuning=VerifyTuning(radius=0.3)).radius
+    0.3
+    >>> g.bin_of([0, 9, 10, 99, 100, 5000]).tolist()
+    [0, 0, 1, 2, 3, 3]
+    """
+
+    name: ClassVar[str] = "verified"
+
+    register: bool = True
+    """Refine the BEV centre of accepted objects (:func:`simfuse.gate.register_bev`)."""
     footprint: Optional[str] = None
     """The box size the registration fits in, one of :data:`FOOTPRINTS`. None (default, D-26.3):
     the replacement box's size, i.e. ``simulation.box_dims`` of the :class:`RepairConfig` holding
@@ -142,23 +187,12 @@ class VerifiedGate:
     """Metres above the pseudo box's top where ``max_overflow``'s column starts (``[0, 1)``; only
     read with ``max_overflow`` set). 0 (D-25.10, chosen on KITTI -> aiMotive); 0.3 keeps a
     car's own roof out when the teacher's top face errs low (synthetic teachers, D-25.11)."""
+    tuning: VerifyTuning = field(default_factory=VerifyTuning)
+    """Candidate search, scoring geometry, support bins, registration range (:class:`VerifyTuning`)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "candidates", check_int(self.candidates, "config.candidates", minimum=1))
-        object.__setattr__(self, "pool", check_int(self.pool, "config.pool", minimum=1))
-        if self.pool < self.candidates:
-            raise ValueError(f"config.pool: expected >= config.candidates ({self.candidates}), got {self.pool}")
-        for name in ("size_tol", "radius", "search"):
-            object.__setattr__(self, name, check_positive(getattr(self, name), f"config.{name}"))
-        object.__setattr__(self, "ground_margin",
-                           check_positive(self.ground_margin, "config.ground_margin", allow_zero=True))
-        try:
-            bins = tuple(int(b) for b in self.bins)
-        except (TypeError, ValueError):
-            raise TypeError(f"config.bins: expected increasing point counts, got {self.bins!r}") from None
-        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
-            raise ValueError(f"config.bins: expected strictly increasing positive point counts, got {self.bins!r}")
-        object.__setattr__(self, "bins", bins)
+        if not isinstance(self.tuning, VerifyTuning):
+            raise TypeError(f"config.tuning: expected a VerifyTuning, got {type(self.tuning).__name__}")
         if not isinstance(self.register, bool):
             raise TypeError(f"config.register: expected a bool, got {type(self.register).__name__}")
         if self.footprint is not None and self.footprint not in FOOTPRINTS:
@@ -180,7 +214,24 @@ class VerifiedGate:
                 raise ValueError(f"config.thresholds: expected 'auto', 'calibration' or (coverage, free_space, "
                                  f"cosine) triples, got {t!r}")
         else:
-            object.__setattr__(self, "thresholds", check_thresholds(t, len(bins) + 1, "config.thresholds"))
+            object.__setattr__(self, "thresholds", check_thresholds(t, self.n_bins, "config.thresholds"))
+
+    # the tuning fields read through (read-only): the kernels, the naive reference and 0.1 code
+    # reading ``VerifyConfig(...).pool`` keep one spelling (D-26.40)
+    candidates = property(lambda self: self.tuning.candidates, doc="``tuning.candidates``.")
+    pool = property(lambda self: self.tuning.pool, doc="``tuning.pool``.")
+    size_tol = property(lambda self: self.tuning.size_tol, doc="``tuning.size_tol``.")
+    radius = property(lambda self: self.tuning.radius, doc="``tuning.radius``.")
+    ground_margin = property(lambda self: self.tuning.ground_margin, doc="``tuning.ground_margin``.")
+    bins = property(lambda self: self.tuning.bins, doc="``tuning.bins``.")
+    search = property(lambda self: self.tuning.search, doc="``tuning.search``.")
+
+    def flat(self) -> dict:
+        """The settings in the 0.1 ``VerifyConfig`` layout, ``{name: value}`` in 0.1 field order, then
+        the flat fields newer than 0.1 (what :meth:`RepairConfig.fingerprint` hashes, D-26.41)."""
+        out = {name: getattr(self, name) for name in _FLAT_0_1}
+        out.update((f.name, getattr(self, f.name)) for f in fields(self) if f.name not in out and f.name != "tuning")
+        return out
 
     @property
     def n_bins(self) -> int:
@@ -263,12 +314,52 @@ class VerifiedGate:
         return self.bind(box_dims) if self.footprint is None else self
 
 
-@dataclass(frozen=True)
+def _reject_flat_tuning(init: Any) -> Any:
+    """``VerifiedGate.__init__`` answering a flat tuning keyword (new in 0.2, never released flat:
+    no deprecation path) with a ``TypeError`` that says where it lives (D-26.40)."""
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        flat = [k for k in kwargs if k in _TUNING]
+        if flat and type(self) is VerifiedGate:
+            spelled = ", ".join(f"{k}=..." for k in flat)
+            raise TypeError(f"VerifiedGate({spelled}): tuning fields are grouped; write "
+                            f"VerifiedGate(tuning=VerifyTuning({spelled}))")
+        init(self, *args, **kwargs)
+    return __init__
+
+
+VerifiedGate.__init__ = _reject_flat_tuning(VerifiedGate.__init__)  # type: ignore[method-assign]
+
+
+@dataclass(frozen=True, init=False)
 class VerifyConfig(VerifiedGate):
     """Deprecated (removed in 0.3): :class:`VerifiedGate`, whose ``footprint`` follows the repair's
-    ``simulation.box_dims``; this old name keeps its old default ``footprint="source"``."""
+    ``simulation.box_dims``; this old name keeps its old default ``footprint="source"`` and its 0.1
+    flat keywords, positional order included, which land in ``tuning`` (D-26.41). Fields newer
+    than 0.1 (``max_overflow``, ...) are keyword-only."""
 
     footprint: Optional[str] = "source"
+
+    def __init__(self, candidates: Any = None, pool: Any = None, size_tol: Any = None, radius: Any = None,
+                 ground_margin: Any = None, bins: Any = None, register: Any = True, search: Any = None,
+                 footprint: Optional[str] = "source", thresholds: Any = "auto", rule: str = "thresholds", *,
+                 tuning: Optional[VerifyTuning] = None, **newer: Any) -> None:
+        given = VerifyTuning() if tuning is None else tuning
+        if not isinstance(given, VerifyTuning):
+            raise TypeError(f"config.tuning: expected a VerifyTuning, got {type(given).__name__}")
+        flat = dict(candidates=candidates, pool=pool, size_tol=size_tol, radius=radius, ground_margin=ground_margin,
+                    bins=bins, search=search)
+        values = dict(register=register, footprint=footprint, thresholds=thresholds, rule=rule,
+                      tuning=replace(given, **{k: v for k, v in flat.items() if v is not None}))
+        for f in fields(self):
+            if f.name not in values:
+                default = f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+                values[f.name] = newer.pop(f.name, default)
+        if newer:
+            raise TypeError(f"VerifyConfig: unexpected keyword argument(s) {sorted(newer)}")
+        for name, value in values.items():
+            object.__setattr__(self, name, value)
+        self.__post_init__()
 
     def __post_init__(self) -> None:
         warnings.warn("simfuse VerifyConfig is deprecated and removed in 0.3: use simfuse.gate.VerifiedGate(...) "

@@ -145,7 +145,7 @@ class RepairConfig:
 
         state = {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name not in ("gate", "verify")}
         verify = self.gate.legacy_verify(self.simulation.box_dims)
-        v = dict(plain(verify), type="VerifyConfig")
+        v = dict({k: plain(x) for k, x in verify.flat().items()}, type="VerifyConfig")
         if v.get("max_overflow") is None:  # fields newer than 0.1, hashed only when set (D-25.10)
             v.pop("max_overflow", None)
             v.pop("overflow_gap", None)
