@@ -71,11 +71,12 @@ from .model import BEVDetector
 from .refresh import ALL_ARMS, ARMS, Arm, Refresher
 from .objscale import normalize_object_size, size_shifted_worlds
 from .source import SourceSpec, cached_source
+from .st3d import calibrate_band
 from .repair_modes import CALIBRATION_FRAMES, REPAIR_MODES, prepare_repair
 from .report import AP_KEYS, format_tables, gap_check, summarize
 from .train import evaluate, predict, train_epochs
 
-__all__ = ["ARMS", "ALL_ARMS", "ROWS", "in_grid", "gt_per_bin", "SUPPORT_BINS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_ablation", "cmlr_sweep_configs", "score_calibration", "format_tables", "main"]
+__all__ = ["ARMS", "ALL_ARMS", "ROWS", "in_grid", "gt_per_bin", "SUPPORT_BINS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_ablation", "cmlr_sweep_configs", "score_calibration", "source_band", "format_tables", "main"]
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
 ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised",
@@ -232,6 +233,10 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         raise ValueError(f"baselines: expected a subset of ('sn', 'ros'), got {list(baselines)!r}")
     if runs is None:
         runs = [(k, a, simfuse.CMLRConfig()) for k, a in ARMS.items()]
+    calibrated = [k for k, a, _ in runs if a.calibrated]
+    if calibrated and run.n_source_test < 1:
+        raise ValueError(f"n_source_test: the calibrated-band arm(s) {calibrated} calibrate on held-out source "
+                         f"scans (D-22.20), expected >= 1, got {run.n_source_test}")
     kinds = ["source"] + [k for k in ("sn", "ros") if k in baselines or any(a.init == k for _, a, _ in runs)]
     if "sn" in kinds and size_res is None:
         raise ValueError("size_res: the SN baseline / st3d_sn arm needs the (l, w, h) size residual "
@@ -287,6 +292,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     timings.update({f"train_{k}": [] for k in kinds})
     source_on_source: List[Dict[str, float]] = []
     calibration: List[Dict[str, Any]] = []
+    band_calibration: List[Dict[str, Any]] = []
     curves: Dict[str, List[Any]] = {k: [] for k in kinds}
     best_epochs: Dict[str, List[int]] = {k: [] for k in kinds}
     cache_log: Dict[str, List[Any]] = {k: [] for k in kinds}
@@ -343,6 +349,13 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                                              ap_options=ap_options)["ap"])
             calibration.append(score_calibration(src_dets, src_test))
             log(f"  source-only on source test: {_fmt_ap(source_on_source[-1])}")
+            if calibrated:
+                band = source_band(src_dets, src_test, run.st3d, log=log)
+                band_calibration.append({"seed": int(seed), **band.as_dict()})
+                cal_run = run.replace(st3d=band.config(run.st3d))
+                log(f"  ST3D band calibrated on source (D-22.20): neg {band.neg_thresh:.3f} pos {band.pos_thresh:.3f} "
+                    f"(fixed {run.st3d.neg_thresh:g} / {run.st3d.pos_thresh:g}; {band.n} detections, "
+                    f"reached {band.reached})")
         if oracle:
             log(f"  row target_oracle ({run.source_epochs} epochs x {len(tgt_gt_samples)} target scans, from scratch)")
             om, sec = from_scratch(tgt_gt_samples, seed)
@@ -365,7 +378,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                 gt = src_samples if key == "source_cont" else tgt_gt_samples
                 fetch = lambda e, gt=gt: gt  # noqa: E731
             else:
-                refresher = Refresher(arm, tgt_train, memory, run, repair_cfg, cmlr, log)
+                refresher = Refresher(arm, tgt_train, memory, cal_run if arm.calibrated else run, repair_cfg, cmlr, log)
                 current: List[List[Sample]] = []
 
                 def fetch(e, m=m, refresher=refresher, current=current):
@@ -403,6 +416,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         "per_seed": per_seed, "summary": summary, "refresh": refresh_log,
         "reliability_last_refresh": reliability, "source_only_on_source": source_on_source,
         "source_score_calibration": calibration,
+        # per seed: the calibrated ST3D band of the calibrated arms (D-22.20); [] when none ran
+        "st3d_band_calibration": band_calibration,
         "source_models": {k: {"spec": specs[k].params(), "curve": curves[k], "best_epoch": best_epochs[k],
                               "cache": cache_log[k]} for k in kinds},
         "target_test": {"n_scenes": len(tgt_test), "gt_per_bin": dict(zip(("0-15", "16-30", ">=31"), test_bins))},
@@ -443,6 +458,25 @@ def score_calibration(dets, scenes, edges: Sequence[float] = tuple(np.round(np.a
         rows.append({"lo": float(lo), "hi": float(hi), "n": int(m.sum()),
                      "mean_iou": float(iou[m].mean()) if m.any() else None})
     return {"bins": rows}
+
+
+def source_band(dets, scenes, base, *, log=print):
+    """ST3D's band of ``base`` (an ``ST3DConfig``) calibrated on the source-only model's detections
+    ``dets`` on held-out *labelled source* ``scenes`` (``st3d.calibrate_band``, docs/decisions.md
+    D-22.20): each detection's 3D IoU to its best GT box, as :func:`score_calibration`. A target the
+    fit never reaches is logged and warned about (RuntimeWarning) and keeps the fixed value."""
+    import warnings
+
+    from simfuse.metrics import match_to_gt
+
+    sc = np.concatenate([np.asarray(d.scores, np.float64) for d in dets]) if dets else np.zeros(0)
+    iou = np.concatenate([match_to_gt(d.boxes, s.boxes).iou if d.boxes.shape[0] else np.zeros(0)
+                          for d, s in zip(dets, scenes)]) if dets else np.zeros(0)
+
+    def warn(msg: str) -> None:
+        log(f"  WARNING: {msg}")
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    return calibrate_band(sc, np.clip(iou, 0.0, 1.0), base, warn=warn)
 
 
 def _sensor_dict(s: Any) -> Dict[str, Any]:

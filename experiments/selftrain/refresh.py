@@ -51,6 +51,14 @@ class Arm:
     """The source model the arm starts from (``experiments.selftrain.source.SOURCE_KINDS``):
     ``"source"`` (plain source-only), ``"sn"`` (ST3D w/ SN) or ``"ros"`` (ST3D's own ROS
     pre-training; issue 22)."""
+    calibrated: bool = False
+    """ST3D's band mapped onto our score through the source-only model's score -> IoU curve on
+    held-out *labelled source* scans, per seed (``st3d.calibrate_band``, docs/decisions.md D-22.20);
+    else ST3D's fixed ``RunConfig.st3d`` band. Needs ``st3d``."""
+
+    def __post_init__(self) -> None:
+        if self.calibrated and not self.st3d:
+            raise ValueError(f"calibrated: the calibrated band is ST3D's (st3d=True), got st3d=False for arm {self.key!r}")
 
 
 ARMS: Dict[str, Arm] = {a.key: a for a in (
@@ -65,9 +73,11 @@ ARMS: Dict[str, Arm] = {a.key: a for a in (
 EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
     Arm("st3d_sn", "ST3D (w/ SN)", st3d=True, init="sn"),
     Arm("st3d_ros", "ST3D (ROS pre-training)", st3d=True, init="ros"),
+    Arm("st3d_cal", "ST3D (band calibrated on source)", st3d=True, calibrated=True),
 )}
 """Arms that start from another source model (issue 22): only run when asked for (``--arms``);
-they need the transfer's size statistics (SN) or cost a second source training (ROS)."""
+they need the transfer's size statistics (SN) or cost a second source training (ROS); ``st3d_cal``
+needs held-out source scans (``RunConfig.n_source_test``) to calibrate its band on (D-22.20)."""
 ALL_ARMS: Dict[str, Arm] = {**ARMS, **EXTRA_ARMS}
 
 

@@ -14,6 +14,10 @@ Read from github.com/CVMI-Lab/ST3D (``pcdet/utils/self_training_utils.py``,
   the new refresh, with memory voting (``consistency_ensemble``).
 - :func:`refresh_schedule` — ST3D's refresh epochs: every ``UPDATE_PSEUDO_LABEL`` epoch (``[0]``)
   plus every ``UPDATE_PSEUDO_LABEL_INTERVAL``-th epoch (``train_st_utils.train_model_st``).
+- :func:`calibrate_band` — ours, not ST3D's: ST3D's two thresholds read as IoUs and mapped onto our
+  score through the source-only model's isotonic score -> IoU curve on held-out *labelled source*
+  scans (the ``st3d_cal`` arm; docs/decisions.md D-22.20), with :func:`isotonic_increasing` and its
+  slow reference :func:`isotonic_increasing_reference`.
 
 How the detector treats ignored boxes follows ST3D's trainer and configs: the dense head (ST3D:
 the anchor head, whose assigner gives an ignore box's anchors label -1) neither learns them as
@@ -28,14 +32,16 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import NamedTuple, Optional, Tuple
+import warnings
+from typing import Any, Dict, NamedTuple, Optional, Tuple
 
 import numpy as np
 
 import simfuse
 
 __all__ = ["ST3DConfig", "PseudoLabelSet", "band_split", "consistency_ensemble", "ensemble_or_replace",
-           "refresh_schedule"]
+           "refresh_schedule", "BandCalibration", "calibrate_band", "isotonic_increasing",
+           "isotonic_increasing_reference", "MIN_CALIBRATION_DETECTIONS"]
 
 
 @dataclass(frozen=True)
@@ -193,3 +199,133 @@ def ensemble_or_replace(old: Optional[PseudoLabelSet], new: PseudoLabelSet, cfg:
     if old is None or not cfg.ensemble:
         return new
     return consistency_ensemble(old, new, cfg)
+
+
+MIN_CALIBRATION_DETECTIONS = 20
+"""Fewer source detections than this make :func:`calibrate_band` a ValueError (D-22.20)."""
+
+
+def isotonic_increasing(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Non-decreasing least-squares fit of ``y`` on ``x`` (pool adjacent violators).
+
+    x: (N,) float — e.g. detection scores; y: (N,) float — e.g. their 3D IoU to the best GT.
+    Equal ``x`` are pooled first (one fitted value per distinct ``x``). Returns (N,) float64, the
+    fitted value of each input row, in the input order.
+
+    >>> isotonic_increasing(np.array([0.1, 0.2, 0.3]), np.array([0.5, 0.1, 0.9])).tolist()
+    [0.3, 0.3, 0.9]
+    """
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    if x.shape != y.shape:
+        raise ValueError(f"y: expected shape {x.shape} to match x, got {y.shape}")
+    if x.size == 0:
+        return np.zeros(0)
+    ux, inv = np.unique(x, return_inverse=True)
+    w = np.bincount(inv).astype(np.float64)
+    m = np.bincount(inv, weights=y) / w
+    # blocks as a stack of (mean, weight, count of distinct x)
+    means, weights, counts = [], [], []
+    for mi, wi in zip(m, w):
+        means.append(mi), weights.append(wi), counts.append(1)
+        while len(means) > 1 and means[-2] > means[-1]:
+            m2, w2, c2 = means.pop(), weights.pop(), counts.pop()
+            means[-1] = (means[-1] * weights[-1] + m2 * w2) / (weights[-1] + w2)
+            weights[-1] += w2
+            counts[-1] += c2
+    fit = np.repeat(np.asarray(means), counts)
+    return fit[inv]
+
+
+def isotonic_increasing_reference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Slow, obviously correct :func:`isotonic_increasing`: the min-max formula of isotonic
+    regression over the G distinct x (sorted), f_i = min_{k >= i} max_{j <= i} mean(y of groups
+    j..k), O(G^3); same arguments and result."""
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    if x.size == 0:
+        return np.zeros(0)
+    ux = np.unique(x)
+    sums = np.array([y[x == u].sum() for u in ux])
+    cnts = np.array([(x == u).sum() for u in ux], np.float64)
+    g = ux.size
+    f = np.empty(g)
+    for i in range(g):
+        f[i] = min(max(sums[j:k + 1].sum() / cnts[j:k + 1].sum() for j in range(i + 1)) for k in range(i, g))
+    return f[np.searchsorted(ux, x)]
+
+
+class BandCalibration(NamedTuple):
+    """ST3D's band mapped onto our score (:func:`calibrate_band`).
+
+    neg_thresh, pos_thresh: the calibrated thresholds (scores); n: source detections used;
+    reached: {"pos", "neg"} -> whether the fit reaches the IoU target (False: ST3D's fixed value
+    kept); censored: {"pos", "neg"} -> the fit is at the target already at the lowest detection
+    score; targets: {"pos", "neg"} the IoU targets; curve: [(score, fitted IoU)] at the fit's steps."""
+
+    neg_thresh: float
+    pos_thresh: float
+    n: int
+    reached: Dict[str, bool]
+    censored: Dict[str, bool]
+    targets: Dict[str, float]
+    curve: Tuple[Tuple[float, float], ...]
+
+    def config(self, base: ST3DConfig) -> ST3DConfig:
+        """``base`` with this band."""
+        return base.replace(neg_thresh=self.neg_thresh, pos_thresh=self.pos_thresh)
+
+    def as_dict(self) -> Dict[str, Any]:
+        d = self._asdict()
+        d["curve"] = [list(c) for c in self.curve]
+        return d
+
+
+def calibrate_band(scores: np.ndarray, ious: np.ndarray, base: ST3DConfig = ST3DConfig(), *,
+                   warn=None) -> BandCalibration:
+    """ST3D's ``pos_thresh`` / ``neg_thresh`` of ``base``, read as IoUs, mapped onto the score axis
+    of ``scores`` (docs/decisions.md D-22.20).
+
+    scores: (N,) float — a source-only model's detection scores on held-out *labelled source* scans;
+    ious: (N,) float in [0, 1] — each detection's 3D IoU to its best GT box (0: none).
+    f = :func:`isotonic_increasing` (scores, ious); each threshold is the lowest detection score whose
+    f reaches the IoU target. A target f never reaches keeps ``base``'s value (``reached`` False; a
+    warning through ``warn``, default ``warnings.warn``); ``neg_thresh`` is capped at ``pos_thresh``.
+    ValueError for fewer than :data:`MIN_CALIBRATION_DETECTIONS` detections, mismatched shapes,
+    scores outside [0, 1] or non-finite values.
+
+    >>> c = calibrate_band(np.linspace(0.05, 0.5, 40), np.linspace(0.0, 0.8, 40))
+    >>> round(c.neg_thresh, 3), round(c.pos_thresh, 3)
+    (0.2, 0.396)
+    """
+    s = np.asarray(scores, np.float64).reshape(-1)
+    u = np.asarray(ious, np.float64).reshape(-1)
+    if s.shape != u.shape:
+        raise ValueError(f"ious: expected shape {s.shape} to match scores, got {u.shape}")
+    if not (np.isfinite(s).all() and np.isfinite(u).all()):
+        raise ValueError("scores, ious: expected finite values, got NaN or inf")
+    if s.size and (s.min() < 0 or s.max() > 1):
+        raise ValueError(f"scores: expected values in [0, 1], got [{s.min():.3g}, {s.max():.3g}]")
+    if u.size and (u.min() < 0 or u.max() > 1):
+        raise ValueError(f"ious: expected values in [0, 1], got [{u.min():.3g}, {u.max():.3g}]")
+    if s.size < MIN_CALIBRATION_DETECTIONS:
+        raise ValueError(f"scores: expected >= {MIN_CALIBRATION_DETECTIONS} source detections to calibrate "
+                         f"ST3D's band (degenerate calibration), got {s.size}")
+    warn = warn or (lambda msg: warnings.warn(msg, RuntimeWarning, stacklevel=3))
+    order = np.argsort(s, kind="stable")
+    s, u = s[order], u[order]
+    f = isotonic_increasing(s, u)
+    targets = {"pos": float(base.pos_thresh), "neg": float(base.neg_thresh)}
+    out, reached, censored = {}, {}, {}
+    for k, t in targets.items():
+        hit = np.nonzero(f >= t)[0]
+        reached[k] = bool(hit.size)
+        censored[k] = bool(hit.size and hit[0] == 0)
+        out[k] = float(s[hit[0]]) if hit.size else t
+        if not hit.size:
+            warn(f"calibrate_band: the source score -> IoU fit never reaches IoU {t:g} (max {f.max():.3f} over "
+                 f"{s.size} detections); {k}_thresh keeps ST3D's fixed {t:g}")
+    neg = min(out["neg"], out["pos"])
+    steps = np.r_[0, np.nonzero(np.diff(f))[0] + 1]
+    curve = tuple((float(s[i]), float(f[i])) for i in steps)
+    return BandCalibration(neg, out["pos"], int(s.size), reached, censored, targets, curve)

@@ -26,6 +26,12 @@ paired by seed, mean ± standard error of the per-seed differences:
    source-only's seed mean (the source model is converged);
 4. Vehicle -> Drone: ST3D − source-only >= +3 AP_3D@0.7.
 
+``--st3d-cal`` adds the row ``st3d_cal`` to every transfer: ST3D with its band calibrated on the
+source-only model's held-out *labelled source* detections (docs/decisions.md D-22.20), reported as
+ST3D (cal) − source-only and ST3D (cal) − ST3D, paired by seed, without a target; the calibrated
+band per seed is in the JSON (``st3d_band_calibration``) and the .md. ``--skip target_sup
+source_cont`` leaves the target-supervised row and the control out (a shorter run; their checks go).
+
 No Target Simulation row runs here (issue 22: never tune the testbed toward TS). Writes
 ``<out>/testbed_<UTC time>_<size>[_<transfers>].json`` and ``.md`` (never an existing name).
 """
@@ -55,7 +61,7 @@ from .source import code_fingerprint
 from .targets import paired
 
 __all__ = ["TRANSFERS", "WORLD", "testbed_config", "testbed_tiny_config", "acceptance", "format_acceptance",
-           "run_testbed", "merge_seeds", "format_report", "SN_MIN_GAIN", "ST3D_MIN_GAIN", "ST3D_GAP_SHARE", "DRONE_ST3D_MIN_GAIN", "main"]
+           "run_testbed", "OPTIONAL_ROWS", "merge_seeds", "format_report", "SN_MIN_GAIN", "ST3D_MIN_GAIN", "ST3D_GAP_SHARE", "DRONE_ST3D_MIN_GAIN", "main"]
 
 WORLD = "field"
 """The world of both transfers (``simfuse.synthetic.WORLD_PRESETS["field"]``: cars out to >= 70 m)."""
@@ -140,6 +146,10 @@ def acceptance(results: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
                     f"≥ {ST3D_GAP_SHARE:.0%}" if t == "nusc_kitti" else "(reported)",
                     {"mean": share, "gap": gap, "gain": d["mean"]},
                     (None if share is None else bool(share >= ST3D_GAP_SHARE)) if t == "nusc_kitti" else None)
+        if "st3d_cal" in ps:
+            add(t, "ST3D (band calibrated on source) − source-only", "(reported)", paired(_ap(so), _ap(ps["st3d_cal"])), None)
+            if "st3d" in ps:
+                add(t, "ST3D (band calibrated on source) − ST3D", "(reported)", paired(_ap(ps["st3d"]), _ap(ps["st3d_cal"])), None)
         if "st3d_sn" in ps:
             add(t, "ST3D (w/ SN) − source-only", "(reported)", paired(_ap(so), _ap(ps["st3d_sn"])), None)
         bins = res.get("target_test", {}).get("gt_per_bin")
@@ -209,9 +219,14 @@ class _Load:
         return {"min": float(a.min()), "mean": float(a.mean()), "max": float(a.max()), "n": int(a.size)}
 
 
+OPTIONAL_ROWS = ("target_sup", "source_cont")
+"""Rows every transfer runs unless ``skip`` names them (the target-supervised row, the control)."""
+
+
 def run_testbed(transfers: Sequence[str], run: RunConfig, *, out_dir: Path, cache_dir: Optional[Path],
-                skip: Sequence[str] = (), log=print) -> Dict[str, Any]:
-    """Run the named :data:`TRANSFERS` with ``run`` (without the baseline rows / arms in ``skip``);
+                skip: Sequence[str] = (), log=print, st3d_cal: bool = False) -> Dict[str, Any]:
+    """Run the named :data:`TRANSFERS` with ``run`` (without the baseline rows / arms / rows of
+    :data:`OPTIONAL_ROWS` in ``skip``; ``st3d_cal``: also the ``st3d_cal`` arm, D-22.20);
     returns ``{"transfers": {key: result}, "acceptance": ..., "wall_s": ..., "load_1min": ...}``."""
     bad = [t for t in transfers if t not in TRANSFERS]
     if bad:
@@ -228,11 +243,12 @@ def run_testbed(transfers: Sequence[str], run: RunConfig, *, out_dir: Path, cach
         src_w = tgt_w = size_res = None
         if spec["size_shift"]:
             src_w, tgt_w, size_res = size_shifted_worlds(WORLD, spec["source"], spec["target"])
-        runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in spec["arms"] if k not in skip]
+        arms = tuple(spec["arms"]) + (("st3d_cal",) if st3d_cal else ())
+        runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in arms if k not in skip]
         t0 = time.perf_counter()
         logl(f"== {t}: {spec['source']} -> {spec['target']} ({WORLD} world{', size-shifted' if spec['size_shift'] else ''})")
         res = run_ablation(spec["source"], spec["target"], run, out_dir=out_dir / "ckpt_testbed", runs=runs,
-                           target_sup=True, world=WORLD, source_continue=True, source_world=src_w, target_world=tgt_w,
+                           target_sup="target_sup" not in skip, world=WORLD, source_continue="source_cont" not in skip, source_world=src_w, target_world=tgt_w,
                            baselines=[b for b in spec["baselines"] if b not in skip], size_res=None if size_res is None else list(size_res),
                            cache_dir=cache_dir, log=logl)
         res["source_label"], res["target_label"] = spec["label"].split(" → ")
@@ -269,6 +285,7 @@ def merge_seeds(parts: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
                                         for f in ("curve", "best_epoch", "cache")}}
                             for k, v in first.get("source_models", {}).items()}
     out["source_only_on_source"] = [x for r in parts for x in r.get("source_only_on_source", [])]
+    out["st3d_band_calibration"] = [x for r in parts for x in r.get("st3d_band_calibration", [])]
     out["timings_s"] = {k: ([x for r in parts for x in r["timings_s"][k]] if isinstance(v, list)
                             else sum(float(r["timings_s"][k]) for r in parts))
                         for k, v in first["timings_s"].items()}
@@ -300,11 +317,23 @@ def _write_new(path: Path, text: str) -> None:
         tmp.unlink()
 
 
+def _bands(results: Dict[str, Dict[str, Any]], labels: Dict[str, str]) -> str:
+    lines = ["| Transfer | seed | neg_thresh | pos_thresh | source detections | reached (pos, neg) |", "|---|--:|--:|--:|--:|---|"]
+    for t, res in results.items():
+        for b in res.get("st3d_band_calibration", []):
+            lines.append(f"| {labels.get(t, t)} | {b['seed']} | {b['neg_thresh']:.3f} | {b['pos_thresh']:.3f} | {b['n']} | "
+                         f"{b['reached']['pos']}, {b['reached']['neg']} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
 def format_report(rep: Dict[str, Any]) -> str:
     labels = rep["labels"]
     parts = ["## Testbed acceptance", "", format_acceptance(rep["acceptance"], labels), "", "## Rows (mean ± std over seeds)", "",
              _summary_rows(rep["transfers"], labels), "", "## Convergence of the source models (held-out source scans)", "",
              _curves(rep["transfers"], labels)]
+    bands = _bands(rep["transfers"], labels)
+    if bands:
+        parts += ["", "## ST3D band calibrated on labelled source scans (D-22.20; fixed: 0.25 / 0.6)", "", bands]
     def wall(w) -> str:
         if isinstance(w, list):  # merged: one entry per process, run side by side
             return f"{max(w) / 60:.1f} min (longest of {len(w)} processes side by side; {sum(w) / 60:.1f} min summed)"
@@ -354,7 +383,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "transfer from several runs concatenated)")
     p.add_argument("--write", action="store_true", help="with --from: also write the merged JSON / .md to --out")
     p.add_argument("--skip", nargs="+", default=[], metavar="ROW",
-                   help="leave these baseline rows / arms out (e.g. ros: one source training less per seed)")
+                   help="leave these baseline rows / arms out (e.g. ros: one source training less per seed; "
+                        "target_sup, source_cont: the target-supervised row, the control)")
+    p.add_argument("--st3d-cal", action="store_true",
+                   help="also the st3d_cal arm: ST3D's band calibrated on labelled source scans (D-22.20)")
     a = p.parse_args(argv)
     if a.from_json:
         parts: Dict[str, List[Dict[str, Any]]] = {}
@@ -403,11 +435,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     def log(msg: str) -> None:
         print(f"[{datetime.now(timezone.utc):%H:%M:%S}] {msg}", flush=True)
-    known = {x for t in TRANSFERS.values() for x in (*t["baselines"], *t["arms"])}
+    known = {x for t in TRANSFERS.values() for x in (*t["baselines"], *t["arms"])} | set(OPTIONAL_ROWS) | {"st3d_cal"}
     if set(a.skip) - known:
         p.error(f"--skip: expected rows of {sorted(known)}, got {sorted(set(a.skip) - known)}")
     rep = run_testbed(a.transfers, run, out_dir=Path(a.out) if a.tiny else Path("out/selftrain"), cache_dir=cache,
-                      skip=a.skip, log=log)
+                      skip=a.skip, log=log, st3d_cal=a.st3d_cal)
     rep.update(command=["python", "-m", "experiments.selftrain.testbed"] + list(argv if argv is not None else sys.argv[1:]),
                started_utc=started.isoformat(timespec="seconds"), total_s=time.perf_counter() - t0,
                size="tiny" if a.tiny else "testbed")
