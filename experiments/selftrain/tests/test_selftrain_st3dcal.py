@@ -124,7 +124,8 @@ def test_calibrated_arm_needs_st3d_and_source_scans(tmp_path):
                               runs=[("st3d_cal", refresh.ALL_ARMS["st3d_cal"], None)], log=lambda m: None)
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # 5 s on an idle machine, ~55 s at load 4 (measured); like the other tiny testbed runs
+@pytest.mark.filterwarnings("ignore:average_precision.*counted GTs:UserWarning")  # tiny test sets: < 40 GTs
 def test_tiny_testbed_run_gives_the_calibrated_band_to_st3d_cal_only(tmp_path, monkeypatch):
     """``testbed --tiny --st3d-cal``: the band computed on the source scans (here a known one, since a
     two-epoch model reaches no IoU target) is the band the ``st3d_cal`` arm refreshes with, in every
