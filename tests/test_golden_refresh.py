@@ -1,8 +1,9 @@
 """Behaviour unchanged, bit for bit (issue 26): seeded refreshes on the synthetic world give the
 edit stores that the code before the restructuring gave. The digests in
-``tests/data/golden_refresh.json`` were written by ``tests/data/make_golden_refresh.py`` on main
-5bc014c; a change meant to alter the repair's output rewrites them and says so in
-docs/decisions.md."""
+``tests/data/golden_refresh.json`` were first written by ``tests/data/make_golden_refresh.py`` on
+main 5bc014c and rewritten once since, for the in-box fix of D-25.2 (D-25.3: only ``default`` and
+``default_clear_visibility`` changed); a change meant to alter the repair's output rewrites them and
+says so in docs/decisions.md."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Write ``tests/data/golden_refresh.json``: digests of seeded refreshes, made once with the code as
-it stood before issue 26's restructuring (main 5bc014c), so ``tests/test_golden_refresh.py`` can show
+"""Write ``tests/data/golden_refresh.json``: digests of seeded refreshes, first made with the code as
+it stood before issue 26's restructuring (main 5bc014c; rewritten for D-25.2's in-box fix, D-25.3), so ``tests/test_golden_refresh.py`` can show
 the restructured code gives the same edit stores bit for bit (issue 26, "behaviour unchanged").
 
 Run from the repository root: ``PYTHONPATH=src python tests/data/make_golden_refresh.py``. Rewrite
