@@ -9,8 +9,8 @@ Transfers (:data:`TRANSFERS`), both on the ``"field"`` world (cars out to >= 70 
 +-51.2 m, :func:`testbed_config`):
 
 - ``nusc_kitti``: nuScenes-like (HDL-32, nuScenes car sizes) -> KITTI-like (HDL-64, KITTI car sizes),
-  ``simfuse.synthetic.car_sizes``; rows source-only, SN, ROS, ST3D, ST3D (w/ SN), target-supervised
-  and the equal-epochs control;
+  ``simfuse.synthetic.car_sizes``; rows source-only, SN, ROS, ST3D, ST3D (ROS pre-training: ST3D as
+  its paper runs it, D-22.22), ST3D (w/ SN), target-supervised and the equal-epochs control;
 - ``vehicle_drone``: Pi3DET vehicle -> the Pi3DET-faithful drone preset (``drone_pi3det``), same car
   sizes; rows source-only, ST3D, target-supervised and the control.
 
@@ -21,7 +21,8 @@ paired by seed, mean ± standard error of the per-seed differences:
 
 1. nuScenes -> KITTI: SN − source-only at AP_3D@0.7 > 0;
 2. nuScenes -> KITTI: ST3D − source-only >= +5 AP_3D@0.7, and ST3D closes >= 40 % of the
-   source-only -> target-supervised gap at AP_3D@0.7;
+   source-only -> target-supervised gap at AP_3D@0.7 -- ST3D with its ROS pre-training when that row
+   ran (``st3d_ros``, ST3D's own recipe; D-22.22), plain ST3D otherwise;
 3. every transfer: |control − source-only| at AP_3D@0.7 within one standard error of
    source-only's seed mean (the source model is converged);
 4. Vehicle -> Drone: ST3D − source-only >= +3 AP_3D@0.7.
@@ -73,7 +74,7 @@ KEY = "3d@0.7"
 
 TRANSFERS: Dict[str, Dict[str, Any]] = {
     "nusc_kitti": {"source": "nuscenes_hdl32", "target": "kitti_hdl64", "size_shift": True,
-                   "baselines": ("sn", "ros"), "arms": ("st3d", "st3d_sn"), "label": "nuScenes-like → KITTI-like"},
+                   "baselines": ("sn", "ros"), "arms": ("st3d", "st3d_ros", "st3d_sn"), "label": "nuScenes-like → KITTI-like"},
     "vehicle_drone": {"source": "vehicle", "target": "drone_pi3det", "size_shift": False, "baselines": (),
                       "arms": ("st3d",), "label": "Vehicle → Drone (Pi3DET)"},
 }
@@ -135,17 +136,24 @@ def acceptance(results: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
             add(t, "SN − source-only", f"> {SN_MIN_GAIN:g}", d, bool(d["mean"] > SN_MIN_GAIN))
         if "ros" in ps:
             add(t, "ROS − source-only", "(reported)", paired(_ap(so), _ap(ps["ros"])), None)
-        if "st3d" in ps:
-            d = paired(_ap(so), _ap(ps["st3d"]))
+        # On nuScenes -> KITTI the checked ST3D is ST3D as its paper runs it: ROS pre-training, then
+        # self-training (D-22.22); plain ST3D from the source-only model is then reported beside it.
+        st3d_row = "st3d_ros" if t == "nusc_kitti" and "st3d_ros" in ps else "st3d"
+        if st3d_row in ps:
+            d = paired(_ap(so), _ap(ps[st3d_row]))
             need = ST3D_MIN_GAIN if t == "nusc_kitti" else DRONE_ST3D_MIN_GAIN
-            add(t, "ST3D − source-only", f"≥ +{need:g}", d, bool(d["mean"] >= need))
+            name = "ST3D (ROS pre-training) − source-only" if st3d_row == "st3d_ros" else "ST3D − source-only"
+            add(t, name, f"≥ +{need:g}", d, bool(d["mean"] >= need))
             if "target_sup" in ps:
                 gap = float(np.mean(_ap(ps["target_sup"])) - np.mean(_ap(so)))
                 share = d["mean"] / gap if gap > 0 else None
-                add(t, "ST3D share of the source-only → target-supervised gap",
+                add(t, ("ST3D (ROS pre-training)" if st3d_row == "st3d_ros" else "ST3D")
+                    + " share of the source-only → target-supervised gap",
                     f"≥ {ST3D_GAP_SHARE:.0%}" if t == "nusc_kitti" else "(reported)",
                     {"mean": share, "gap": gap, "gain": d["mean"]},
                     (None if share is None else bool(share >= ST3D_GAP_SHARE)) if t == "nusc_kitti" else None)
+        if st3d_row == "st3d_ros" and "st3d" in ps:
+            add(t, "ST3D (no ROS pre-training) − source-only", "(reported)", paired(_ap(so), _ap(ps["st3d"])), None)
         if "st3d_cal" in ps:
             add(t, "ST3D (band calibrated on source) − source-only", "(reported)", paired(_ap(so), _ap(ps["st3d_cal"])), None)
             if "st3d" in ps:

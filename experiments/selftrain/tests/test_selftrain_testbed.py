@@ -263,3 +263,25 @@ def test_source_epochs_flag_reaches_config_and_cache_key(monkeypatch, capsys):
         assert "--source-epochs: expected an int >= 1" in capsys.readouterr().err
     assert np.finfo(np.float32).smallest_subnormal * np.float32(2) > 0  # flush-to-zero is off again
     assert len(seen) == 1
+
+
+def test_acceptance_checks_st3d_with_ros_pretraining_on_nusc_kitti():
+    """When the ``st3d_ros`` row ran, the nuScenes -> KITTI target check and the gap share read it
+    (ST3D's own recipe, D-22.22) and plain ST3D is reported, not checked; the drone keeps plain ST3D."""
+    so = [10.0, 12.0, 14.0]
+    acc = testbed.acceptance({
+        "nusc_kitti": _res({"source_only": so, "st3d": [11.0, 12.0, 15.0], "st3d_ros": [17.0, 18.0, 22.0],
+                            "target_sup": [30.0, 32.0, 34.0]}),
+        "vehicle_drone": _res({"source_only": so, "st3d": [14.0, 15.0, 17.0], "st3d_ros": [0.0, 0.0, 0.0]}),
+    })
+    c = {(x["transfer"], x["check"]): x for x in acc["checks"]}
+    ros = c[("nusc_kitti", "ST3D (ROS pre-training) − source-only")]
+    assert ros["value"]["mean"] == pytest.approx(7.0) and ros["met"] is True and ros["target"] == "≥ +5"
+    share = c[("nusc_kitti", "ST3D (ROS pre-training) share of the source-only → target-supervised gap")]
+    assert share["value"]["mean"] == pytest.approx(7.0 / 20.0) and share["met"] is False
+    plain = c[("nusc_kitti", "ST3D (no ROS pre-training) − source-only")]
+    assert plain["value"]["mean"] == pytest.approx(2.0 / 3.0) and plain["met"] is None
+    assert ("nusc_kitti", "ST3D − source-only") not in c
+    dr = c[("vehicle_drone", "ST3D − source-only")]
+    assert dr["value"]["mean"] == pytest.approx(10 / 3) and dr["met"] is True
+    assert "st3d_ros" in testbed.TRANSFERS["nusc_kitti"]["arms"]
