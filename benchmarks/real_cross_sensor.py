@@ -30,6 +30,7 @@ only; aiMotive -> KITTI is reported as it comes out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -47,7 +48,7 @@ if str(ROOT) not in sys.path:  # `python benchmarks/real_cross_sensor.py` from t
 from simfuse.boxes import iou_3d, iou_bev, points_in_boxes_mask, points_to_box_frame  # noqa: E402
 from simfuse.io import instances_from_scenes, read_kitti_frame  # noqa: E402
 from simfuse.gate import VerifiedGate, calibrate  # noqa: E402
-from simfuse.memory import ObjectMemory  # noqa: E402
+from simfuse.memory import ObjectMemory, normalize_sizes, size_residual  # noqa: E402
 from simfuse.repair import RepairConfig, repair_scan  # noqa: E402
 from simfuse.synthetic import Scene, TeacherConfig, emulate_teacher  # noqa: E402
 
@@ -202,22 +203,44 @@ def goals(s: dict) -> Dict[str, bool]:
             "no_point_>1cm_outside": s["outside_1cm_share"] == 0.0}
 
 
-def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool,
-                  teacher: TeacherConfig = TEACHER, configs=None) -> Dict[str, dict]:
-    memory = ObjectMemory.build(instances_from_scenes(source), progress=progress)
-    memory = calibrate(memory, source, seed=seed, progress=progress)  # source labels only
-    frames = [(s, emulate_teacher(s, seed=seed + i, config=teacher)) for i, s in enumerate(target)]
-    out = {}
-    for name, make in (CONFIGS if configs is None else configs).items():
-        cfg = make()
-        it = frames
-        if progress:
-            from tqdm import tqdm
+def size_normalised(scenes: List[Scene], size_res: np.ndarray) -> List[Scene]:
+    """SN of the source scenes (``simfuse.memory.normalize_sizes``, D-25.12): every car box plus
+    ``size_res``, its points with it; the support counts recomputed. Clutter boxes are left."""
+    out = []
+    for s in scenes:
+        p, b = normalize_sizes(s.points, s.boxes, size_res)
+        out.append(dataclasses.replace(s, points=p, boxes=b.astype(s.boxes.dtype),
+                                       num_points=points_in_boxes_mask(p, b).sum(1) if len(b) else s.num_points))
+    return out
 
-            it = tqdm(frames, desc=f"{name} repair", unit="frame", leave=False)
-        rows = [rec for scene, pl in it for rec in evaluate_frame(scene, pl, memory, cfg)]
-        out[name] = {"summary": summarise(rows), "frames": rows}
-    out["memory_entries"] = len(memory)
+
+def run_direction(source: List[Scene], target: List[Scene], seed: int, progress: bool,
+                  teacher: TeacherConfig = TEACHER, configs=None, size_norm: bool = False) -> Dict[str, dict]:
+    """Every config of ``configs`` (name -> RepairConfig factory) on the target frames with a memory
+    of the source cars calibrated on the source frames; ``size_norm``: also with the memory built and
+    calibrated on SN'd source frames (``<name>+sn``), the residual taken from the teacher's own pseudo
+    boxes on the target frames (no target label is read; D-25.12)."""
+    frames = [(s, emulate_teacher(s, seed=seed + i, config=teacher)) for i, s in enumerate(target)]
+    memories = {"": source}
+    out: Dict[str, dict] = {}
+    if size_norm:
+        res = size_residual(np.concatenate([s.boxes for s in source]), np.concatenate([pl.boxes for _, pl in frames]))
+        memories["+sn"] = size_normalised(source, res)
+        out["size_res"] = [round(float(v), 4) for v in res]
+    for suffix, src in memories.items():
+        memory = ObjectMemory.build(instances_from_scenes(src), progress=progress)
+        memory = calibrate(memory, src, seed=seed, progress=progress)  # source labels only
+        for name, make in (CONFIGS if configs is None else configs).items():
+            cfg = make()
+            it = frames
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(frames, desc=f"{name}{suffix} repair", unit="frame", leave=False)
+            rows = [rec for scene, pl in it for rec in evaluate_frame(scene, pl, memory, cfg)]
+            out[name + suffix] = {"summary": summarise(rows), "frames": rows}
+        if not suffix:
+            out["memory_entries"] = len(memory)
     return out
 
 
@@ -264,6 +287,9 @@ def main(argv=None) -> int:
                     help="also run the default repair with VerifiedGate(max_overflow=SHARE) as 'overflow' (D-25.10)")
     ap.add_argument("--overflow-gap", type=float, default=0.0, metavar="M",
                     help="with --max-overflow: VerifiedGate(overflow_gap=M) (default %(default)s; D-25.11)")
+    ap.add_argument("--size-norm", action="store_true",
+                    help="also run every repair with an SN'd memory ('<name>+sn'): source cars normalised to the mean "
+                         "size of the teacher's pseudo boxes on the target frames (D-25.12)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plot", type=Path, default=None,
                     help="also draw IoU_3D before -> after of the replaced objects to this PNG")
@@ -297,18 +323,20 @@ def main(argv=None) -> int:
               "directions": {}}
     for d in a.directions:
         src, tgt = d.split(":")
-        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress, teacher, configs)
+        res = run_direction(sets[src], sets[tgt], a.seed, not a.no_progress, teacher, configs, size_norm=a.size_norm)
         res["held_out"] = d != SELECTION
-        res["goals_default"] = goals(res["default"]["summary"])
+        names = [n + sfx for sfx in (("", "+sn") if a.size_norm else ("",)) for n in configs]
+        for n in names:
+            if n != "paper" and not n.startswith("paper+"):
+                res["goals_" + n] = goals(res[n]["summary"])
         if "overflow" in res:
-            res["goals_overflow"] = goals(res["overflow"]["summary"])
             res["max_overflow"], res["overflow_gap"] = a.max_overflow, a.overflow_gap
         result["directions"][d] = res
         print(f"{d} ({'held out' if d != SELECTION else 'selection'}; {res['memory_entries']} memory entries, "
-              f"{time.perf_counter() - t0:.0f} s)")
-        for name in configs:
+              f"{time.perf_counter() - t0:.0f} s)" + (f"; SN size residual {res['size_res']} m" if a.size_norm else ""))
+        for name in names:
             s = res[name]["summary"]
-            print(f"  {name:<8} accept well/poor/fp {s['accept_well']}/{s['accept_poor']}/{s['accept_fp']}  "
+            print(f"  {name:<11} accept well/poor/fp {s['accept_well']}/{s['accept_poor']}/{s['accept_fp']}  "
                   f"replaced {s['n_replaced']} (fp {s['fp_share_of_replaced']})  "
                   f"IoU3D all {s['all_iou3d_before']}->{s['all_iou3d_after']} replaced "
                   f"{s['replaced_iou3d_before']}->{s['replaced_iou3d_after']}  BEV replaced "
@@ -316,9 +344,9 @@ def main(argv=None) -> int:
                   f"{s['replaced_dims_before']}->{s['replaced_dims_after']}  ins/rec {s['inserted_over_recorded_median']} "
                   f"chamfer {s['chamfer_median']}  outside {s['outside_share']} (>1cm {s['outside_1cm_share']}, "
                   f"max {s['outside_max_m']} m)  replaced fp on {s['replaced_fp_on']}")
-        print("  goals (default):", res["goals_default"])
-        if "overflow" in res:
-            print(f"  goals (overflow {a.max_overflow}):", res["goals_overflow"])
+        for n in names:
+            if "goals_" + n in res:
+                print(f"  goals ({n}):", res["goals_" + n])
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"real_cross_sensor_seed{a.seed}{('_' + a.tag) if a.tag else ''}.json"
     tmp = path.with_suffix(".json.tmp")

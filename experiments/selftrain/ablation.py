@@ -280,6 +280,16 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     memory, repair_cfg = setup.memory, setup.config
     if memory is not None:
         log(f"repair {repair}: gate {repair_cfg.gate.name}, simulation {repair_cfg.simulation}")
+    # a TS arm from the SN model repairs with a memory of the SN'd source cars, the sizes its detector
+    # was trained on (simfuse.memory.normalize_sizes, the same residual as the SN model; D-22.22)
+    memory_of = {"source": memory, "ros": memory}
+    if any(a.ts and a.init == "sn" for _, a, _ in runs):
+        sn_train = [dataclasses.replace(s, points=p, boxes=b.astype(s.boxes.dtype))
+                    for s in src_train for p, b in [simfuse.memory.normalize_sizes(s.points, s.boxes, size_res)]]
+        mem_sn = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(sn_train)), mem_cfg, progress=False)
+        memory_of["sn"] = prepare_repair(repair, src_name, tgt_name, mem_sn, sn_train, n_frames=calibration_frames,
+                                         seed=run.scene_seed, log=log).memory
+        log(f"memory of the SN'd source cars: {len(mem_sn)} entries (size residual {[round(float(v), 3) for v in size_res]} m)")
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
     base_rows = [k for k in ("sn", "ros") if k in baselines]
@@ -378,7 +388,8 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                 gt = src_samples if key == "source_cont" else tgt_gt_samples
                 fetch = lambda e, gt=gt: gt  # noqa: E731
             else:
-                refresher = Refresher(arm, tgt_train, memory, cal_run if arm.calibrated else run, repair_cfg, cmlr, log)
+                refresher = Refresher(arm, tgt_train, memory_of.get(arm.init, memory), cal_run if arm.calibrated else run,
+                                      repair_cfg, cmlr, log)
                 current: List[List[Sample]] = []
 
                 def fetch(e, m=m, refresher=refresher, current=current):
@@ -514,6 +525,9 @@ def main(argv: Sequence[str] = None) -> int:
     size = p.add_mutually_exclusive_group()
     size.add_argument("--small", action="store_true", help="the < 3 min setting")
     size.add_argument("--tiny", action="store_true", help="the smallest loop (< 60 s)")
+    size.add_argument("--testbed", action="store_true",
+                      help="issue 22's testbed size (testbed.testbed_config(); with --world field it shares the "
+                           "testbed's cached source models)")
     p.add_argument("--mode", choices=MODES, default="ablation")
     p.add_argument("--arms", nargs="+", choices=tuple(ALL_ARMS),
                    help="self-training arms (default: all of ARMS; ablation mode); st3d_sn / st3d_ros start from the "
@@ -575,8 +589,13 @@ def main(argv: Sequence[str] = None) -> int:
         source = drone if a.source == "drone" else a.source
         target = drone if a.target == "drone" else a.target
         tag = f"-h{lo:g}-{hi:g}"
-    size_name = "small" if a.small else "tiny" if a.tiny else "default"
-    run = SIZES[size_name]()
+    size_name = "small" if a.small else "tiny" if a.tiny else "testbed" if a.testbed else "default"
+    if a.testbed:
+        from .testbed import testbed_config  # testbed imports this module: late
+
+        run = testbed_config()
+    else:
+        run = SIZES[size_name]()
     if a.seeds:
         run = run.replace(seeds=tuple(a.seeds))
     try:

@@ -74,6 +74,11 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
     Arm("st3d_sn", "ST3D (w/ SN)", st3d=True, init="sn"),
     Arm("st3d_ros", "ST3D (ROS pre-training)", st3d=True, init="ros"),
     Arm("st3d_cal", "ST3D (band calibrated on source)", st3d=True, calibrated=True),
+    # the proof on a size-shifted transfer (issue 22 item 2): TS on top of ST3D as its paper runs it
+    # (ROS pre-training), and on top of ST3D (w/ SN) with a memory of the SN'd source cars (D-22.22)
+    Arm("st3d_ros_ts", "ST3D (ROS pre-training) + TS", st3d=True, ts=True, init="ros"),
+    Arm("st3d_ros_ts_cmlr", "ST3D (ROS pre-training) + TS + CMLR", st3d=True, ts=True, cmlr=True, init="ros"),
+    Arm("st3d_sn_ts_cmlr", "ST3D (w/ SN) + TS + CMLR (SN memory)", st3d=True, ts=True, cmlr=True, init="sn"),
 )}
 """Arms that start from another source model (issue 22): only run when asked for (``--arms``);
 they need the transfer's size statistics (SN) or cost a second source training (ROS); ``st3d_cal``

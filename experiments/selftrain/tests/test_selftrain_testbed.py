@@ -285,3 +285,41 @@ def test_acceptance_checks_st3d_with_ros_pretraining_on_nusc_kitti():
     dr = c[("vehicle_drone", "ST3D − source-only")]
     assert dr["value"]["mean"] == pytest.approx(10 / 3) and dr["met"] is True
     assert "st3d_ros" in testbed.TRANSFERS["nusc_kitti"]["arms"]
+
+
+class _StopAtSecondArm(Exception):
+    pass
+
+
+@pytest.mark.slow
+def test_ts_arm_from_the_sn_model_repairs_with_the_sn_memory(monkeypatch, tmp_path):
+    """D-22.22: a TS arm that starts from the SN model gets a memory built from the SN'd source cars
+    (every entry's box the raw one plus the SN residual), a TS arm from the ROS model the raw memory."""
+    from experiments.selftrain import ablation as abl
+    from experiments.selftrain.objscale import size_shifted_worlds
+    from experiments.selftrain.refresh import ALL_ARMS
+
+    seen = {}
+
+    class FakeRefresher:
+        epochs, history, reliability = (), [], None
+
+        def __init__(self, arm, tgt_train, memory, run, repair_cfg, cmlr, log):
+            seen[arm.key] = memory
+            if len(seen) == 2:
+                raise _StopAtSecondArm
+
+    monkeypatch.setattr(abl, "Refresher", FakeRefresher)
+    monkeypatch.setattr(abl, "train_epochs", lambda *a, **k: None)  # the arms' self-training only
+    src_w, tgt_w, res = size_shifted_worlds("field", "nuscenes_hdl32", "kitti_hdl64")
+    runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in ("st3d_ros_ts", "st3d_sn_ts_cmlr")]
+    run = testbed.testbed_tiny_config().replace(seeds=(0,))
+    with pytest.raises(_StopAtSecondArm):
+        abl.run_ablation("nuscenes_hdl32", "kitti_hdl64", run, out_dir=tmp_path, runs=runs, target_sup=False,
+                         world="field", source_world=src_w, target_world=tgt_w, size_res=list(res), cache_dir=None,
+                         log=lambda m: None)
+    raw, sn = np.asarray(seen["st3d_ros_ts"].boxes), np.asarray(seen["st3d_sn_ts_cmlr"].boxes)
+    assert raw.shape == sn.shape and raw.shape[0] > 0
+    np.testing.assert_allclose(sn[:, 3:6], raw[:, 3:6] + np.asarray(res), atol=1e-5)
+    assert seen["st3d_sn_ts_cmlr"].calibration is not None  # calibrated on the SN'd source frames
+    assert ALL_ARMS["st3d_ros_ts"].init == "ros" and ALL_ARMS["st3d_sn_ts_cmlr"].init == "sn"

@@ -11,6 +11,8 @@
   :mod:`simfuse.memory._store`).
 - :func:`similarity_study` / :func:`apply_gate` — threshold studies on a memory
   (:mod:`simfuse.memory.thresholds`).
+- :func:`size_residual` / :func:`normalize_sizes` / :func:`normalize_instances` — SN of the source
+  objects to the target's car size before a cross-dataset build (:mod:`simfuse.memory.sizes`, D-25.12).
 
 Retrieval (docs/method.md §2.4): ``K' = max(4K, 32)`` candidates from an HNSW index over a PCA projection
 of the descriptors (``index="hnsw_pca"``, default), over the full descriptors (``"hnsw"``) or from
@@ -37,12 +39,14 @@ from typing import Any
 from ._config import QUERY_FIELDS, IndexConfig, MemoryConfig, QueryResult, SearchResult, SourceInstance
 from ._object_memory import ObjectMemory
 from ._store import MemoryFormatError
+from .sizes import normalize_instances, normalize_sizes, size_residual
 from .thresholds import SimilarityStudy, apply_gate, similarity_study
 
 from ._calibration import GateCalibration
 
 __all__ = ["MemoryConfig", "IndexConfig", "SourceInstance", "QueryResult", "SearchResult", "SimilarityStudy",
-           "ObjectMemory", "MemoryFormatError", "GateCalibration", "similarity_study", "apply_gate"]
+           "ObjectMemory", "MemoryFormatError", "GateCalibration", "similarity_study", "apply_gate",
+           "size_residual", "normalize_sizes", "normalize_instances"]
 
 #: names that moved to :mod:`simfuse.gate` (issue 26); they resolve here until 0.3 with a warning
 _MOVED_TO_GATE = ("VerifyConfig", "VerifiedMatch", "BUILTIN_THRESHOLDS", "BUILTIN_LOGISTIC")
