@@ -244,6 +244,40 @@ def run_direction(source: List[Scene], target: List[Scene], seed: int, progress:
     return out
 
 
+def pool(results: List[dict]) -> Dict[str, Dict[str, dict]]:
+    """``{direction: {repair: summary + goals}}`` over the per-object rows of several runs (one per
+    teacher seed) pooled; a repair counts only where every run has it."""
+    out: Dict[str, Dict[str, dict]] = {}
+    for d in DIRECTIONS:
+        runs = [r["directions"][d] for r in results if d in r["directions"]]
+        if not runs:
+            continue
+        names = [n for n, v in runs[0].items() if isinstance(v, dict) and "frames" in v and all(n in x for x in runs)]
+        out[d] = {}
+        for n in names:
+            s = summarise([row for x in runs for row in x[n]["frames"]])
+            out[d][n] = {"summary": s, "goals": goals(s), "runs": len(runs)}
+    return out
+
+
+def pooled_report(results: List[dict], files: Sequence[str]) -> str:
+    """Markdown lines of :func:`pool` (the command's ``--pool`` output)."""
+    lines = [f"pooled over {len(results)} run(s): {', '.join(files)} (seeds {[r.get('seed') for r in results]})"]
+    for d, reps in pool(results).items():
+        lines.append(f"{d}{' (selection)' if d == SELECTION else ' (held out)'}")
+        for n, v in reps.items():
+            s = v["summary"]
+            missed = [k for k, ok in v["goals"].items() if not ok]
+            lines.append(f"  {n:<11} n {s['n']} accept well/poor/fp {s['accept_well']}/{s['accept_poor']}/{s['accept_fp']} "
+                         f"replaced {s['n_replaced']} (fp {s['fp_share_of_replaced']}, on {s['replaced_fp_on']}) "
+                         f"IoU3D all {s['all_iou3d_before']}->{s['all_iou3d_after']} replaced {s['replaced_iou3d_before']}->"
+                         f"{s['replaced_iou3d_after']} BEV replaced {s['replaced_ioubev_before']}->{s['replaced_ioubev_after']} "
+                         f"dims replaced {s['replaced_dims_before']}->{s['replaced_dims_after']} all {s['all_dims_before']}->"
+                         f"{s['all_dims_after']} ins/rec {s['inserted_over_recorded_median']} chamfer {s['chamfer_median']} "
+                         f">1cm outside {s['outside_1cm_share']} | goals missed: {missed or 'none'}")
+    return "\n".join(lines)
+
+
 def plot(result: dict, path: Path) -> Path:
     """IoU_3D before -> after of every replaced pseudo object with a GT car, per direction and
     repair (the diagonal: unchanged), false positives counted in the title."""
@@ -290,6 +324,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size-norm", action="store_true",
                     help="also run every repair with an SN'd memory ('<name>+sn'): source cars normalised to the mean "
                          "size of the teacher's pseudo boxes on the target frames (D-25.12)")
+    ap.add_argument("--pool", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="print the summaries and goals of finished runs (e.g. seeds 0 1 2) with their per-object "
+                         "rows pooled, per direction and repair, instead of running")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plot", type=Path, default=None,
                     help="also draw IoU_3D before -> after of the replaced objects to this PNG")
@@ -309,6 +346,9 @@ def main(argv=None) -> int:
             ap.error(f"--overflow-gap: {e}")
         configs["overflow"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow,
                                                                       overflow_gap=a.overflow_gap))
+    if a.pool is not None:
+        print(pooled_report([json.loads(f.read_text()) for f in a.pool], [str(f) for f in a.pool]))
+        return 0
     if a.plot_only is not None:
         if a.plot is None:
             ap.error("--plot-only: needs --plot PNG")
