@@ -158,7 +158,14 @@ def normalize_instances(instances: Iterable[SourceInstance], size_res: Any) -> I
     An instance whose new size would not be positive is yielded unchanged (one ``UserWarning`` at
     the end counts them).
 
-    instances: iterable of :class:`SourceInstance`; size_res: (3,) float — metres."""
+    instances: iterable of :class:`SourceInstance`; size_res: (3,) float — metres.
+
+    >>> inst = SourceInstance(np.float32([[0.5, 0.2, 0.1, 0.4]]), np.array([0, 0, 0, 4.0, 2.0, 1.5, 0]), 1,
+    ...                       np.zeros(3), "000001", 0)
+    >>> out = next(normalize_instances([inst], (2.0, 0.0, 0.0)))
+    >>> out.box.tolist(), out.points[:, :3].tolist()
+    ([0.0, 0.0, 0.0, 6.0, 2.0, 1.5, 0.0], [[0.75, 0.20000000298023224, 0.10000000149011612]])
+    """
     res = _check_res(size_res)
     skipped = 0
     for inst in instances:
