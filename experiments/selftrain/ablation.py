@@ -282,14 +282,22 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         log(f"repair {repair}: gate {repair_cfg.gate.name}, simulation {repair_cfg.simulation}")
     # a TS arm from the SN model repairs with a memory of the SN'd source cars, the sizes its detector
     # was trained on (simfuse.memory.normalize_sizes, the same residual as the SN model; D-22.22)
-    memory_of = {"source": memory, "ros": memory}
-    if any(a.ts and a.init == "sn" for _, a, _ in runs):
+    def sn_memory(res, why):
         sn_train = [dataclasses.replace(s, points=p, boxes=b.astype(s.boxes.dtype))
-                    for s in src_train for p, b in [simfuse.memory.normalize_sizes(s.points, s.boxes, size_res)]]
-        mem_sn = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(sn_train)), mem_cfg, progress=False)
-        memory_of["sn"] = prepare_repair(repair, src_name, tgt_name, mem_sn, sn_train, n_frames=calibration_frames,
-                                         seed=run.scene_seed, log=log).memory
-        log(f"memory of the SN'd source cars: {len(mem_sn)} entries (size residual {[round(float(v), 3) for v in size_res]} m)")
+                    for s in src_train for p, b in [simfuse.memory.normalize_sizes(s.points, s.boxes, res)]]
+        mem = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(sn_train)), mem_cfg, progress=False)
+        mem = prepare_repair(repair, src_name, tgt_name, mem, sn_train, n_frames=calibration_frames,
+                             seed=run.scene_seed, log=log).memory
+        log(f"memory of the SN'd source cars ({why}): {len(mem)} entries (size residual "
+            f"{[round(float(v), 3) for v in res]} m)")
+        return mem
+
+    memory_of = {"plain": memory}
+    if any(a.ts and a.memory == "sn" for _, a, _ in runs):
+        if size_res is None:
+            raise ValueError("size_res: a TS arm with memory='sn' needs the transfer's size residual, got None")
+        memory_of["sn"] = sn_memory(size_res, "the SN model's residual")
+    src_boxes = np.concatenate([s.boxes for s in src_train]).reshape(-1, 7)
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
     base_rows = [k for k in ("sn", "ros") if k in baselines]
@@ -388,8 +396,10 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                 gt = src_samples if key == "source_cont" else tgt_gt_samples
                 fetch = lambda e, gt=gt: gt  # noqa: E731
             else:
-                refresher = Refresher(arm, tgt_train, memory_of.get(arm.init, memory), cal_run if arm.calibrated else run,
-                                      repair_cfg, cmlr, log)
+                mem = (memory_of[arm.memory] if arm.memory != "teacher" else
+                       (lambda pseudo: sn_memory(simfuse.memory.size_residual(src_boxes, pseudo),
+                                                 "residual from the first refresh's positives")))
+                refresher = Refresher(arm, tgt_train, mem, cal_run if arm.calibrated else run, repair_cfg, cmlr, log)
                 current: List[List[Sample]] = []
 
                 def fetch(e, m=m, refresher=refresher, current=current):

@@ -51,6 +51,11 @@ class Arm:
     """The source model the arm starts from (``experiments.selftrain.source.SOURCE_KINDS``):
     ``"source"`` (plain source-only), ``"sn"`` (ST3D w/ SN) or ``"ros"`` (ST3D's own ROS
     pre-training; issue 22)."""
+    memory: str = "plain"
+    """The TS arms' Object Memory: ``"plain"`` (the source-train cars as they are), ``"sn"`` (SN'd
+    with the transfer's known residual, the SN model's own; D-22.22) or ``"teacher"`` (SN'd with the
+    residual from this arm's first-refresh positives: mean pseudo size minus mean source size, no
+    target label; D-22.24)."""
     calibrated: bool = False
     """ST3D's band mapped onto our score through the source-only model's score -> IoU curve on
     held-out *labelled source* scans, per seed (``st3d.calibrate_band``, docs/decisions.md D-22.20);
@@ -59,6 +64,11 @@ class Arm:
     def __post_init__(self) -> None:
         if self.calibrated and not self.st3d:
             raise ValueError(f"calibrated: the calibrated band is ST3D's (st3d=True), got st3d=False for arm {self.key!r}")
+        if self.memory not in ("plain", "sn", "teacher"):
+            raise ValueError(f"memory: expected 'plain', 'sn' or 'teacher', got {self.memory!r} for arm {self.key!r}")
+        if self.memory != "plain" and not self.ts:
+            raise ValueError(f"memory: only a TS arm has a memory, got memory={self.memory!r} with ts=False "
+                             f"for arm {self.key!r}")
 
 
 ARMS: Dict[str, Arm] = {a.key: a for a in (
@@ -78,7 +88,10 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
     # (ROS pre-training), and on top of ST3D (w/ SN) with a memory of the SN'd source cars (D-22.22)
     Arm("st3d_ros_ts", "ST3D (ROS pre-training) + TS", st3d=True, ts=True, init="ros"),
     Arm("st3d_ros_ts_cmlr", "ST3D (ROS pre-training) + TS + CMLR", st3d=True, ts=True, cmlr=True, init="ros"),
-    Arm("st3d_sn_ts_cmlr", "ST3D (w/ SN) + TS + CMLR (SN memory)", st3d=True, ts=True, cmlr=True, init="sn"),
+    Arm("st3d_sn_ts_cmlr", "ST3D (w/ SN) + TS + CMLR (SN memory)", st3d=True, ts=True, cmlr=True, init="sn",
+        memory="sn"),
+    Arm("st3d_ros_ts_cmlr_tm", "ST3D (ROS pre-training) + TS + CMLR (memory SN'd to the teacher's sizes)",
+        st3d=True, ts=True, cmlr=True, init="ros", memory="teacher"),
 )}
 """Arms that start from another source model (issue 22): only run when asked for (``--arms``);
 they need the transfer's size statistics (SN) or cost a second source training (ROS); ``st3d_cal``
@@ -107,7 +120,9 @@ class Refresher:
     """The pseudo-label refresh of one arm; ``refresher(model, epoch) -> list[Sample]``.
 
     scenes: the target-train scenes (their GT is read only for the statistics)
-    memory: the Object Memory (TS arms); repair_cfg: its RepairConfig
+    memory: the Object Memory (TS arms), or for ``arm.memory == "teacher"`` a callable
+    ``residual -> memory`` called once, at the first refresh, with the mean size of that refresh's
+    positives minus the source's (D-22.24); repair_cfg: its RepairConfig
     cmlr: the CMLR parameters (CMLR arms)
     """
 
@@ -140,8 +155,14 @@ class Refresher:
             "iou_before", "iou_after", "iou_sim_before", "iou_sim_after", "scores", "npts", "ign_true",
             "rec5", "rec7", "rec5_any")}
         n_pos = n_ign = n_sim = 0
-        for i, (s, d) in enumerate(zip(self.scenes, dets)):
-            ps = self._labels(i, d.boxes, d.scores)
+        labelled = [self._labels(i, d.boxes, d.scores) for i, d in enumerate(dets)]
+        if self.arm.ts and callable(self.memory):  # "teacher": SN'd to the first refresh's positives
+            pos_boxes = np.concatenate([ps.boxes[ps.positive] for ps in labelled] + [np.zeros((0, 7))])
+            if pos_boxes.shape[0] == 0:
+                raise ValueError(f"arm {self.arm.key!r}: no positive pseudo box at the first refresh to take the "
+                                 "target's mean size from (memory='teacher')")
+            self.memory = self.memory(pos_boxes)
+        for i, (s, ps) in enumerate(zip(self.scenes, labelled)):
             pos = ps.positive
             boxes, scores = ps.boxes[pos], ps.scores[pos]
             ign_boxes, ign_scores = ps.boxes[~pos], ps.scores[~pos]

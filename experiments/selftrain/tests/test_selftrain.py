@@ -644,7 +644,7 @@ def test_testbed_tiny_end_to_end(tmp_path):
     a, b = (json.loads(f.read_text()) for f in files)
     assert set(a["transfers"]) == set(testbed.TRANSFERS)
     nk, vd = a["transfers"]["nusc_kitti"], a["transfers"]["vehicle_drone"]
-    assert nk["rows"] == ["source_only", "sn", "ros", "st3d", "st3d_sn", "target_sup", "source_cont"]
+    assert nk["rows"] == ["source_only", "sn", "ros", "st3d", "st3d_ros", "st3d_sn", "target_sup", "source_cont"]
     assert vd["rows"] == ["source_only", "st3d", "target_sup", "source_cont"]
     run = testbed.testbed_tiny_config()
     for res in (nk, vd):
@@ -659,7 +659,8 @@ def test_testbed_tiny_end_to_end(tmp_path):
     assert nk["source_models"]["sn"]["spec"]["size_res"][0] < 0 and set(nk["source_models"]) == {"source", "sn", "ros"}
     assert vd["worlds"]["source"] == vd["worlds"]["target"] and set(vd["source_models"]) == {"source"}
     checks = {(c["transfer"], c["check"]) for c in a["acceptance"]["checks"]}
-    for t, c in (("nusc_kitti", "SN − source-only"), ("nusc_kitti", "ST3D − source-only"),
+    for t, c in (("nusc_kitti", "SN − source-only"), ("nusc_kitti", "ST3D (ROS pre-training) − source-only"),
+                 ("nusc_kitti", "ST3D (no ROS pre-training) − source-only"),
                  ("nusc_kitti", "control − source-only"), ("vehicle_drone", "ST3D − source-only"),
                  ("vehicle_drone", "control − source-only"), ("nusc_kitti", "GT per point-support bin of the target test")):
         assert (t, c) in checks

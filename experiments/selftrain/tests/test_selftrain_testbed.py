@@ -306,13 +306,13 @@ def test_ts_arm_from_the_sn_model_repairs_with_the_sn_memory(monkeypatch, tmp_pa
 
         def __init__(self, arm, tgt_train, memory, run, repair_cfg, cmlr, log):
             seen[arm.key] = memory
-            if len(seen) == 2:
+            if len(seen) == 3:
                 raise _StopAtSecondArm
 
     monkeypatch.setattr(abl, "Refresher", FakeRefresher)
     monkeypatch.setattr(abl, "train_epochs", lambda *a, **k: None)  # the arms' self-training only
     src_w, tgt_w, res = size_shifted_worlds("field", "nuscenes_hdl32", "kitti_hdl64")
-    runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in ("st3d_ros_ts", "st3d_sn_ts_cmlr")]
+    runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in ("st3d_ros_ts", "st3d_sn_ts_cmlr", "st3d_ros_ts_cmlr_tm")]
     run = testbed.testbed_tiny_config().replace(seeds=(0,))
     with pytest.raises(_StopAtSecondArm):
         abl.run_ablation("nuscenes_hdl32", "kitti_hdl64", run, out_dir=tmp_path, runs=runs, target_sup=False,
@@ -323,3 +323,18 @@ def test_ts_arm_from_the_sn_model_repairs_with_the_sn_memory(monkeypatch, tmp_pa
     np.testing.assert_allclose(sn[:, 3:6], raw[:, 3:6] + np.asarray(res), atol=1e-5)
     assert seen["st3d_sn_ts_cmlr"].calibration is not None  # calibrated on the SN'd source frames
     assert ALL_ARMS["st3d_ros_ts"].init == "ros" and ALL_ARMS["st3d_sn_ts_cmlr"].init == "sn"
+    # memory="teacher" (D-22.24): a factory that SNs the source cars to the mean size of the pseudo boxes
+    factory = seen["st3d_ros_ts_cmlr_tm"]
+    assert callable(factory)
+    pseudo = np.array([[0, 0, 0, 4.0, 1.7, 1.5, 0], [5, 0, 0, 3.6, 1.5, 1.4, 0]])
+    tm = factory(pseudo)
+    got = np.asarray(tm.boxes)[:, 3:6] - raw[:, 3:6]
+    np.testing.assert_allclose(got, np.broadcast_to(got[0], got.shape), atol=1e-5)  # one residual for every car
+    # = mean pseudo size - mean size of the source-train GT (the memory holds those with points: close to it)
+    np.testing.assert_allclose(pseudo[:, 3:6].mean(0) - got[0], raw[:, 3:6].mean(0), atol=0.05)
+    assert tm.calibration is not None
+    from experiments.selftrain.refresh import Arm
+    with pytest.raises(ValueError, match="memory"):
+        Arm("x", "x", st3d=True, ts=False, memory="sn")
+    with pytest.raises(ValueError, match="memory"):
+        Arm("x", "x", st3d=True, ts=True, memory="teachers")
