@@ -90,6 +90,8 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
     Arm("st3d_ros_ts_cmlr", "ST3D (ROS pre-training) + TS + CMLR", st3d=True, ts=True, cmlr=True, init="ros"),
     Arm("st3d_sn_ts_cmlr", "ST3D (w/ SN) + TS + CMLR (SN memory)", st3d=True, ts=True, cmlr=True, init="sn",
         memory="sn"),
+    Arm("st3d_ts_cmlr_tm", "ST3D + TS + CMLR (memory SN'd to the teacher's sizes)", st3d=True, ts=True, cmlr=True,
+        memory="teacher"),
     Arm("st3d_ros_ts_cmlr_tm", "ST3D (ROS pre-training) + TS + CMLR (memory SN'd to the teacher's sizes)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher"),
 )}
