@@ -92,6 +92,8 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
         memory="sn"),
     Arm("st3d_ts_cmlr_tm", "ST3D + TS + CMLR (memory SN'd to the teacher's sizes)", st3d=True, ts=True, cmlr=True,
         memory="teacher"),
+    Arm("st3d_ros_ts_tm", "ST3D (ROS pre-training) + TS (memory SN'd to the teacher's sizes)", st3d=True, ts=True,
+        init="ros", memory="teacher"),
     Arm("st3d_ros_ts_cmlr_tm", "ST3D (ROS pre-training) + TS + CMLR (memory SN'd to the teacher's sizes)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher"),
 )}
