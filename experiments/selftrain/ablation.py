@@ -68,7 +68,7 @@ from simfuse.synthetic import WORLD_PRESETS, generate_scenes, sensor_preset
 from .config import SIZES, RunConfig
 from .data import Sample
 from .model import BEVDetector
-from .refresh import ALL_ARMS, ARMS, Arm, Refresher
+from .refresh import ALL_ARMS, ARMS, SUPPORT_BINS, Arm, Refresher
 from .objscale import normalize_object_size, size_shifted_worlds
 from .source import SourceSpec, cached_source
 from .st3d import calibrate_band
@@ -153,10 +153,6 @@ def in_grid(scene, grid_range: float):
         return scene
     return dataclasses.replace(scene, boxes=scene.boxes[keep], labels=scene.labels[keep],
                                num_points=scene.num_points[keep])
-
-
-SUPPORT_BINS = ((0, 15), (16, 30), (31, math.inf))
-"""The point-support bins of the recall table (``recall_by_support``'s defaults)."""
 
 
 def gt_per_bin(scenes) -> List[int]:

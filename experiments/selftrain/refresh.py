@@ -17,6 +17,7 @@ weight too, but no regression loss reaches them); simulated replacements get wei
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Tuple
@@ -120,6 +121,79 @@ def _frac(x: List[np.ndarray]) -> Optional[float]:
     return float(a.mean()) if a.size else None
 
 
+SUPPORT_BINS = ((0, 15), (16, 30), (31, math.inf))
+"""The point-support bins of the recall table (``recall_by_support``'s defaults) and of the
+per-refresh breakdown."""
+
+
+class _BySupport:
+    """Per-refresh breakdown of the pseudo labels by the point support of the GT car they hit
+    (issue 22 item 3): per bin the GT cars with a positive at IoU_3D >= 0.5, with only an ignored
+    box there, or with neither; the positives matched to the bin's cars (IoU >= 0.5), the share the
+    repair replaced, their IoU before -> after, and the inserted over the recorded points."""
+
+    def __init__(self) -> None:
+        self.rows: Dict[str, Dict[str, float]] = {self.name(b): {k: 0.0 for k in (
+            "n_gt", "gt_positive", "gt_ignored_only", "n_pos", "n_replaced", "iou_before_sum", "iou_after_sum",
+            "inserted", "recorded")} for b in SUPPORT_BINS}
+
+    @staticmethod
+    def name(b) -> str:
+        return f"{b[0]}-{b[1]}" if math.isfinite(b[1]) else f">={b[0]}"
+
+    @staticmethod
+    def bin_of(n: np.ndarray) -> np.ndarray:
+        out = np.full(n.shape, -1, np.int64)
+        for k, (lo, hi) in enumerate(SUPPORT_BINS):
+            out[(n >= lo) & (n <= hi)] = k
+        return out
+
+    def add(self, scene, m_before, before, after, simulated, edit, ign_boxes) -> None:
+        gt = scene.boxes
+        if gt.shape[0] == 0:
+            return
+        gbin = self.bin_of(np.asarray(scene.num_points))
+        pos_hit = np.zeros(gt.shape[0], bool)
+        ok = before >= 0.5
+        pos_hit[m_before.gt_index[ok]] = True
+        ign_hit = np.zeros(gt.shape[0], bool)
+        if ign_boxes.shape[0]:
+            mi = match_to_gt(ign_boxes, gt)
+            ign_hit[mi.gt_index[mi.iou >= 0.5]] = True
+        inserted = np.zeros(before.shape[0])
+        if edit is not None and edit.n_objects:
+            counts = np.diff(edit.offsets)
+            inserted[np.asarray(edit.rows, np.int64)] = counts
+        for k, b in enumerate(SUPPORT_BINS):
+            r = self.rows[self.name(b)]
+            in_bin = gbin == k
+            r["n_gt"] += int(in_bin.sum())
+            r["gt_positive"] += int((in_bin & pos_hit).sum())
+            r["gt_ignored_only"] += int((in_bin & ign_hit & ~pos_hit).sum())
+            sel = ok & (gbin[np.maximum(m_before.gt_index, 0)] == k)
+            r["n_pos"] += int(sel.sum())
+            rep = sel & simulated
+            r["n_replaced"] += int(rep.sum())
+            r["iou_before_sum"] += float(before[rep].sum())
+            r["iou_after_sum"] += float(after[rep].sum())
+            r["inserted"] += float(inserted[rep].sum())
+            r["recorded"] += float(np.asarray(scene.num_points)[m_before.gt_index[rep]].sum())
+
+    def summary(self) -> Dict[str, Dict[str, Any]]:
+        out = {}
+        for name, r in self.rows.items():
+            n_gt, n_pos, n_rep = r["n_gt"], r["n_pos"], r["n_replaced"]
+            out[name] = {"n_gt": int(n_gt),
+                         "gt_with_positive": 100.0 * r["gt_positive"] / n_gt if n_gt else None,
+                         "gt_ignored_only": 100.0 * r["gt_ignored_only"] / n_gt if n_gt else None,
+                         "n_positive": int(n_pos),
+                         "replaced": 100.0 * n_rep / n_pos if n_pos else None,
+                         "replaced_iou_before": r["iou_before_sum"] / n_rep if n_rep else None,
+                         "replaced_iou_after": r["iou_after_sum"] / n_rep if n_rep else None,
+                         "inserted_over_recorded": r["inserted"] / r["recorded"] if r["recorded"] else None}
+        return out
+
+
 class Refresher:
     """The pseudo-label refresh of one arm; ``refresher(model, epoch) -> list[Sample]``.
 
@@ -159,6 +233,7 @@ class Refresher:
             "iou_before", "iou_after", "iou_sim_before", "iou_sim_after", "scores", "npts", "ign_true",
             "rec5", "rec7", "rec5_any")}
         n_pos = n_ign = n_sim = 0
+        by_support = _BySupport()
         labelled = [self._labels(i, d.boxes, d.scores) for i, d in enumerate(dets)]
         if self.arm.ts and callable(self.memory):  # "teacher": SN'd to the first refresh's positives
             pos_boxes = np.concatenate([ps.boxes[ps.positive] for ps in labelled] + [np.zeros((0, 7))])
@@ -171,7 +246,8 @@ class Refresher:
             boxes, scores = ps.boxes[pos], ps.scores[pos]
             ign_boxes, ign_scores = ps.boxes[~pos], ps.scores[~pos]
             edit, simulated = None, np.zeros(boxes.shape[0], bool)
-            before = match_to_gt(boxes, s.boxes).iou
+            m_before = match_to_gt(boxes, s.boxes)
+            before = m_before.iou
             acc["iou_before"].append(before)
             acc["scores"].append(scores)
             acc["npts"].append(simfuse.points_in_boxes_mask(s.points, boxes).sum(1) if boxes.shape[0]
@@ -182,6 +258,7 @@ class Refresher:
                 boxes, scores, edit, simulated = rep.boxes, rep.scores, rep.edit, rep.simulated
                 acc["iou_sim_before"].append(before[simulated])
             after = match_to_gt(boxes, s.boxes).iou if boxes.shape[0] else np.zeros(0)
+            by_support.add(s, m_before, before, after, simulated, edit, ign_boxes)
             acc["iou_after"].append(after)
             if self.arm.ts:
                 acc["iou_sim_after"].append(after[simulated])
@@ -215,6 +292,7 @@ class Refresher:
                "mean_iou_after": float(ia.mean()) if ia.size else None,
                "n_simulated": n_sim, "match_rate": (n_sim / n_pos) if (self.arm.ts and n_pos) else None,
                "seconds_predict": t_pred, "seconds_repair": t_rep}
+        rec["by_support"] = by_support.summary()
         if self.arm.ts and n_sim:
             rec.update(sim_iou_before=float(np.concatenate(acc["iou_sim_before"]).mean()),
                        sim_iou_after=float(np.concatenate(acc["iou_sim_after"]).mean()))

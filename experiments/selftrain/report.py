@@ -91,6 +91,25 @@ def _refresh_rows(result: Dict[str, Any]) -> List[str]:
     return lines
 
 
+def _support_rows(result: Dict[str, Any]) -> List[str]:
+    """The first refresh's pseudo labels by the point support of the GT car they hit (the
+    Refresher's ``by_support``; issue 22 item 3), mean over seeds."""
+    lines: List[str] = []
+    for row, per_seed in result.get("refresh", {}).items():
+        recs = [h[0]["by_support"] for h in per_seed if h and "by_support" in h[0]]
+        if not recs:
+            continue
+        ts = bool(result.get("arms", {}).get(row, {}).get("ts"))
+        for b in recs[0]:
+            def m(key: str, nd: int = 1) -> str:
+                return _pm(_ms([r[b][key] for r in recs]), nd)
+            rep = (f"{m('replaced')} | {m('replaced_iou_before', 3)} → {m('replaced_iou_after', 3)} | "
+                   f"{m('inserted_over_recorded', 2)}") if ts else "– | – | –"
+            lines.append(f"| {result['row_labels'][row]} | {b} | {recs[0][b]['n_gt']} | {m('gt_with_positive')} | "
+                         f"{m('gt_ignored_only')} | {m('n_positive', 0)} | {rep} |")
+    return lines
+
+
 def format_tables(result: Dict[str, Any]) -> str:
     """Markdown: AP_BEV / AP_3D at 0.7 and 0.5 (mean±std over seeds) with each row's wall time,
     recall by GT point support, pseudo-label precision / recall per refresh, and the gap check."""
@@ -129,6 +148,13 @@ def format_tables(result: Dict[str, Any]) -> str:
             lines += ["", "Simulated: the share of positives whose repair was accepted by the gate and replaced "
                       "(weight 1 in the TS + CMLR row); the rest keep their pseudo box and, with CMLR, their "
                       "score's weight."]
+    sup_lines = _support_rows(result)
+    if sup_lines:
+        lines += ["", f"### {tr}: the first refresh by the point support of the GT car (target train; % unless a "
+                  f"count), mean±std over {n_seeds} seeds", "",
+                  "| Row | GT pts. | #GT | GT with a positive (IoU ≥ 0.5) | GT only in the ignore band | "
+                  "#positives on them | Replaced | Their IoU before → after | Inserted / recorded points |",
+                  "|---|---|--:|--:|--:|--:|--:|---|--:|"] + sup_lines
     for key, top, base in (("gap", "target-supervised", "source-only"),
                            ("gap_vs_source_cont", "target-supervised", "source-only + the same epochs on source GT"),
                            ("gap_oracle", "target oracle", "source-only")):

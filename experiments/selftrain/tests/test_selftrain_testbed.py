@@ -338,3 +338,34 @@ def test_ts_arm_from_the_sn_model_repairs_with_the_sn_memory(monkeypatch, tmp_pa
         Arm("x", "x", st3d=True, ts=False, memory="sn")
     with pytest.raises(ValueError, match="memory"):
         Arm("x", "x", st3d=True, ts=True, memory="teachers")
+
+
+def test_refresh_breakdown_by_point_support():
+    """The Refresher's per-refresh ``by_support`` (issue 22 item 3) on a hand-made scene: which GT
+    cars a positive / only an ignored box hits, the replaced share, IoU before -> after and the
+    inserted over recorded points, per support bin."""
+    from types import SimpleNamespace
+
+    from simfuse.metrics import match_to_gt
+
+    from experiments.selftrain.refresh import _BySupport
+
+    gt = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0], [20, 0, 0, 4, 2, 1.5, 0]], float)
+    scene = SimpleNamespace(boxes=gt, num_points=np.array([5, 20, 100]))
+    pos = np.array([[0.2, 0, 0, 4, 2, 1.5, 0], [20, 0, 0, 4, 2, 1.5, 0], [40, 0, 0, 4, 2, 1.5, 0]], float)
+    ign = np.array([[10, 0, 0, 4, 2, 1.5, 0]], float)
+    m = match_to_gt(pos, gt)
+    before = m.iou
+    after = np.array([0.95, before[1], 0.0])
+    simulated = np.array([True, False, False])
+    edit = SimpleNamespace(n_objects=1, rows=np.array([0]), offsets=np.array([0, 12]))
+    b = _BySupport()
+    b.add(scene, m, before, after, simulated, edit, ign)
+    s = b.summary()
+    assert set(s) == {"0-15", "16-30", ">=31"}
+    assert s["0-15"]["n_gt"] == 1 and s["0-15"]["gt_with_positive"] == 100.0 and s["0-15"]["n_positive"] == 1
+    assert s["0-15"]["replaced"] == 100.0 and s["0-15"]["inserted_over_recorded"] == pytest.approx(12 / 5)
+    assert s["0-15"]["replaced_iou_before"] == pytest.approx(before[0]) and s["0-15"]["replaced_iou_after"] == 0.95
+    assert s["16-30"]["gt_with_positive"] == 0.0 and s["16-30"]["gt_ignored_only"] == 100.0
+    assert s["16-30"]["n_positive"] == 0 and s["16-30"]["replaced"] is None
+    assert s[">=31"]["n_positive"] == 1 and s[">=31"]["replaced"] == 0.0 and s[">=31"]["replaced_iou_after"] is None
