@@ -57,6 +57,10 @@ class Arm:
     with the transfer's known residual, the SN model's own; D-22.22) or ``"teacher"`` (SN'd with the
     residual from this arm's first-refresh positives: mean pseudo size minus mean source size, no
     target label; D-22.24)."""
+    cap_density: bool = False
+    """TS arms: an inserted object keeps at most as many points as the target sensor recorded inside
+    its pseudo box (a seeded random subset; at least one), so a repaired sparse car stays as sparse
+    as the real ones (the D-22.26 hypothesis test)."""
     calibrated: bool = False
     """ST3D's band mapped onto our score through the source-only model's score -> IoU curve on
     held-out *labelled source* scans, per seed (``st3d.calibrate_band``, docs/decisions.md D-22.20);
@@ -67,6 +71,8 @@ class Arm:
             raise ValueError(f"calibrated: the calibrated band is ST3D's (st3d=True), got st3d=False for arm {self.key!r}")
         if self.memory not in ("plain", "sn", "teacher"):
             raise ValueError(f"memory: expected 'plain', 'sn' or 'teacher', got {self.memory!r} for arm {self.key!r}")
+        if self.cap_density and not self.ts:
+            raise ValueError(f"cap_density: only a TS arm inserts points, got ts=False for arm {self.key!r}")
         if self.memory != "plain" and not self.ts:
             raise ValueError(f"memory: only a TS arm has a memory, got memory={self.memory!r} with ts=False "
                              f"for arm {self.key!r}")
@@ -97,6 +103,8 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
         init="ros", memory="teacher"),
     Arm("st3d_ros_ts_cmlr_tm", "ST3D (ROS pre-training) + TS + CMLR (memory SN'd to the teacher's sizes)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher"),
+    Arm("st3d_ros_ts_cmlr_tm_cap", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, density capped)",
+        st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", cap_density=True),
 )}
 """Arms that start from another source model (issue 22): only run when asked for (``--arms``);
 they need the transfer's size statistics (SN) or cost a second source training (ROS); ``st3d_cal``
@@ -119,6 +127,24 @@ def _recall(gt: np.ndarray, boxes: np.ndarray, t: float) -> np.ndarray:
 def _frac(x: List[np.ndarray]) -> Optional[float]:
     a = np.concatenate(x) if x else np.zeros(0)
     return float(a.mean()) if a.size else None
+
+
+def cap_inserted(edit, points: np.ndarray, rng: np.random.Generator):
+    """``edit`` with each object's inserted points cut to a random subset of at most the number of
+    raw ``points`` inside its pseudo box (``edit.clear_boxes``; at least one point kept).
+
+    edit: a ``simfuse.ScanEdit``; points: (N, 3+C) float32 — the raw target scan; rng: seeded."""
+    recorded = simfuse.points_in_boxes_mask(points, edit.clear_boxes).sum(1)
+    keep, offsets = [], [0]
+    for e in range(edit.n_objects):
+        lo, hi = int(edit.offsets[e]), int(edit.offsets[e + 1])
+        n = hi - lo
+        cap = max(1, int(recorded[e]))
+        idx = np.arange(lo, hi) if n <= cap else lo + np.sort(rng.choice(n, cap, replace=False))
+        keep.append(idx)
+        offsets.append(offsets[-1] + idx.size)
+    idx = np.concatenate(keep) if keep else np.zeros(0, np.int64)
+    return edit._replace(points=edit.points[idx], offsets=np.asarray(offsets, np.int64))
 
 
 SUPPORT_BINS = ((0, 15), (16, 30), (31, math.inf))
@@ -256,6 +282,8 @@ class Refresher:
                 rep = simfuse.repair_scan(s.points, boxes, np.ones(boxes.shape[0], np.int64), scores, self.memory,
                                           origin=s.origin, config=self.repair_cfg)
                 boxes, scores, edit, simulated = rep.boxes, rep.scores, rep.edit, rep.simulated
+                if self.arm.cap_density and edit is not None and edit.n_objects:
+                    edit = cap_inserted(edit, s.points, np.random.default_rng(7919 * epoch + i))
                 acc["iou_sim_before"].append(before[simulated])
             after = match_to_gt(boxes, s.boxes).iou if boxes.shape[0] else np.zeros(0)
             by_support.add(s, m_before, before, after, simulated, edit, ign_boxes)

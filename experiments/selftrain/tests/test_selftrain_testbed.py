@@ -369,3 +369,26 @@ def test_refresh_breakdown_by_point_support():
     assert s["16-30"]["gt_with_positive"] == 0.0 and s["16-30"]["gt_ignored_only"] == 100.0
     assert s["16-30"]["n_positive"] == 0 and s["16-30"]["replaced"] is None
     assert s[">=31"]["n_positive"] == 1 and s[">=31"]["replaced"] == 0.0 and s[">=31"]["replaced_iou_after"] is None
+
+
+def test_cap_inserted_keeps_at_most_the_recorded_points():
+    """``cap_inserted`` (the density-capped arm, D-22.26): each object keeps a subset of its own
+    inserted points, at most the raw points in its pseudo box and at least one; others untouched."""
+    import simfuse
+    from experiments.selftrain.refresh import ALL_ARMS, Arm, cap_inserted
+
+    box = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0], [20, 0, 0, 4, 2, 1.5, 0]], float)
+    raw = np.float32([[0, 0, 0, 1], [0.5, 0, 0, 1], [1, 0, 0, 1], [10, 0, 0, 1]] + [[50, 0, 0, 1]])  # 3 / 1 / 0 in the boxes
+    ins = np.float32([[0.1 * k, 0, 0, 0] for k in range(8)] + [[10 + 0.1 * k, 0, 0, 0] for k in range(1)]
+                     + [[20 + 0.1 * k, 0, 0, 0] for k in range(4)])
+    edit = simfuse.ScanEdit(np.array([0, 1, 2]), box, box, np.ones(3, np.int64), np.zeros(3, np.int64), ins,
+                            np.array([0, 8, 9, 13]))
+    out = cap_inserted(edit, raw, np.random.default_rng(0))
+    assert np.diff(out.offsets).tolist() == [3, 1, 1]
+    for e in range(3):
+        got = out.points[out.offsets[e]:out.offsets[e + 1]]
+        mine = ins[edit.offsets[e]:edit.offsets[e + 1]]
+        assert all((g == mine).all(1).any() for g in got)  # a subset of its own points
+    assert ALL_ARMS["st3d_ros_ts_cmlr_tm_cap"].cap_density
+    with pytest.raises(ValueError, match="cap_density"):
+        Arm("x", "x", st3d=True, cap_density=True)
