@@ -347,7 +347,17 @@ def main(argv=None) -> int:
         configs["overflow"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow,
                                                                       overflow_gap=a.overflow_gap))
     if a.pool is not None:
-        print(pooled_report([json.loads(f.read_text()) for f in a.pool], [str(f) for f in a.pool]))
+        runs = []
+        for f in a.pool:
+            try:
+                r = json.loads(f.read_text())
+            except (OSError, ValueError) as e:
+                ap.error(f"--pool {f}: {e}")
+            if not isinstance(r, dict) or "directions" not in r:
+                ap.error(f"--pool {f}: expected a real_cross_sensor result (with 'directions'), got "
+                         f"{sorted(r)[:6] if isinstance(r, dict) else type(r).__name__}")
+            runs.append(r)
+        print(pooled_report(runs, [str(f) for f in a.pool]))
         return 0
     if a.plot_only is not None:
         if a.plot is None:

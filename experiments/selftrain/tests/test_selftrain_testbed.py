@@ -392,3 +392,21 @@ def test_cap_inserted_keeps_at_most_the_recorded_points():
     assert ALL_ARMS["st3d_ros_ts_cmlr_tm_cap"].cap_density
     with pytest.raises(ValueError, match="cap_density"):
         Arm("x", "x", st3d=True, cap_density=True)
+
+
+def test_pairs_paired_differences_and_sparse_recall():
+    """experiments.selftrain.pairs: per-seed AP and <= 30-point recall differences against a base row."""
+    from experiments.selftrain import pairs
+
+    def row(ap, rec):
+        bins = {"0-15": {"n_gt": 10, "n_recalled": rec[0]}, "16-30": {"n_gt": 10, "n_recalled": rec[1]},
+                ">=31": {"n_gt": 10, "n_recalled": 9}}
+        return {"ap": {k: ap for k in pairs.KEYS}, "recall@0.5": bins, "recall@0.7": bins}
+
+    ps = {"base": [row(10.0, (1, 5)), row(12.0, (2, 6))], "arm": [row(13.0, (1, 7)), row(14.0, (2, 8))]}
+    assert pairs.sparse_recall(ps["base"][0], "recall@0.5") == pytest.approx(30.0)
+    d = pairs.pair_rows(ps, "base", ["arm"])["arm"]
+    assert d["3d@0.7"]["mean"] == pytest.approx(2.5) and d["3d@0.7"]["se"] == pytest.approx(0.5)
+    assert d["sparse recall@0.5"]["mean"] == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="not in the runs"):
+        pairs.pair_rows(ps, "base", ["typo"])
