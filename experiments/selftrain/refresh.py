@@ -129,12 +129,12 @@ def _frac(x: List[np.ndarray]) -> Optional[float]:
     return float(a.mean()) if a.size else None
 
 
-def cap_inserted(edit, points: np.ndarray, rng: np.random.Generator):
+def cap_inserted(edit, recorded: np.ndarray, rng: np.random.Generator):
     """``edit`` with each object's inserted points cut to a random subset of at most the number of
-    raw ``points`` inside its pseudo box (``edit.clear_boxes``; at least one point kept).
+    raw points the scan holds inside its pseudo box (at least one point kept).
 
-    edit: a ``simfuse.ScanEdit``; points: (N, 3+C) float32 — the raw target scan; rng: seeded."""
-    recorded = simfuse.points_in_boxes_mask(points, edit.clear_boxes).sum(1)
+    edit: a ``simfuse.ScanEdit``; recorded: (E,) int — raw scan points inside each edited object's
+    pseudo box (``edit.clear_boxes``); rng: seeded."""
     keep, offsets = [], [0]
     for e in range(edit.n_objects):
         lo, hi = int(edit.offsets[e]), int(edit.offsets[e + 1])
@@ -276,14 +276,16 @@ class Refresher:
             before = m_before.iou
             acc["iou_before"].append(before)
             acc["scores"].append(scores)
-            acc["npts"].append(simfuse.points_in_boxes_mask(s.points, boxes).sum(1) if boxes.shape[0]
-                               else np.zeros(0, int))
+            npts = simfuse.points_in_boxes_mask(s.points, boxes).sum(1) if boxes.shape[0] else np.zeros(0, int)
+            acc["npts"].append(npts)
             if self.arm.ts and boxes.shape[0]:
                 rep = simfuse.repair_scan(s.points, boxes, np.ones(boxes.shape[0], np.int64), scores, self.memory,
                                           origin=s.origin, config=self.repair_cfg)
                 boxes, scores, edit, simulated = rep.boxes, rep.scores, rep.edit, rep.simulated
                 if self.arm.cap_density and edit is not None and edit.n_objects:
-                    edit = cap_inserted(edit, s.points, np.random.default_rng(7919 * epoch + i))
+                    # the positives' own point counts: edit.clear_boxes are those pseudo boxes (edit.rows)
+                    edit = cap_inserted(edit, npts[np.asarray(edit.rows, np.int64)],
+                                        np.random.default_rng(7919 * epoch + i))
                 acc["iou_sim_before"].append(before[simulated])
             after = match_to_gt(boxes, s.boxes).iou if boxes.shape[0] else np.zeros(0)
             by_support.add(s, m_before, before, after, simulated, edit, ign_boxes)

@@ -383,7 +383,9 @@ def test_cap_inserted_keeps_at_most_the_recorded_points():
                      + [[20 + 0.1 * k, 0, 0, 0] for k in range(4)])
     edit = simfuse.ScanEdit(np.array([0, 1, 2]), box, box, np.ones(3, np.int64), np.zeros(3, np.int64), ins,
                             np.array([0, 8, 9, 13]))
-    out = cap_inserted(edit, raw, np.random.default_rng(0))
+    recorded = simfuse.points_in_boxes_mask(raw, box).sum(1)  # what the Refresher passes: the positives' counts
+    assert recorded.tolist() == [3, 1, 0]
+    out = cap_inserted(edit, recorded, np.random.default_rng(0))
     assert np.diff(out.offsets).tolist() == [3, 1, 1]
     for e in range(3):
         got = out.points[out.offsets[e]:out.offsets[e + 1]]
