@@ -572,6 +572,9 @@ def main(argv: Sequence[str] = None) -> int:
     p.add_argument("--full-grid", action="store_true", help="sweep the full grid, not one parameter at a time")
     p.add_argument("--drone-height", type=float, nargs=2, metavar=("LO", "HI"),
                    help="override the drone preset's height_range (m), e.g. 3 5 (issue 14 item 3)")
+    p.add_argument("--sensor-frame", action="store_true",
+                   help="both platforms record in their own tilted frame (SensorConfig(frame='sensor'), Pi3DET's "
+                        "frames; docs/decisions.md D-22.31); the testbed's *_sf transfers")
     p.add_argument("--world", choices=WORLDS, default="hard",
                    help="synthetic world preset (default hard: issue 14's transfers; default = issue 7's world); "
                         "trucks / buses are not cars for the single-class detector (docs/decisions.md D-14.5)")
@@ -611,6 +614,10 @@ def main(argv: Sequence[str] = None) -> int:
         source = drone if a.source == "drone" else a.source
         target = drone if a.target == "drone" else a.target
         tag = f"-h{lo:g}-{hi:g}"
+    if a.sensor_frame:
+        source, target = [sensor_preset(x, frame="sensor") if isinstance(x, str) else x.replace(frame="sensor")
+                          for x in (source, target)]
+    ckpt_tag = tag + ("-sf" if a.sensor_frame else "")
     size_name = "small" if a.small else "tiny" if a.tiny else "testbed" if a.testbed else "default"
     if a.testbed:
         from .testbed import testbed_config  # testbed imports this module: late
@@ -657,13 +664,16 @@ def main(argv: Sequence[str] = None) -> int:
 
     result = run_ablation(source, target, run, out_dir=out, runs=runs, target_sup=True, ap_options=ap_options,
                           world=a.world, source_continue=a.control,
-                          oracle=a.oracle, repair=a.repair or "verified", ckpt_tag=tag, source_world=src_world,
+                          oracle=a.oracle, repair=a.repair or "verified", ckpt_tag=ckpt_tag, source_world=src_world,
                           target_world=tgt_world, baselines=a.baselines, size_res=size_res, cache_dir=cache, log=log)
     result["size"], result["mode"] = size_name, a.mode
     if tag:
         result["target_label" if a.target == "drone" else "source_label"] += f" ({lo:g}–{hi:g} m)"
+    if a.sensor_frame:
+        result["source_label"] += " (sensor frame)"
+        result["target_label"] += " (sensor frame)"
     stem = (f"{a.source}{tag if a.source == 'drone' else ''}_{a.target}{tag if a.target == 'drone' else ''}"
-            f"_{a.world}{'_sizeshift' if a.size_shift else ''}_{size_name}")
+            f"_{a.world}{'_sizeshift' if a.size_shift else ''}{'_sf' if a.sensor_frame else ''}_{size_name}")
     if a.mode != "ablation":
         stem += f"_{a.mode}"
     if result["repair"] == "verified":

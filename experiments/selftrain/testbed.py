@@ -15,6 +15,9 @@ Transfers (:data:`TRANSFERS`), all on the ``"field"`` world (cars out to >= 70 m
   second size-shifted pair issue 22 asks for; the largest residual, -0.91 / -0.49 / -0.26 m);
 - ``vehicle_drone``: Pi3DET vehicle -> the Pi3DET-faithful drone preset (``drone_pi3det``), same car
   sizes; rows source-only, ST3D, target-supervised and the control.
+- ``vehicle_drone_sf``, ``vehicle_quadruped_sf``: the same platforms (and ``quadruped_pi3det``), every
+  scan in its sensor's own tilted frame (``SensorConfig.frame="sensor"``), as Pi3DET's frames come
+  (docs/decisions.md D-22.31); the same rows.
 
 Every source model (plain, SN, ROS) is trained to the best held-out *source* AP_3D@0.7 over a
 cosine schedule (the convergence curve is in the JSON) and cached by its full key
@@ -28,7 +31,7 @@ paired by seed, mean ± standard error of the per-seed differences:
    ran (``st3d_ros``, ST3D's own recipe; D-22.22), plain ST3D otherwise;
 3. every transfer: |control − source-only| at AP_3D@0.7 within one standard error of
    source-only's seed mean (the source model is converged);
-4. Vehicle -> Drone: ST3D − source-only >= +3 AP_3D@0.7.
+4. Vehicle -> Drone (both frames): ST3D − source-only >= +3 AP_3D@0.7.
 
 ``--st3d-cal`` adds the row ``st3d_cal`` to every transfer: ST3D with its band calibrated on the
 source-only model's held-out *labelled source* detections (docs/decisions.md D-22.20), reported as
@@ -56,6 +59,7 @@ import numpy as np
 import torch
 
 import simfuse
+from simfuse.synthetic import sensor_preset
 
 from .ablation import format_tables, run_ablation
 from .config import DetectorConfig, RunConfig, tiny_config
@@ -82,6 +86,13 @@ TRANSFERS: Dict[str, Dict[str, Any]] = {
                     "baselines": ("sn", "ros"), "arms": ("st3d", "st3d_ros", "st3d_sn"), "label": "Waymo-like → KITTI-like"},
     "vehicle_drone": {"source": "vehicle", "target": "drone_pi3det", "size_shift": False, "baselines": (),
                       "arms": ("st3d",), "label": "Vehicle → Drone (Pi3DET)"},
+    # D-22.31: both platforms record in their own tilted frame, as Pi3DET's frames are (the same
+    # scenes as vehicle_drone / the quadruped, turned by each sweep's attitude)
+    "vehicle_drone_sf": {"source": "vehicle", "target": "drone_pi3det", "size_shift": False, "baselines": (),
+                         "arms": ("st3d",), "frame": "sensor", "label": "Vehicle → Drone (Pi3DET, sensor frames)"},
+    "vehicle_quadruped_sf": {"source": "vehicle", "target": "quadruped_pi3det", "size_shift": False, "baselines": (),
+                             "arms": ("st3d",), "frame": "sensor",
+                             "label": "Vehicle → Quadruped (Pi3DET, sensor frames)"},
 }
 """The acceptance's transfers: sensor presets, size shift, the baseline rows and the arms."""
 
@@ -147,9 +158,12 @@ def acceptance(results: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
         st3d_row = "st3d_ros" if shifted and "st3d_ros" in ps else "st3d"
         if st3d_row in ps:
             d = paired(_ap(so), _ap(ps[st3d_row]))
-            need = ST3D_MIN_GAIN if shifted else DRONE_ST3D_MIN_GAIN
+            # the issue sets +3 for the drone; the quadruped's ST3D row is reported only
+            drone = "drone" in str(TRANSFERS.get(t, {}).get("target", ""))
+            need = ST3D_MIN_GAIN if shifted else DRONE_ST3D_MIN_GAIN if drone else None
             name = "ST3D (ROS pre-training) − source-only" if st3d_row == "st3d_ros" else "ST3D − source-only"
-            add(t, name, f"≥ +{need:g}", d, bool(d["mean"] >= need))
+            add(t, name, "(reported)" if need is None else f"≥ +{need:g}", d,
+                None if need is None else bool(d["mean"] >= need))
             if "target_sup" in ps:
                 gap = float(np.mean(_ap(ps["target_sup"])) - np.mean(_ap(so)))
                 share = d["mean"] / gap if gap > 0 else None
@@ -261,7 +275,11 @@ def run_testbed(transfers: Sequence[str], run: RunConfig, *, out_dir: Path, cach
         runs = [(k, ALL_ARMS[k], simfuse.CMLRConfig()) for k in arms if k not in skip]
         t0 = time.perf_counter()
         logl(f"== {t}: {spec['source']} -> {spec['target']} ({WORLD} world{', size-shifted' if spec['size_shift'] else ''})")
-        res = run_ablation(spec["source"], spec["target"], run, out_dir=out_dir / "ckpt_testbed", runs=runs,
+        frame = spec.get("frame", "level")
+        src, tgt = ((spec["source"], spec["target"]) if frame == "level" else
+                    (sensor_preset(spec["source"], frame=frame), sensor_preset(spec["target"], frame=frame)))
+        res = run_ablation(src, tgt, run, out_dir=out_dir / "ckpt_testbed", runs=runs,
+                           ckpt_tag="" if frame == "level" else "-sf",
                            target_sup="target_sup" not in skip, world=WORLD, source_continue="source_cont" not in skip, source_world=src_w, target_world=tgt_w,
                            baselines=[b for b in spec["baselines"] if b not in skip], size_res=None if size_res is None else list(size_res),
                            cache_dir=cache_dir, log=logl)

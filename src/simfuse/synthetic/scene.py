@@ -3,7 +3,9 @@
 Frame: the *sensor frame, gravity-aligned* — origin at the sensor (so ``origin`` is zeros), +z up,
 +x along the platform's heading, ground at ``z = -sensor_height``. The sensor's own roll/pitch
 (platform jitter, a drone's downward tilt) changes which directions its beams point, not the axes
-of this frame, so every car stays an upright 7-DoF box (docs/method.md §1). See docs/decisions.md.
+of this frame, so every car stays an upright 7-DoF box (docs/method.md §1). See docs/decisions.md. A sensor with
+``SensorConfig.frame="sensor"`` records in its own, tilted frame instead (D-22.31): the ground is
+then the plane ``z = -sensor_height`` turned by the sweep's roll and pitch.
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ class Scene:
 
     @property
     def ground_z(self) -> float:
-        """z of the ground plane in the sensor frame."""
+        """z of the ground plane in the level frame (a ``frame="sensor"`` scan's ground is this
+        plane turned by ``roll`` and ``pitch``, D-22.31)."""
         return -float(self.sensor_height)
 
     def __repr__(self) -> str:  # arrays are too long for the default repr

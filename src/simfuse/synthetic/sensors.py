@@ -28,6 +28,8 @@ from .._validation import check_fraction, check_int, check_positive
 
 __all__ = ["SensorConfig", "PRESETS", "sensor_preset"]
 
+_FRAMES = ("level", "sensor")
+
 _BEAM_LAYOUTS = ("uniform", "hdl64e")
 _HDL64E_UPPER_BOTTOM = np.radians(-8.33)  # last beam of the HDL-64E upper block (1/3 deg spacing)
 _HDL64E_LOWER_TOP = np.radians(-8.83)  # first beam of the lower block (about 1/2 deg spacing)
@@ -97,6 +99,13 @@ class SensorConfig:
     i.e. this is the range on a 10 % target at normal incidence (``inf`` disables it). Default:
     OS1-64 gen-1 spec "120 m @ 80 %, 40 m @ 10 %" (both fit the 1/r² law); HDL-64E "50 m pavement
     (10 %), 120 m cars (80 %)". The sqrt (rougher than Lambertian) fits KITTI 000008's ground extent."""
+    frame: str = "level"
+    """The frame of the scan and its boxes. ``"level"`` (default, docs/decisions.md D1): gravity-aligned,
+    centred on the sensor; the attitude only turns the beams. ``"sensor"``: the sensor's own frame of
+    that sweep (the level frame turned by its roll and pitch, mount pitch included), the frame
+    Pi3DET's drone and quadruped frames come in (its ``convert_boxes_from_vir_to_n`` moves the labels
+    from a level "virtual" frame into it): the ground tilts with the attitude, the boxes stay upright
+    7-DoF with their centres and headings turned (D-22.31)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -140,6 +149,8 @@ class SensorConfig:
         object.__setattr__(self, "range_10pct", float(r10))
         if self.min_range >= self.max_range:
             raise ValueError(f"min_range: expected < max_range ({self.max_range}), got {self.min_range}")
+        if self.frame not in _FRAMES:
+            raise ValueError(f"frame: expected one of {_FRAMES}, got {self.frame!r}")
 
     @property
     def beam_elevations(self) -> np.ndarray:

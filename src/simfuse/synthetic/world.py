@@ -100,6 +100,28 @@ def beam_directions(sensor: Union[str, SensorConfig], roll: float = 0.0, pitch: 
     return base.reshape(-1, 3) @ rot.T
 
 
+def _to_sensor_frame(points: np.ndarray, boxes: np.ndarray, roll: float, pitch: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Level-frame points and boxes in the sensor's own frame of a sweep with attitude ``roll``,
+    ``pitch`` (radians; :class:`SensorConfig` ``frame="sensor"``, D-22.31).
+
+    points: (N, 3) float — xyz in metres, level (gravity-aligned) frame centred on the sensor
+    boxes: (M, 7) float — ``[x, y, z, dx, dy, dz, yaw]`` in that frame
+    Returns (N, 3) float64 points ``p @ A`` (``A = Ry(pitch) Rx(roll)`` turns sensor directions into
+    level ones, so its transpose takes level coordinates to the sensor's) and (M, 7) float64 boxes:
+    centres turned the same way, sizes kept, yaw the heading of the turned box axis projected on
+    the sensor's xy plane — still upright boxes, as Pi3DET's converted labels are (its own yaw term
+    is the z Euler angle of the rotation; both differ from this by less than ``|roll * pitch|``).
+    """
+    a = _attitude_matrix(roll, pitch)
+    pts = np.asarray(points, np.float64).reshape(-1, 3) @ a
+    b = np.array(boxes, np.float64).reshape(-1, 7)
+    if b.shape[0]:
+        head = np.stack([np.cos(b[:, 6]), np.sin(b[:, 6]), np.zeros(b.shape[0])], axis=1) @ a
+        b[:, :3] = b[:, :3] @ a
+        b[:, 6] = np.arctan2(head[:, 1], head[:, 0])
+    return pts, b
+
+
 def _in_box_index(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     from ..boxes import points_in_boxes
 
@@ -155,6 +177,10 @@ def _scene_fields(cfg: SensorConfig, seed: int, world: WorldConfig, frame_id: Op
     boxes[:, 2] -= height
     clutter = layout.clutter_boxes.copy()
     clutter[:, 2] -= height
+    if cfg.frame == "sensor":  # D-22.31: the scan as the tilted sensor records it (Pi3DET's frames)
+        xyz, boxes = _to_sensor_frame(points[:, :3], boxes, roll, pitch)
+        points[:, :3] = xyz
+        clutter = _to_sensor_frame(np.zeros((0, 3)), clutter, roll, pitch)[1]
     idx = _in_box_index(points, boxes) if boxes.shape[0] else np.full(points.shape[0], -1)
     num_points = np.bincount(idx[idx >= 0], minlength=boxes.shape[0]).astype(np.int64)
     return dict(
