@@ -437,3 +437,34 @@ def test_library_cap_arm_repairs_with_resample_cap():
         Refresher(arm, [], lambda b: None, tiny_config(), simfuse.RepairConfig.paper(), log=lambda m: None)
     with pytest.raises(ValueError, match="resample_cap"):
         Arm("x", "x", st3d=True, ts=True, cap_density=True, resample_cap=1.0)
+
+
+def test_sensor_frame_transfers_pass_tilted_sensors_and_the_drone_rule(monkeypatch):
+    """The ``*_sf`` transfers hand ``run_ablation`` both presets with ``frame="sensor"`` (and a
+    checkpoint tag of their own, so that they never overwrite the level transfer's files); the
+    drone's ST3D target (+3) applies in both frames, the quadruped's ST3D row is reported only."""
+    seen = []
+
+    def fake(source, target, run, **kw):
+        seen.append((source, target, kw["ckpt_tag"]))
+        raise _Captured
+
+    monkeypatch.setattr(testbed, "run_ablation", fake)
+    for t, frame, tag in (("vehicle_drone_sf", "sensor", "-sf"), ("vehicle_quadruped_sf", "sensor", "-sf"),
+                          ("vehicle_drone", None, "")):
+        with pytest.raises(_Captured):
+            testbed.run_testbed([t], testbed.testbed_tiny_config(), out_dir=Path("unused"), cache_dir=None,
+                                log=lambda m: None)
+        src, tgt, got = seen[-1]
+        if frame is None:
+            assert (src, tgt) == ("vehicle", "drone_pi3det") and got == ""
+        else:
+            assert src.frame == tgt.frame == frame and got == tag
+            assert (src.name, tgt.name) == ("vehicle", testbed.TRANSFERS[t]["target"])
+    so = [10.0, 12.0, 14.0]
+    acc = testbed.acceptance({"vehicle_drone_sf": _res({"source_only": so, "st3d": [14.0, 15.0, 17.0]}),
+                              "vehicle_quadruped_sf": _res({"source_only": so, "st3d": [14.0, 15.0, 17.0]})})
+    c = {(x["transfer"], x["check"]): x for x in acc["checks"]}
+    assert c[("vehicle_drone_sf", "ST3D − source-only")]["met"] is True
+    q = c[("vehicle_quadruped_sf", "ST3D − source-only")]
+    assert q["met"] is None and q["target"] == "(reported)" and q["value"]["mean"] == pytest.approx(10 / 3)
