@@ -69,6 +69,10 @@ class Arm:
     """TS arms: a positive is offered to the repair only when its teacher score reaches the minimum
     calibrated for its point support on the arm's starting model's detections on its *labelled source*
     training and held-out scans (:mod:`experiments.selftrain.scoregate`, issue 22 item 4; D-22.28)."""
+    register: bool = True
+    """TS arms with the verified repair: the gate's BEV registration (``VerifiedGate.register``);
+    False keeps the pseudo box's centre (the D-22.32 test: the registration moved the teacher's
+    well-localised boxes off their cars, ``experiments.selftrain.diag_repair``)."""
     calibrated: bool = False
     """ST3D's band mapped onto our score through the source-only model's score -> IoU curve on
     held-out *labelled source* scans, per seed (``st3d.calibrate_band``, docs/decisions.md D-22.20);
@@ -82,6 +86,8 @@ class Arm:
         if self.resample_cap is not None and (not self.ts or self.cap_density):
             raise ValueError(f"resample_cap: a TS arm without cap_density, got ts={self.ts}, "
                              f"cap_density={self.cap_density} for arm {self.key!r}")
+        if not self.register and not self.ts:
+            raise ValueError(f"register: only a TS arm repairs, got ts=False for arm {self.key!r}")
         if self.score_gate and not self.ts:
             raise ValueError(f"score_gate: only a TS arm repairs, got ts=False for arm {self.key!r}")
         if self.cap_density and not self.ts:
@@ -120,6 +126,10 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", cap_density=True),
     Arm("st3d_ros_ts_cmlr_tm_capl", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, Resample(cap=1))",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", resample_cap=1.0),
+    # D-22.32: the same arms without the verified gate's BEV registration
+    Arm("st3d_ts_cmlr_nr", "ST3D + TS + CMLR (no registration)", st3d=True, ts=True, cmlr=True, register=False),
+    Arm("st3d_ros_ts_cmlr_tm_nr", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, no registration)",
+        st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", register=False),
     Arm("st3d_ros_ts_cmlr_tm_sg", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, score term in the gate)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", score_gate=True),
 )}
@@ -270,6 +280,11 @@ class Refresher:
             raise ValueError(f"score_gate: arm {arm.key!r} (score_gate={arm.score_gate}) needs "
                              f"{'a calibrated score gate' if arm.score_gate else 'none'}, got {score_gate!r}")
         self.score_gate = score_gate
+        if not arm.register:
+            if repair_cfg.gate.name != "verified":
+                raise ValueError(f"repair_cfg: arm {arm.key!r} turns the verified gate's registration off "
+                                 f"(register=False), got the {repair_cfg.gate.name!r} gate (RepairConfig.paper()?)")
+            repair_cfg = dataclasses.replace(repair_cfg, gate=dataclasses.replace(repair_cfg.gate, register=False))
         if arm.resample_cap is not None:
             if repair_cfg.resample is None:
                 raise ValueError(f"repair_cfg: arm {arm.key!r} caps the resampling (resample_cap={arm.resample_cap}), "

@@ -468,3 +468,24 @@ def test_sensor_frame_transfers_pass_tilted_sensors_and_the_drone_rule(monkeypat
     assert c[("vehicle_drone_sf", "ST3D − source-only")]["met"] is True
     q = c[("vehicle_quadruped_sf", "ST3D − source-only")]
     assert q["met"] is None and q["target"] == "(reported)" and q["value"]["mean"] == pytest.approx(10 / 3)
+
+
+def test_no_registration_arms_turn_only_the_gate_registration_off():
+    """``*_nr`` arms (D-22.32): the Refresher repairs with the arm's verified repair, its gate's
+    ``register`` False and nothing else changed; a paper repair (no registration to turn off) and a
+    non-TS arm are refused."""
+    from experiments.selftrain.refresh import ALL_ARMS, Arm, Refresher
+
+    base = simfuse.RepairConfig.verified(gate=simfuse.gate.VerifiedGate(thresholds="calibration"))
+    for key in ("st3d_ts_cmlr_nr", "st3d_ros_ts_cmlr_tm_nr"):
+        arm = ALL_ARMS[key]
+        r = Refresher(arm, [], lambda b: None, tiny_config(), base, log=lambda m: None)
+        assert r.repair_cfg.gate.register is False and base.gate.register is True
+        assert dataclasses.replace(r.repair_cfg.gate, register=True) == base.gate
+        assert r.repair_cfg.simulation == base.simulation and r.repair_cfg.resample == base.resample
+        with pytest.raises(ValueError, match="registration off"):
+            Refresher(arm, [], lambda b: None, tiny_config(), simfuse.RepairConfig.paper(), log=lambda m: None)
+    kept = Refresher(ALL_ARMS["st3d_ts_cmlr"], [], None, tiny_config(), base, log=lambda m: None)
+    assert kept.repair_cfg.gate.register is True
+    with pytest.raises(ValueError, match="register: only a TS arm"):
+        Arm("x", "x", st3d=True, register=False)

@@ -1,0 +1,134 @@
+"""Where does the verified repair move the teacher's boxes? The first ST3D refresh of a testbed
+transfer, repaired with the default and with single parts of it switched off.
+
+    python -m experiments.selftrain.diag_repair --source vehicle --target drone_pi3det --sensor-frame --seed 0
+        [--init source|ros] [--size-shift] [--memory plain|teacher] [--cache /work/cache/selftrain]
+
+Loads the cached source model of the testbed (``experiments.selftrain.source.cached_source``; it
+trains one when the cache has none), runs it as the teacher on the target-train scans with ST3D's
+band (the first refresh: no memory ensemble yet), and repairs the positives with each variant:
+``default`` (the arm's ``RepairConfig.verified()``), ``no_register`` (the BEV registration off:
+the pseudo box's centre), ``dims_pseudo`` (the replacement box keeps the pseudo box's size, the
+registration footprint follows it) and ``pseudo_box`` (both). For the objects every variant
+replaced (the same objects: the gate's acceptance does not depend on them), against their
+best-IoU target GT: mean IoU_3D / IoU_BEV before and after, BEV centre error, |dz|, mean relative
+size error, yaw axis error. Target labels are read for this measurement only (a diagnosis on the
+testbed, as the refresh statistics are); nothing trains on them. Prints one table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+import simfuse
+from simfuse.gate import VerifiedGate
+from simfuse.simulation import SimulationConfig
+from simfuse.synthetic import generate_scenes, sensor_preset
+
+from .ablation import _gt_samples, car_only, in_grid
+from .diagnose import _errors
+from .model import BEVDetector
+from .objscale import size_shifted_worlds
+from .repair_modes import prepare_repair
+from .source import SourceSpec, cached_source
+from .st3d import band_split, ensemble_or_replace
+from .testbed import WORLD, testbed_config
+from .train import predict
+
+VARIANTS = ("default", "no_register", "dims_pseudo", "pseudo_box")
+
+
+def variant_config(name: str) -> simfuse.RepairConfig:
+    """The verified arm's repair with one part switched off (module docstring)."""
+    register = name not in ("no_register", "pseudo_box")
+    dims = "pseudo" if name in ("dims_pseudo", "pseudo_box") else "mean"
+    return simfuse.RepairConfig.verified(gate=VerifiedGate(thresholds="calibration", register=register),
+                                         simulation=SimulationConfig(heading="pseudo", cone="box", box_dims=dims))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.selftrain.diag_repair", description=__doc__.split("\n\n")[0])
+    p.add_argument("--source", required=True)
+    p.add_argument("--target", required=True)
+    p.add_argument("--sensor-frame", action="store_true")
+    p.add_argument("--size-shift", action="store_true")
+    p.add_argument("--init", choices=("source", "ros"), default="source")
+    p.add_argument("--memory", choices=("plain", "teacher"), default="plain")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache", default="/work/cache/selftrain")
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.set_flush_denormal(True)
+    run = testbed_config().replace(seeds=(a.seed,))
+    src, tgt = a.source, a.target
+    if a.sensor_frame:
+        src, tgt = sensor_preset(src, frame="sensor"), sensor_preset(tgt, frame="sensor")
+    sw = tw = WORLD
+    if a.size_shift:
+        sw, tw, _ = size_shifted_worlds(WORLD, a.source, a.target)
+    g, base = run.detector.grid_range, run.scene_seed
+
+    def scenes(sensor, lo, n, w):
+        return [in_grid(car_only(s), g) for s in generate_scenes(sensor, range(lo, lo + n), world=w, progress=False)]
+    src_train = scenes(src, base, run.n_source_train, sw)
+    src_test = scenes(src, base + 10 ** 5, run.n_source_test, sw)
+    tgt_train = scenes(tgt, base + 2 * 10 ** 5, run.n_target_train, tw)
+    sm = cached_source(SourceSpec(a.init), _gt_samples(src_train), src_train, src_test, a.seed, run, a.cache, log=print)
+    model = BEVDetector(run.detector)
+    model.load_state_dict(sm.state)
+    dets = predict(model, [s.points for s in tgt_train], score_threshold=run.st3d.neg_thresh)
+    sets = [ensemble_or_replace(None, band_split(d.boxes, d.scores, run.st3d), run.st3d) for d in dets]
+    pos = [(ps.boxes[ps.positive], ps.scores[ps.positive]) for ps in sets]
+    train = src_train
+    if a.memory == "teacher":
+        res = simfuse.memory.size_residual(np.concatenate([s.boxes for s in src_train]),
+                                           np.concatenate([b for b, _ in pos]))
+        train = [dataclasses.replace(s, points=pp, boxes=bb.astype(s.boxes.dtype))
+                 for s in src_train for pp, bb in [simfuse.memory.normalize_sizes(s.points, s.boxes, res)]]
+        print(f"teacher-sized memory: residual {np.round(res, 3).tolist()} m")
+    memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(train)), simfuse.MemoryConfig(),
+                                        progress=False)
+    memory = prepare_repair("verified", getattr(src, "name", src), getattr(tgt, "name", tgt), memory, train,
+                            seed=run.scene_seed).memory
+    before: List[np.ndarray] = []
+    after: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
+    sim: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
+    gts: List[np.ndarray] = []
+    for s, (boxes, scores) in zip(tgt_train, pos):
+        if boxes.shape[0] == 0 or s.boxes.shape[0] == 0:
+            continue
+        before.append(boxes)
+        gts.append(np.repeat(s.frame_id, boxes.shape[0]))
+        for v in VARIANTS:
+            rep = simfuse.repair_scan(s.points, boxes, np.ones(boxes.shape[0], np.int64), scores, memory,
+                                      origin=s.origin, config=variant_config(v))
+            after[v].append(rep.boxes)
+            sim[v].append(rep.simulated)
+    gt_of = {s.frame_id: s.boxes for s in tgt_train}
+    both = np.concatenate([np.logical_and.reduce([m for m in ms]) for ms in zip(*[sim[v] for v in VARIANTS])])
+    print(f"{a.source} -> {a.target}{' (sensor frames)' if a.sensor_frame else ''}, seed {a.seed}, init {a.init}, "
+          f"memory {a.memory}: {both.size} positives, replaced by every variant {int(both.sum())}")
+
+    def errs(per_scene):
+        rows = [_errors(b, gt_of[f[0]]) for b, f in zip(per_scene, gts)]
+        return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    e0 = errs(before)
+    print("| boxes | IoU_3D | IoU_BEV | IoU_3D >= 0.7 | BEV centre (m) | abs dz (m) | size err | yaw axis (deg) |")
+    print("|---|--:|--:|--:|--:|--:|--:|--:|")
+    for name, e in [("teacher (before)", e0)] + [(v, errs(after[v])) for v in VARIANTS]:
+        m = both & e0["ok"]
+        print(f"| {name} | {e['iou3d'][m].mean():.3f} | {e['ioubev'][m].mean():.3f} | {100 * (e['iou3d'][m] >= 0.7).mean():.1f} % | "
+              f"{e['centre'][m].mean():.3f} | {e['dz'][m].mean():.3f} | {e['size'][m].mean():.3f} | "
+              f"{np.degrees(e['yaw_axis'][m]).mean():.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
