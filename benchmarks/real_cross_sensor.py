@@ -325,6 +325,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cap", type=float, default=None, metavar="RATIO",
                     help="also run the default repair with Resample(cap=RATIO) as 'cap' (and with --max-overflow "
                          "as 'overflow_cap'): at most RATIO x the recorded points per object (D-22.29)")
+    ap.add_argument("--no-register", action="store_true",
+                    help="also run the default repair with VerifiedGate(register=False) as 'noreg' (and with "
+                         "--max-overflow as 'overflow_noreg'): the pseudo box's centre kept (D-22.32)")
     ap.add_argument("--size-norm", action="store_true",
                     help="also run every repair with an SN'd memory ('<name>+sn'): source cars normalised to the mean "
                          "size of the teacher's pseudo boxes on the target frames (D-25.12)")
@@ -360,6 +363,12 @@ def main(argv=None) -> int:
             configs["overflow_cap"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow,
                                                                               overflow_gap=a.overflow_gap),
                                                            resample=Resample(cap=a.cap))
+    if a.no_register:
+        configs["noreg"] = lambda: RepairConfig(gate=VerifiedGate(register=False))
+        if a.max_overflow is not None:
+            configs["overflow_noreg"] = lambda: RepairConfig(gate=VerifiedGate(max_overflow=a.max_overflow,
+                                                                                overflow_gap=a.overflow_gap,
+                                                                                register=False))
     if a.pool is not None:
         runs = []
         for f in a.pool:

@@ -46,3 +46,34 @@ def test_pool_keeps_only_repairs_every_run_has():
     b = _run(1, [_row("well", True)])
     b["directions"]["kitti:aimotive"]["overflow"] = {"frames": [_row("well", False)], "summary": {}}
     assert set(rcs.pool([a, b])["kitti:aimotive"]) == {"default"}
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_no_register_flag_adds_the_unregistered_repairs(tmp_path, monkeypatch):
+    """``--no-register`` (D-22.32) adds ``noreg`` = the default repair with
+    ``VerifiedGate(register=False)`` and, with ``--max-overflow``, ``overflow_noreg``; the other
+    repairs keep the registration."""
+    import pytest
+
+    for d in ("kitti_tiny30", "aimotive_pandar64"):
+        (tmp_path / "data" / d).mkdir(parents=True)
+    seen = {}
+
+    def fake(source, target, seed, progress, teacher, configs, size_norm=False):
+        seen.update({k: make() for k, make in configs.items()})
+        raise _Stop
+
+    monkeypatch.setattr(rcs, "SHARED", tmp_path)
+    monkeypatch.setattr(rcs, "kitti_scenes", lambda shared: [])
+    monkeypatch.setattr(rcs, "aimotive_scenes", lambda shared: [])
+    monkeypatch.setattr(rcs, "run_direction", fake)
+    with pytest.raises(_Stop):
+        rcs.main(["--no-register", "--max-overflow", "0.1", "--directions", "kitti:aimotive", "--out", str(tmp_path)])
+    assert set(seen) == {"paper", "default", "overflow", "noreg", "overflow_noreg"}
+    assert seen["noreg"].gate.register is False and seen["default"].gate.register is True
+    assert seen["overflow_noreg"].gate.register is False and seen["overflow_noreg"].gate.max_overflow == 0.1
+    assert seen["overflow"].gate.register is True
+    assert seen["noreg"].simulation == seen["default"].simulation
