@@ -12,7 +12,7 @@ from simfuse.boxes import points_in_boxes_mask
 from simfuse.synthetic import PRESETS, SensorConfig, generate_scene, sensor_preset
 from simfuse.synthetic.world import _attitude_matrix, _to_sensor_frame
 
-angles = st.floats(-0.5, 0.5, allow_nan=False)
+angles = st.one_of(st.floats(-0.5, 0.5, allow_nan=False), st.floats(-0.1, 0.1, allow_nan=False))
 
 
 def _elevation(p: np.ndarray) -> np.ndarray:
@@ -95,3 +95,11 @@ def test_to_sensor_frame_is_a_rotation_and_keeps_boxes_upright(roll, pitch, seed
     np.testing.assert_allclose(np.cos(b[:, 6]) * head[:, 1] - np.sin(b[:, 6]) * head[:, 0], 0.0, atol=1e-12)
     assert np.all(np.cos(b[:, 6]) * head[:, 0] + np.sin(b[:, 6]) * head[:, 1] > 0)
     assert np.all(np.abs(b[:, 6]) <= np.pi)
+    # Pi3DET's yaw term (the z Euler angle of the rotation, convert_boxes_from_vir_to_n) agrees to
+    # second order in the attitude for platform attitudes (<= 0.1 rad), as the docstring says
+    from scipy.spatial.transform import Rotation
+
+    ez = Rotation.from_matrix(_attitude_matrix(roll, pitch).T).as_euler("xyz")[-1]
+    gap = np.abs(np.angle(np.exp(1j * (b[:, 6] - boxes[:, 6] - ez))))
+    if max(abs(roll), abs(pitch)) <= 0.1:
+        assert np.all(gap <= 0.51 * (roll ** 2 + pitch ** 2) + 1e-12)

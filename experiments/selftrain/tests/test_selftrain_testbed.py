@@ -489,3 +489,20 @@ def test_no_registration_arms_turn_only_the_gate_registration_off():
     assert kept.repair_cfg.gate.register is True
     with pytest.raises(ValueError, match="register: only a TS arm"):
         Arm("x", "x", st3d=True, register=False)
+
+
+def test_diag_repair_variants_switch_off_one_part_each():
+    """``diag_repair`` (D-22.32): ``default`` is the verified arm's repair (``repair_modes``); each
+    other variant differs from it only in the registration and / or the replacement size rule."""
+    from experiments.selftrain import diag_repair, repair_modes
+
+    default = diag_repair.variant_config("default")
+    assert default == repair_modes.repair_config("verified", "vehicle", "drone_pi3det")
+    want = {"no_register": (False, "mean"), "dims_pseudo": (True, "pseudo"), "pseudo_box": (False, "pseudo")}
+    for name, (register, dims) in want.items():
+        cfg = diag_repair.variant_config(name)
+        assert (cfg.gate.register, cfg.simulation.box_dims) == (register, dims)
+        back = dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, register=True),
+                                   simulation=dataclasses.replace(cfg.simulation, box_dims="mean"))
+        assert back == default
+    assert set(diag_repair.VARIANTS) == {"default", *want}

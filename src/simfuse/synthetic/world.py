@@ -110,7 +110,8 @@ def _to_sensor_frame(points: np.ndarray, boxes: np.ndarray, roll: float, pitch: 
     level ones, so its transpose takes level coordinates to the sensor's) and (M, 7) float64 boxes:
     centres turned the same way, sizes kept, yaw the heading of the turned box axis projected on
     the sensor's xy plane — still upright boxes, as Pi3DET's converted labels are (its own yaw term
-    is the z Euler angle of the rotation; both differ from this by less than ``|roll * pitch|``).
+    is the z Euler angle of the rotation; the two differ by up to about ``(roll**2 + pitch**2) / 2``,
+    i.e. 0.0025 rad at 0.05 rad of roll and of pitch).
     """
     a = _attitude_matrix(roll, pitch)
     pts = np.asarray(points, np.float64).reshape(-1, 3) @ a
