@@ -73,6 +73,9 @@ class Arm:
     """TS arms with the verified repair: the gate's BEV registration (``VerifiedGate.register``);
     False keeps the pseudo box's centre (the D-22.32 test: the registration moved the teacher's
     well-localised boxes off their cars, ``experiments.selftrain.diag_repair``)."""
+    clear_replacement: bool = False
+    """TS arms: also clear the raw non-ground points inside each replacement box
+    (``RepairConfig(clear_replacement=ClearReplacement())``, D-11.8; the D-22.33 test)."""
     calibrated: bool = False
     """ST3D's band mapped onto our score through the source-only model's score -> IoU curve on
     held-out *labelled source* scans, per seed (``st3d.calibrate_band``, docs/decisions.md D-22.20);
@@ -86,6 +89,8 @@ class Arm:
         if self.resample_cap is not None and (not self.ts or self.cap_density):
             raise ValueError(f"resample_cap: a TS arm without cap_density, got ts={self.ts}, "
                              f"cap_density={self.cap_density} for arm {self.key!r}")
+        if self.clear_replacement and not self.ts:
+            raise ValueError(f"clear_replacement: only a TS arm repairs, got ts=False for arm {self.key!r}")
         if not self.register and not self.ts:
             raise ValueError(f"register: only a TS arm repairs, got ts=False for arm {self.key!r}")
         if self.score_gate and not self.ts:
@@ -130,6 +135,11 @@ EXTRA_ARMS: Dict[str, Arm] = {a.key: a for a in (
     Arm("st3d_ts_cmlr_nr", "ST3D + TS + CMLR (no registration)", st3d=True, ts=True, cmlr=True, register=False),
     Arm("st3d_ros_ts_cmlr_tm_nr", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, no registration)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", register=False),
+    # D-22.33: the same arms clearing the raw non-ground points inside the replacement box (D-11.8)
+    Arm("st3d_ts_cmlr_cr", "ST3D + TS + CMLR (replacement box cleared)", st3d=True, ts=True, cmlr=True,
+        clear_replacement=True),
+    Arm("st3d_ros_ts_cmlr_tm_cr", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, replacement box cleared)",
+        st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", clear_replacement=True),
     Arm("st3d_ros_ts_cmlr_tm_sg", "ST3D (ROS pre-training) + TS + CMLR (teacher-sized memory, score term in the gate)",
         st3d=True, ts=True, cmlr=True, init="ros", memory="teacher", score_gate=True),
 )}
@@ -285,6 +295,8 @@ class Refresher:
                 raise ValueError(f"repair_cfg: arm {arm.key!r} turns the verified gate's registration off "
                                  f"(register=False), got the {repair_cfg.gate.name!r} gate (RepairConfig.paper()?)")
             repair_cfg = dataclasses.replace(repair_cfg, gate=dataclasses.replace(repair_cfg.gate, register=False))
+        if arm.clear_replacement:
+            repair_cfg = dataclasses.replace(repair_cfg, clear_replacement=simfuse.repair.ClearReplacement())
         if arm.resample_cap is not None:
             if repair_cfg.resample is None:
                 raise ValueError(f"repair_cfg: arm {arm.key!r} caps the resampling (resample_cap={arm.resample_cap}), "

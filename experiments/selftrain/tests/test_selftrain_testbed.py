@@ -506,3 +506,19 @@ def test_diag_repair_variants_switch_off_one_part_each():
                                    simulation=dataclasses.replace(cfg.simulation, box_dims="mean"))
         assert back == default
     assert set(diag_repair.VARIANTS) == {"default", *want}
+
+
+def test_clear_replacement_arms_add_only_the_clearing():
+    """``*_cr`` arms (D-22.33): the arm's repair plus ``ClearReplacement()`` and nothing else; the
+    Refresher's edits then carry the cleared regions."""
+    from experiments.selftrain.refresh import ALL_ARMS, Arm, Refresher
+
+    base = simfuse.RepairConfig.verified(gate=simfuse.gate.VerifiedGate(thresholds="calibration"))
+    for key in ("st3d_ts_cmlr_cr", "st3d_ros_ts_cmlr_tm_cr"):
+        r = Refresher(ALL_ARMS[key], [], lambda b: None, tiny_config(), base, log=lambda m: None)
+        assert r.repair_cfg.clear_replacement == simfuse.repair.ClearReplacement()
+        assert dataclasses.replace(r.repair_cfg, clear_replacement=None) == base
+    assert Refresher(ALL_ARMS["st3d_ts_cmlr"], [], None, tiny_config(), base,
+                     log=lambda m: None).repair_cfg.clear_replacement is None
+    with pytest.raises(ValueError, match="clear_replacement: only a TS arm"):
+        Arm("x", "x", st3d=True, clear_replacement=True)
