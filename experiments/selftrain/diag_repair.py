@@ -28,6 +28,7 @@ import torch
 
 import simfuse
 from simfuse.gate import VerifiedGate
+from simfuse.metrics import match_to_gt
 from simfuse.simulation import SimulationConfig
 from simfuse.synthetic import generate_scenes, sensor_preset
 
@@ -42,6 +43,18 @@ from .testbed import WORLD, testbed_config
 from .train import predict
 
 VARIANTS = ("default", "no_register", "dims_pseudo", "pseudo_box")
+
+
+def _outside_label(points: np.ndarray, cars: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(M, 2) int — per object: the points of the (edited) scan in its real car's region (the GT box
+    ``cars[m]`` grown by 0.1 m, above its bottom face + 0.2 m) that lie outside its label box
+    ``labels[m]``, and all the region's points. points: (N, 3+C); cars, labels: (M, 7)."""
+    grown = cars.copy()
+    grown[:, 3:6] += 0.2
+    region = simfuse.points_in_boxes_mask(points, grown)
+    region &= points[:, 2][None, :] > (cars[:, 2] - cars[:, 5] / 2 + 0.2)[:, None]
+    inside = simfuse.points_in_boxes_mask(points, labels)
+    return np.stack([(region & ~inside).sum(1), region.sum(1)], axis=1)
 
 
 def variant_config(name: str) -> simfuse.RepairConfig:
@@ -100,17 +113,23 @@ def main(argv=None) -> int:
     before: List[np.ndarray] = []
     after: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
     sim: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
+    agree: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
     gts: List[np.ndarray] = []
+    matched: List[np.ndarray] = []
     for s, (boxes, scores) in zip(tgt_train, pos):
         if boxes.shape[0] == 0 or s.boxes.shape[0] == 0:
             continue
         before.append(boxes)
         gts.append(np.repeat(s.frame_id, boxes.shape[0]))
+        gi = match_to_gt(boxes, s.boxes).gt_index
+        matched.append(gi >= 0)
+        car = s.boxes[np.maximum(gi, 0)]  # unmatched rows are left out below
         for v in VARIANTS:
             rep = simfuse.repair_scan(s.points, boxes, np.ones(boxes.shape[0], np.int64), scores, memory,
                                       origin=s.origin, config=variant_config(v))
             after[v].append(rep.boxes)
             sim[v].append(rep.simulated)
+            agree[v].append(_outside_label(rep.points, car, rep.boxes))
     gt_of = {s.frame_id: s.boxes for s in tgt_train}
     both = np.concatenate([np.logical_and.reduce([m for m in ms]) for ms in zip(*[sim[v] for v in VARIANTS])])
     print(f"{a.source} -> {a.target}{' (sensor frames)' if a.sensor_frame else ''}, seed {a.seed}, init {a.init}, "
@@ -120,6 +139,14 @@ def main(argv=None) -> int:
         rows = [_errors(b, gt_of[f[0]]) for b, f in zip(per_scene, gts)]
         return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     e0 = errs(before)
+    print("\nThe edited scan against its labels, replaced objects: non-ground points of the edited scan in the "
+          "real car's region (its GT box grown by 0.1 m, above its bottom + 0.2 m) that lie outside the object's "
+          "label box (mean per replaced object with a GT car; share of the region's points)")
+    real = both & np.concatenate(matched)
+    for v in VARIANTS:
+        o = np.concatenate(agree[v])[real]
+        print(f"  {v:<12} outside the label {o[:, 0].mean():6.1f} of {o[:, 1].mean():6.1f} points "
+              f"({100 * o[:, 0].sum() / max(o[:, 1].sum(), 1):.1f} %)")
     print("| boxes | IoU_3D | IoU_BEV | IoU_3D >= 0.7 | BEV centre (m) | abs dz (m) | size err | yaw axis (deg) |")
     print("|---|--:|--:|--:|--:|--:|--:|--:|")
     for name, e in [("teacher (before)", e0)] + [(v, errs(after[v])) for v in VARIANTS]:

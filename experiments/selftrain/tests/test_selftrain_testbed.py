@@ -522,3 +522,18 @@ def test_clear_replacement_arms_add_only_the_clearing():
                      log=lambda m: None).repair_cfg.clear_replacement is None
     with pytest.raises(ValueError, match="clear_replacement: only a TS arm"):
         Arm("x", "x", st3d=True, clear_replacement=True)
+
+
+def test_diag_repair_outside_label_counts_car_points_the_label_misses():
+    """``diag_repair._outside_label``: of the points in the car's region (GT box grown 0.1 m, above
+    its bottom + 0.2 m: ground left out), those outside the label box; hand case."""
+    from experiments.selftrain.diag_repair import _outside_label
+
+    car = np.array([[10.0, 0.0, 0.75, 4.0, 2.0, 1.5, 0.0]])  # bottom at z = 0
+    pts = np.array([[9.0, 0.0, 1.0, 0], [11.9, 0.0, 1.0, 0], [12.05, 0.0, 1.0, 0],  # in the car's region
+                    [10.0, 0.0, 0.1, 0],                                          # ground: not counted
+                    [14.0, 0.0, 1.0, 0]], np.float32)                             # outside the region
+    label = car.copy()
+    label[0, 0] = 9.5  # shifted back 0.5 m: the front two region points fall outside it
+    np.testing.assert_array_equal(_outside_label(pts, car, label), [[2, 3]])
+    np.testing.assert_array_equal(_outside_label(pts, car, car), [[1, 3]])  # 12.05 is in the 0.1 m margin
