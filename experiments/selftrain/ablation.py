@@ -56,7 +56,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -77,7 +77,7 @@ from .repair_modes import CALIBRATION_FRAMES, REPAIR_MODES, prepare_repair
 from .report import AP_KEYS, format_tables, gap_check, summarize
 from .train import evaluate, predict, train_epochs
 
-__all__ = ["ARMS", "ALL_ARMS", "ROWS", "in_grid", "gt_per_bin", "SUPPORT_BINS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "run_ablation", "cmlr_sweep_configs", "score_calibration", "source_band", "format_tables", "main"]
+__all__ = ["ARMS", "ALL_ARMS", "ROWS", "in_grid", "gt_per_bin", "SUPPORT_BINS", "MODES", "WORLDS", "CAR_LABEL", "car_only", "testbed_scenes", "sn_memory", "run_ablation", "cmlr_sweep_configs", "score_calibration", "source_band", "format_tables", "main"]
 
 ROWS = ("source_only",) + tuple(ARMS) + ("target_sup",)
 ROW_NAMES = {"source_only": "Source only", **{k: a.label for k, a in ARMS.items()}, "target_sup": "Target-supervised",
@@ -177,6 +177,26 @@ def sn_scenes(scenes, size_res: Sequence[float]):
     return out
 
 
+def testbed_scenes(sensor: Any, first: int, n: int, world: Any, grid_range: float) -> List[Any]:
+    """``n`` scenes of ``sensor`` from seed ``first`` on ``world``, reduced to their cars inside the
+    detector's grid (:func:`car_only`, :func:`in_grid`). The run's sets start at ``run.scene_seed +
+    k * 10**5``: k = 0 source train, 1 source test, 2 target train, 3 target test."""
+    return [in_grid(car_only(s), grid_range)
+            for s in generate_scenes(sensor, range(first, first + n), world=world, progress=False)]
+
+
+def sn_memory(train_scenes: Sequence[Any], size_res: Sequence[float], repair: str, source: str, target: str, *,
+              n_frames: int, seed: int, log: Optional[Callable[[str], None]] = None) -> Any:
+    """The Object Memory of ``train_scenes`` SN'd by ``size_res`` (l, w, h metres;
+    ``simfuse.memory.normalize_sizes``), prepared for ``repair`` as the arms' plain memory is
+    (:func:`~experiments.selftrain.repair_modes.prepare_repair` on the SN'd scenes; D-22.22, D-22.24)."""
+    sn_train = [dataclasses.replace(s, points=p, boxes=b.astype(s.boxes.dtype))
+                for s in train_scenes for p, b in [simfuse.memory.normalize_sizes(s.points, s.boxes, size_res)]]
+    mem = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(sn_train)), simfuse.MemoryConfig(),
+                                     progress=False)
+    return prepare_repair(repair, source, target, mem, sn_train, n_frames=n_frames, seed=seed, log=log).memory
+
+
 def _world_name(w: Any) -> str:
     return w if isinstance(w, str) else getattr(w, "name", None) or "custom"
 
@@ -252,7 +272,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     g = run.detector.grid_range
 
     def scenes(sensor, lo, n, w):
-        return [in_grid(car_only(s), g) for s in generate_scenes(sensor, range(lo, lo + n), world=w, progress=False)]
+        return testbed_scenes(sensor, lo, n, w, g)
     src_train = scenes(source, base, run.n_source_train, src_world)
     src_test = scenes(source, base + 10 ** 5, run.n_source_test, src_world)
     tgt_train = scenes(target, base + 2 * 10 ** 5, run.n_target_train, tgt_world)
@@ -280,12 +300,9 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
         log(f"repair {repair}: gate {repair_cfg.gate.name}, simulation {repair_cfg.simulation}")
     # a TS arm from the SN model repairs with a memory of the SN'd source cars, the sizes its detector
     # was trained on (simfuse.memory.normalize_sizes, the same residual as the SN model; D-22.22)
-    def sn_memory(res, why):
-        sn_train = [dataclasses.replace(s, points=p, boxes=b.astype(s.boxes.dtype))
-                    for s in src_train for p, b in [simfuse.memory.normalize_sizes(s.points, s.boxes, res)]]
-        mem = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(sn_train)), mem_cfg, progress=False)
-        mem = prepare_repair(repair, src_name, tgt_name, mem, sn_train, n_frames=calibration_frames,
-                             seed=run.scene_seed, log=log).memory
+    def sn_memory_of(res, why):
+        mem = sn_memory(src_train, res, repair, src_name, tgt_name, n_frames=calibration_frames,
+                        seed=run.scene_seed, log=log)
         log(f"memory of the SN'd source cars ({why}): {len(mem)} entries (size residual "
             f"{[round(float(v), 3) for v in res]} m)")
         return mem
@@ -294,7 +311,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
     if any(a.ts and a.memory == "sn" for _, a, _ in runs):
         if size_res is None:
             raise ValueError("size_res: a TS arm with memory='sn' needs the transfer's size residual, got None")
-        memory_of["sn"] = sn_memory(size_res, "the SN model's residual")
+        memory_of["sn"] = sn_memory_of(size_res, "the SN model's residual")
     src_boxes = np.concatenate([s.boxes for s in src_train]).reshape(-1, 7)
     src_samples, tgt_gt_samples = _gt_samples(src_train), _gt_samples(tgt_train)
     tgt_test_pts = [s.points for s in tgt_test]
@@ -396,7 +413,7 @@ def run_ablation(source: Any, target: Any, run: RunConfig, *, out_dir: Path,
                 fetch = lambda e, gt=gt: gt  # noqa: E731
             else:
                 mem = (memory_of[arm.memory] if arm.memory != "teacher" else
-                       (lambda pseudo: sn_memory(simfuse.memory.size_residual(src_boxes, pseudo),
+                       (lambda pseudo: sn_memory_of(simfuse.memory.size_residual(src_boxes, pseudo),
                                                  "residual from the first refresh's positives")))
                 sg = None
                 if arm.score_gate:  # issue 22 item 4: calibrated on the arm's own starting model, source scans only

@@ -19,7 +19,6 @@ testbed, as the refresh statistics are); nothing trains on them. Prints one tabl
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from typing import Dict, List
 
@@ -30,13 +29,13 @@ import simfuse
 from simfuse.gate import VerifiedGate
 from simfuse.metrics import match_to_gt
 from simfuse.simulation import SimulationConfig
-from simfuse.synthetic import generate_scenes, sensor_preset
+from simfuse.synthetic import sensor_preset
 
-from .ablation import _gt_samples, car_only, in_grid
+from .ablation import _gt_samples, sn_memory, testbed_scenes
 from .diagnose import _errors
 from .model import BEVDetector
 from .objscale import size_shifted_worlds
-from .repair_modes import prepare_repair
+from .repair_modes import CALIBRATION_FRAMES, prepare_repair
 from .source import SourceSpec, cached_source
 from .st3d import band_split, ensemble_or_replace
 from .testbed import WORLD, testbed_config
@@ -87,40 +86,37 @@ def main(argv=None) -> int:
     if a.size_shift:
         sw, tw, _ = size_shifted_worlds(WORLD, a.source, a.target)
     g, base = run.detector.grid_range, run.scene_seed
-
-    def scenes(sensor, lo, n, w):
-        return [in_grid(car_only(s), g) for s in generate_scenes(sensor, range(lo, lo + n), world=w, progress=False)]
-    src_train = scenes(src, base, run.n_source_train, sw)
-    src_test = scenes(src, base + 10 ** 5, run.n_source_test, sw)
-    tgt_train = scenes(tgt, base + 2 * 10 ** 5, run.n_target_train, tw)
+    # the run's own source-train, source-test and target-train sets (ablation.testbed_scenes)
+    src_train = testbed_scenes(src, base, run.n_source_train, sw, g)
+    src_test = testbed_scenes(src, base + 10 ** 5, run.n_source_test, sw, g)
+    tgt_train = testbed_scenes(tgt, base + 2 * 10 ** 5, run.n_target_train, tw, g)
     sm = cached_source(SourceSpec(a.init), _gt_samples(src_train), src_train, src_test, a.seed, run, a.cache, log=print)
     model = BEVDetector(run.detector)
     model.load_state_dict(sm.state)
     dets = predict(model, [s.points for s in tgt_train], score_threshold=run.st3d.neg_thresh)
     sets = [ensemble_or_replace(None, band_split(d.boxes, d.scores, run.st3d), run.st3d) for d in dets]
     pos = [(ps.boxes[ps.positive], ps.scores[ps.positive]) for ps in sets]
-    train = src_train
-    if a.memory == "teacher":
+    names = (getattr(src, "name", src), getattr(tgt, "name", tgt))
+    if a.memory == "teacher":  # as the arm's first refresh builds it (ablation.sn_memory, D-22.24)
         res = simfuse.memory.size_residual(np.concatenate([s.boxes for s in src_train]),
                                            np.concatenate([b for b, _ in pos]))
-        train = [dataclasses.replace(s, points=pp, boxes=bb.astype(s.boxes.dtype))
-                 for s in src_train for pp, bb in [simfuse.memory.normalize_sizes(s.points, s.boxes, res)]]
         print(f"teacher-sized memory: residual {np.round(res, 3).tolist()} m")
-    memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(train)), simfuse.MemoryConfig(),
-                                        progress=False)
-    memory = prepare_repair("verified", getattr(src, "name", src), getattr(tgt, "name", tgt), memory, train,
-                            seed=run.scene_seed).memory
+        memory = sn_memory(src_train, res, "verified", *names, n_frames=CALIBRATION_FRAMES, seed=run.scene_seed)
+    else:
+        memory = simfuse.ObjectMemory.build(list(simfuse.io.instances_from_scenes(src_train)), simfuse.MemoryConfig(),
+                                            progress=False)
+        memory = prepare_repair("verified", *names, memory, src_train, seed=run.scene_seed).memory
     before: List[np.ndarray] = []
     after: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
     sim: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
     agree: Dict[str, List[np.ndarray]] = {v: [] for v in VARIANTS}
-    gts: List[np.ndarray] = []
+    gts: List[np.ndarray] = []  # each kept scene's GT boxes
     matched: List[np.ndarray] = []
     for s, (boxes, scores) in zip(tgt_train, pos):
         if boxes.shape[0] == 0 or s.boxes.shape[0] == 0:
             continue
         before.append(boxes)
-        gts.append(np.repeat(s.frame_id, boxes.shape[0]))
+        gts.append(s.boxes)
         gi = match_to_gt(boxes, s.boxes).gt_index
         matched.append(gi >= 0)
         car = s.boxes[np.maximum(gi, 0)]  # unmatched rows are left out below
@@ -130,13 +126,12 @@ def main(argv=None) -> int:
             after[v].append(rep.boxes)
             sim[v].append(rep.simulated)
             agree[v].append(_outside_label(rep.points, car, rep.boxes))
-    gt_of = {s.frame_id: s.boxes for s in tgt_train}
-    both = np.concatenate([np.logical_and.reduce([m for m in ms]) for ms in zip(*[sim[v] for v in VARIANTS])])
+    both = np.logical_and.reduce([np.concatenate(sim[v]) for v in VARIANTS])
     print(f"{a.source} -> {a.target}{' (sensor frames)' if a.sensor_frame else ''}, seed {a.seed}, init {a.init}, "
           f"memory {a.memory}: {both.size} positives, replaced by every variant {int(both.sum())}")
 
     def errs(per_scene):
-        rows = [_errors(b, gt_of[f[0]]) for b, f in zip(per_scene, gts)]
+        rows = [_errors(b, gt) for b, gt in zip(per_scene, gts)]
         return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     e0 = errs(before)
     print("\nThe edited scan against its labels, replaced objects: non-ground points of the edited scan in the "
